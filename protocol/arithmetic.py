@@ -1,0 +1,333 @@
+"""Secure arithmetic on shares, written as round programs for :mod:`protocol.rounds`.
+
+Every function here runs inside one server: it holds that server's shares, does the local
+linear algebra, and yields an :class:`~protocol.rounds.Exchange` whenever it needs the others.
+All servers run the same code, so the rounds line up by program counter.
+
+Multiplication of shared matrices, both protocols of SPEC §5:
+
+* ``beaver``: a triple ``([A], [B], [C = AB])`` is consumed; ``D = X - A`` and ``E = Y - B``
+  are opened in one round and ``[XY] = DE + D[B] + [A]E + [C]`` is local. The openings are
+  noisy copies of X and Y, accounted in :mod:`protocol.leakage`.
+* ``reshare``: each server multiplies its shares (a degree-2t sharing of XY), re-shares that
+  product with a fresh degree-t polynomial, and everyone recombines the sub-shares with the
+  degree-2t Lagrange weights at zero (Gennaro–Rabin–Rabin degree reduction). Nothing is
+  opened; it needs 2t+1 responsive servers.
+
+Triples are made by the servers themselves (no dealer): t+1 dealers each share random
+matrices, the sums are the triple's A and B, and C = AB is computed by degree reduction.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Generator, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from protocol.errors import SchemeError
+from protocol.rng import GaussianSource
+from protocol.rounds import Exchange, Received
+from protocol.sharing import Scheme, _zero_weights, robust_reconstruct, share
+
+FloatArray = NDArray[np.float64]
+Sub = Generator[Exchange, Received, Any]
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Public noise levels, relative to each quantity's public scale.
+
+    Attributes
+    ----------
+    share_ratio:
+        Sharing-polynomial coefficient std divided by the quantity's scale, for sharings the
+        servers make (masks, re-sharings, model secrets).
+    mask_ratio:
+        Beaver mask std divided by the masked quantity's scale.
+    """
+
+    share_ratio: float = 1.0
+    mask_ratio: float = 1.0
+
+
+@dataclass
+class Context:
+    """What a server's programs need: who it is, the scheme, randomness, the triple store."""
+
+    party: int
+    scheme: Scheme
+    rng: GaussianSource
+    noise: Noise = field(default_factory=Noise)
+    triples: list[Triple] = field(default_factory=list)
+    live: frozenset[int] | None = None
+    consumed: list[tuple[tuple[int, ...], tuple[int, ...]]] = field(default_factory=list)
+
+    @property
+    def t(self) -> int:
+        """Threshold (sharing degree)."""
+        return self.scheme.threshold
+
+    @property
+    def everyone(self) -> frozenset[int]:
+        """All server ids."""
+        return frozenset(range(self.scheme.n))
+
+    def canonical(self, count: int) -> frozenset[int]:
+        """The ``count`` lowest-numbered live servers.
+
+        Rounds whose result depends on *which* servers contributed (sums of dealt sharings,
+        degree reduction) wait for exactly this set, so every server combines the same
+        contributions without a coordinator.
+        """
+        live = sorted(self.everyone if self.live is None else self.live)
+        if len(live) < count:
+            raise SchemeError(f"{len(live)} live servers, {count} needed")
+        return frozenset(live[:count])
+
+    def dealers(self) -> frozenset[int]:
+        """The t+1 canonical dealers of random sharings: at least one of them is honest."""
+        return self.canonical(self.t + 1)
+
+    def take_triple(
+        self, shape_a: tuple[int, ...], shape_b: tuple[int, ...]
+    ) -> Generator[Exchange, Received, Triple]:
+        """The first stored triple with these factor shapes, made on the spot if none is.
+
+        Every server runs the same program against the same store, so they all run out at
+        the same point and generate the missing triple together (two extra rounds).
+        """
+        self.consumed.append((shape_a, shape_b))
+        for k, triple in enumerate(self.triples):
+            if triple.a.shape == shape_a and triple.b.shape == shape_b:
+                return self.triples.pop(k)
+        made = yield from generate_triples(self, [(shape_a, shape_b)])
+        return made[0]
+
+
+@dataclass(frozen=True)
+class Triple:
+    """This server's shares of a unit-scale Beaver triple ``C = A @ B``."""
+
+    a: FloatArray
+    b: FloatArray
+    c: FloatArray
+
+
+def broadcast(ctx: Context, arrays: Mapping[str, FloatArray]) -> dict[int, Mapping[str, Any]]:
+    """The same arrays for every server, this one included."""
+    return {p: arrays for p in range(ctx.scheme.n)}
+
+
+def open_values(
+    ctx: Context, shares: Mapping[str, FloatArray], *, degree: int | None = None
+) -> Generator[Exchange, Received, dict[str, FloatArray]]:
+    """Reveal shared values to every server, correcting wrong shares (one round).
+
+    Each server broadcasts its shares; the value is decoded robustly from all that arrived.
+    Servers named wrong are excluded here; the services layer learns of them from the
+    decoder when it runs the same decode on outputs.
+    """
+    deg = ctx.t if degree is None else degree
+    received = yield Exchange(broadcast(ctx, shares), quorum=deg + 1)
+    parties = tuple(sorted(received))
+    return {
+        name: robust_reconstruct(
+            np.stack([np.asarray(received[p][name]) for p in parties]),
+            ctx.scheme,
+            parties,
+            degree=deg,
+        ).value
+        for name in shares
+    }
+
+
+def deal_zero(
+    ctx: Context, shape: tuple[int, ...], *, degree: int, scale: float
+) -> Generator[Exchange, Received, FloatArray]:
+    """A fresh sharing of zero of the given degree, summed over the canonical dealers.
+
+    Added to a degree-2t output share it re-randomises the output polynomial's higher
+    coefficients without changing its value (one round).
+    """
+    dealers = ctx.dealers()
+    outgoing: dict[int, dict[str, FloatArray]] = {p: {} for p in range(ctx.scheme.n)}
+    if ctx.party in dealers:
+        parts = share(np.zeros(shape), ctx.scheme, ctx.rng, sigma=scale, degree=degree)
+        outgoing = {p: {"z": parts[p]} for p in range(ctx.scheme.n)}
+    received = yield Exchange(outgoing, quorum=len(dealers), senders=dealers)
+    total: FloatArray = np.sum([received[d]["z"] for d in sorted(dealers)], axis=0)
+    return total
+
+
+def reshare_many(
+    ctx: Context, products: Mapping[str, FloatArray], scales: Mapping[str, float]
+) -> Generator[Exchange, Received, dict[str, FloatArray]]:
+    """Reduce degree-2t shares of several products to degree t in one round.
+
+    Parameters
+    ----------
+    products:
+        This server's degree-2t shares (local products of degree-t shares), by name.
+    scales:
+        Public magnitude of each product's entries; the sub-sharing noise is
+        ``ctx.noise.share_ratio`` times it.
+    """
+    n, t = ctx.scheme.n, ctx.t
+    sub = {
+        name: share(h, ctx.scheme, ctx.rng, sigma=ctx.noise.share_ratio * scales[name])
+        for name, h in products.items()
+    }
+    combiners = ctx.canonical(2 * t + 1)
+    outgoing: dict[int, Mapping[str, Any]] = {
+        p: {name: s[p] for name, s in sub.items()} for p in range(n)
+    }
+    received = yield Exchange(outgoing, quorum=2 * t + 1, senders=combiners)
+    parties = tuple(sorted(combiners))
+    weights = _zero_weights(ctx.scheme.points, parties, 2 * t)
+    return {
+        name: np.tensordot(weights, np.stack([received[p][name] for p in parties]), axes=1)
+        for name in products
+    }
+
+
+def mul_reshare(
+    ctx: Context, pairs: Mapping[str, tuple[FloatArray, FloatArray]], scales: Mapping[str, float]
+) -> Generator[Exchange, Received, dict[str, FloatArray]]:
+    """``[X @ Y]`` for several pairs at once by degree reduction (one round, opens nothing)."""
+    products = {name: x @ y for name, (x, y) in pairs.items()}
+    return (yield from reshare_many(ctx, products, scales))
+
+
+def mul_beaver(
+    ctx: Context,
+    pairs: Mapping[str, tuple[FloatArray, FloatArray]],
+    scales: Mapping[str, tuple[float, float]],
+) -> Generator[Exchange, Received, dict[str, FloatArray]]:
+    """``[X @ Y]`` for several pairs at once with Beaver triples (one opening round).
+
+    Parameters
+    ----------
+    pairs:
+        This server's shares of X and Y, by name.
+    scales:
+        Public magnitudes of X's and Y's entries; the unit triple is scaled by
+        ``mask_ratio`` times them so the opened ``X - A`` and ``Y - B`` hide X and Y.
+    """
+    used: dict[str, tuple[FloatArray, FloatArray, FloatArray]] = {}
+    masked: dict[str, FloatArray] = {}
+    for name, (x, y) in pairs.items():
+        triple = yield from ctx.take_triple(x.shape, y.shape)
+        alpha = ctx.noise.mask_ratio * scales[name][0]
+        beta = ctx.noise.mask_ratio * scales[name][1]
+        a, b, c = alpha * triple.a, beta * triple.b, alpha * beta * triple.c
+        used[name] = (a, b, c)
+        masked[name + ".d"] = x - a
+        masked[name + ".e"] = y - b
+    opened = yield from open_values(ctx, masked)
+    out = {}
+    for name, (a, b, c) in used.items():
+        d, e = opened[name + ".d"], opened[name + ".e"]
+        out[name] = d @ e + d @ b + a @ e + c
+    return out
+
+
+def generate_triples(
+    ctx: Context, shapes: list[tuple[tuple[int, ...], tuple[int, ...]]]
+) -> Generator[Exchange, Received, list[Triple]]:
+    """Make unit-scale triples for the given factor shapes, with no dealer (two rounds).
+
+    Round 1: the t+1 canonical dealers each share random N(0, 1) matrices ``A_j``, ``B_j``
+    (entries scaled by 1/sqrt(t+1) so the sums have unit variance); every server sums them.
+    Round 2: ``C = A @ B`` by degree reduction. No coalition of t servers knows A or B, since
+    at least one dealer is outside it.
+    """
+    t = ctx.t
+    dealers = ctx.dealers()
+    unit = 1.0 / np.sqrt(t + 1)
+    outgoing: dict[int, dict[str, FloatArray]] = {p: {} for p in range(ctx.scheme.n)}
+    if ctx.party in dealers:
+        for k, (sa, sb) in enumerate(shapes):
+            for name, shape in ((f"{k}.a", sa), (f"{k}.b", sb)):
+                secret = unit * ctx.rng.normal(shape)
+                parts = share(secret, ctx.scheme, ctx.rng, sigma=ctx.noise.share_ratio * unit)
+                for p in range(ctx.scheme.n):
+                    outgoing[p][name] = parts[p]
+    received = yield Exchange(outgoing, quorum=t + 1, senders=dealers)
+    sums = {
+        name: np.sum([received[d][name] for d in sorted(dealers)], axis=0)
+        for name in received[min(dealers)]
+    }
+    inner = [sa[-1] for sa, _ in shapes]
+    c = yield from mul_reshare(
+        ctx,
+        {str(k): (sums[f"{k}.a"], sums[f"{k}.b"]) for k in range(len(shapes))},
+        {str(k): float(np.sqrt(inner[k])) for k in range(len(shapes))},
+    )
+    return [Triple(sums[f"{k}.a"], sums[f"{k}.b"], c[str(k)]) for k in range(len(shapes))]
+
+
+def multiply(
+    ctx: Context,
+    protocol: str,
+    pairs: Mapping[str, tuple[FloatArray, FloatArray]],
+    scales: Mapping[str, tuple[float, float]],
+) -> Generator[Exchange, Received, dict[str, FloatArray]]:
+    """``[X @ Y]`` for several pairs with the configured protocol (``beaver`` or ``reshare``).
+
+    ``scales`` gives the public magnitude of X's and Y's entries; reshare uses their product
+    times the inner dimension as the scale of the result.
+    """
+    if protocol == "beaver":
+        return (yield from mul_beaver(ctx, pairs, scales))
+    if protocol == "reshare":
+        product_scales = {
+            name: sx * sy * np.sqrt(pairs[name][0].shape[-1]) for name, (sx, sy) in scales.items()
+        }
+        return (yield from mul_reshare(ctx, pairs, product_scales))
+    raise SchemeError(f"unknown multiplication protocol {protocol!r}; use beaver or reshare")
+
+
+def inverse_spd(
+    ctx: Context,
+    protocol: str,
+    m: FloatArray,
+    *,
+    bound: float,
+    iterations: int,
+    start: FloatArray | None = None,
+) -> Generator[Exchange, Received, FloatArray]:
+    """Newton–Raphson inverse of a shared symmetric positive-definite matrix.
+
+    Iterates ``X <- X (2I - M X)`` (two multiplications per iteration) from ``X0 = I / bound``
+    or from a warm start. With ``bound >= lambda_max(M)`` the cold start converges for any
+    SPD M: ``||I - M X_k|| = (1 - lambda_min / bound) ** (2 ** k)``.
+
+    Parameters
+    ----------
+    m:
+        This server's share of M, shape (k, k).
+    bound:
+        Public upper bound on M's largest eigenvalue (and the scale of its entries).
+    iterations:
+        Fixed, public number of iterations (choose by measured accuracy; a warm start
+        needs few).
+    start:
+        Share of a warm start X0 (e.g. the previous inverse of a nearby matrix).
+    """
+    eye = np.eye(m.shape[0])
+    remaining = iterations
+    if start is None:
+        # The first iteration from the public X0 = I / bound is local: X1 = (2I - M/bound)/bound.
+        x = (2.0 * eye - m / bound) / bound
+        remaining -= 1
+    else:
+        x = start
+    for _ in range(remaining):
+        mx = yield from multiply(ctx, protocol, {"mx": (m, x)}, {"mx": (bound, 1.0 / bound)})
+        residual = 2.0 * eye - mx["mx"]
+        nxt = yield from multiply(ctx, protocol, {"x": (x, residual)}, {"x": (1.0 / bound, 1.0)})
+        x = nxt["x"]
+    return x

@@ -1,0 +1,290 @@
+"""Formation control: the plaintext finite-horizon LQR (the oracle) and its secure programs.
+
+The joint system stacks N agents' 2-D double integrators, state ``x_i = (px, py, vx, vy)``
+and input ``u_i = (ax, ay)``. The stage cost ``1/2 ||x - x_ref||_Q^2 + 1/2 ||u||_R^2`` couples
+the agents through the shape term ``w_s sum_(i,j) ||(p_i - p_j) - (r_i - r_j)||^2`` over
+neighbour pairs, which equals ``w_s e_p^T (L kron I_2) e_p`` for the tracking error e and the
+neighbour graph's Laplacian L (SPEC §4). Terminal weight ``P_f``.
+
+Backward recursion (the paper's §3, with SPEC §14's corrections), for k = Np-1 .. 0::
+
+    M_k = R + B^T P_{k+1} B
+    K_k = M_k^{-1} B^T P_{k+1} A
+    P_k = Q + A^T P_{k+1} A - A^T P_{k+1} B K_k
+    q_k = (A - B K_k)^T q_{k+1} - Q r_k,      P_Np = P_f,  q_Np = -P_f r_Np
+    u_0 = -K_0 x_0 - M_0^{-1} B^T q_1
+
+Because q is linear in the references, ``u_0 = G @ [x_0; r_1; ...; r_Np]`` with a gain matrix
+G that does not depend on the state: it can be computed once on shares and reused each step
+(``cached``) or recomputed every step (``per-step``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Generator
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from protocol.arithmetic import Context, inverse_spd, multiply
+from protocol.errors import SchemeError
+from protocol.rounds import Exchange, Received
+
+FloatArray = NDArray[np.float64]
+STATE = 4  # px, py, vx, vy
+INPUT = 2  # ax, ay
+
+
+@dataclass(frozen=True)
+class Formation:
+    """Public description of the formation-control problem (SPEC §3).
+
+    Attributes
+    ----------
+    agents:
+        Number of agents N.
+    dt_s:
+        Sampling interval.
+    horizon:
+        Prediction horizon Np (steps).
+    position_weight:
+        Tracking weight on each agent's position error.
+    shape_weight:
+        Weight of the neighbour shape term.
+    effort_weight:
+        Weight of the control effort (R = effort_weight * I).
+    neighbours:
+        Undirected neighbour pairs; ``None`` means a ring.
+    """
+
+    agents: int
+    dt_s: float = 0.1
+    horizon: int = 10
+    position_weight: float = 10.0
+    shape_weight: float = 5.0
+    effort_weight: float = 0.1
+    neighbours: tuple[tuple[int, int], ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.agents < 1 or self.horizon < 1 or self.dt_s <= 0:
+            raise SchemeError("formation needs agents >= 1, horizon >= 1 and dt_s > 0")
+        if self.effort_weight <= 0:
+            raise SchemeError("effort_weight must be positive (R must be positive definite)")
+
+    def pairs(self) -> tuple[tuple[int, int], ...]:
+        """Neighbour pairs (a ring when none were given)."""
+        if self.neighbours is not None:
+            return self.neighbours
+        n = self.agents
+        if n < 2:
+            return ()
+        ring = {tuple(sorted((i, (i + 1) % n))) for i in range(n)}
+        return tuple(sorted((a, b) for a, b in ring))
+
+
+@dataclass(frozen=True)
+class Model:
+    """The LQR data: joint dynamics and weights (secret in ``model`` privacy)."""
+
+    a: FloatArray
+    b: FloatArray
+    q: FloatArray
+    r: FloatArray
+    pf: FloatArray
+
+
+def agent_dynamics(dt_s: float) -> tuple[FloatArray, FloatArray]:
+    """Zero-order-hold 2-D double integrator: ``A (4, 4)``, ``B (4, 2)``."""
+    eye = np.eye(2)
+    a = np.block([[eye, dt_s * eye], [np.zeros((2, 2)), eye]])
+    b = np.vstack([0.5 * dt_s**2 * eye, dt_s * eye])
+    return a, b
+
+
+def formation_model(f: Formation) -> Model:
+    """Joint A, B and the coupled weights Q, R, P_f of ``f``."""
+    a_i, b_i = agent_dynamics(f.dt_s)
+    n = f.agents
+    a = np.kron(np.eye(n), a_i).astype(np.float64)
+    b = np.kron(np.eye(n), b_i).astype(np.float64)
+    laplacian = np.zeros((n, n))
+    for i, j in f.pairs():
+        laplacian[[i, j], [i, j]] += 1.0
+        laplacian[i, j] -= 1.0
+        laplacian[j, i] -= 1.0
+    pos = np.diag([1.0, 1.0, 0.0, 0.0])
+    q = np.kron(f.position_weight * np.eye(n) + f.shape_weight * laplacian, pos).astype(np.float64)
+    r: FloatArray = f.effort_weight * np.eye(INPUT * n)
+    return Model(a, b, q, r, q.copy())
+
+
+def lqr_control(model: Model, x0: FloatArray, refs: FloatArray) -> FloatArray:
+    """The oracle: first input of the finite-horizon LQR by direct recursion.
+
+    Parameters
+    ----------
+    x0:
+        Joint state, shape (4N,).
+    refs:
+        References r_0 .. r_Np, shape (Np + 1, 4N) (r_0 is unused by u_0 but part of the cost).
+
+    Returns
+    -------
+    u_0, shape (2N,), in m/s^2.
+    """
+    horizon = refs.shape[0] - 1
+    a, b, q, r = model.a, model.b, model.q, model.r
+    p = model.pf
+    qv = -model.pf @ refs[horizon]
+    for k in range(horizon - 1, -1, -1):
+        m = r + b.T @ p @ b
+        k_gain = np.linalg.solve(m, b.T @ p @ a)
+        feed = np.linalg.solve(m, b.T @ qv)
+        if k == 0:
+            return -k_gain @ x0 - feed
+        p, qv = q + a.T @ p @ a - a.T @ p @ b @ k_gain, (a - b @ k_gain).T @ qv - q @ refs[k]
+    raise SchemeError("horizon must be at least 1")
+
+
+def gain_matrix(model: Model, horizon: int) -> FloatArray:
+    """G with ``u_0 = G @ [x_0; r_1; ...; r_Np]``, shape (2N, 4N (Np + 1)), in plaintext."""
+    a, b, q, r = model.a, model.b, model.q, model.r
+    p = model.pf
+    k_gains: list[FloatArray] = []
+    m_inv: list[FloatArray] = []
+    for _ in range(horizon):
+        m = r + b.T @ p @ b
+        inv = np.linalg.inv(m).astype(np.float64)
+        k_gain = inv @ b.T @ p @ a
+        k_gains.insert(0, k_gain)
+        m_inv.insert(0, inv)
+        p = q + a.T @ p @ a - a.T @ p @ b @ k_gain
+    h = m_inv[0] @ b.T
+    blocks = [-k_gains[0]]
+    for k in range(1, horizon + 1):
+        blocks.append(h @ (model.pf if k == horizon else q))
+        if k < horizon:
+            h = h @ (a - b @ k_gains[k]).T
+    return np.hstack(blocks)
+
+
+def stack_inputs(x0: FloatArray, refs: FloatArray) -> FloatArray:
+    """``[x_0; r_1; ...; r_Np]`` for :func:`gain_matrix`; refs has shape (Np + 1, 4N)."""
+    return np.concatenate([x0, refs[1:].reshape(-1)])
+
+
+# -- on shares ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Scales:
+    """Public magnitude bounds that set mask and re-sharing noise (not secrets).
+
+    ``a``, ``b``, ``q``, ``r`` are the magnitudes of the model's entries (P_f shares ``q``),
+    ``p`` bounds the entries of P_k, ``m`` the largest eigenvalue of M_k (it is also the
+    Newton scaling), ``m_min`` a lower bound of M_k's smallest eigenvalue (from R), ``gain``
+    the entries of K, M^{-1} B^T and the chain products. The defaults fit the paper's
+    weights and Ts = 0.1 s.
+    """
+
+    a: float = 1.0
+    b: float = 0.1
+    q: float = 20.0
+    r: float = 0.1
+    p: float = 100.0
+    m: float = 0.5
+    m_min: float = 0.1
+    gain: float = 20.0
+
+    def newton_iterations(self, tolerance: float = 1e-15) -> int:
+        """Cold-start Newton iterations for ``||I - M X|| <= tolerance``."""
+        contraction = 1.0 - self.m_min / self.m
+        needed = np.log(tolerance) / np.log(contraction)
+        return int(np.ceil(np.log2(needed))) + 1
+
+
+def secure_gains(
+    ctx: Context, protocol: str, model: Model, horizon: int, scales: Scales
+) -> Generator[Exchange, Received, FloatArray]:
+    """This server's share of G (see :func:`gain_matrix`) computed on shared A, B, Q, R, P_f.
+
+    ``model`` holds this server's *shares*. Independent products of a stage are batched into
+    one round; the Newton inverse of each M_k runs from a cold start with the public bounds
+    in ``scales``.
+    """
+    a, b, q, r = model.a, model.b, model.q, model.r
+    p = model.pf
+    iterations = scales.newton_iterations()
+    k_gains: list[FloatArray] = []
+    m_inv0: FloatArray | None = None
+    sp, sa, sb, sg = scales.p, scales.a, scales.b, scales.gain
+    for stage in range(horizon):
+        r1 = yield from multiply(
+            ctx, protocol, {"pb": (p, b), "pa": (p, a)}, {"pb": (sp, sb), "pa": (sp, sa)}
+        )
+        r2 = yield from multiply(
+            ctx,
+            protocol,
+            {"btpb": (b.T, r1["pb"]), "btpa": (b.T, r1["pa"]), "atpa": (a.T, r1["pa"])},
+            {"btpb": (sb, sp * sb), "btpa": (sb, sp * sa), "atpa": (sa, sp * sa)},
+        )
+        m = r + r2["btpb"]
+        m = 0.5 * (m + m.T)
+        inv = yield from inverse_spd(ctx, protocol, m, bound=scales.m, iterations=iterations)
+        r3 = yield from multiply(
+            ctx, protocol, {"k": (inv, r2["btpa"])}, {"k": (1.0 / scales.m_min, sp * sb * sa)}
+        )
+        k_gain = r3["k"]
+        r4 = yield from multiply(
+            ctx, protocol, {"t": (r2["btpa"].T, k_gain)}, {"t": (sp * sb * sa, sg)}
+        )
+        p = q + r2["atpa"] - r4["t"]
+        p = 0.5 * (p + p.T)
+        k_gains.insert(0, k_gain)
+        if stage == horizon - 1:
+            m_inv0 = inv
+    if m_inv0 is None:
+        raise SchemeError("horizon must be at least 1")
+    first = yield from multiply(
+        ctx,
+        protocol,
+        {"h": (m_inv0, b.T), **{f"bk{k}": (b, k_gains[k]) for k in range(1, horizon)}},
+        {"h": (sg, sb), **{f"bk{k}": (sb, sg) for k in range(1, horizon)}},
+    )
+    chain = [first["h"]]
+    for k in range(1, horizon):
+        closed_t = (a - first[f"bk{k}"]).T
+        nxt = yield from multiply(ctx, protocol, {"h": (chain[-1], closed_t)}, {"h": (sg, sa)})
+        chain.append(nxt["h"])
+    weights = {
+        str(k): (chain[k - 1], model.pf if k == horizon else q) for k in range(1, horizon + 1)
+    }
+    feeds = yield from multiply(ctx, protocol, weights, {name: (sg, sp) for name in weights})
+    return np.hstack([-k_gains[0], *(feeds[str(k)] for k in range(1, horizon + 1))])
+
+
+def output_shares(
+    gain_share: FloatArray | None,
+    public_gain: FloatArray | None,
+    x_share: FloatArray,
+    refs: FloatArray,
+    *,
+    zero_mask: FloatArray | None = None,
+) -> FloatArray:
+    """This server's share of u_0 = G [x_0; r_1..r_Np] for the agents (local, no round).
+
+    With a public G (``state`` privacy) the result is a degree-t share. With a shared G
+    (``model`` privacy) it is the local product of two degree-t shares, a degree-2t share that
+    the agents reconstruct directly from 2t+1 or more shares; ``zero_mask`` (a degree-2t
+    sharing of zero) re-randomises its higher coefficients so they reveal nothing about the
+    operands.
+    """
+    n_state = x_share.shape[0]
+    r_stack = refs[1:].reshape(-1)
+    if public_gain is not None:
+        return public_gain[:, :n_state] @ x_share + public_gain[:, n_state:] @ r_stack
+    if gain_share is None:
+        raise SchemeError("need either a public or a shared gain")
+    out = gain_share[:, :n_state] @ x_share + gain_share[:, n_state:] @ r_stack
+    return out if zero_mask is None else out + zero_mask

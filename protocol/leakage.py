@@ -1,0 +1,119 @@
+"""Leakage accounting for real-number sharing (SPEC §5).
+
+Over the reals, t shares are not independent of the secret: a coalition T of t servers holds
+``y = s 1 + V_T a`` with ``a ~ N(0, sigma^2 I)``, so its best estimate of s has noise variance
+``sigma^2 / ||V_T^{-1} 1||^2``. Every opened Beaver value ``X - A`` is likewise a noisy copy of
+X. Treating each observation as a Gaussian channel with noise variance ``v_k`` and the secret
+as Gaussian with prior variance ``tau^2`` (the worst case for a given variance), the coalition
+learns::
+
+    I = 1/2 log2(1 + tau^2 * sum_k 1 / v_k)   bits per scalar,
+
+which is how repeated openings of the same secret accumulate. :class:`Ledger` keeps those
+sums per secret; the functions below give the noise variance of each kind of observation.
+What the system reveals on purpose (each agent's own control, separation alerts) is not
+leakage in this sense; it is counted as a disclosure by the services layer.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+
+from protocol.errors import SchemeError
+from protocol.sharing import Scheme
+
+
+def bits(prior_var: float, precision: float) -> float:
+    """Information in bits about a N(0, prior_var) scalar from observations of total
+    precision ``sum 1 / v_k``."""
+    return 0.5 * float(np.log2(1.0 + prior_var * precision))
+
+
+@lru_cache(maxsize=256)
+def worst_coalition(scheme: Scheme) -> tuple[tuple[int, ...], float]:
+    """The t servers whose shares say most about a secret, and that amount.
+
+    Returns
+    -------
+    (parties, gain):
+        ``gain = ||V_T^{-1} 1||^2``; the coalition's estimate of a secret shared with
+        coefficient std sigma has noise variance ``sigma^2 / gain``. Zero when t = 0.
+    """
+    t = scheme.threshold
+    if t == 0:
+        return (), 0.0
+    pts = scheme.point_array()
+    best: tuple[tuple[int, ...], float] = ((), -1.0)
+    for coalition in itertools.combinations(range(scheme.n), t):
+        vander = pts[list(coalition), None] ** np.arange(1, t + 1)[None, :]
+        c = np.linalg.solve(vander, np.ones(t))
+        gain = float(c @ c)
+        if gain > best[1]:
+            best = (coalition, gain)
+    return best
+
+
+def share_noise_var(scheme: Scheme, sigma: float) -> float:
+    """Noise variance of the worst coalition's estimate of a secret from its t shares."""
+    _, gain = worst_coalition(scheme)
+    return float("inf") if gain == 0.0 else sigma**2 / gain
+
+
+def share_bits(scheme: Scheme, sigma: float, prior_var: float) -> float:
+    """Bits per scalar that the worst coalition learns from one sharing."""
+    return bits(prior_var, 1.0 / share_noise_var(scheme, sigma))
+
+
+def opening_noise_var(scheme: Scheme, mask_var: float) -> float:
+    """Noise variance of an opened ``X - A`` for the worst coalition.
+
+    A is the sum of t+1 dealers' contributions of variance ``mask_var / (t+1)`` each; the
+    coalition can contain t of the dealers, so one contribution stays hidden.
+    """
+    return mask_var / (scheme.threshold + 1)
+
+
+def sigma_for(scheme: Scheme, prior_var: float, budget_bits: float) -> float:
+    """Smallest coefficient std with ``share_bits(scheme, sigma, prior_var) <= budget_bits``."""
+    if budget_bits <= 0:
+        raise SchemeError("leakage budget must be positive")
+    _, gain = worst_coalition(scheme)
+    snr = 2.0 ** (2.0 * budget_bits) - 1.0
+    return float(np.sqrt(prior_var * gain / snr))
+
+
+@dataclass
+class Ledger:
+    """Accumulated observations per named secret (precision = sum of 1 / noise variance)."""
+
+    prior_var: dict[str, float] = field(default_factory=dict)
+    precision: dict[str, float] = field(default_factory=dict)
+    openings: dict[str, int] = field(default_factory=dict)
+
+    def declare(self, secret: str, prior_var: float) -> None:
+        """Name a secret and its prior variance (public, e.g. 100 m^2 for positions)."""
+        self.prior_var[secret] = prior_var
+        self.precision.setdefault(secret, 0.0)
+        self.openings.setdefault(secret, 0)
+
+    def observe(self, secret: str, noise_var: float) -> None:
+        """Record one observation of ``secret`` with the given noise variance."""
+        if secret not in self.prior_var:
+            raise SchemeError(f"undeclared secret {secret!r}")
+        self.precision[secret] += 1.0 / noise_var
+        self.openings[secret] += 1
+
+    def bits(self, secret: str) -> float:
+        """Bits learned so far about one scalar of ``secret``."""
+        return bits(self.prior_var[secret], self.precision[secret])
+
+    def report(self) -> dict[str, dict[str, float]]:
+        """Bits and observation counts per secret, for ``metrics.json``."""
+        return {
+            name: {"bits": self.bits(name), "observations": float(self.openings[name])}
+            for name in sorted(self.prior_var)
+        }

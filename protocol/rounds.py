@@ -1,0 +1,318 @@
+"""The per-server round state machine (sans-I/O).
+
+A secure computation is a *program*: a generator that yields an :class:`Exchange` whenever it
+needs to talk to the other servers and is resumed with what they sent. :class:`Machine` drives
+any number of programs, one per ``(tag, step)``, and is the one place where rounds change
+phase: it buffers messages by ``(tag, step, round, sender)``, accepts early ones within a
+bounded window, keeps duplicates idempotent, flags conflicting duplicates, drops stale ones,
+and completes a round when every expected sender has answered, or at its deadline once a
+quorum has. It never reads a clock or does I/O: callers pass ``now`` and deliver the returned
+messages (h11's ``Connection``: bytes in, events out).
+
+Rounds are numbered by a program counter (MPyC): every server runs the same deterministic
+program, so ``(tag, step, round)`` names the same exchange everywhere without a coordinator.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Generator, Iterable, Mapping
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from protocol.errors import QuorumLost
+
+Arrays = Mapping[str, NDArray[Any]]
+Received = Mapping[int, Arrays]
+
+
+@dataclass(frozen=True)
+class Exchange:
+    """One round a program asks for.
+
+    Attributes
+    ----------
+    outgoing:
+        What to send, by recipient party (a program may address itself).
+    quorum:
+        Contributions needed for the round to complete at its deadline.
+    senders:
+        Parties whose contribution the round waits for; ``None`` means every live party.
+    """
+
+    outgoing: Mapping[int, Arrays]
+    quorum: int
+    senders: frozenset[int] | None = None
+
+
+#: A secure program: yields exchanges, is sent what arrived, returns its result.
+Program = Generator[Exchange, Received, Any]
+
+
+@dataclass(frozen=True)
+class RoundMessage:
+    """One party's contribution to one round, addressed to one recipient."""
+
+    tag: str
+    step: int
+    round: int
+    sender: int
+    recipient: int
+    arrays: Arrays
+
+
+class Phase(Enum):
+    """Where a running program is."""
+
+    WAITING = "waiting"  # an exchange is open, collecting contributions
+    DONE = "done"
+    FAILED = "failed"
+
+
+@dataclass(frozen=True)
+class Finished:
+    """A program returned on server ``party``."""
+
+    party: int
+    tag: str
+    step: int
+    result: Any
+
+
+@dataclass(frozen=True)
+class Failed:
+    """A program was aborted on server ``party`` (quorum lost or an error inside it)."""
+
+    party: int
+    tag: str
+    step: int
+    error: Exception
+
+
+@dataclass(frozen=True)
+class Anomaly:
+    """A message the machine did not use, and why (counted by the services layer)."""
+
+    kind: str  # "stale", "too_early", "duplicate", "conflict", "unexpected"
+    sender: int
+    tag: str
+    step: int
+    round: int
+
+
+Event = Finished | Failed | Anomaly
+
+
+@dataclass
+class Output:
+    """What a call into the machine produced: messages to deliver, events to handle."""
+
+    messages: list[RoundMessage] = field(default_factory=list)
+    events: list[Event] = field(default_factory=list)
+
+    def extend(self, other: Output) -> None:
+        """Append ``other``'s messages and events."""
+        self.messages.extend(other.messages)
+        self.events.extend(other.events)
+
+
+@dataclass
+class _Running:
+    program: Program
+    round: int
+    exchange: Exchange
+    deadline: float
+    received: dict[int, Arrays] = field(default_factory=dict)
+    phase: Phase = Phase.WAITING
+
+
+class Machine:
+    """Drives one server's programs.
+
+    Parameters
+    ----------
+    party:
+        This server's id.
+    n:
+        Number of servers.
+    round_timeout_s:
+        How long a round waits for missing contributions once opened.
+    window_steps:
+        How many steps ahead early messages are buffered, and how many finished steps are
+        remembered to recognise stale ones.
+    """
+
+    def __init__(
+        self, party: int, n: int, *, round_timeout_s: float = 0.05, window_steps: int = 8
+    ) -> None:
+        self.party = party
+        self.n = n
+        self.round_timeout_s = round_timeout_s
+        self.window_steps = window_steps
+        self.live: frozenset[int] = frozenset(range(n))
+        self._running: dict[tuple[str, int], _Running] = {}
+        self._early: dict[tuple[str, int, int], dict[int, Arrays]] = {}
+        self._latest: dict[str, int] = {}
+        self._finished: set[tuple[str, int]] = set()
+
+    # -- inputs -------------------------------------------------------------------------
+
+    def set_live(self, parties: Iterable[int]) -> Output:
+        """Update which parties are up (from liveliness); may complete waiting rounds."""
+        self.live = frozenset(parties) | {self.party}
+        out = Output()
+        for key in list(self._running):
+            out.extend(self._try_complete(key, now=None))
+        return out
+
+    def start(self, tag: str, step: int, program: Program, *, now: float) -> Output:
+        """Start ``program`` as ``(tag, step)`` and run it to its first exchange."""
+        key = (tag, step)
+        if key in self._running or key in self._finished:
+            raise ValueError(f"program {key} already started")
+        self._latest[tag] = max(step, self._latest.get(tag, step))
+        self._forget_old(tag)
+        return self._advance(key, program, None, round_no=0, now=now)
+
+    def receive(self, msg: RoundMessage, *, now: float) -> Output:
+        """Buffer one contribution; completes its round when that was the last one needed."""
+        key = (msg.tag, msg.step)
+        run = self._running.get(key)
+        if run is not None and msg.round == run.round and run.phase is Phase.WAITING:
+            return self._store(run.received, msg) or self._try_complete(key, now=now)
+        if key in self._finished or (run is not None and msg.round < run.round):
+            return Output(events=[self._anomaly("stale", msg)])
+        latest = self._latest.get(msg.tag)
+        if latest is not None and msg.step < latest - self.window_steps:
+            return Output(events=[self._anomaly("stale", msg)])
+        if latest is not None and msg.step > latest + self.window_steps:
+            return Output(events=[self._anomaly("too_early", msg)])
+        slot = self._early.setdefault((msg.tag, msg.step, msg.round), {})
+        return self._store(slot, msg) or Output()
+
+    def poll(self, *, now: float) -> Output:
+        """Complete or fail rounds whose deadline has passed."""
+        out = Output()
+        for key, run in list(self._running.items()):
+            if run.phase is Phase.WAITING and now >= run.deadline:
+                out.extend(self._try_complete(key, now=now))
+        return out
+
+    def phase(self, tag: str, step: int) -> Phase | None:
+        """Phase of program ``(tag, step)``, or ``None`` if unknown here."""
+        run = self._running.get((tag, step))
+        if run is not None:
+            return run.phase
+        return Phase.DONE if (tag, step) in self._finished else None
+
+    # -- the one place where rounds change phase ---------------------------------------
+
+    def _advance(
+        self,
+        key: tuple[str, int],
+        program: Program,
+        inbox: Received | None,
+        *,
+        round_no: int,
+        now: float,
+    ) -> Output:
+        """Resume ``program`` with ``inbox`` and keep going while rounds complete at once."""
+        tag, step = key
+        out = Output()
+        while True:
+            try:
+                exchange = next(program) if inbox is None else program.send(inbox)
+            except StopIteration as stop:
+                self._close(key)
+                out.events.append(Finished(self.party, tag, step, stop.value))
+                return out
+            except Exception as error:  # a program's own error aborts only that program
+                self._close(key, failed=True)
+                out.events.append(Failed(self.party, tag, step, error))
+                return out
+            run = _Running(program, round_no, exchange, now + self.round_timeout_s)
+            self._running[key] = run
+            for recipient, arrays in exchange.outgoing.items():
+                if recipient == self.party:
+                    run.received[self.party] = arrays
+                else:
+                    out.messages.append(
+                        RoundMessage(tag, step, round_no, self.party, recipient, arrays)
+                    )
+            for sender, arrays in self._early.pop((tag, step, round_no), {}).items():
+                run.received.setdefault(sender, arrays)
+            verdict = self._verdict(key, run, now=now, deadline_passed=False)
+            if not isinstance(verdict, dict):
+                out.events.extend(verdict)
+                return out
+            inbox, round_no = verdict, round_no + 1
+
+    def _try_complete(self, key: tuple[str, int], *, now: float | None) -> Output:
+        run = self._running.get(key)
+        if run is None or run.phase is not Phase.WAITING:
+            return Output()
+        at = run.deadline - self.round_timeout_s if now is None else now
+        verdict = self._verdict(
+            key, run, now=at, deadline_passed=now is not None and now >= run.deadline
+        )
+        if not isinstance(verdict, dict):
+            return Output(events=verdict)
+        return self._advance(key, run.program, verdict, round_no=run.round + 1, now=at)
+
+    def _verdict(
+        self, key: tuple[str, int], run: _Running, *, now: float, deadline_passed: bool
+    ) -> dict[int, Arrays] | list[Event]:
+        """The inbox if the round is complete; else no events (wait) or a failure."""
+        wanted = run.exchange.senders if run.exchange.senders is not None else self.live
+        have = wanted & run.received.keys()
+        everyone = have == wanted & (self.live | {self.party})
+        if not everyone and not deadline_passed:
+            return []
+        if len(have) >= run.exchange.quorum:
+            return {s: run.received[s] for s in sorted(have)}
+        if not deadline_passed:
+            return []
+        tag, step = key
+        error = QuorumLost(
+            step=step,
+            round=run.round,
+            missing=tuple(sorted(wanted - have)),
+            needed=run.exchange.quorum,
+            received=len(have),
+        )
+        run.program.close()
+        self._close(key, failed=True)
+        return [Failed(self.party, tag, step, error)]
+
+    def _close(self, key: tuple[str, int], *, failed: bool = False) -> None:
+        run = self._running.pop(key, None)
+        if run is not None:
+            run.phase = Phase.FAILED if failed else Phase.DONE
+        self._finished.add(key)
+
+    def _store(self, slot: dict[int, Arrays], msg: RoundMessage) -> Output | None:
+        """Keep the first copy of a contribution; report duplicates. None when stored."""
+        previous = slot.get(msg.sender)
+        if previous is None:
+            slot[msg.sender] = msg.arrays
+            return None
+        kind = "duplicate" if _same(previous, msg.arrays) else "conflict"
+        return Output(events=[self._anomaly(kind, msg)])
+
+    def _forget_old(self, tag: str) -> None:
+        horizon = self._latest[tag] - self.window_steps
+        self._finished = {k for k in self._finished if k[0] != tag or k[1] >= horizon}
+        self._early = {k: v for k, v in self._early.items() if k[0] != tag or k[1] >= horizon}
+
+    @staticmethod
+    def _anomaly(kind: str, msg: RoundMessage) -> Anomaly:
+        return Anomaly(kind, msg.sender, msg.tag, msg.step, msg.round)
+
+
+def _same(a: Arrays, b: Arrays) -> bool:
+    return a.keys() == b.keys() and all(
+        np.asarray(a[k]).shape == np.asarray(b[k]).shape and np.array_equal(a[k], b[k]) for k in a
+    )

@@ -1,0 +1,309 @@
+"""An in-memory network of n servers for tests, the demo and the core benchmark.
+
+:class:`Bus` runs one :class:`~protocol.rounds.Machine` per server in a single process and
+delivers their messages with optional reordering, loss and duplication (h11's
+``ConnectionPair``). Time is simulated: each delivery advances a clock by ``latency_s``, and
+when nothing is in flight the clock jumps to the next round deadline, so timeouts fire
+without anyone sleeping.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from protocol.arithmetic import Context, Noise, deal_zero, generate_triples
+from protocol.control import (
+    INPUT,
+    STATE,
+    Formation,
+    Model,
+    Scales,
+    formation_model,
+    gain_matrix,
+    output_shares,
+    secure_gains,
+)
+from protocol.errors import LocalError, SchemeError
+from protocol.rng import SeededGaussian
+from protocol.rounds import Failed, Finished, Machine, Output, Program, RoundMessage
+from protocol.sharing import Scheme, default_points, robust_reconstruct, share
+
+
+@dataclass
+class Faults:
+    """Network misbehaviour applied by the bus, drawn from a seeded generator."""
+
+    reorder: bool = False
+    drop: float = 0.0
+    duplicate: float = 0.0
+    seed: int = 0
+
+
+@dataclass
+class Stats:
+    """What crossed the bus."""
+
+    messages: int = 0
+    bytes: int = 0
+    rounds: int = 0
+    anomalies: list[Any] = field(default_factory=list)
+
+
+class Bus:
+    """Deliver messages among ``machines``; ``down`` servers neither send nor receive."""
+
+    def __init__(
+        self,
+        machines: list[Machine],
+        *,
+        faults: Faults | None = None,
+        latency_s: float = 1e-4,
+        down: frozenset[int] = frozenset(),
+    ) -> None:
+        self.machines = machines
+        self.faults = faults or Faults()
+        self.latency_s = latency_s
+        self.down = down
+        self.now = 0.0
+        self.stats = Stats()
+        self._rng = np.random.default_rng(self.faults.seed)
+        self._queue: list[RoundMessage] = []
+
+    def run(
+        self, tag: str, step: int, programs: Callable[[int], Program], *, max_time_s: float = 60.0
+    ) -> dict[int, Any]:
+        """Start ``programs(party)`` on every live server and run until all have finished.
+
+        Returns each live server's result.
+
+        Raises
+        ------
+        LocalError
+            A program failed (the first failure is chained) or time ran out.
+        """
+        live = [m for m in self.machines if m.party not in self.down]
+        results: dict[int, Any] = {}
+        for machine in live:
+            self._absorb(machine.start(tag, step, programs(machine.party), now=self.now), results)
+        deadline = self.now + max_time_s
+        while len(results) < len(live):
+            if self.now > deadline:
+                raise LocalError(f"{tag}/{step}: simulation ran out of time")
+            if self._queue:
+                self._deliver_one(results)
+            else:
+                self.now += self.machines[0].round_timeout_s
+                for machine in live:
+                    self._absorb(machine.poll(now=self.now), results)
+        return results
+
+    def _deliver_one(self, results: dict[int, Any]) -> None:
+        index = int(self._rng.integers(len(self._queue))) if self.faults.reorder else 0
+        msg = self._queue.pop(index)
+        self.now += self.latency_s
+        if msg.recipient in self.down or self._rng.random() < self.faults.drop:
+            return
+        copies = 2 if self._rng.random() < self.faults.duplicate else 1
+        for _ in range(copies):
+            self._absorb(self.machines[msg.recipient].receive(msg, now=self.now), results)
+
+    def _absorb(self, out: Output, results: dict[int, Any]) -> None:
+        for msg in out.messages:
+            self.stats.messages += 1
+            self.stats.bytes += sum(np.asarray(a).nbytes for a in msg.arrays.values())
+        self._queue.extend(out.messages)
+        for event in out.events:
+            if isinstance(event, Finished):
+                results[event.party] = event.result
+            elif isinstance(event, Failed):
+                raise LocalError(f"{event.tag}/{event.step} failed: {event.error}") from (
+                    event.error
+                )
+            else:
+                self.stats.anomalies.append(event)
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Protocol choices for :class:`EncryptedLQR` (the services' config maps onto these)."""
+
+    privacy: str = "model"  # "state" | "model"
+    riccati: str = "cached"  # "cached" | "per-step"
+    mult: str = "beaver"  # "beaver" | "reshare"
+    servers: int = 13
+    threshold: int = 4
+    state_sigma: float = 1000.0
+    noise: Noise = field(default_factory=Noise)
+    scales: Scales = field(default_factory=Scales)
+
+    def __post_init__(self) -> None:
+        for name, value, allowed in (
+            ("privacy", self.privacy, ("state", "model")),
+            ("riccati", self.riccati, ("cached", "per-step")),
+            ("mult", self.mult, ("beaver", "reshare")),
+        ):
+            if value not in allowed:
+                raise SchemeError(f"{name} must be one of {allowed}, got {value!r}")
+
+
+Tamper = Callable[[int, np.ndarray], np.ndarray]
+
+
+class EncryptedLQR:
+    """The encrypted controller on n in-memory servers, with the agents' side built in.
+
+    The mission owner and the agents share the model (``model`` privacy); the servers make
+    their triples, compute the gains on shares, and each step turn the agents' state shares
+    into output shares that the agents reconstruct robustly. ``tamper`` maps a server id to
+    a function that corrupts its output shares (Byzantine servers).
+    """
+
+    def __init__(
+        self,
+        formation: Formation,
+        settings: Settings,
+        *,
+        seed: int = 0,
+        faults: Faults | None = None,
+        tamper: dict[int, Tamper] | None = None,
+    ) -> None:
+        self.formation = formation
+        self.settings = settings
+        self.scheme = Scheme(default_points(settings.servers), settings.threshold)
+        self.model = formation_model(formation)
+        self.tamper = tamper or {}
+        self._owner_rng = SeededGaussian(seed)
+        n = settings.servers
+        self.contexts = [
+            Context(j, self.scheme, SeededGaussian(seed * 1000 + 17 + j), settings.noise)
+            for j in range(n)
+        ]
+        self.bus = Bus([Machine(j, n) for j in range(n)], faults=faults)
+        self.public_gain = (
+            gain_matrix(self.model, formation.horizon) if settings.privacy == "state" else None
+        )
+        self._model_shares = self._share_model() if settings.privacy == "model" else None
+        self._gain_shares: dict[int, np.ndarray] | None = None
+        self.steps = 0
+        self.wrong_servers: set[int] = set()
+
+    def _share_model(self) -> list[Model]:
+        sc, ratio = self.settings.scales, self.settings.noise.share_ratio
+        parts = {
+            name: share(
+                getattr(self.model, name), self.scheme, self._owner_rng, sigma=ratio * scale
+            )
+            for name, scale in (("a", sc.a), ("b", sc.b), ("q", sc.q), ("r", sc.r), ("pf", sc.q))
+        }
+        return [
+            Model(*(parts[k][j] for k in ("a", "b", "q", "r", "pf")))
+            for j in range(self.settings.servers)
+        ]
+
+    def pregenerate_triples(self) -> int:
+        """Fill every server's triple store for one gain computation; returns the count."""
+        if self.settings.mult != "beaver" or self._model_shares is None:
+            return 0
+        shapes = gain_triple_shapes(self.formation, self.settings)
+        made = self.bus.run(
+            "triples", self.steps, lambda j: generate_triples(self.contexts[j], shapes)
+        )
+        for j, triples in made.items():
+            self.contexts[j].triples.extend(triples)
+        return len(shapes)
+
+    def compute_gains(self) -> None:
+        """Run the Riccati recursion on shares (``model`` privacy)."""
+        if self._model_shares is None:
+            return
+        shares = self._model_shares
+        s = self.settings
+        self._gain_shares = self.bus.run(
+            "gains",
+            self.steps,
+            lambda j: secure_gains(
+                self.contexts[j], s.mult, shares[j], self.formation.horizon, s.scales
+            ),
+        )
+
+    def step(self, x0: np.ndarray, refs: np.ndarray) -> np.ndarray:
+        """One control step: agents share ``x0``, servers answer, agents reconstruct u_0.
+
+        Parameters
+        ----------
+        x0:
+            Joint state (4N,).
+        refs:
+            References r_0..r_Np, shape (Np + 1, 4N) (public).
+        """
+        s = self.settings
+        if s.privacy == "model" and (s.riccati == "per-step" or self._gain_shares is None):
+            self.compute_gains()
+        x_shares = share(x0, self.scheme, self._owner_rng, sigma=s.state_sigma)
+        degree = s.threshold if s.privacy == "state" else 2 * s.threshold
+        masks = self._zero_masks(degree)
+        outputs = {}
+        for j in range(s.servers):
+            if j in self.bus.down:
+                continue
+            gain = None if self._gain_shares is None else self._gain_shares[j]
+            out = output_shares(gain, self.public_gain, x_shares[j], refs, zero_mask=masks[j])
+            outputs[j] = self.tamper[j](self.steps, out) if j in self.tamper else out
+        parties = tuple(sorted(outputs))
+        decoded = robust_reconstruct(
+            np.stack([outputs[p] for p in parties]),
+            self.scheme,
+            parties,
+            degree=degree,
+            rtol=OUTPUT_RTOL,
+        )
+        self.wrong_servers.update(decoded.wrong)
+        self.steps += 1
+        return decoded.value
+
+    def _zero_masks(self, degree: int) -> dict[int, np.ndarray | None]:
+        if degree == self.settings.threshold:
+            return dict.fromkeys(range(self.settings.servers))
+        n_out = INPUT * self.formation.agents
+        scale = zero_mask_scale(self.settings, self.formation)
+        return self.bus.run(
+            "zero",
+            self.steps,
+            lambda j: deal_zero(self.contexts[j], (n_out,), degree=degree, scale=scale),
+        )
+
+
+#: Output shares are products of large shares; their rounding is relatively larger.
+OUTPUT_RTOL = 1e-9
+
+
+def zero_mask_scale(settings: Settings, formation: Formation) -> float:
+    """Coefficient std of the degree-2t zero mask: the size of the product's coefficients."""
+    dim = STATE * formation.agents
+    return (
+        settings.noise.share_ratio
+        * settings.scales.gain
+        * settings.state_sigma
+        * float(np.sqrt(dim))
+    )
+
+
+def gain_triple_shapes(
+    formation: Formation, settings: Settings
+) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
+    """Factor shapes of every triple one :func:`secure_gains` run consumes, in order.
+
+    Found by running the program once on a single plaintext server (n = 1, t = 0), where
+    every round completes at once and the context records what it consumed.
+    """
+    solo = Context(0, Scheme((1.0,), 0), SeededGaussian(0), settings.noise)
+    model = formation_model(formation)
+    bus = Bus([Machine(0, 1)])
+    bus.run(
+        "dry", 0, lambda j: secure_gains(solo, "beaver", model, formation.horizon, settings.scales)
+    )
+    return list(solo.consumed)
