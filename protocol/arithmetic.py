@@ -49,7 +49,7 @@ class Noise:
         Beaver mask std divided by the masked quantity's scale.
     """
 
-    share_ratio: float = 1.0
+    share_ratio: float = 10.0
     mask_ratio: float = 1.0
 
 
@@ -297,6 +297,8 @@ def inverse_spd(
     *,
     bound: float,
     iterations: int,
+    matrix_scale: float,
+    inverse_scale: float,
     start: FloatArray | None = None,
 ) -> Generator[Exchange, Received, FloatArray]:
     """Newton–Raphson inverse of a shared symmetric positive-definite matrix.
@@ -310,7 +312,9 @@ def inverse_spd(
     m:
         This server's share of M, shape (k, k).
     bound:
-        Public upper bound on M's largest eigenvalue (and the scale of its entries).
+        Public upper bound on M's largest eigenvalue.
+    matrix_scale, inverse_scale:
+        Public magnitudes (RMS of the entries) of M and of its inverse; they set the masks.
     iterations:
         Fixed, public number of iterations (choose by measured accuracy; a warm start
         needs few).
@@ -318,6 +322,7 @@ def inverse_spd(
         Share of a warm start X0 (e.g. the previous inverse of a nearby matrix).
     """
     eye = np.eye(m.shape[0])
+    identity_scale = 1.0 / np.sqrt(m.shape[0])  # RMS of I, which 2I - MX approaches
     remaining = iterations
     if start is None:
         # The first iteration from the public X0 = I / bound is local: X1 = (2I - M/bound)/bound.
@@ -326,8 +331,12 @@ def inverse_spd(
     else:
         x = start
     for _ in range(remaining):
-        mx = yield from multiply(ctx, protocol, {"mx": (m, x)}, {"mx": (bound, 1.0 / bound)})
+        mx = yield from multiply(
+            ctx, protocol, {"mx": (m, x)}, {"mx": (matrix_scale, inverse_scale)}
+        )
         residual = 2.0 * eye - mx["mx"]
-        nxt = yield from multiply(ctx, protocol, {"x": (x, residual)}, {"x": (1.0 / bound, 1.0)})
+        nxt = yield from multiply(
+            ctx, protocol, {"x": (x, residual)}, {"x": (inverse_scale, identity_scale)}
+        )
         x = nxt["x"]
     return x

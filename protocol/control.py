@@ -177,31 +177,118 @@ def stack_inputs(x0: FloatArray, refs: FloatArray) -> FloatArray:
 # -- on shares ---------------------------------------------------------------------------
 
 
+#: Names of the quantities whose public magnitude sets mask and re-sharing noise.
+SCALE_NAMES = (
+    "a",
+    "b",
+    "q",
+    "r",
+    "p",
+    "pb",
+    "pa",
+    "btpb",
+    "btpa",
+    "atpa",
+    "minv",
+    "k",
+    "t",
+    "h",
+    "bk",
+    "chain",
+    "f",
+    "g",
+)
+
+
 @dataclass(frozen=True)
 class Scales:
-    """Public magnitude bounds that set mask and re-sharing noise (not secrets).
+    """Public magnitudes (RMS of the entries) of every quantity in the secure recursion.
 
-    ``a``, ``b``, ``q``, ``r`` are the magnitudes of the model's entries (P_f shares ``q``),
-    ``p`` bounds the entries of P_k, ``m`` the largest eigenvalue of M_k (it is also the
-    Newton scaling), ``m_min`` a lower bound of M_k's smallest eigenvalue (from R), ``gain``
-    the entries of K, M^{-1} B^T and the chain products. The defaults fit the paper's
-    weights and Ts = 0.1 s.
+    They set the noise of masks and re-sharings, so they are the prior scale against which
+    leakage is counted; they are public knowledge about magnitudes, not secrets. Take them
+    from the public nominal mission with :meth:`nominal`. ``m_max`` bounds the largest
+    eigenvalue of every M_k (the Newton scaling) and ``m_min`` the smallest (R's).
     """
 
-    a: float = 1.0
-    b: float = 0.1
-    q: float = 20.0
-    r: float = 0.1
-    p: float = 100.0
-    m: float = 0.5
-    m_min: float = 0.1
-    gain: float = 20.0
+    rms: tuple[tuple[str, float], ...]
+    m_max: float
+    m_min: float
+
+    def __post_init__(self) -> None:
+        names = {name for name, _ in self.rms}
+        if names != set(SCALE_NAMES) or any(v <= 0 for _, v in self.rms):
+            raise SchemeError(f"scales need a positive value for each of {SCALE_NAMES}")
+        if not 0 < self.m_min < self.m_max:
+            raise SchemeError("scales need 0 < m_min < m_max")
+
+    def __getitem__(self, name: str) -> float:
+        return dict(self.rms)[name]
+
+    @classmethod
+    def nominal(cls, formation: Formation, *, margin: float = 1.5) -> Scales:
+        """Magnitudes seen when the recursion runs on the public nominal ``formation``.
+
+        ``margin`` inflates the eigenvalue bound so that a true model near the nominal one
+        still has ``lambda_max(M_k) <= m_max``.
+        """
+        model = formation_model(formation)
+        seen = _recursion_magnitudes(model, formation.horizon)
+        m_max = margin * seen.pop("m_max")
+        return cls(tuple(sorted(seen.items())), m_max=m_max, m_min=formation.effort_weight)
 
     def newton_iterations(self, tolerance: float = 1e-15) -> int:
         """Cold-start Newton iterations for ``||I - M X|| <= tolerance``."""
-        contraction = 1.0 - self.m_min / self.m
+        contraction = 1.0 - self.m_min / self.m_max
         needed = np.log(tolerance) / np.log(contraction)
         return int(np.ceil(np.log2(needed))) + 1
+
+
+def _recursion_magnitudes(model: Model, horizon: int) -> dict[str, float]:
+    """Largest RMS over the stages of each quantity of :func:`secure_gains`, in plaintext."""
+    a, b, q, r, p = model.a, model.b, model.q, model.r, model.pf
+    seen: dict[str, float] = {"a": _rms(a), "b": _rms(b), "q": _rms(q), "r": _rms(r)}
+    m_max = 0.0
+    k_gains = []
+    m_inv0 = np.eye(b.shape[1])
+
+    def note(name: str, value: FloatArray) -> None:
+        seen[name] = max(seen.get(name, 0.0), _rms(value))
+
+    for _ in range(horizon):
+        note("p", p)
+        pb, pa = p @ b, p @ a
+        note("pb", pb)
+        note("pa", pa)
+        btpb, btpa = b.T @ pb, b.T @ pa
+        note("btpb", btpb)
+        note("btpa", btpa)
+        note("atpa", a.T @ pa)
+        m = r + btpb
+        m_max = max(m_max, float(np.linalg.eigvalsh(m).max()))
+        m_inv0 = np.linalg.inv(m)
+        note("minv", m_inv0)
+        k_gain = m_inv0 @ btpa
+        note("k", k_gain)
+        note("t", btpa.T @ k_gain)
+        k_gains.insert(0, k_gain)
+        p = q + a.T @ pa - btpa.T @ k_gain
+    h = m_inv0 @ b.T
+    note("h", h)
+    for k in range(1, horizon):
+        note("bk", b @ k_gains[k])
+        h = h @ (a - b @ k_gains[k]).T
+        note("chain", h)
+        note("f", h @ q)
+    note("f", m_inv0 @ b.T @ q)
+    note("g", gain_matrix(model, horizon))
+    seen.setdefault("bk", seen["b"])
+    seen.setdefault("chain", seen["h"])
+    seen["m_max"] = m_max
+    return seen
+
+
+def _rms(x: FloatArray) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
 
 
 def secure_gains(
@@ -215,29 +302,40 @@ def secure_gains(
     """
     a, b, q, r = model.a, model.b, model.q, model.r
     p = model.pf
-    iterations = scales.newton_iterations()
+    s = scales
+    iterations = s.newton_iterations()
     k_gains: list[FloatArray] = []
     m_inv0: FloatArray | None = None
-    sp, sa, sb, sg = scales.p, scales.a, scales.b, scales.gain
     for stage in range(horizon):
         r1 = yield from multiply(
-            ctx, protocol, {"pb": (p, b), "pa": (p, a)}, {"pb": (sp, sb), "pa": (sp, sa)}
+            ctx,
+            protocol,
+            {"pb": (p, b), "pa": (p, a)},
+            {"pb": (s["p"], s["b"]), "pa": (s["p"], s["a"])},
         )
         r2 = yield from multiply(
             ctx,
             protocol,
             {"btpb": (b.T, r1["pb"]), "btpa": (b.T, r1["pa"]), "atpa": (a.T, r1["pa"])},
-            {"btpb": (sb, sp * sb), "btpa": (sb, sp * sa), "atpa": (sa, sp * sa)},
+            {"btpb": (s["b"], s["pb"]), "btpa": (s["b"], s["pa"]), "atpa": (s["a"], s["pa"])},
         )
         m = r + r2["btpb"]
         m = 0.5 * (m + m.T)
-        inv = yield from inverse_spd(ctx, protocol, m, bound=scales.m, iterations=iterations)
+        inv = yield from inverse_spd(
+            ctx,
+            protocol,
+            m,
+            bound=s.m_max,
+            iterations=iterations,
+            matrix_scale=s["btpb"] + s["r"],
+            inverse_scale=s["minv"],
+        )
         r3 = yield from multiply(
-            ctx, protocol, {"k": (inv, r2["btpa"])}, {"k": (1.0 / scales.m_min, sp * sb * sa)}
+            ctx, protocol, {"k": (inv, r2["btpa"])}, {"k": (s["minv"], s["btpa"])}
         )
         k_gain = r3["k"]
         r4 = yield from multiply(
-            ctx, protocol, {"t": (r2["btpa"].T, k_gain)}, {"t": (sp * sb * sa, sg)}
+            ctx, protocol, {"t": (r2["btpa"].T, k_gain)}, {"t": (s["btpa"], s["k"])}
         )
         p = q + r2["atpa"] - r4["t"]
         p = 0.5 * (p + p.T)
@@ -250,17 +348,21 @@ def secure_gains(
         ctx,
         protocol,
         {"h": (m_inv0, b.T), **{f"bk{k}": (b, k_gains[k]) for k in range(1, horizon)}},
-        {"h": (sg, sb), **{f"bk{k}": (sb, sg) for k in range(1, horizon)}},
+        {"h": (s["minv"], s["b"]), **{f"bk{k}": (s["b"], s["k"]) for k in range(1, horizon)}},
     )
     chain = [first["h"]]
     for k in range(1, horizon):
         closed_t = (a - first[f"bk{k}"]).T
-        nxt = yield from multiply(ctx, protocol, {"h": (chain[-1], closed_t)}, {"h": (sg, sa)})
+        nxt = yield from multiply(
+            ctx, protocol, {"h": (chain[-1], closed_t)}, {"h": (s["chain"], s["a"])}
+        )
         chain.append(nxt["h"])
     weights = {
         str(k): (chain[k - 1], model.pf if k == horizon else q) for k in range(1, horizon + 1)
     }
-    feeds = yield from multiply(ctx, protocol, weights, {name: (sg, sp) for name in weights})
+    feeds = yield from multiply(
+        ctx, protocol, weights, {name: (s["chain"], s["q"]) for name in weights}
+    )
     return np.hstack([-k_gains[0], *(feeds[str(k)] for k in range(1, horizon + 1))])
 
 

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.errors import QuorumLost
+from protocol.errors import LocalError, QuorumLost
 
 Arrays = Mapping[str, NDArray[Any]]
 Received = Mapping[int, Arrays]
@@ -62,6 +62,15 @@ class RoundMessage:
     sender: int
     recipient: int
     arrays: Arrays
+
+
+class Superseded(LocalError):
+    """A program fell more than the window behind the newest step of its tag."""
+
+    def __init__(self, tag: str, step: int) -> None:
+        super().__init__(f"{tag}/{step} abandoned: too far behind the newest step")
+        self.tag = tag
+        self.step = step
 
 
 class Phase(Enum):
@@ -169,13 +178,18 @@ class Machine:
         return out
 
     def start(self, tag: str, step: int, program: Program, *, now: float) -> Output:
-        """Start ``program`` as ``(tag, step)`` and run it to its first exchange."""
+        """Start ``program`` as ``(tag, step)`` and run it to its first exchange.
+
+        Programs of the same tag more than ``window_steps`` behind are abandoned (reported as
+        :class:`Failed` with :class:`Superseded`), which bounds memory.
+        """
         key = (tag, step)
         if key in self._running or key in self._finished:
             raise ValueError(f"program {key} already started")
         self._latest[tag] = max(step, self._latest.get(tag, step))
-        self._forget_old(tag)
-        return self._advance(key, program, None, round_no=0, now=now)
+        out = self._forget_old(tag)
+        out.extend(self._advance(key, program, None, round_no=0, now=now))
+        return out
 
     def receive(self, msg: RoundMessage, *, now: float) -> Output:
         """Buffer one contribution; completes its round when that was the last one needed."""
@@ -302,10 +316,16 @@ class Machine:
         kind = "duplicate" if _same(previous, msg.arrays) else "conflict"
         return Output(events=[self._anomaly(kind, msg)])
 
-    def _forget_old(self, tag: str) -> None:
+    def _forget_old(self, tag: str) -> Output:
         horizon = self._latest[tag] - self.window_steps
+        out = Output()
+        for key in [k for k in self._running if k[0] == tag and k[1] < horizon]:
+            self._running[key].program.close()
+            self._close(key, failed=True)
+            out.events.append(Failed(self.party, tag, key[1], Superseded(tag, key[1])))
         self._finished = {k for k in self._finished if k[0] != tag or k[1] >= horizon}
         self._early = {k: v for k, v in self._early.items() if k[0] != tag or k[1] >= horizon}
+        return out
 
     @staticmethod
     def _anomaly(kind: str, msg: RoundMessage) -> Anomaly:

@@ -18,7 +18,6 @@ import numpy as np
 from protocol.arithmetic import Context, Noise, deal_zero, generate_triples
 from protocol.control import (
     INPUT,
-    STATE,
     Formation,
     Model,
     Scales,
@@ -30,7 +29,13 @@ from protocol.control import (
 from protocol.errors import LocalError, SchemeError
 from protocol.rng import SeededGaussian
 from protocol.rounds import Failed, Finished, Machine, Output, Program, RoundMessage
-from protocol.sharing import Scheme, default_points, robust_reconstruct, share
+from protocol.sharing import (
+    CONSISTENCY_RTOL,
+    Scheme,
+    default_points,
+    robust_reconstruct,
+    share,
+)
 
 
 @dataclass
@@ -138,7 +143,7 @@ class Settings:
     threshold: int = 4
     state_sigma: float = 1000.0
     noise: Noise = field(default_factory=Noise)
-    scales: Scales = field(default_factory=Scales)
+    scales: Scales | None = None  # None: the nominal scales of the formation
 
     def __post_init__(self) -> None:
         for name, value, allowed in (
@@ -175,6 +180,7 @@ class EncryptedLQR:
         self.settings = settings
         self.scheme = Scheme(default_points(settings.servers), settings.threshold)
         self.model = formation_model(formation)
+        self.scales = settings.scales or Scales.nominal(formation)
         self.tamper = tamper or {}
         self._owner_rng = SeededGaussian(seed)
         n = settings.servers
@@ -192,12 +198,15 @@ class EncryptedLQR:
         self.wrong_servers: set[int] = set()
 
     def _share_model(self) -> list[Model]:
-        sc, ratio = self.settings.scales, self.settings.noise.share_ratio
+        ratio = self.settings.noise.share_ratio
         parts = {
             name: share(
-                getattr(self.model, name), self.scheme, self._owner_rng, sigma=ratio * scale
+                getattr(self.model, name),
+                self.scheme,
+                self._owner_rng,
+                sigma=ratio * self.scales["q" if name == "pf" else name],
             )
-            for name, scale in (("a", sc.a), ("b", sc.b), ("q", sc.q), ("r", sc.r), ("pf", sc.q))
+            for name in ("a", "b", "q", "r", "pf")
         }
         return [
             Model(*(parts[k][j] for k in ("a", "b", "q", "r", "pf")))
@@ -208,7 +217,7 @@ class EncryptedLQR:
         """Fill every server's triple store for one gain computation; returns the count."""
         if self.settings.mult != "beaver" or self._model_shares is None:
             return 0
-        shapes = gain_triple_shapes(self.formation, self.settings)
+        shapes = gain_triple_shapes(self.formation, self.settings.noise, self.scales)
         made = self.bus.run(
             "triples", self.steps, lambda j: generate_triples(self.contexts[j], shapes)
         )
@@ -226,7 +235,7 @@ class EncryptedLQR:
             "gains",
             self.steps,
             lambda j: secure_gains(
-                self.contexts[j], s.mult, shares[j], self.formation.horizon, s.scales
+                self.contexts[j], s.mult, shares[j], self.formation.horizon, self.scales
             ),
         )
 
@@ -259,7 +268,7 @@ class EncryptedLQR:
             self.scheme,
             parties,
             degree=degree,
-            rtol=OUTPUT_RTOL,
+            rtol=CONSISTENCY_RTOL if degree == s.threshold else PRODUCT_RTOL,
         )
         self.wrong_servers.update(decoded.wrong)
         self.steps += 1
@@ -269,7 +278,7 @@ class EncryptedLQR:
         if degree == self.settings.threshold:
             return dict.fromkeys(range(self.settings.servers))
         n_out = INPUT * self.formation.agents
-        scale = zero_mask_scale(self.settings, self.formation)
+        scale = zero_mask_scale(self.settings, self.scales)
         return self.bus.run(
             "zero",
             self.steps,
@@ -277,33 +286,26 @@ class EncryptedLQR:
         )
 
 
-#: Output shares are products of large shares; their rounding is relatively larger.
-OUTPUT_RTOL = 1e-9
+#: Degree-2t output shares are products of large shares; their rounding is relatively larger.
+PRODUCT_RTOL = 1e-9
 
 
-def zero_mask_scale(settings: Settings, formation: Formation) -> float:
-    """Coefficient std of the degree-2t zero mask: the size of the product's coefficients."""
-    dim = STATE * formation.agents
-    return (
-        settings.noise.share_ratio
-        * settings.scales.gain
-        * settings.state_sigma
-        * float(np.sqrt(dim))
-    )
+def zero_mask_scale(settings: Settings, scales: Scales) -> float:
+    """Coefficient std of the degree-2t zero mask: the size of the product's coefficients
+    (a gain share's noise times a state share's)."""
+    return settings.noise.share_ratio * scales["g"] * settings.state_sigma
 
 
 def gain_triple_shapes(
-    formation: Formation, settings: Settings
+    formation: Formation, noise: Noise, scales: Scales
 ) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
     """Factor shapes of every triple one :func:`secure_gains` run consumes, in order.
 
     Found by running the program once on a single plaintext server (n = 1, t = 0), where
     every round completes at once and the context records what it consumed.
     """
-    solo = Context(0, Scheme((1.0,), 0), SeededGaussian(0), settings.noise)
+    solo = Context(0, Scheme((1.0,), 0), SeededGaussian(0), noise)
     model = formation_model(formation)
     bus = Bus([Machine(0, 1)])
-    bus.run(
-        "dry", 0, lambda j: secure_gains(solo, "beaver", model, formation.horizon, settings.scales)
-    )
+    bus.run("dry", 0, lambda j: secure_gains(solo, "beaver", model, formation.horizon, scales))
     return list(solo.consumed)

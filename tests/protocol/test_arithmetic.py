@@ -1,0 +1,116 @@
+"""Secure multiplication (both protocols) and the Newton inverse against plaintext."""
+
+from __future__ import annotations
+
+from collections.abc import Generator
+
+import numpy as np
+import pytest
+
+from protocol.arithmetic import Context, Noise, generate_triples, inverse_spd, multiply
+from protocol.rng import SeededGaussian
+from protocol.rounds import Exchange, Machine, Received
+from protocol.sharing import Scheme, default_points, reconstruct, share
+from protocol.simulation import Bus, Faults
+
+N, T = 13, 4
+SCHEME = Scheme(default_points(N), T)
+NMSE_MAX = 1e-12
+
+
+def nmse(got: np.ndarray, want: np.ndarray) -> float:
+    return float(np.mean((got - want) ** 2) / np.mean(want**2))
+
+
+def setup(seed: int = 0, faults: Faults | None = None) -> tuple[list[Context], Bus]:
+    contexts = [Context(j, SCHEME, SeededGaussian(seed + j), Noise()) for j in range(N)]
+    bus = Bus([Machine(j, N) for j in range(N)], faults=faults)
+    return contexts, bus
+
+
+@pytest.mark.parametrize("protocol", ["beaver", "reshare"])
+@pytest.mark.parametrize("shapes", [((12, 24), (24, 1)), ((4, 4), (4, 4))])
+def test_product_matches_plaintext(protocol: str, shapes: tuple[tuple[int, ...], ...]) -> None:
+    gen = np.random.default_rng(1)
+    x, y = gen.normal(0, 3, shapes[0]), gen.normal(0, 3, shapes[1])
+    xs = share(x, SCHEME, SeededGaussian(2), sigma=3.0)
+    ys = share(y, SCHEME, SeededGaussian(3), sigma=3.0)
+    contexts, bus = setup(faults=Faults(reorder=True, duplicate=0.2, seed=4))
+
+    def program(j: int) -> Generator[Exchange, Received, np.ndarray]:
+        out = yield from multiply(
+            contexts[j], protocol, {"z": (xs[j], ys[j])}, {"z": (3.0, 3.0)}
+        )
+        return out["z"]
+
+    got = bus.run("mul", 0, program)
+    z = reconstruct(np.stack([got[j] for j in range(N)]), SCHEME, tuple(range(N)))
+    assert nmse(z, x @ y) <= NMSE_MAX
+
+
+def test_triples_are_valid_products() -> None:
+    contexts, bus = setup(seed=9)
+    made = bus.run("triples", 0, lambda j: generate_triples(contexts[j], [((3, 5), (5, 2))]))
+    parties = tuple(range(N))
+    a = reconstruct(np.stack([made[j][0].a for j in parties]), SCHEME, parties)
+    b = reconstruct(np.stack([made[j][0].b for j in parties]), SCHEME, parties)
+    c = reconstruct(np.stack([made[j][0].c for j in parties]), SCHEME, parties)
+    assert nmse(c, a @ b) <= NMSE_MAX
+    assert np.std(a) > 0.3  # unit-variance masks, not zeros
+
+
+def test_beaver_survives_a_lost_server_and_lost_messages() -> None:
+    gen = np.random.default_rng(5)
+    x, y = gen.normal(0, 1, (4, 4)), gen.normal(0, 1, (4, 4))
+    xs = share(x, SCHEME, SeededGaussian(6), sigma=1.0)
+    ys = share(y, SCHEME, SeededGaussian(7), sigma=1.0)
+    contexts, bus = setup()
+    # the online phase is what must tolerate loss; triples are made beforehand
+    made = bus.run("triples", 0, lambda j: generate_triples(contexts[j], [((4, 4), (4, 4))]))
+    for j, triples in made.items():
+        contexts[j].triples.extend(triples)
+    bus.faults = Faults(reorder=True, drop=0.05, seed=8)
+    down = frozenset({12})
+    bus.down = down
+    for ctx in contexts:
+        ctx.live = frozenset(range(N)) - down
+    for m in bus.machines:
+        m.set_live(range(N - 1))
+
+    def program(j: int) -> Generator[Exchange, Received, np.ndarray]:
+        out = yield from multiply(contexts[j], "beaver", {"z": (xs[j], ys[j])}, {"z": (1.0, 1.0)})
+        return out["z"]
+
+    got = bus.run("mul", 0, program)
+    parties = tuple(sorted(got))
+    z = reconstruct(np.stack([got[j] for j in parties]), SCHEME, parties)
+    assert nmse(z, x @ y) <= NMSE_MAX
+
+
+@pytest.mark.parametrize("protocol", ["beaver", "reshare"])
+@pytest.mark.parametrize("size", [4, 12])
+def test_newton_inverse_of_spd_matrix(protocol: str, size: int) -> None:
+    gen = np.random.default_rng(size)
+    root = gen.normal(0, 1, (size, size))
+    m = root @ root.T / size + 0.5 * np.eye(size)
+    bound = float(np.linalg.eigvalsh(m).max()) * 1.5
+    iterations = int(np.ceil(np.log2(np.log(1e-15) / np.log(1 - 0.5 / bound)))) + 1
+    ms = share(m, SCHEME, SeededGaussian(1), sigma=1.0)
+    contexts, bus = setup(faults=Faults(reorder=True, seed=2))
+
+    def program(j: int) -> Generator[Exchange, Received, np.ndarray]:
+        return (
+            yield from inverse_spd(
+                contexts[j],
+                protocol,
+                ms[j],
+                bound=bound,
+                iterations=iterations,
+                matrix_scale=float(np.sqrt(np.mean(m**2))),
+                inverse_scale=float(np.sqrt(np.mean(np.linalg.inv(m) ** 2))),
+            )
+        )
+
+    got = bus.run("inv", 0, program)
+    inv = reconstruct(np.stack([got[j] for j in range(N)]), SCHEME, tuple(range(N)))
+    assert nmse(inv, np.linalg.inv(m)) <= NMSE_MAX

@@ -1,0 +1,117 @@
+"""The encrypted LQR on 13 in-memory servers against the plaintext oracle."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from protocol.control import (
+    Formation,
+    agent_dynamics,
+    formation_model,
+    gain_matrix,
+    lqr_control,
+    stack_inputs,
+)
+from protocol.errors import ReconstructionError
+from protocol.simulation import EncryptedLQR, Faults, Settings
+
+PAPER = Formation(agents=6, dt_s=0.1, horizon=10, position_weight=10.0, effort_weight=0.1)
+NMSE_MAX = 1e-12
+
+
+def _states(seed: int, steps: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Joint states around a moving reference, as in flight: positions tens of metres."""
+    gen = np.random.default_rng(seed)
+    out = []
+    for k in range(steps):
+        centre = np.tile([3.0 * k, 1.0 * k, 3.0, 1.0], PAPER.agents)
+        refs = centre[None, :] + gen.normal(0.0, 0.5, (PAPER.horizon + 1, centre.size))
+        x0 = refs[0] + gen.normal(0.0, 0.3, centre.size)
+        out.append((x0, refs))
+    return out
+
+
+def _nmse(lqr: EncryptedLQR, cases: list[tuple[np.ndarray, np.ndarray]]) -> float:
+    err = ref = 0.0
+    for x0, refs in cases:
+        u = lqr.step(x0, refs)
+        want = lqr_control(lqr.model, x0, refs)
+        err += float(np.sum((u - want) ** 2))
+        ref += float(np.sum(want**2))
+    return err / ref
+
+
+def test_double_integrator_is_zero_order_hold() -> None:
+    a, b = agent_dynamics(0.1)
+    x = np.array([1.0, 2.0, 0.5, -0.5])
+    u = np.array([1.0, -2.0])
+    nxt = a @ x + b @ u
+    np.testing.assert_allclose(nxt[:2], x[:2] + 0.1 * x[2:] + 0.5 * 0.01 * u)
+    np.testing.assert_allclose(nxt[2:], x[2:] + 0.1 * u)
+
+
+def test_gain_matrix_reproduces_the_recursion() -> None:
+    model = formation_model(PAPER)
+    g = gain_matrix(model, PAPER.horizon)
+    for x0, refs in _states(1, 3):
+        np.testing.assert_allclose(g @ stack_inputs(x0, refs), lqr_control(model, x0, refs),
+                                   rtol=1e-10, atol=1e-10)
+
+
+def test_shape_term_couples_agents() -> None:
+    model = formation_model(PAPER)
+    x0, refs = _states(2, 1)[0]
+    moved = x0.copy()
+    moved[0] += 1.0  # agent 0 off its slot
+    du = lqr_control(model, moved, refs) - lqr_control(model, x0, refs)
+    assert abs(du[2]) > 1e-3  # its neighbour (agent 1) reacts
+    uncoupled = formation_model(
+        Formation(agents=6, horizon=10, shape_weight=0.0, neighbours=())
+    )
+    du0 = lqr_control(uncoupled, moved, refs) - lqr_control(uncoupled, x0, refs)
+    assert abs(du0[2]) < 1e-12
+
+
+@pytest.mark.parametrize(
+    ("privacy", "riccati", "mult"),
+    [
+        ("state", "cached", "beaver"),
+        ("model", "cached", "beaver"),
+        ("model", "cached", "reshare"),
+        ("model", "per-step", "beaver"),
+        ("model", "per-step", "reshare"),
+    ],
+)
+def test_encrypted_lqr_matches_plaintext(privacy: str, riccati: str, mult: str) -> None:
+    lqr = EncryptedLQR(
+        PAPER,
+        Settings(privacy=privacy, riccati=riccati, mult=mult),
+        seed=3,
+        faults=Faults(reorder=True, duplicate=0.1, seed=4),
+    )
+    lqr.pregenerate_triples()
+    steps = 2 if riccati == "per-step" else 4
+    assert _nmse(lqr, _states(5, steps)) <= NMSE_MAX
+    if lqr.bus.stats.messages:  # state privacy with public gains needs no server round
+        assert lqr.bus.stats.anomalies  # duplicates were delivered and recognised
+
+
+@pytest.mark.parametrize(("privacy", "correctable"), [("state", 4), ("model", 2)])
+def test_wrong_output_shares_are_corrected_and_named(privacy: str, correctable: int) -> None:
+    bad = {1: lambda k, s: s + 7.0, 6: lambda k, s: -s, 9: lambda k, s: s * 1.001,
+           11: lambda k, s: s + 1e-3}
+    chosen = dict(list(bad.items())[:correctable])
+    lqr = EncryptedLQR(PAPER, Settings(privacy=privacy), seed=6, tamper=chosen)
+    assert _nmse(lqr, _states(7, 2)) <= NMSE_MAX
+    assert lqr.wrong_servers == set(chosen)
+
+
+@pytest.mark.parametrize(("privacy", "too_many"), [("state", 5), ("model", 3)])
+def test_too_many_wrong_servers_is_an_error_not_a_value(privacy: str, too_many: int) -> None:
+    gen = np.random.default_rng(8)
+    tamper = {j: (lambda k, s: s + gen.normal(0, 10.0, s.shape)) for j in range(too_many)}
+    lqr = EncryptedLQR(PAPER, Settings(privacy=privacy), seed=9, tamper=tamper)
+    x0, refs = _states(10, 1)[0]
+    with pytest.raises(ReconstructionError):
+        lqr.step(x0, refs)

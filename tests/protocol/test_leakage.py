@@ -1,0 +1,85 @@
+"""Leakage accounting agrees with what t shares empirically reveal, and defaults meet §5."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from protocol.leakage import (
+    Ledger,
+    bits,
+    opening_noise_var,
+    share_bits,
+    sigma_for,
+    worst_coalition,
+)
+from protocol.rng import SeededGaussian
+from protocol.sharing import Scheme, default_points, share
+from protocol.simulation import Settings
+
+
+def _empirical_bits(scheme: Scheme, coalition: tuple[int, ...], sigma: float, prior_var: float,
+                    draws: int = 40_000) -> float:
+    """Regression estimate of I(s; t shares): fit the best linear predictor of s."""
+    gen = np.random.default_rng(11)
+    secrets = gen.normal(0.0, np.sqrt(prior_var), draws)
+    shares = share(secrets, scheme, SeededGaussian(12), sigma=sigma)[list(coalition)].T
+    coef, *_ = np.linalg.lstsq(shares, secrets, rcond=None)
+    residual_var = np.var(secrets - shares @ coef)
+    return 0.5 * float(np.log2(prior_var / residual_var))
+
+
+@pytest.mark.parametrize("sigma", [3.0, 10.0, 30.0])
+def test_worst_coalition_bound_matches_regression_estimate(sigma: float) -> None:
+    scheme = Scheme(default_points(13), 4)
+    coalition, _ = worst_coalition(scheme)
+    analytic = share_bits(scheme, sigma, prior_var=100.0)
+    empirical = _empirical_bits(scheme, coalition, sigma, prior_var=100.0)
+    assert empirical == pytest.approx(analytic, rel=0.08, abs=0.01)
+
+
+def test_worst_coalition_is_the_worst() -> None:
+    scheme = Scheme(default_points(9), 3)
+    worst, _ = worst_coalition(scheme)
+    sigma = 5.0
+    worst_bits = _empirical_bits(scheme, worst, sigma, 100.0)
+    for coalition in itertools.islice(itertools.combinations(range(9), 3), 0, 84, 17):
+        assert _empirical_bits(scheme, coalition, sigma, 100.0) <= worst_bits + 0.02
+
+
+def test_points_near_zero_leak_more() -> None:
+    near = Scheme((0.1, 0.2, 0.3, 1.0, 2.0), 2)
+    far = Scheme((1.0, 1.5, 2.0, 2.5, 3.0), 2)
+    assert share_bits(near, 10.0, 100.0) > share_bits(far, 10.0, 100.0)
+
+
+def test_repeated_openings_accumulate() -> None:
+    ledger = Ledger()
+    ledger.declare("x", 100.0)
+    ledger.observe("x", 1000.0)
+    one = ledger.bits("x")
+    for _ in range(9):
+        ledger.observe("x", 1000.0)
+    assert ledger.bits("x") == pytest.approx(bits(100.0, 10 / 1000.0))
+    assert ledger.bits("x") > 5 * one
+
+
+def test_sigma_for_inverts_share_bits() -> None:
+    scheme = Scheme(default_points(13), 4)
+    sigma = sigma_for(scheme, 100.0, 0.005)
+    assert share_bits(scheme, sigma, 100.0) == pytest.approx(0.005)
+
+
+def test_default_mission_leaks_at_most_a_hundredth_of_a_bit_per_state_scalar() -> None:
+    settings = Settings()
+    scheme = Scheme(default_points(settings.servers), settings.threshold)
+    # each state scalar is shared once and never opened (outputs are computed locally)
+    assert share_bits(scheme, settings.state_sigma, prior_var=100.0) <= 0.01
+    assert share_bits(scheme, settings.state_sigma, prior_var=4.0) <= 0.01
+
+
+def test_opening_noise_counts_one_hidden_dealer() -> None:
+    scheme = Scheme(default_points(13), 4)
+    assert opening_noise_var(scheme, 5.0) == pytest.approx(1.0)

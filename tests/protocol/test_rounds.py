@@ -1,0 +1,150 @@
+"""The round state machine: buffering, duplicates, stale and early messages, quorum."""
+
+from __future__ import annotations
+
+from collections.abc import Generator
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from protocol.errors import QuorumLost
+from protocol.rounds import (
+    Anomaly,
+    Exchange,
+    Failed,
+    Finished,
+    Machine,
+    Phase,
+    Received,
+    RoundMessage,
+)
+from protocol.simulation import Bus, Faults
+
+N = 5
+
+
+def sum_rounds(party: int, rounds: int = 3) -> Generator[Exchange, Received, float]:
+    """Every party broadcasts a number each round; the result is the running total."""
+    total = 0.0
+    for r in range(rounds):
+        mine = {"v": np.array([float(party + 10 * r)])}
+        got = yield Exchange({p: mine for p in range(N)}, quorum=N)
+        total += sum(float(a["v"][0]) for a in got.values())
+    return total
+
+
+EXPECTED = sum(p + 10 * r for r in range(3) for p in range(N))
+
+
+def _msg(sender: int, recipient: int, *, step: int = 0, rnd: int = 0, v: float = 1.0) -> RoundMessage:
+    return RoundMessage("t", step, rnd, sender, recipient, {"v": np.array([v])})
+
+
+@given(seed=st.integers(0, 10_000), duplicate=st.floats(0.0, 0.5))
+@settings(max_examples=50, deadline=None)
+def test_any_delivery_order_and_duplication_gives_the_same_result(
+    seed: int, duplicate: float
+) -> None:
+    bus = Bus([Machine(p, N) for p in range(N)], faults=Faults(True, 0.0, duplicate, seed))
+    results = bus.run("t", 0, sum_rounds)
+    assert results == dict.fromkeys(range(N), EXPECTED)
+
+
+def test_duplicates_are_idempotent_and_conflicts_flagged() -> None:
+    m = Machine(0, N)
+    m.start("t", 0, sum_rounds(0), now=0.0)
+    assert m.receive(_msg(1, 0, v=1.0), now=0.0).events == []
+    dup = m.receive(_msg(1, 0, v=1.0), now=0.0).events
+    conflict = m.receive(_msg(1, 0, v=2.0), now=0.0).events
+    assert [e.kind for e in dup if isinstance(e, Anomaly)] == ["duplicate"]
+    assert [e.kind for e in conflict if isinstance(e, Anomaly)] == ["conflict"]
+
+
+def test_early_messages_wait_for_their_round() -> None:
+    m = Machine(0, N)
+    m.start("t", 0, sum_rounds(0), now=0.0)
+    # round 1 contributions arrive before round 0 is complete
+    for s in range(1, N):
+        assert m.receive(_msg(s, 0, rnd=1, v=100.0), now=0.0).events == []
+    out = None
+    for s in range(1, N):
+        out = m.receive(_msg(s, 0, rnd=0, v=1.0), now=0.0)
+    assert out is not None and out.messages  # round 1 opened and completed from the buffer
+    assert m.phase("t", 0) is Phase.WAITING
+
+
+def test_stale_messages_are_dropped_and_counted() -> None:
+    m = Machine(0, N, window_steps=2)
+    abandoned = []
+    for step in range(5):
+        abandoned += m.start("t", step, sum_rounds(0), now=0.0).events
+    assert [(e.step, type(e.error).__name__) for e in abandoned if isinstance(e, Failed)] == [
+        (0, "Superseded"),
+        (1, "Superseded"),
+    ]
+    events = m.receive(_msg(1, 0, step=1), now=0.0).events
+    assert [e.kind for e in events if isinstance(e, Anomaly)] == ["stale"]
+    events = m.receive(_msg(1, 0, step=40), now=0.0).events
+    assert [e.kind for e in events if isinstance(e, Anomaly)] == ["too_early"]
+
+
+def test_round_completes_at_deadline_with_quorum() -> None:
+    def program(party: int) -> Generator[Exchange, Received, int]:
+        got = yield Exchange({p: {"v": np.array([1.0])} for p in range(N)}, quorum=3)
+        return len(got)
+
+    m = Machine(0, N, round_timeout_s=0.05)
+    m.start("q", 0, program(0), now=0.0)
+    m.receive(RoundMessage("q", 0, 0, 1, 0, {"v": np.array([1.0])}), now=0.01)
+    m.receive(RoundMessage("q", 0, 0, 2, 0, {"v": np.array([1.0])}), now=0.02)
+    assert m.poll(now=0.03).events == []
+    done = m.poll(now=0.06).events
+    assert done == [Finished(0, "q", 0, 3)]
+
+
+def test_round_fails_with_quorum_lost_naming_the_missing() -> None:
+    def program(party: int) -> Generator[Exchange, Received, int]:
+        got = yield Exchange({p: {"v": np.array([1.0])} for p in range(N)}, quorum=4)
+        return len(got)
+
+    m = Machine(0, N, round_timeout_s=0.05)
+    m.start("q", 7, program(0), now=0.0)
+    m.receive(RoundMessage("q", 7, 0, 3, 0, {"v": np.array([1.0])}), now=0.01)
+    events = m.poll(now=0.1).events
+    assert len(events) == 1 and isinstance(events[0], Failed)
+    error = events[0].error
+    assert isinstance(error, QuorumLost)
+    assert (error.step, error.round, error.missing) == (7, 0, (1, 2, 4))
+
+
+def test_liveliness_lets_a_round_complete_without_the_dead() -> None:
+    def program(party: int) -> Generator[Exchange, Received, tuple[int, ...]]:
+        got = yield Exchange({p: {"v": np.array([1.0])} for p in range(N)}, quorum=3)
+        return tuple(got)
+
+    m = Machine(0, N)
+    m.start("q", 0, program(0), now=0.0)
+    for s in (1, 2):
+        m.receive(RoundMessage("q", 0, 0, s, 0, {"v": np.array([1.0])}), now=0.0)
+    events = m.set_live({0, 1, 2}).events
+    assert events == [Finished(0, "q", 0, (0, 1, 2))]
+
+
+def test_dropped_messages_cost_nothing_while_quorum_holds() -> None:
+    def program(party: int) -> Generator[Exchange, Received, int]:
+        got = yield Exchange({p: {"v": np.array([1.0])} for p in range(N)}, quorum=2)
+        return len(got)
+
+    bus = Bus([Machine(p, N) for p in range(N)], faults=Faults(True, 0.2, 0.0, 3))
+    results = bus.run("q", 0, program)
+    assert set(results) == set(range(N))
+    assert all(2 <= k <= N for k in results.values())
+
+
+def test_starting_the_same_program_twice_is_refused() -> None:
+    m = Machine(0, N)
+    m.start("t", 0, sum_rounds(0), now=0.0)
+    with pytest.raises(ValueError, match="already started"):
+        m.start("t", 0, sum_rounds(0), now=0.0)
