@@ -248,8 +248,8 @@ def _recursion_magnitudes(model: Model, horizon: int) -> dict[str, float]:
     a, b, q, r, p = model.a, model.b, model.q, model.r, model.pf
     seen: dict[str, float] = {"a": _rms(a), "b": _rms(b), "q": _rms(q), "r": _rms(r)}
     m_max = 0.0
-    k_gains = []
-    m_inv0 = np.eye(b.shape[1])
+    k_gains: list[FloatArray] = []
+    m_inv0: FloatArray = np.eye(b.shape[1])
 
     def note(name: str, value: FloatArray) -> None:
         seen[name] = max(seen.get(name, 0.0), _rms(value))
@@ -265,7 +265,7 @@ def _recursion_magnitudes(model: Model, horizon: int) -> dict[str, float]:
         note("atpa", a.T @ pa)
         m = r + btpb
         m_max = max(m_max, float(np.linalg.eigvalsh(m).max()))
-        m_inv0 = np.linalg.inv(m)
+        m_inv0 = np.linalg.inv(m).astype(np.float64)
         note("minv", m_inv0)
         k_gain = m_inv0 @ btpa
         note("k", k_gain)

@@ -38,9 +38,7 @@ def test_product_matches_plaintext(protocol: str, shapes: tuple[tuple[int, ...],
     contexts, bus = setup(faults=Faults(reorder=True, duplicate=0.2, seed=4))
 
     def program(j: int) -> Generator[Exchange, Received, np.ndarray]:
-        out = yield from multiply(
-            contexts[j], protocol, {"z": (xs[j], ys[j])}, {"z": (3.0, 3.0)}
-        )
+        out = yield from multiply(contexts[j], protocol, {"z": (xs[j], ys[j])}, {"z": (3.0, 3.0)})
         return out["z"]
 
     got = bus.run("mul", 0, program)

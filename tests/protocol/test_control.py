@@ -55,8 +55,9 @@ def test_gain_matrix_reproduces_the_recursion() -> None:
     model = formation_model(PAPER)
     g = gain_matrix(model, PAPER.horizon)
     for x0, refs in _states(1, 3):
-        np.testing.assert_allclose(g @ stack_inputs(x0, refs), lqr_control(model, x0, refs),
-                                   rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(
+            g @ stack_inputs(x0, refs), lqr_control(model, x0, refs), rtol=1e-10, atol=1e-10
+        )
 
 
 def test_shape_term_couples_agents() -> None:
@@ -66,9 +67,7 @@ def test_shape_term_couples_agents() -> None:
     moved[0] += 1.0  # agent 0 off its slot
     du = lqr_control(model, moved, refs) - lqr_control(model, x0, refs)
     assert abs(du[2]) > 1e-3  # its neighbour (agent 1) reacts
-    uncoupled = formation_model(
-        Formation(agents=6, horizon=10, shape_weight=0.0, neighbours=())
-    )
+    uncoupled = formation_model(Formation(agents=6, horizon=10, shape_weight=0.0, neighbours=()))
     du0 = lqr_control(uncoupled, moved, refs) - lqr_control(uncoupled, x0, refs)
     assert abs(du0[2]) < 1e-12
 
@@ -99,8 +98,12 @@ def test_encrypted_lqr_matches_plaintext(privacy: str, riccati: str, mult: str) 
 
 @pytest.mark.parametrize(("privacy", "correctable"), [("state", 4), ("model", 2)])
 def test_wrong_output_shares_are_corrected_and_named(privacy: str, correctable: int) -> None:
-    bad = {1: lambda k, s: s + 7.0, 6: lambda k, s: -s, 9: lambda k, s: s * 1.001,
-           11: lambda k, s: s + 1e-3}
+    bad = {
+        1: lambda k, s: s + 7.0,
+        6: lambda k, s: -s,
+        9: lambda k, s: s * 1.001,
+        11: lambda k, s: s + 1e-3,
+    }
     chosen = dict(list(bad.items())[:correctable])
     lqr = EncryptedLQR(PAPER, Settings(privacy=privacy), seed=6, tamper=chosen)
     assert _nmse(lqr, _states(7, 2)) <= NMSE_MAX

@@ -20,8 +20,9 @@ from protocol.sharing import Scheme, default_points, share
 from protocol.simulation import Settings
 
 
-def _empirical_bits(scheme: Scheme, coalition: tuple[int, ...], sigma: float, prior_var: float,
-                    draws: int = 40_000) -> float:
+def _empirical_bits(
+    scheme: Scheme, coalition: tuple[int, ...], sigma: float, prior_var: float, draws: int = 40_000
+) -> float:
     """Regression estimate of I(s; t shares): fit the best linear predictor of s."""
     gen = np.random.default_rng(11)
     secrets = gen.normal(0.0, np.sqrt(prior_var), draws)

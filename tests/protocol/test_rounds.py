@@ -38,7 +38,9 @@ def sum_rounds(party: int, rounds: int = 3) -> Generator[Exchange, Received, flo
 EXPECTED = sum(p + 10 * r for r in range(3) for p in range(N))
 
 
-def _msg(sender: int, recipient: int, *, step: int = 0, rnd: int = 0, v: float = 1.0) -> RoundMessage:
+def _msg(
+    sender: int, recipient: int, *, step: int = 0, rnd: int = 0, v: float = 1.0
+) -> RoundMessage:
     return RoundMessage("t", step, rnd, sender, recipient, {"v": np.array([v])})
 
 

@@ -22,9 +22,11 @@ def schemes(draw: st.DrawFn) -> Scheme:
     t = draw(st.integers(min_value=0, max_value=n - 1))
     mags = draw(
         st.lists(st.floats(0.25, 4.0), min_size=n, max_size=n, unique=True).filter(
-            lambda xs: min(abs(a - b) for a, b in itertools.combinations(xs, 2)) > 0.05
-            if len(xs) > 1
-            else True
+            lambda xs: (
+                min(abs(a - b) for a, b in itertools.combinations(xs, 2)) > 0.05
+                if len(xs) > 1
+                else True
+            )
         )
     )
     signs = draw(st.lists(st.sampled_from([-1.0, 1.0]), min_size=n, max_size=n))
