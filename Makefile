@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/swarmshare demo
+	$(BIN)/swarmshare bench core
 
 test: $(STAMP)
 	$(BIN)/ruff check protocol services tests
