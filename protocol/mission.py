@@ -1,0 +1,178 @@
+"""The public side of a mission: the formation centre's path, slots, references, and the
+agents' local fallback controller (pure; everything here is known to every node).
+
+The centre c(t) follows a path from A to B with a trapezoidal speed profile (accelerate,
+cruise, brake) and then holds at B. Agent i's slot is the angle
+``theta_i = theta0 + 2 pi i / N`` on a circle of radius R, so ``p_i_ref(t) = c(t) + R (cos,
+sin)(theta_i)`` and ``v_i_ref(t) = c'(t)`` (SPEC §3, §4).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from protocol.control import STATE, Formation, agent_dynamics, formation_model, gain_matrix
+from protocol.errors import SchemeError
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Path:
+    """A polyline path for the formation centre, flown with a trapezoidal speed profile.
+
+    Attributes
+    ----------
+    waypoints_m:
+        (K, 2) points from start to goal.
+    cruise_speed_m_s:
+        Speed along the path between the acceleration and braking phases.
+    accel_m_s2:
+        Acceleration and braking rate along the path.
+    """
+
+    waypoints_m: FloatArray
+    cruise_speed_m_s: float
+    accel_m_s2: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.waypoints_m.ndim != 2 or self.waypoints_m.shape[1] != 2:
+            raise SchemeError("waypoints must have shape (K, 2)")
+        if self.cruise_speed_m_s <= 0 or self.accel_m_s2 <= 0:
+            raise SchemeError("cruise speed and acceleration must be positive")
+
+    @property
+    def length_m(self) -> float:
+        """Arc length of the polyline."""
+        return float(np.sum(np.linalg.norm(np.diff(self.waypoints_m, axis=0), axis=1)))
+
+    def _profile(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Arc length and speed along the path at times ``t_s``."""
+        length, v, a = self.length_m, self.cruise_speed_m_s, self.accel_m_s2
+        ramp = v / a
+        if a * ramp**2 > length:  # never reaches cruise speed: triangular profile
+            ramp = float(np.sqrt(length / a))
+            v = a * ramp
+        cruise = (length - a * ramp**2) / v
+        t = np.clip(t_s, 0.0, 2 * ramp + cruise)
+        s = np.where(
+            t < ramp,
+            0.5 * a * t**2,
+            np.where(
+                t < ramp + cruise,
+                0.5 * a * ramp**2 + v * (t - ramp),
+                length - 0.5 * a * (2 * ramp + cruise - t) ** 2,
+            ),
+        )
+        speed = np.where(
+            t < ramp, a * t, np.where(t < ramp + cruise, v, a * (2 * ramp + cruise - t))
+        )
+        return s, speed
+
+    @property
+    def duration_s(self) -> float:
+        """Time to reach the goal."""
+        v, a = self.cruise_speed_m_s, self.accel_m_s2
+        ramp = v / a
+        if a * ramp**2 > self.length_m:
+            return 2 * float(np.sqrt(self.length_m / a))
+        return 2 * ramp + (self.length_m - a * ramp**2) / v
+
+    def centre(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Centre position (T, 2) and velocity (T, 2) at times ``t_s`` (T,)."""
+        s, speed = self._profile(np.asarray(t_s, dtype=np.float64))
+        seg = np.linalg.norm(np.diff(self.waypoints_m, axis=0), axis=1)
+        edges = np.concatenate([[0.0], np.cumsum(seg)])
+        k = np.clip(np.searchsorted(edges, s, side="right") - 1, 0, len(seg) - 1)
+        direction = np.diff(self.waypoints_m, axis=0)[k] / seg[k, None]
+        pos = self.waypoints_m[k] + direction * (s - edges[k])[:, None]
+        return pos, direction * speed[:, None]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """References of every agent, derived from the centre path and the slots."""
+
+    path: Path
+    agents: int
+    radius_m: float
+    theta0_rad: float = 0.0
+
+    def slot_offsets(self) -> FloatArray:
+        """(N, 2) offsets of the slots from the centre."""
+        theta = self.theta0_rad + 2 * np.pi * np.arange(self.agents) / self.agents
+        return self.radius_m * np.stack([np.cos(theta), np.sin(theta)], axis=1)
+
+    def agent_refs(self, t_s: ArrayLike) -> FloatArray:
+        """References (T, N, 4): slot position and centre velocity per agent."""
+        pos, vel = self.path.centre(np.atleast_1d(np.asarray(t_s, dtype=np.float64)))
+        slots = pos[:, None, :] + self.slot_offsets()[None, :, :]
+        vels = np.broadcast_to(vel[:, None, :], slots.shape)
+        return np.concatenate([slots, vels], axis=2)
+
+    def horizon_refs(self, step: int, dt_s: float, horizon: int) -> FloatArray:
+        """Joint references r_step .. r_step+horizon, shape (horizon + 1, 4N)."""
+        t = (step + np.arange(horizon + 1)) * dt_s
+        return self.agent_refs(t).reshape(horizon + 1, STATE * self.agents)
+
+
+def straight_path(
+    start_m: tuple[float, float], goal_m: tuple[float, float], *, cruise_speed_m_s: float
+) -> Path:
+    """The direct path from start to goal."""
+    return Path(np.array([start_m, goal_m], dtype=np.float64), cruise_speed_m_s)
+
+
+@dataclass(frozen=True)
+class Fallback:
+    """The agent's local controller: decoupled LQR on its own reference (public gains).
+
+    Used when the servers' answer does not arrive. The servers predict a silent agent by
+    running the same (public, affine) closed loop on its last state share, so the prediction
+    matches what the agent flies unless its acceleration saturates.
+    """
+
+    gain: FloatArray  # (2, 4 (Np + 1)): u = gain @ [x; r_1..r_Np]
+    a: FloatArray
+    b: FloatArray
+    horizon: int
+    accel_limit_m_s2: float
+
+    @classmethod
+    def for_formation(cls, formation: Formation, accel_limit_m_s2: float) -> Fallback:
+        """The single-agent version of the formation's LQR (tracking and effort only)."""
+        solo = Formation(
+            agents=1,
+            dt_s=formation.dt_s,
+            horizon=formation.horizon,
+            position_weight=formation.position_weight,
+            shape_weight=0.0,
+            effort_weight=formation.effort_weight,
+            neighbours=(),
+        )
+        a, b = agent_dynamics(formation.dt_s)
+        gain = gain_matrix(formation_model(solo), formation.horizon)
+        return cls(gain, a, b, formation.horizon, accel_limit_m_s2)
+
+    def control(self, x: FloatArray, refs: FloatArray, *, clip: bool = True) -> FloatArray:
+        """Input for state ``x`` (4,) with own references ``refs`` (Np + 1, 4).
+
+        Unclipped, the control is affine in ``x`` with public coefficients, so it may be
+        applied to a *share* of x (servers predict silent agents that way, SPEC §4).
+        """
+        u = np.asarray(self.gain @ np.concatenate([x, refs[1:].reshape(-1)]), dtype=np.float64)
+        return np.clip(u, -self.accel_limit_m_s2, self.accel_limit_m_s2) if clip else u
+
+    def predict(self, x: FloatArray, refs: FloatArray, steps: int) -> FloatArray:
+        """State after ``steps`` steps of the unclipped closed loop (affine in ``x``).
+
+        Valid on a share of x as on x itself. ``refs`` are the agent's own references from
+        the current step on, shape (steps + Np + 1, 4).
+        """
+        for k in range(steps):
+            u = self.control(x, refs[k : k + self.horizon + 1], clip=False)
+            x = self.a @ x + self.b @ u
+        return np.asarray(x, dtype=np.float64)

@@ -1,0 +1,229 @@
+"""``swarmshare run``: the whole mission on this machine, one OS process per node.
+
+The launcher writes keys and a resolved config for the run, starts a Zenoh router, n
+servers and N agents as child processes, shows progress from the public status topic, and
+stops everything on completion, Ctrl-C or SIGTERM. It is not in the data path: it holds no
+node key and only starts, watches and stops processes and collects their result files.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ctypes
+import json
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import IO, Any
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from protocol.errors import LocalError
+from services import metrics
+from services.config import Config, config_to_toml
+from services.keys import keygen
+from services.topics import Topics, agent_name, server_name
+from services.transport import Transport
+
+#: How long children get to exit after SIGINT before they are killed.
+STOP_GRACE_S = 10.0
+_PR_SET_PDEATHSIG = 1
+
+
+class LaunchError(LocalError):
+    """A child process failed or the run could not be set up."""
+
+
+def free_port() -> int:
+    """An unused TCP port on loopback."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    libc = ctypes.CDLL("libc.so.6", use_errno=True)
+    libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+class Children:
+    """The run's child processes, each logging to ``DIR/logs/<name>.log``."""
+
+    def __init__(self, logs: Path) -> None:
+        self.logs = logs
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._files: list[IO[bytes]] = []
+
+    def start(self, name: str, args: list[str]) -> None:
+        """Start ``swarmshare <args>`` as child ``name``."""
+        log = open(self.logs / f"{name}.log", "wb")  # noqa: SIM115 - lives as long as the child
+        self._files.append(log)
+        self.procs[name] = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", *args],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            preexec_fn=_die_with_parent,
+        )
+
+    def failed(self) -> dict[str, int]:
+        """Children that exited with an error, by name."""
+        return {
+            n: p.returncode
+            for n, p in self.procs.items()
+            if p.poll() is not None and p.returncode != 0
+        }
+
+    def stop(self, names: list[str] | None = None) -> None:
+        """SIGINT the children, then SIGKILL whoever is still there after the grace time."""
+        chosen = [self.procs[n] for n in (names or list(self.procs))]
+        for proc in chosen:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + STOP_GRACE_S
+        for proc in chosen:
+            try:
+                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+    def close(self) -> None:
+        """Stop everything and close the log files."""
+        self.stop()
+        for f in self._files:
+            f.close()
+
+
+def prepare(cfg: Config, out: Path, listen: str | None) -> tuple[Config, str]:
+    """Keys, resolved config and ``run.json`` for a run in ``out``."""
+    for stale in ("nodes", "logs", "keys"):
+        shutil.rmtree(out / stale, ignore_errors=True)
+    (out / "logs").mkdir(parents=True)
+    endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
+    keys_dir = out / "keys"
+    keygen(keys_dir, servers=cfg.protocol.servers, agents=cfg.mission.agents)
+    run_cfg = replace(
+        cfg,
+        network=replace(cfg.network, mode="client", connect=(endpoint,), listen=()),
+        files=replace(cfg.files, keys_dir=keys_dir.resolve(), out_dir=out.resolve()),
+    )
+    (out / "run.toml").write_text(config_to_toml(run_cfg))
+    topics = Topics(cfg.mission.name)
+    (out / "run.json").write_text(
+        json.dumps(
+            {
+                "mission": cfg.mission.name,
+                "key_prefix": topics.prefix,
+                "endpoint": endpoint,
+                "servers": cfg.protocol.servers,
+                "agents": cfg.mission.agents,
+                "started_unix_s": time.time(),
+            },
+            indent=2,
+        )
+        + "\n"
+    )
+    return run_cfg, endpoint
+
+
+def _wait_for_port(endpoint: str, timeout_s: float = 20.0) -> None:
+    host, _, port = endpoint.split("/", 1)[1].rpartition(":")
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.1)
+    raise LaunchError(f"router did not start listening on {endpoint}")
+
+
+async def _watch(cfg: Config, children: Children, console: Console) -> None:
+    """Show progress until every agent has exited; raise if a child failed."""
+    status: dict[str, dict[str, Any]] = {}
+    loop = asyncio.get_running_loop()
+    transport = Transport(cfg.network, loop)
+    topics = Topics(cfg.mission.name)
+
+    def on_status(key: str, data: bytes) -> None:
+        try:
+            record = json.loads(data)
+            status[str(record["node"])] = record
+        except (ValueError, KeyError, TypeError):
+            pass  # the status topic is public; anyone may write garbage to it
+
+    transport.subscribe(topics.all("status"), on_status)
+    total = cfg.mission.steps
+    agents = [agent_name(i) for i in range(cfg.mission.agents)]
+    try:
+        with Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TextColumn("step {task.completed:.0f}/{task.total:.0f}"),
+            TextColumn("{task.fields[latency]}"),
+            TimeElapsedColumn(),
+            console=console,
+            transient=False,
+        ) as progress:
+            task = progress.add_task("flying", total=total, latency="")
+            while any(children.procs[a].poll() is None for a in agents):
+                failed = children.failed()
+                if failed:
+                    raise LaunchError(f"child processes failed: {failed} (see logs/)")
+                steps = [int(s["step"]) for s in status.values()]
+                lat = [float(s["latency_ms"]) for s in status.values()]
+                progress.update(
+                    task,
+                    completed=min(steps) if steps else 0,
+                    latency=f"latency {max(lat):.1f} ms" if lat else "starting",
+                )
+                await asyncio.sleep(0.2)
+            progress.update(task, completed=total)
+        failed = children.failed()
+        if failed:
+            raise LaunchError(f"child processes failed: {failed} (see logs/)")
+    finally:
+        transport.close()
+
+
+def run(
+    cfg: Config, out: Path, *, listen: str | None = None, console: Console | None = None
+) -> dict[str, Any]:
+    """Fly the mission with real processes; returns the metrics."""
+    console = console or Console(stderr=True)
+    out.mkdir(parents=True, exist_ok=True)
+    run_cfg, endpoint = prepare(cfg, out, listen)
+    config_path = str((out / "run.toml").resolve())
+    children = Children(out / "logs")
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        children.start("router", ["router", "--listen", endpoint])
+        _wait_for_port(endpoint)
+        for j in range(cfg.protocol.servers):
+            children.start(server_name(j), ["server", "--id", str(j), "--config", config_path])
+        for i in range(cfg.mission.agents):
+            children.start(agent_name(i), ["agent", "--id", str(i), "--config", config_path])
+        console.print(
+            f"[bold]swarmshare[/] mission {cfg.mission.name!r}: "
+            f"{cfg.protocol.servers} servers, {cfg.mission.agents} agents, "
+            f"router {endpoint}; logs in {out / 'logs'}"
+        )
+        asyncio.run(_watch(run_cfg, children, console))
+        servers = [n for n in children.procs if n.startswith("server-")]
+        children.stop(servers)
+        children.stop(["router"])
+    finally:
+        children.close()
+        signal.signal(signal.SIGTERM, previous)
+    return metrics.write(run_cfg, out)
+
+
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt

@@ -1,0 +1,160 @@
+"""Offline evaluation of a run folder: ``trajectories.csv`` and ``metrics.json``.
+
+The evaluation knows what no server does: every agent's true states (each agent wrote its
+own, for evaluation only) and, in ``model`` privacy, the model. It re-runs the plaintext
+controller on exactly the inputs the servers used at each step (received states, or the
+share-domain predictions named by the output's basis) and compares each applied secure
+control with it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol.control import INPUT, stack_inputs
+from protocol.leakage import bits, opening_noise_var, share_bits
+from services.config import Config, formation_of
+from services.mission import fallback_of, plan_of, public_gain
+from services.topics import agent_name
+
+TRAJECTORY_HEADER = ("t_s", "agent", "px_m", "py_m", "vx_m_s", "vy_m_s", "ax_m_s2", "ay_m_s2")
+
+
+def load_steps(out: Path, agents: int) -> list[list[dict[str, Any]]]:
+    """Each agent's per-step records."""
+    steps = []
+    for i in range(agents):
+        path = out / "nodes" / f"{agent_name(i)}.steps.jsonl"
+        with open(path) as f:
+            steps.append([json.loads(line) for line in f])
+    return steps
+
+
+def write_trajectories(out: Path, steps: list[list[dict[str, Any]]]) -> Path:
+    """Merge the agents' true states into ``trajectories.csv``."""
+    path = out / "trajectories.csv"
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(TRAJECTORY_HEADER)
+        rows = [
+            (rec["t_s"], i, *rec["x"], *rec["u"]) for i, recs in enumerate(steps) for rec in recs
+        ]
+        for row in sorted(rows, key=lambda r: (r[0], r[1])):
+            writer.writerow([f"{row[0]:.4f}", row[1], *(f"{v:.6f}" for v in row[2:])])
+    return path
+
+
+def control_nmse(cfg: Config, steps: list[list[dict[str, Any]]]) -> float | None:
+    """NMSE of the applied secure controls against plaintext on the same inputs."""
+    formation = formation_of(cfg)
+    gain = public_gain(cfg)
+    plan, fallback = plan_of(cfg), fallback_of(cfg)
+    dt, horizon = cfg.mission.dt_s, formation.horizon
+    states = [{rec["step"]: np.array(rec["x"]) for rec in recs} for recs in steps]
+    err = ref = 0.0
+    for i, recs in enumerate(steps):
+        for rec in recs:
+            if rec["secure"] is None:
+                continue
+            k = rec["step"]
+            joint = np.concatenate(
+                [
+                    _used_state(states[m], m, k, b, plan, fallback, cfg)
+                    for m, b in enumerate(rec["basis"])
+                ]
+            )
+            refs = plan.horizon_refs(k, dt, horizon)
+            want = (gain @ stack_inputs(joint, refs))[INPUT * i : INPUT * (i + 1)]
+            err += float(np.sum((np.array(rec["secure"]) - want) ** 2))
+            ref += float(np.sum(want**2))
+    return err / ref if ref > 0 else None
+
+
+def _used_state(
+    states: dict[int, np.ndarray],
+    agent: int,
+    step: int,
+    basis: int,
+    plan: Any,
+    fallback: Any,
+    cfg: Config,
+) -> np.ndarray:
+    x = states[basis]
+    ahead = min(step - basis, cfg.protocol.prediction_steps)
+    if ahead == 0:
+        return x
+    times = (basis + np.arange(ahead + fallback.horizon + 1)) * cfg.mission.dt_s
+    refs = plan.agent_refs(times)[:, agent, :]
+    return np.asarray(fallback.predict(x, refs, ahead))
+
+
+def leakage(cfg: Config) -> dict[str, float]:
+    """Bits per scalar that the worst coalition of t servers learns (protocol/leakage.py)."""
+    scheme = cfg.protocol.scheme()
+    out = {
+        "position_per_step": share_bits(scheme, cfg.protocol.state_sigma, 100.0),
+        "velocity_per_step": share_bits(scheme, cfg.protocol.state_sigma, 4.0),
+    }
+    if cfg.protocol.privacy == "model":
+        out["model_entry"] = share_bits(scheme, cfg.protocol.share_ratio, 1.0)
+        if cfg.protocol.mult == "beaver":
+            noise = opening_noise_var(scheme, cfg.protocol.mask_ratio**2)
+            out["riccati_opening"] = bits(1.0, 1.0 / noise)
+    return out
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def compute(cfg: Config, out: Path) -> dict[str, Any]:
+    """Every metric of the run in ``out``; also writes ``trajectories.csv``."""
+    steps = load_steps(out, cfg.mission.agents)
+    write_trajectories(out, steps)
+    nodes = {p.stem: json.loads(p.read_text()) for p in (out / "nodes").glob("*.json")}
+    latencies = [r["latency_ms"] for recs in steps for r in recs if r["secure"] is not None]
+    misses = sum(1 for recs in steps for r in recs if r["link_up"] and r["secure"] is None)
+    n_steps = max((len(recs) for recs in steps), default=0)
+    servers = [v for k, v in nodes.items() if k.startswith("server-")]
+    mission_bytes = sum(v["bytes_sent"] - v.get("setup_bytes", 0) for v in nodes.values())
+    mission_rounds = [v["rounds"] - v.get("setup_rounds", 0) for v in servers]
+    faults: dict[str, int] = {}
+    for v in nodes.values():
+        for key, count in v.get("faults", {}).items():
+            faults[key] = faults.get(key, 0) + int(count)
+    wrong = sorted({s for v in nodes.values() for s in v.get("wrong_servers", [])})
+    return {
+        "steps": n_steps,
+        "agents": cfg.mission.agents,
+        "servers": cfg.protocol.servers,
+        "privacy": cfg.protocol.privacy,
+        "riccati": cfg.protocol.riccati,
+        "mult": cfg.protocol.mult,
+        "control_nmse": control_nmse(cfg, steps),
+        "step_latency_ms": {
+            "p50": _percentile(latencies, 50),
+            "p99": _percentile(latencies, 99),
+            "max": max(latencies) if latencies else None,
+        },
+        "secure_steps": len(latencies),
+        "deadline_misses": misses,
+        "rounds_per_step": (
+            float(np.mean(mission_rounds)) / n_steps if mission_rounds and n_steps else 0.0
+        ),
+        "bytes_per_step": mission_bytes / n_steps if n_steps else 0.0,
+        "leakage_bits_per_scalar": leakage(cfg),
+        "faults": faults,
+        "servers_flagged": wrong,
+    }
+
+
+def write(cfg: Config, out: Path) -> dict[str, Any]:
+    """Compute and write ``metrics.json``; returns the metrics."""
+    metrics = compute(cfg, out)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    return metrics

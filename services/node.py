@@ -1,0 +1,109 @@
+"""What server and agent processes share: structured logs, keys, transport, signals.
+
+Each process logs one JSON object per line to stderr (the launcher sends it to
+``DIR/logs/<node>.log``) and writes its result file when it stops.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import signal
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+from services.config import Config
+from services.keys import load_node_keys, load_roster
+from services.messaging import Endpoint, Received
+from services.topics import Topics
+from services.transport import Transport
+
+
+class Log:
+    """One JSON line per event on stderr."""
+
+    def __init__(self, node: str) -> None:
+        self.node = node
+
+    def __call__(self, event: str, **fields: Any) -> None:
+        record = {"t": round(time.time(), 6), "node": self.node, "event": event, **fields}
+        print(json.dumps(record, default=str), file=sys.stderr, flush=True)
+
+
+class Node:
+    """A connected mission participant: keys, endpoint, transport, topics and counters."""
+
+    def __init__(self, cfg: Config, name: str) -> None:
+        self.cfg = cfg
+        self.name = name
+        self.log = Log(name)
+        self.topics = Topics(cfg.mission.name)
+        keys = load_node_keys(cfg.files.keys_dir, name)
+        self.endpoint = Endpoint(keys, load_roster(cfg.files.keys_dir), cfg.mission.name)
+        self.counters: Counter[str] = Counter()
+        self.stopping = asyncio.Event()
+        self.loop = asyncio.get_running_loop()
+        self.transport = Transport(cfg.network, self.loop)
+        self.setup_bytes = 0
+
+    def mark_setup_done(self) -> None:
+        """Remember what setup cost, so the mission's per-step figures exclude it."""
+        self.setup_bytes = self.transport.bytes_sent
+
+    def install_signal_handlers(self) -> None:
+        """SIGINT and SIGTERM ask the node to finish cleanly."""
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self.loop.add_signal_handler(sig, self.stopping.set)
+
+    def open(self, data: bytes) -> Received | None:
+        """Decode and authenticate a sample; bad ones are counted (never raised)."""
+        return self.endpoint.open(data)
+
+    def send(self, key: str, data: bytes) -> None:
+        """Publish a sealed batch."""
+        self.transport.put(key, data)
+
+    def fault_counters(self) -> dict[str, int]:
+        """Rejected samples by reason plus this node's own anomaly counters."""
+        return {
+            **{f"rejected_{k}": v for k, v in self.endpoint.rejected.items()},
+            **dict(self.counters),
+        }
+
+    def write_result(self, result: dict[str, Any]) -> Path:
+        """Write ``DIR/nodes/<name>.json`` (the launcher collects it)."""
+        folder = self.cfg.files.out_dir / "nodes"
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / f"{self.name}.json"
+        payload = {
+            "node": self.name,
+            "bytes_sent": self.transport.bytes_sent,
+            "messages_sent": self.transport.messages_sent,
+            "setup_bytes": self.setup_bytes,
+            "faults": self.fault_counters(),
+            **result,
+        }
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(payload, indent=1, default=float))
+        tmp.replace(path)
+        return path
+
+    def close(self) -> None:
+        """Close the Zenoh session."""
+        self.transport.close()
+
+
+def ready_key(topics: Topics, node: str, ready_ms: int) -> str:
+    """Liveliness key announcing that ``node`` finished its setup at ``ready_ms``."""
+    return f"{topics.prefix}/ready/{node}/{ready_ms}"
+
+
+def parse_ready(key: str) -> tuple[str, int] | None:
+    """``(node, ready_ms)`` from a ready key, or ``None`` if it is not one."""
+    parts = key.split("/")
+    if len(parts) < 2 or not parts[-1].isdigit():
+        return None
+    return parts[-2], int(parts[-1])

@@ -1,0 +1,434 @@
+"""``swarmshare server --id J``: one computing server.
+
+It never sees a plaintext state. Each step it collects the agents' encrypted state shares,
+predicts silent agents in the share domain (SPEC §4: the agents' fallback closed loop is
+public and affine, so it runs on a share), computes every agent's
+output share locally from its share of the gain matrix, and sends each agent its share
+encrypted for that agent alone. Interactive work (the Riccati recursion on shares, Beaver
+triples, zero masks) runs as round programs of :mod:`protocol.rounds` over Zenoh.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import time
+from collections.abc import Generator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from protocol.arithmetic import Context, deal_zero, generate_triples
+from protocol.control import INPUT, STATE, Model, Scales, output_shares, secure_gains
+from protocol.errors import RemoteError
+from protocol.rng import ChaChaGaussian
+from protocol.rounds import (
+    Anomaly,
+    Exchange,
+    Failed,
+    Finished,
+    Machine,
+    Output,
+    Received,
+    RoundMessage,
+)
+from protocol.simulation import Settings, gain_triple_shapes, zero_mask_scale
+from protocol.wire import Payload, expect_array
+from services.config import Config, formation_of
+from services.mission import fallback_of, plan_of, public_gain
+from services.node import Node, ready_key
+from services.topics import AGENT_BASE, agent_name, node_of, party_of, server_name
+
+FloatArray = NDArray[np.float64]
+
+#: Steps of zero masks dealt per round program.
+MASK_BLOCK = 64
+
+
+@dataclass
+class AgentInputs:
+    """The state shares this server holds of one agent, by step."""
+
+    shares: dict[int, FloatArray] = field(default_factory=dict)
+
+    def basis_for(self, step: int) -> int | None:
+        """The step whose share stands in for ``step``: itself, else the latest earlier."""
+        if step in self.shares:
+            return step
+        earlier = [k for k in self.shares if k < step]
+        return max(earlier) if earlier else None
+
+    def forget_before(self, step: int) -> None:
+        """Drop shares older than ``step`` except the newest (still needed as a basis)."""
+        keep = max(self.shares) if self.shares else None
+        for k in [k for k in self.shares if k < step and k != keep]:
+            del self.shares[k]
+
+
+@dataclass
+class StepState:
+    """Inputs arriving for one step."""
+
+    first_arrival: float
+    agents: set[int] = field(default_factory=set)
+    timer: asyncio.TimerHandle | None = None
+
+
+class Server:
+    """One server process's state and event handlers."""
+
+    def __init__(self, cfg: Config, index: int) -> None:
+        self.cfg = cfg
+        self.j = index
+        self.n = cfg.protocol.servers
+        self.agents = cfg.mission.agents
+        self.node = Node(cfg, server_name(index))
+        self.formation = formation_of(cfg)
+        self.plan = plan_of(cfg)
+        self.fallback = fallback_of(cfg)
+        self.scales = Scales.nominal(self.formation)
+        self.settings = Settings(
+            privacy=cfg.protocol.privacy,
+            riccati=cfg.protocol.riccati,
+            mult=cfg.protocol.mult,
+            servers=self.n,
+            threshold=cfg.protocol.threshold,
+            state_sigma=cfg.protocol.state_sigma,
+            noise=cfg.protocol.noise(),
+            scales=self.scales,
+        )
+        self.ctx = Context(
+            index, cfg.protocol.scheme(), ChaChaGaussian(os.urandom(32)), cfg.protocol.noise()
+        )
+        self.machine = Machine(
+            index, self.n, round_timeout_s=cfg.timing.round_timeout_s, window_steps=64
+        )
+        self.inputs = {i: AgentInputs() for i in range(self.agents)}
+        self.pending: dict[int, StepState] = {}
+        self.done_step = -1
+        self.queue: asyncio.Queue[int] = asyncio.Queue()
+        self.futures: dict[tuple[str, int], asyncio.Future[Any]] = {}
+        self.model_parts: dict[int, dict[str, FloatArray]] = {}
+        self.model_ready = asyncio.Event()
+        self.public_gain = public_gain(cfg) if cfg.protocol.privacy == "state" else None
+        self.gain_share: FloatArray | None = None
+        self.masks: dict[int, FloatArray] = {}
+        self.live_servers: set[int] = {index}
+        self.rounds = 0
+        self.setup_rounds = 0
+        # At speed "max" nothing is due at a wall-clock time: agents are paced by their
+        # controls, so wait long enough to absorb scheduling jitter on a loaded machine.
+        timing = cfg.timing
+        self.input_wait_s = (
+            timing.input_wait_s if timing.speed is not None else timing.max_wait_s / 2
+        )
+        self.steps_served = 0
+
+    # -- wiring --------------------------------------------------------------------------
+
+    async def run(self) -> None:
+        """Set up, serve steps until asked to stop, write the result file."""
+        node, topics = self.node, self.node.topics
+        node.install_signal_handlers()
+        node.transport.subscribe(topics.all("in"), self.on_agent_sample)
+        node.transport.subscribe(topics.all("round"), self.on_round_sample)
+        node.transport.watch_liveliness(f"{topics.prefix}/live/*", self.on_liveliness)
+        node.transport.declare_token(topics.live(node.name))
+        poller = asyncio.create_task(self.poll_forever())
+        worker = asyncio.create_task(self.serve_steps())
+        try:
+            await self.setup()
+            node.mark_setup_done()
+            self.setup_rounds = self.rounds
+            node.transport.declare_token(ready_key(topics, node.name, int(time.time() * 1e3)))
+            node.log("ready", privacy=self.cfg.protocol.privacy)
+            await node.stopping.wait()
+        finally:
+            poller.cancel()
+            worker.cancel()
+            node.write_result(
+                {
+                    "steps_served": self.steps_served,
+                    "rounds": self.rounds,
+                    "setup_rounds": self.setup_rounds,
+                }
+            )
+            node.log("stopped", steps=self.steps_served)
+            node.close()
+
+    async def setup(self) -> None:
+        """Compute the gains (``model`` privacy: on shares, once the model has arrived)."""
+        if self.cfg.protocol.privacy == "state":
+            return
+        await self.model_ready.wait()
+        self.node.log("model_received")
+        if self.cfg.protocol.riccati == "cached":
+            self.gain_share = await self.compute_gains(0)
+        await self.ensure_masks(0)
+
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        """Track which servers are up; rounds stop waiting for the dead."""
+        node = key.rsplit("/", 1)[-1]
+        if not node.startswith("server-"):
+            return
+        party = party_of(node)
+        if alive:
+            self.live_servers.add(party)
+        else:
+            self.live_servers.discard(party)
+        self.ctx.live = frozenset(self.live_servers)
+        self.emit(self.machine.set_live(self.live_servers))
+        self.node.log("liveliness", server=node, alive=alive, live=len(self.live_servers))
+
+    # -- round programs over Zenoh -----------------------------------------------------------
+
+    def on_round_sample(self, key: str, data: bytes) -> None:
+        got = self.node.open(data)
+        if got is None:
+            return
+        env, payload = got.envelope, got.payload
+        tag = payload.meta.get("tag")
+        if env.kind != "round" or not isinstance(tag, str) or env.sender >= AGENT_BASE:
+            self.node.counters["unexpected"] += 1
+            return
+        if any(a.dtype != np.float64 for a in payload.arrays.values()):
+            self.node.counters["invalid_round"] += 1
+            return
+        msg = RoundMessage(tag, env.step, env.round, env.sender, self.j, dict(payload.arrays))
+        self.emit(self.machine.receive(msg, now=time.monotonic()))
+
+    def emit(self, out: Output) -> None:
+        """Send the machine's messages (one batch per round) and handle its events."""
+        groups: dict[tuple[str, int, int], dict[str, Payload]] = {}
+        for msg in out.messages:
+            group = groups.setdefault((msg.tag, msg.step, msg.round), {})
+            group[server_name(msg.recipient)] = Payload(
+                arrays={k: np.asarray(v, dtype=np.float64) for k, v in msg.arrays.items()},
+                meta={"tag": msg.tag},
+            )
+        for (_, step, rnd), payloads in groups.items():
+            data = self.node.endpoint.seal("round", step=step, round=rnd, payloads=payloads)
+            self.node.send(self.node.topics.rounds(self.node.name), data)
+            self.rounds += 1
+        for event in out.events:
+            if isinstance(event, Finished | Failed):
+                future = self.futures.pop((event.tag, event.step), None)
+                if future is not None and not future.done():
+                    if isinstance(event, Finished):
+                        future.set_result(event.result)
+                    else:
+                        future.set_exception(event.error)
+            elif isinstance(event, Anomaly):
+                self.node.counters[f"round_{event.kind}"] += 1
+
+    async def run_program(
+        self, tag: str, step: int, program: Generator[Exchange, Received, Any]
+    ) -> Any:
+        """Run one round program to completion."""
+        future: asyncio.Future[Any] = self.node.loop.create_future()
+        self.futures[(tag, step)] = future
+        self.emit(self.machine.start(tag, step, program, now=time.monotonic()))
+        return await future
+
+    async def poll_forever(self) -> None:
+        """Let round deadlines pass (the machine never reads a clock itself)."""
+        while True:
+            await asyncio.sleep(0.005)
+            self.emit(self.machine.poll(now=time.monotonic()))
+
+    async def compute_gains(self, step: int) -> FloatArray:
+        """The Riccati recursion on shares; returns this server's share of G."""
+        model = self.joint_model()
+        if self.cfg.protocol.mult == "beaver":
+            shapes = gain_triple_shapes(self.formation, self.settings.noise, self.scales)
+            made = await self.run_program("triples", step, generate_triples(self.ctx, shapes))
+            self.ctx.triples = list(made)
+        started = time.monotonic()
+        share: FloatArray = await self.run_program(
+            "gains",
+            step,
+            secure_gains(
+                self.ctx, self.cfg.protocol.mult, model, self.formation.horizon, self.scales
+            ),
+        )
+        self.node.log("gains", step=step, seconds=round(time.monotonic() - started, 3))
+        return share
+
+    async def ensure_masks(self, block: int) -> None:
+        """Have zero masks for ``block``, and start dealing the next one."""
+        for b in (block, block + 1):
+            if b not in self.masks and ("zero", b) not in self.futures:
+                self.node.loop.create_task(self._deal_masks(b))
+        while block not in self.masks:
+            await asyncio.sleep(0.001)
+
+    async def _deal_masks(self, block: int) -> None:
+        degree = 2 * self.cfg.protocol.threshold
+        scale = zero_mask_scale(self.settings, self.scales)
+        program = deal_zero(self.ctx, (MASK_BLOCK, INPUT * self.agents), degree=degree, scale=scale)
+        try:
+            self.masks[block] = await self.run_program("zero", block, program)
+        except Exception as error:  # a failed deal only costs the steps of that block
+            self.node.log("mask_failed", block=block, error=str(error))
+        for old in [b for b in self.masks if b < block - 1]:
+            del self.masks[old]
+
+    # -- agents' inputs ------------------------------------------------------------------
+
+    def on_agent_sample(self, key: str, data: bytes) -> None:
+        got = self.node.open(data)
+        if got is None:
+            return
+        agent = got.envelope.sender - AGENT_BASE
+        if not 0 <= agent < self.agents:
+            self.node.counters["unexpected"] += 1
+            return
+        try:
+            if got.envelope.kind == "input":
+                self.on_input(agent, got.envelope.step, got.payload)
+            elif got.envelope.kind == "control":
+                self.on_model(agent, got.payload)
+            else:
+                self.node.counters["unexpected"] += 1
+        except RemoteError as error:
+            self.node.counters["invalid_input"] += 1
+            self.node.log("invalid_input", sender=node_of(got.envelope.sender), error=str(error))
+
+    def on_input(self, agent: int, step: int, payload: Payload) -> None:
+        """Buffer one agent's shares for ``step``; process the step when complete or due."""
+        x = expect_array(payload, "x", shape=(STATE,))
+        if step <= self.done_step:
+            self.node.counters["late_input"] += 1
+            return
+        held = self.inputs[agent]
+        if step in held.shares:
+            self.node.counters["duplicate_input"] += 1
+            return
+        held.shares[step] = np.array(x)
+        now = time.monotonic()
+        state = self.pending.get(step)
+        if state is None:
+            state = StepState(first_arrival=now)
+            self.pending[step] = state
+            state.timer = self.node.loop.call_later(
+                self.cfg.timing.input_wait_s, self.step_due, step
+            )
+        state.agents.add(agent)
+        if len(state.agents) == self.agents:
+            self.step_due(step)
+
+    def step_due(self, step: int) -> None:
+        """All inputs are in, or the input deadline passed: queue the step once."""
+        state = self.pending.pop(step, None)
+        if state is None:
+            return
+        if state.timer is not None:
+            state.timer.cancel()
+        if len(state.agents) < self.agents:
+            self.node.counters["steps_with_predicted_agents"] += 1
+        self.queue.put_nowait(step)
+
+    def on_model(self, agent: int, payload: Payload) -> None:
+        """Model shares of one agent (its A_i, B_i; the owner also Q, R, P_f)."""
+        names = ("a", "b", "q", "r", "pf") if agent == self.cfg.mission.owner else ("a", "b")
+        n4, n2 = STATE * self.agents, INPUT * self.agents
+        shapes = {
+            "a": (STATE, STATE),
+            "b": (STATE, INPUT),
+            "q": (n4, n4),
+            "r": (n2, n2),
+            "pf": (n4, n4),
+        }
+        parts = {k: np.array(expect_array(payload, k, shape=shapes[k])) for k in names}
+        if agent in self.model_parts:
+            self.node.counters["duplicate_model"] += 1
+            return
+        self.model_parts[agent] = parts
+        if len(self.model_parts) == self.agents:
+            self.model_ready.set()
+
+    def joint_model(self) -> Model:
+        """Shares of the joint model, assembled from the agents' blocks (structure public)."""
+        n = self.agents
+        a = np.zeros((STATE * n, STATE * n))
+        b = np.zeros((STATE * n, INPUT * n))
+        for i, parts in self.model_parts.items():
+            a[STATE * i : STATE * (i + 1), STATE * i : STATE * (i + 1)] = parts["a"]
+            b[STATE * i : STATE * (i + 1), INPUT * i : INPUT * (i + 1)] = parts["b"]
+        owner = self.model_parts[self.cfg.mission.owner]
+        return Model(a, b, owner["q"], owner["r"], owner["pf"])
+
+    # -- serving steps -------------------------------------------------------------------------
+
+    async def serve_steps(self) -> None:
+        """Process queued steps in order."""
+        while True:
+            step = await self.queue.get()
+            if step <= self.done_step:
+                continue
+            try:
+                if await self.serve(step):
+                    self.done_step = max(self.done_step, step)
+            except Exception as error:  # one bad step must not stop the server
+                self.node.counters["step_failed"] += 1
+                self.node.log("step_failed", step=step, error=repr(error))
+
+    def state_share(self, agent: int, step: int, basis: int) -> FloatArray:
+        """Agent's share for ``step``: received, or predicted from its ``basis`` share."""
+        share = self.inputs[agent].shares[basis]
+        ahead = min(step - basis, self.cfg.protocol.prediction_steps)
+        if ahead == 0:
+            return share
+        return self.fallback.predict(share, self.own_refs(agent, basis, ahead), ahead)
+
+    def own_refs(self, agent: int, step: int, ahead: int) -> FloatArray:
+        """Agent's own references from ``step`` for a prediction ``ahead`` steps long."""
+        times = (step + np.arange(ahead + self.formation.horizon + 1)) * self.cfg.mission.dt_s
+        return self.plan.agent_refs(times)[:, agent, :]
+
+    async def serve(self, step: int) -> bool:
+        """Compute and send every agent's output share for ``step``.
+
+        Returns False, leaving the step open for late inputs, while some agent has never
+        reported (there is nothing to predict it from).
+        """
+        basis = [self.inputs[i].basis_for(step) for i in range(self.agents)]
+        if any(b is None for b in basis):
+            self.node.counters["step_without_inputs"] += 1
+            return False
+        joint = np.concatenate(
+            [self.state_share(i, step, b) for i, b in enumerate(basis) if b is not None]
+        )
+        refs = self.plan.horizon_refs(step, self.cfg.mission.dt_s, self.formation.horizon)
+        mask = None
+        if self.cfg.protocol.privacy == "model":
+            if self.cfg.protocol.riccati == "per-step":
+                self.gain_share = await self.compute_gains(step)
+            await self.ensure_masks(step // MASK_BLOCK)
+            mask = self.masks[step // MASK_BLOCK][step % MASK_BLOCK]
+        u = output_shares(self.gain_share, self.public_gain, joint, refs, zero_mask=mask)
+        basis_array = np.array(basis, dtype=np.int64)
+        payloads = {
+            agent_name(i): Payload(
+                arrays={"u": u[INPUT * i : INPUT * (i + 1)], "basis": basis_array}
+            )
+            for i in range(self.agents)
+        }
+        data = self.node.endpoint.seal("output", step=step, round=0, payloads=payloads)
+        self.node.send(self.node.topics.outputs(self.node.name), data)
+        self.steps_served += 1
+        for held in self.inputs.values():
+            held.forget_before(step - 2)
+        return True
+
+
+def main(cfg: Config, index: int) -> int:
+    """Entry point of ``swarmshare server``."""
+
+    async def go() -> None:
+        await Server(cfg, index).run()
+
+    asyncio.run(go())
+    return 0

@@ -1,0 +1,126 @@
+"""The Zenoh adapter: the only module that imports zenoh (STYLE: thin adapters).
+
+Sessions use explicit endpoints with multicast scouting off by default. Zenoh runs callbacks
+on its own threads; ours do no work there: they copy the payload and hand it to the asyncio
+loop with ``call_soon_threadsafe`` (zenoh-python: never block or call Zenoh in a callback).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from services.config import NetworkConfig
+
+Handler = Callable[[str, bytes], None]
+LivenessHandler = Callable[[str, bool], None]
+
+
+def zenoh_config(net: NetworkConfig, *, mode: str | None = None) -> zenoh.Config:
+    """A Zenoh session config from our network section."""
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode or net.mode))
+    config.insert_json5("scouting/multicast/enabled", json.dumps(net.multicast_scouting))
+    config.insert_json5("connect/endpoints", json.dumps(list(net.connect)))
+    config.insert_json5("listen/endpoints", json.dumps(list(net.listen)))
+    if net.tls is not None:
+        tls: dict[str, Any] = {"root_ca_certificate": str(net.tls.root_ca)}
+        if net.tls.cert is not None and net.tls.key is not None:
+            tls.update(
+                {
+                    "connect_certificate": str(net.tls.cert),
+                    "connect_private_key": str(net.tls.key),
+                    "listen_certificate": str(net.tls.cert),
+                    "listen_private_key": str(net.tls.key),
+                    "enable_mtls": True,
+                }
+            )
+        config.insert_json5("transport/link/tls", json.dumps(tls))
+    return config
+
+
+def router_config(listen: list[str], *, config_file: Path | None = None) -> zenoh.Config:
+    """Config of a router listening on ``listen`` (or loaded from a Zenoh JSON5 file)."""
+    config = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    config.insert_json5("mode", json.dumps("router"))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    if listen:
+        config.insert_json5("listen/endpoints", json.dumps(listen))
+    return config
+
+
+class Router:
+    """A Zenoh router hosted in this process (no ``zenohd`` binary exists here)."""
+
+    def __init__(self, config: zenoh.Config) -> None:
+        self._session = zenoh.open(config)
+
+    def close(self) -> None:
+        """Stop routing."""
+        self._session.close()
+
+
+class Transport:
+    """Publish, subscribe and liveliness on one Zenoh session, delivering on ``loop``."""
+
+    def __init__(self, net: NetworkConfig, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self._session = zenoh.open(zenoh_config(net))
+        self._publishers: dict[str, Any] = {}
+        self._keep: list[Any] = []  # subscribers and tokens live as long as the transport
+        self.bytes_sent = 0
+        self.messages_sent = 0
+
+    def put(self, key: str, data: bytes) -> None:
+        """Publish ``data`` on ``key`` (publishers are declared once per key)."""
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            publisher = self._session.declare_publisher(key)
+            self._publishers[key] = publisher
+        publisher.put(data)
+        self.bytes_sent += len(data)
+        self.messages_sent += 1
+
+    def subscribe(self, key_expr: str, handler: Handler) -> None:
+        """Call ``handler(key, payload)`` on the loop for every sample matching ``key_expr``."""
+
+        def on_sample(sample: Any) -> None:
+            self._hand_over(handler, str(sample.key_expr), sample.payload.to_bytes())
+
+        self._keep.append(self._session.declare_subscriber(key_expr, on_sample))
+
+    def declare_token(self, key: str) -> None:
+        """Announce this node as alive under ``key`` until the transport closes."""
+        self._keep.append(self._session.liveliness().declare_token(key))
+
+    def watch_liveliness(self, key_expr: str, handler: LivenessHandler) -> None:
+        """Call ``handler(key, alive)`` on the loop as tokens under ``key_expr`` come and go."""
+
+        def on_sample(sample: Any) -> None:
+            alive = sample.kind == zenoh.SampleKind.PUT
+            self._hand_over(handler, str(sample.key_expr), alive)
+
+        subscriber = self._session.liveliness().declare_subscriber(
+            key_expr, on_sample, history=True
+        )
+        self._keep.append(subscriber)
+
+    def _hand_over(self, handler: Callable[..., None], *args: object) -> None:
+        with contextlib.suppress(RuntimeError):  # the loop is closing: shutting down
+            self._loop.call_soon_threadsafe(handler, *args)
+
+    def close(self) -> None:
+        """Undeclare everything and close the session."""
+        for item in self._keep:
+            item.undeclare()
+        self._keep.clear()
+        for publisher in self._publishers.values():
+            publisher.undeclare()
+        self._publishers.clear()
+        self._session.close()

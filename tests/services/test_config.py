@@ -1,0 +1,635 @@
+"""Tests of services.config: defaults, paper.toml, round trips, overrides and every bad input."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from protocol.control import Formation
+from protocol.errors import ConfigError
+from protocol.sharing import default_points
+from services.config import (
+    Config,
+    ControlConfig,
+    FilesConfig,
+    MissionConfig,
+    NetworkConfig,
+    Obstacle,
+    ProtocolConfig,
+    TimingConfig,
+    TlsConfig,
+    config_to_toml,
+    formation_of,
+    load_config,
+    parse_config,
+    parse_override,
+)
+
+PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
+
+
+def parse(data: dict[str, Any], **overrides: object) -> Config:
+    return parse_config(data, source="<test>", overrides=overrides or None)
+
+
+def write(tmp_path: Path, text: str, name: str = "mission.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+# --- defaults and the paper scenario -------------------------------------------------------------
+
+
+def test_empty_document_is_the_paper_scenario() -> None:
+    cfg = parse({})
+    assert cfg == Config()
+    assert cfg.mission.agents == 6 and cfg.protocol.servers == 13 and cfg.protocol.threshold == 4
+    assert cfg.mission.obstacles == (Obstacle((8.0, 5.0), 3.0), Obstacle((18.0, 7.0), 3.0))
+    assert cfg.mission.failure_window_s == (10.0, 15.0)
+    assert cfg.mission.steps == 400
+
+
+def test_paper_toml_equals_the_defaults() -> None:
+    data = tomllib.loads(PAPER.read_text())
+    assert parse_config(data, source=str(PAPER)) == Config()
+
+
+def test_paper_toml_loads_with_paths_from_its_directory() -> None:
+    cfg = load_config(PAPER)
+    here = PAPER.parent
+    want = replace(Config(), files=FilesConfig(here / "keys", here / "runs" / "paper"))
+    assert cfg == want
+    assert cfg.source == str(PAPER)
+
+
+def test_numbers_with_units_are_floats() -> None:
+    cfg = parse(
+        {
+            "mission": {
+                "dt_s": 1,
+                "start_m": [1, 2],
+                "obstacles": [{"center_m": [3, 4], "radius_m": 1}],
+            }
+        }
+    )
+    assert type(cfg.mission.dt_s) is float
+    assert all(type(v) is float for v in cfg.mission.start_m)
+    assert cfg.mission.obstacles == (Obstacle((3.0, 4.0), 1.0),)
+    assert type(cfg.mission.obstacles[0].radius_m) is float
+
+
+def test_source_is_not_part_of_equality() -> None:
+    assert parse_config({}, source="a") == parse_config({}, source="b")
+
+
+def test_scheme_noise_and_formation() -> None:
+    cfg = Config()
+    scheme = cfg.protocol.scheme()
+    assert scheme.points == default_points(13) and scheme.threshold == 4
+    custom = ProtocolConfig(servers=3, threshold=1, points=(1.0, 2.0, 3.0), privacy="state")
+    assert custom.scheme().points == (1.0, 2.0, 3.0)
+    noise = ProtocolConfig(share_ratio=3.0, mask_ratio=0.5).noise()
+    assert (noise.share_ratio, noise.mask_ratio) == (3.0, 0.5)
+    assert formation_of(cfg) == Formation(
+        agents=6, dt_s=0.1, horizon=10, position_weight=10.0, shape_weight=5.0, effort_weight=0.1
+    )
+    assert cfg.control.formation(replace(cfg.mission, agents=3)).agents == 3
+
+
+# --- writing back ---------------------------------------------------------------------------------
+
+EVERYTHING_CHANGED = Config(
+    mission=MissionConfig(
+        name="night_run-2",
+        agents=8,
+        dt_s=0.05,
+        duration_s=12.5,
+        horizon=7,
+        formation_radius_m=3.25,
+        theta0_rad=-0.7853981633974483,
+        start_m=(-1.5, 2e-7),
+        goal_m=(1e5, -3.0),
+        cruise_speed_m_s=2.5,
+        obstacles=(),
+        failure_window_s=None,
+        owner=7,
+        seed=12345678901,
+        start_jitter_m=0.1,
+    ),
+    control=ControlConfig(1.5, 2.5, 0.01, 4.0, 5.0, 1.2),
+    protocol=ProtocolConfig(
+        servers=5,
+        threshold=2,
+        points=(0.25, -0.25, 1.0 / 3.0, -2.0, 7.5),
+        state_sigma=10.0,
+        share_ratio=2.0,
+        mask_ratio=0.5,
+        privacy="state",
+        riccati="per-step",
+        mult="reshare",
+        prediction_steps=0,
+    ),
+    timing=TimingConfig(
+        speed=None, input_wait_s=0.5, output_wait_s=0.7, round_timeout_s=1.0, max_wait_s=9.0
+    ),
+    network=NetworkConfig(
+        mode="peer",
+        connect=(),
+        listen=("tls/[::1]:7448", "quic/router.example.org:7449"),
+        multicast_scouting=True,
+        tls=TlsConfig(Path("/etc/ss/ca.pem"), Path("/etc/ss/n.pem"), Path("/etc/ss/n-key.pem")),
+    ),
+    files=FilesConfig(keys_dir=Path('we"ird\\dir\x7f\t/ü😀'), out_dir=Path("/abs/out")),
+)
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        Config(),
+        EVERYTHING_CHANGED,
+        replace(
+            EVERYTHING_CHANGED,
+            network=replace(EVERYTHING_CHANGED.network, tls=None, listen=("udp/10.0.0.1:9",)),
+        ),
+        replace(Config(), network=replace(Config().network, tls=TlsConfig(Path("ca.pem")))),
+        replace(Config(), timing=TimingConfig(speed=0.25)),
+    ],
+    ids=["defaults", "everything", "no-tls", "tls-root-only", "slow"],
+)
+def test_config_to_toml_round_trips(cfg: Config) -> None:
+    text = config_to_toml(cfg)
+    assert parse_config(tomllib.loads(text), source="<written>") == cfg
+
+
+def test_written_file_loads_back_equal(tmp_path: Path) -> None:
+    cfg = load_config(PAPER)
+    path = write(tmp_path, config_to_toml(cfg), "run.toml")
+    assert load_config(path) == cfg
+
+
+def test_written_file_spells_none() -> None:
+    text = config_to_toml(EVERYTHING_CHANGED)
+    assert 'speed = "max"' in text
+    assert "failure_window_s = []" in text
+    assert "obstacles = []" in text
+    assert "points" not in config_to_toml(Config())
+    assert "[network.tls]" not in config_to_toml(Config())
+
+
+# --- bad values ----------------------------------------------------------------------------------
+
+BAD: list[tuple[str, dict[str, Any], str, str]] = [
+    # (id, document, key named, text in the reason)
+    ("unknown-section", {"missoin": {}}, "missoin", "did you mean 'mission'"),
+    ("unknown-key", {"mission": {"agnets": 6}}, "mission.agnets", "did you mean 'agents'"),
+    ("unknown-far-key", {"timing": {"zzz": 1}}, "timing.zzz", "expected one of: speed"),
+    ("section-not-table", {"mission": 3}, "mission", "expected a table, got 3"),
+    (
+        "agents-text",
+        {"mission": {"agents": "six"}},
+        "mission.agents",
+        "expected an integer, got 'six'",
+    ),
+    ("agents-float", {"mission": {"agents": 6.0}}, "mission.agents", "expected an integer"),
+    ("agents-bool", {"mission": {"agents": True}}, "mission.agents", "got true"),
+    ("agents-0", {"mission": {"agents": 0}}, "mission.agents", "must be in [1, 64], got 0"),
+    ("agents-65", {"mission": {"agents": 65}}, "mission.agents", "[1, 64]"),
+    ("dt-text", {"mission": {"dt_s": "fast"}}, "mission.dt_s", "expected a number, got 'fast'"),
+    ("dt-nan", {"mission": {"dt_s": float("nan")}}, "mission.dt_s", "finite"),
+    ("dt-small", {"mission": {"dt_s": 0.001}}, "mission.dt_s", "in [0.01, 1.0]"),
+    ("dt-large", {"mission": {"dt_s": 2}}, "mission.dt_s", "in [0.01, 1.0]"),
+    ("duration-0", {"mission": {"duration_s": 0}}, "mission.duration_s", "in (0.0, 3600.0]"),
+    ("duration-long", {"mission": {"duration_s": 3601}}, "mission.duration_s", "3600"),
+    ("horizon-51", {"mission": {"horizon": 51}}, "mission.horizon", "[1, 50]"),
+    ("radius-0", {"mission": {"formation_radius_m": 0}}, "mission.formation_radius_m", "> 0.0"),
+    ("cruise-0", {"mission": {"cruise_speed_m_s": 0.0}}, "mission.cruise_speed_m_s", "> 0.0"),
+    (
+        "cruise-over-limit",
+        {"mission": {"cruise_speed_m_s": 4.0}},
+        "mission.cruise_speed_m_s",
+        "control.speed_limit_m_s",
+    ),
+    ("owner-out", {"mission": {"owner": 6}}, "mission.owner", "[0, 5]"),
+    ("owner-fewer-agents", {"mission": {"agents": 2, "owner": 3}}, "mission.owner", "agents = 2"),
+    ("seed-negative", {"mission": {"seed": -1}}, "mission.seed", "in [0, "),
+    ("jitter-negative", {"mission": {"start_jitter_m": -0.5}}, "mission.start_jitter_m", ">= 0.0"),
+    ("start-short", {"mission": {"start_m": [1]}}, "mission.start_m", "2 numbers"),
+    ("start-text", {"mission": {"start_m": [1, "a"]}}, "mission.start_m[1]", "expected a number"),
+    ("theta-text", {"mission": {"theta0_rad": "pi"}}, "mission.theta0_rad", "expected a number"),
+    (
+        "window-reversed",
+        {"mission": {"failure_window_s": [15, 10]}},
+        "mission.failure_window_s",
+        "start < end",
+    ),
+    (
+        "window-negative",
+        {"mission": {"failure_window_s": [-1, 5]}},
+        "mission.failure_window_s",
+        "0 <= start",
+    ),
+    (
+        "window-three",
+        {"mission": {"failure_window_s": [1, 2, 3]}},
+        "mission.failure_window_s",
+        "2 numbers",
+    ),
+    ("name-upper", {"mission": {"name": "Paper"}}, "mission.name", "a-z, 0-9"),
+    ("name-empty", {"mission": {"name": ""}}, "mission.name", "1 to 40"),
+    ("name-long", {"mission": {"name": "a" * 41}}, "mission.name", "1 to 40"),
+    ("name-slash", {"mission": {"name": "a/b"}}, "mission.name", "Zenoh key"),
+    ("name-wildcard", {"mission": {"name": "*"}}, "mission.name", "got '*'"),
+    ("name-number", {"mission": {"name": 7}}, "mission.name", "expected a string"),
+    (
+        "obstacles-table",
+        {"mission": {"obstacles": {"center_m": [1, 1]}}},
+        "mission.obstacles",
+        "expected an array",
+    ),
+    (
+        "obstacle-not-table",
+        {"mission": {"obstacles": [3]}},
+        "mission.obstacles[0]",
+        "expected a table",
+    ),
+    (
+        "obstacle-unknown",
+        {"mission": {"obstacles": [{"center_m": [1, 1], "radius_m": 1, "height_m": 2}]}},
+        "mission.obstacles[0].height_m",
+        "unknown key",
+    ),
+    (
+        "obstacle-missing",
+        {"mission": {"obstacles": [{"center_m": [1, 1], "radius_m": 1}, {"center_m": [1, 1]}]}},
+        "mission.obstacles[1].radius_m",
+        "missing",
+    ),
+    (
+        "obstacle-radius",
+        {"mission": {"obstacles": [{"center_m": [1, 1], "radius_m": 0}]}},
+        "mission.obstacles[0].radius_m",
+        "> 0.0",
+    ),
+    ("weight-negative", {"control": {"effort_weight": -1}}, "control.effort_weight", "> 0.0"),
+    ("accel-0", {"control": {"accel_limit_m_s2": 0}}, "control.accel_limit_m_s2", "> 0.0"),
+    (
+        "separation-text",
+        {"control": {"min_separation_m": "1m"}},
+        "control.min_separation_m",
+        "expected a number",
+    ),
+    ("servers-2", {"protocol": {"servers": 2}}, "protocol.servers", "[3, 64]"),
+    ("servers-65", {"protocol": {"servers": 65}}, "protocol.servers", "[3, 64]"),
+    ("threshold-0", {"protocol": {"threshold": 0}}, "protocol.threshold", "[1, 12]"),
+    ("threshold-n", {"protocol": {"threshold": 13}}, "protocol.threshold", "[1, 12]"),
+    (
+        "threshold-model",
+        {"protocol": {"threshold": 7}},
+        "protocol.threshold",
+        'privacy = "model" needs protocol.servers >= 2 * threshold + 1, so at most 6',
+    ),
+    (
+        "threshold-reshare",
+        {"protocol": {"threshold": 7, "privacy": "state", "mult": "reshare"}},
+        "protocol.threshold",
+        'mult = "reshare"',
+    ),
+    ("threshold-few-servers", {"protocol": {"servers": 4}}, "protocol.threshold", "[1, 3]"),
+    ("points-count", {"protocol": {"points": [1, 2, 3]}}, "protocol.points", "expected 13"),
+    (
+        "points-zero",
+        {"protocol": {"servers": 3, "threshold": 1, "points": [1, 0, 2]}},
+        "protocol.points[1]",
+        "non-zero",
+    ),
+    (
+        "points-repeat",
+        {"protocol": {"servers": 3, "threshold": 1, "points": [1, 2, 1.0]}},
+        "protocol.points[2]",
+        "repeats protocol.points[0]",
+    ),
+    (
+        "points-text",
+        {"protocol": {"servers": 3, "threshold": 1, "points": [1, "x", 2]}},
+        "protocol.points[1]",
+        "expected a number",
+    ),
+    (
+        "points-inf",
+        {"protocol": {"servers": 3, "threshold": 1, "points": [1, float("inf"), 2]}},
+        "protocol.points[1]",
+        "finite",
+    ),
+    ("sigma-0", {"protocol": {"state_sigma": 0}}, "protocol.state_sigma", "> 0.0"),
+    ("ratio-negative", {"protocol": {"mask_ratio": -1}}, "protocol.mask_ratio", "> 0.0"),
+    ("privacy", {"protocol": {"privacy": "secret"}}, "protocol.privacy", '"state" or "model"'),
+    ("riccati", {"protocol": {"riccati": "never"}}, "protocol.riccati", '"per-step"'),
+    ("mult", {"protocol": {"mult": "gmw"}}, "protocol.mult", '"beaver" or "reshare"'),
+    (
+        "prediction",
+        {"protocol": {"prediction_steps": 601}},
+        "protocol.prediction_steps",
+        "[0, 600]",
+    ),
+    ("speed-0", {"timing": {"speed": 0}}, "timing.speed", "> 0.0"),
+    ("speed-word", {"timing": {"speed": "fast"}}, "timing.speed", '"max"'),
+    ("speed-bool", {"timing": {"speed": True}}, "timing.speed", "expected a number"),
+    (
+        "input-wait-dt",
+        {"timing": {"input_wait_s": 0.1}},
+        "timing.input_wait_s",
+        "< mission.dt_s (0.1)",
+    ),
+    (
+        "output-wait-dt",
+        {"timing": {"output_wait_s": 0.2}},
+        "timing.output_wait_s",
+        "< mission.dt_s",
+    ),
+    ("output-wait-0", {"timing": {"output_wait_s": 0}}, "timing.output_wait_s", "> 0.0"),
+    ("round-timeout", {"timing": {"round_timeout_s": -1}}, "timing.round_timeout_s", "> 0.0"),
+    ("max-wait", {"timing": {"speed": "max", "max_wait_s": 0}}, "timing.max_wait_s", "> 0.0"),
+    ("mode", {"network": {"mode": "router"}}, "network.mode", '"peer" or "client"'),
+    (
+        "connect-string",
+        {"network": {"connect": "tcp/127.0.0.1:7447"}},
+        "network.connect",
+        "expected an array",
+    ),
+    (
+        "endpoint-colon",
+        {"network": {"connect": ["tcp:127.0.0.1:7447"]}},
+        "network.connect[0]",
+        "<proto>/<host>:<port>",
+    ),
+    (
+        "endpoint-proto",
+        {"network": {"connect": ["http/example.org:80"]}},
+        "network.connect[0]",
+        "tcp, udp, tls, quic",
+    ),
+    (
+        "endpoint-no-port",
+        {"network": {"connect": ["tcp/127.0.0.1"]}},
+        "network.connect[0]",
+        "<proto>/<host>:<port>",
+    ),
+    (
+        "endpoint-port-0",
+        {"network": {"connect": ["tcp/127.0.0.1:0"]}},
+        "network.connect[0]",
+        "[1, 65535]",
+    ),
+    (
+        "endpoint-port-big",
+        {"network": {"listen": ["tcp/0.0.0.0:7447", "udp/0.0.0.0:70000"]}},
+        "network.listen[1]",
+        "[1, 65535]",
+    ),
+    (
+        "endpoint-number",
+        {"network": {"connect": [7447]}},
+        "network.connect[0]",
+        "expected a string",
+    ),
+    ("client-alone", {"network": {"connect": []}}, "network.connect", "at least one endpoint"),
+    (
+        "scouting-text",
+        {"network": {"multicast_scouting": "yes"}},
+        "network.multicast_scouting",
+        "expected true or false, got 'yes'",
+    ),
+    ("tls-needed", {"network": {"connect": ["tls/router:7447"]}}, "network.tls", "root_ca"),
+    ("tls-not-table", {"network": {"tls": "ca.pem"}}, "network.tls", "expected a table"),
+    (
+        "tls-unknown",
+        {"network": {"tls": {"root_ca": "ca.pem", "ca": "x"}}},
+        "network.tls.ca",
+        "unknown key",
+    ),
+    ("tls-no-root", {"network": {"tls": {}}}, "network.tls.root_ca", "missing"),
+    (
+        "tls-cert-alone",
+        {"network": {"tls": {"root_ca": "ca.pem", "cert": "c.pem"}}},
+        "network.tls.key",
+        "both",
+    ),
+    (
+        "tls-key-alone",
+        {"network": {"tls": {"root_ca": "ca.pem", "key": "k.pem"}}},
+        "network.tls.cert",
+        "both",
+    ),
+    ("keys-dir-number", {"files": {"keys_dir": 3}}, "files.keys_dir", "path"),
+    ("out-dir-empty", {"files": {"out_dir": ""}}, "files.out_dir", "non-empty"),
+]
+
+
+@pytest.mark.parametrize(("data", "key", "reason"), [b[1:] for b in BAD], ids=[b[0] for b in BAD])
+def test_bad_values_name_the_key(data: dict[str, Any], key: str, reason: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        parse(data)
+    assert exc.value.key == key
+    assert reason in exc.value.reason
+    assert str(exc.value).startswith(f"{key}: ")
+
+
+def test_type_error_message_reads_well() -> None:
+    with pytest.raises(ConfigError, match=r"^mission\.agents: expected an integer, got 'six'$"):
+        parse({"mission": {"agents": "six"}})
+
+
+@pytest.mark.parametrize(
+    "data",
+    [
+        {"protocol": {"threshold": 6}},
+        {"protocol": {"threshold": 12, "privacy": "state"}},
+        {"protocol": {"servers": 3, "threshold": 1}},
+        {"timing": {"speed": "max", "input_wait_s": 5.0, "output_wait_s": 5.0}},
+        {"mission": {"failure_window_s": []}},
+        {"mission": {"obstacles": []}},
+        {"mission": {"agents": 1, "owner": 0}},
+        {"network": {"mode": "peer", "connect": [], "listen": ["tcp/[::]:7447"]}},
+        {"network": {"connect": [], "multicast_scouting": True}},
+        {"network": {"connect": ["quic/host-1.local:1"], "tls": {"root_ca": "ca.pem"}}},
+    ],
+)
+def test_edge_values_are_accepted(data: dict[str, Any]) -> None:
+    parse(data)
+
+
+def test_none_spellings() -> None:
+    cfg = parse({"timing": {"speed": "max"}, "mission": {"failure_window_s": []}})
+    assert cfg.timing.speed is None
+    assert cfg.mission.failure_window_s is None
+
+
+# --- files ---------------------------------------------------------------------------------------
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    path = tmp_path / "nope.toml"
+    with pytest.raises(ConfigError) as exc:
+        load_config(path)
+    assert exc.value.key == str(path)
+    assert "no such config file" in exc.value.reason
+
+
+def test_directory_is_not_a_file(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError) as exc:
+        load_config(tmp_path)
+    assert exc.value.key == str(tmp_path)
+    assert "cannot read" in exc.value.reason
+
+
+def test_invalid_toml_gives_the_line(tmp_path: Path) -> None:
+    path = write(tmp_path, '[mission]\nagents = 6\nname = "unterminated\n')
+    with pytest.raises(ConfigError) as exc:
+        load_config(path)
+    assert exc.value.key == str(path)
+    assert "invalid TOML" in exc.value.reason
+    assert "line 3" in exc.value.reason
+
+
+def test_not_utf8(tmp_path: Path) -> None:
+    path = tmp_path / "latin.toml"
+    path.write_bytes(b'[mission]\nname = "caf\xe9"\n')
+    with pytest.raises(ConfigError, match="UTF-8"):
+        load_config(path)
+
+
+def test_bad_value_in_a_file_names_the_key(tmp_path: Path) -> None:
+    path = write(tmp_path, "[protocol]\nservers = 13\nthreshold = 9\n")
+    with pytest.raises(ConfigError) as exc:
+        load_config(path)
+    assert exc.value.key == "protocol.threshold"
+
+
+def test_relative_paths_are_taken_from_the_file(tmp_path: Path) -> None:
+    text = (
+        '[files]\nkeys_dir = "k"\nout_dir = "/abs/out"\n'
+        '[network.tls]\nroot_ca = "certs/ca.pem"\ncert = "c.pem"\nkey = "~/k.pem"\n'
+    )
+    cfg = load_config(write(tmp_path, text))
+    assert cfg.files.keys_dir == tmp_path / "k"
+    assert cfg.files.out_dir == Path("/abs/out")
+    assert cfg.network.tls == TlsConfig(
+        tmp_path / "certs" / "ca.pem", tmp_path / "c.pem", Path("~/k.pem").expanduser()
+    )
+
+
+# --- overrides -----------------------------------------------------------------------------------
+
+
+def test_overrides_apply_before_validation(tmp_path: Path) -> None:
+    path = write(tmp_path, '[protocol]\nprivacy = "model"\nthreshold = 4\n')
+    cfg = load_config(
+        path,
+        {
+            "protocol.privacy": "state",
+            "timing.speed": "max",
+            "protocol.threshold": 6,
+            "mission.agents": 3,
+        },
+    )
+    assert cfg.protocol.privacy == "state" and cfg.protocol.threshold == 6
+    assert cfg.timing.speed is None
+    assert cfg.mission.agents == 3
+
+
+def test_override_makes_a_combination_valid() -> None:
+    # threshold 7 of 13 is only valid once privacy is "state".
+    with pytest.raises(ConfigError):
+        parse({"protocol": {"threshold": 7}})
+    assert (
+        parse({"protocol": {"threshold": 7}}, **{"protocol.privacy": "state"}).protocol.threshold
+        == 7
+    )
+
+
+def test_override_values_are_validated() -> None:
+    with pytest.raises(ConfigError) as exc:
+        parse({}, **{"mission.agents": "six"})
+    assert exc.value.key == "mission.agents"
+
+
+def test_override_into_a_new_table(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    cfg = parse({}, **{"network.tls.root_ca": "ca.pem", "files.out_dir": "runs/x"})
+    assert cfg.network.tls == TlsConfig(tmp_path / "ca.pem")
+    assert cfg.files.out_dir == tmp_path / "runs" / "x"
+
+
+def test_override_python_values() -> None:
+    cfg = parse(
+        {},
+        **{
+            "mission.obstacles": (Obstacle((1.0, 2.0), 0.5),),
+            "mission.failure_window_s": None,
+            "mission.goal_m": (5, 6),
+            "network.tls": TlsConfig(Path("/ca.pem")),
+        },
+    )
+    assert cfg.mission.obstacles == (Obstacle((1.0, 2.0), 0.5),)
+    assert cfg.mission.failure_window_s is None
+    assert cfg.mission.goal_m == (5.0, 6.0)
+    assert cfg.network.tls == TlsConfig(Path("/ca.pem"))
+
+
+@pytest.mark.parametrize(
+    ("key", "hint"),
+    [
+        ("protocol.privcy", "did you mean 'protocol.privacy'"),
+        ("protocol", "e.g. 'protocol.servers'"),
+        ("nosuch.key", "expected one of: mission, control"),
+        ("misison.agents", "did you mean 'mission'"),
+        ("mission.obstacles.0.radius_m", "unknown key"),
+        ("network.tls.ca", "did you mean"),
+    ],
+)
+def test_unknown_override_keys_fail(key: str, hint: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        parse({}, **{key: 1})
+    assert exc.value.key == key
+    assert hint in exc.value.reason
+
+
+def test_override_under_a_non_table() -> None:
+    with pytest.raises(ConfigError) as exc:
+        parse({"network": {"tls": "x"}}, **{"network.tls.root_ca": "ca.pem"})
+    assert exc.value.key == "network.tls"
+
+
+def test_overrides_do_not_touch_the_input() -> None:
+    data: dict[str, Any] = {"mission": {"agents": 4}}
+    parse(data, **{"mission.agents": 5})
+    assert data == {"mission": {"agents": 4}}
+
+
+@pytest.mark.parametrize(
+    ("text", "want"),
+    [
+        ("mission.agents=8", ("mission.agents", 8)),
+        ("protocol.privacy=state", ("protocol.privacy", "state")),
+        ('protocol.privacy="state"', ("protocol.privacy", "state")),
+        ("timing.speed = max", ("timing.speed", "max")),
+        ("mission.failure_window_s=[]", ("mission.failure_window_s", [])),
+        ("mission.goal_m=[3, 4.5]", ("mission.goal_m", [3, 4.5])),
+        ("network.multicast_scouting=true", ("network.multicast_scouting", True)),
+        ("files.out_dir=runs/a=b", ("files.out_dir", "runs/a=b")),
+    ],
+)
+def test_parse_override(text: str, want: tuple[str, object]) -> None:
+    assert parse_override(text) == want
+
+
+@pytest.mark.parametrize("text", ["mission.agents", "=8", ""])
+def test_parse_override_needs_key_and_value(text: str) -> None:
+    with pytest.raises(ConfigError, match="KEY=VALUE"):
+        parse_override(text)
