@@ -166,6 +166,7 @@ class Machine:
         self._early: dict[tuple[str, int, int], dict[int, Arrays]] = {}
         self._latest: dict[str, int] = {}
         self._finished: set[tuple[str, int]] = set()
+        self._timeouts: dict[tuple[str, int], float] = {}
 
     # -- inputs -------------------------------------------------------------------------
 
@@ -177,8 +178,13 @@ class Machine:
             out.extend(self._try_complete(key, now=None))
         return out
 
-    def start(self, tag: str, step: int, program: Program, *, now: float) -> Output:
+    def start(
+        self, tag: str, step: int, program: Program, *, now: float, timeout_s: float | None = None
+    ) -> Output:
         """Start ``program`` as ``(tag, step)`` and run it to its first exchange.
+
+        ``timeout_s`` overrides the machine's round timeout for this program's rounds (setup
+        work, where peers may start seconds apart, waits longer than a control step).
 
         Programs of the same tag more than ``window_steps`` behind are abandoned (reported as
         :class:`Failed` with :class:`Superseded`), which bounds memory.
@@ -187,6 +193,7 @@ class Machine:
         if key in self._running or key in self._finished:
             raise ValueError(f"program {key} already started")
         self._latest[tag] = max(step, self._latest.get(tag, step))
+        self._timeouts[key] = self.round_timeout_s if timeout_s is None else timeout_s
         out = self._forget_old(tag)
         out.extend(self._advance(key, program, None, round_no=0, now=now))
         return out
@@ -247,7 +254,7 @@ class Machine:
                 self._close(key, failed=True)
                 out.events.append(Failed(self.party, tag, step, error))
                 return out
-            run = _Running(program, round_no, exchange, now + self.round_timeout_s)
+            run = _Running(program, round_no, exchange, now + self._timeouts[key])
             self._running[key] = run
             for recipient, arrays in exchange.outgoing.items():
                 if recipient == self.party:
@@ -268,7 +275,7 @@ class Machine:
         run = self._running.get(key)
         if run is None or run.phase is not Phase.WAITING:
             return Output()
-        at = run.deadline - self.round_timeout_s if now is None else now
+        at = run.deadline - self._timeouts[key] if now is None else now
         verdict = self._verdict(
             key, run, now=at, deadline_passed=now is not None and now >= run.deadline
         )
@@ -303,6 +310,7 @@ class Machine:
 
     def _close(self, key: tuple[str, int], *, failed: bool = False) -> None:
         run = self._running.pop(key, None)
+        self._timeouts.pop(key, None)
         if run is not None:
             run.phase = Phase.FAILED if failed else Phase.DONE
         self._finished.add(key)

@@ -30,6 +30,8 @@ def _speed(text: str) -> str:
 
 def _overrides(args: argparse.Namespace) -> dict[str, object]:
     """Config overrides from the ``run`` flags that were given."""
+    from services.config import parse_override
+
     mapping = {
         "servers": "protocol.servers",
         "threshold": "protocol.threshold",
@@ -45,6 +47,9 @@ def _overrides(args: argparse.Namespace) -> dict[str, object]:
     }
     if args.speed is not None:
         out["timing.speed"] = "max" if args.speed == "max" else float(args.speed)
+    for text in args.set:
+        key, value = parse_override(text)
+        out[key] = value
     return out
 
 
@@ -139,6 +144,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--seed", type=int, default=None, help="scenario randomisation seed")
     run.add_argument("--duration", type=float, default=None, help="mission length in seconds")
+    run.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any config key, e.g. protocol.share_ratio=1 (repeatable)",
+    )
     run.add_argument(
         "--listen",
         default=None,

@@ -45,6 +45,11 @@ FloatArray = NDArray[np.float64]
 
 #: Steps of zero masks dealt per round program.
 MASK_BLOCK = 64
+#: Triples are made in batches of at most this many bytes of shares per recipient.
+TRIPLE_CHUNK_BYTES = 128 * 1024
+TRIPLE_CHUNK_COUNT = 30  # two arrays each, within the codec's 64 arrays a message
+#: Round deadline of setup programs (servers finish loading seconds apart).
+SETUP_ROUND_TIMEOUT_S = 60.0
 
 
 @dataclass
@@ -114,7 +119,7 @@ class Server:
         self.model_ready = asyncio.Event()
         self.public_gain = public_gain(cfg) if cfg.protocol.privacy == "state" else None
         self.gain_share: FloatArray | None = None
-        self.masks: dict[int, FloatArray] = {}
+        self.mask_deals: dict[int, asyncio.Task[FloatArray]] = {}
         self.live_servers: set[int] = {index}
         self.rounds = 0
         self.setup_rounds = 0
@@ -165,8 +170,8 @@ class Server:
         await self.model_ready.wait()
         self.node.log("model_received")
         if self.cfg.protocol.riccati == "cached":
-            self.gain_share = await self.compute_gains(0)
-        await self.ensure_masks(0)
+            self.gain_share = await self.compute_gains(0, setup=True)
+        await self.ensure_masks(0, setup=True)
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         """Track which servers are up; rounds stop waiting for the dead."""
@@ -224,12 +229,18 @@ class Server:
                 self.node.counters[f"round_{event.kind}"] += 1
 
     async def run_program(
-        self, tag: str, step: int, program: Generator[Exchange, Received, Any]
+        self,
+        tag: str,
+        step: int,
+        program: Generator[Exchange, Received, Any],
+        *,
+        setup: bool = False,
     ) -> Any:
-        """Run one round program to completion."""
+        """Run one round program to completion (``setup``: peers may start seconds apart)."""
         future: asyncio.Future[Any] = self.node.loop.create_future()
         self.futures[(tag, step)] = future
-        self.emit(self.machine.start(tag, step, program, now=time.monotonic()))
+        timeout = SETUP_ROUND_TIMEOUT_S if setup else None
+        self.emit(self.machine.start(tag, step, program, now=time.monotonic(), timeout_s=timeout))
         return await future
 
     async def poll_forever(self) -> None:
@@ -238,42 +249,44 @@ class Server:
             await asyncio.sleep(0.005)
             self.emit(self.machine.poll(now=time.monotonic()))
 
-    async def compute_gains(self, step: int) -> FloatArray:
+    async def compute_gains(self, step: int, *, setup: bool = False) -> FloatArray:
         """The Riccati recursion on shares; returns this server's share of G."""
         model = self.joint_model()
         if self.cfg.protocol.mult == "beaver":
             shapes = gain_triple_shapes(self.formation, self.settings.noise, self.scales)
-            made = await self.run_program("triples", step, generate_triples(self.ctx, shapes))
-            self.ctx.triples = list(made)
+            self.ctx.triples = []
+            for k, chunk in enumerate(_chunks(shapes, TRIPLE_CHUNK_BYTES)):
+                made = await self.run_program(
+                    "triples", step * 1000 + k, generate_triples(self.ctx, chunk), setup=setup
+                )
+                self.ctx.triples.extend(made)
         started = time.monotonic()
         share: FloatArray = await self.run_program(
             "gains",
             step,
-            secure_gains(
+            setup=setup,
+            program=secure_gains(
                 self.ctx, self.cfg.protocol.mult, model, self.formation.horizon, self.scales
             ),
         )
         self.node.log("gains", step=step, seconds=round(time.monotonic() - started, 3))
         return share
 
-    async def ensure_masks(self, block: int) -> None:
-        """Have zero masks for ``block``, and start dealing the next one."""
+    async def ensure_masks(self, block: int, *, setup: bool = False) -> None:
+        """Have zero masks for ``block``, and start dealing the next one in the background."""
         for b in (block, block + 1):
-            if b not in self.masks and ("zero", b) not in self.futures:
-                self.node.loop.create_task(self._deal_masks(b))
-        while block not in self.masks:
-            await asyncio.sleep(0.001)
+            if b not in self.mask_deals:
+                self.mask_deals[b] = self.node.loop.create_task(self._deal_masks(b, setup))
+        for old in [b for b in self.mask_deals if b < block - 1]:
+            del self.mask_deals[old]
+        await self.mask_deals[block]
 
-    async def _deal_masks(self, block: int) -> None:
+    async def _deal_masks(self, block: int, setup: bool) -> FloatArray:
         degree = 2 * self.cfg.protocol.threshold
         scale = zero_mask_scale(self.settings, self.scales)
         program = deal_zero(self.ctx, (MASK_BLOCK, INPUT * self.agents), degree=degree, scale=scale)
-        try:
-            self.masks[block] = await self.run_program("zero", block, program)
-        except Exception as error:  # a failed deal only costs the steps of that block
-            self.node.log("mask_failed", block=block, error=str(error))
-        for old in [b for b in self.masks if b < block - 1]:
-            del self.masks[old]
+        masks: FloatArray = await self.run_program("zero", block, program, setup=setup)
+        return masks
 
     # -- agents' inputs ------------------------------------------------------------------
 
@@ -407,7 +420,7 @@ class Server:
             if self.cfg.protocol.riccati == "per-step":
                 self.gain_share = await self.compute_gains(step)
             await self.ensure_masks(step // MASK_BLOCK)
-            mask = self.masks[step // MASK_BLOCK][step % MASK_BLOCK]
+            mask = self.mask_deals[step // MASK_BLOCK].result()[step % MASK_BLOCK]
         u = output_shares(self.gain_share, self.public_gain, joint, refs, zero_mask=mask)
         basis_array = np.array(basis, dtype=np.int64)
         payloads = {
@@ -422,6 +435,23 @@ class Server:
         for held in self.inputs.values():
             held.forget_before(step - 2)
         return True
+
+
+def _chunks(
+    shapes: list[tuple[tuple[int, ...], tuple[int, ...]]], budget: int
+) -> list[list[tuple[tuple[int, ...], tuple[int, ...]]]]:
+    """Split triple shapes into batches that fit ``budget`` bytes per recipient and the
+    codec's array count."""
+    batches: list[list[tuple[tuple[int, ...], tuple[int, ...]]]] = [[]]
+    used = 0
+    for sa, sb in shapes:
+        size = 8 * (int(np.prod(sa)) + int(np.prod(sb)))
+        if batches[-1] and (used + size > budget or len(batches[-1]) >= TRIPLE_CHUNK_COUNT):
+            batches.append([])
+            used = 0
+        batches[-1].append((sa, sb))
+        used += size
+    return batches
 
 
 def main(cfg: Config, index: int) -> int:

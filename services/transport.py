@@ -81,7 +81,11 @@ class Transport:
         """Publish ``data`` on ``key`` (publishers are declared once per key)."""
         publisher = self._publishers.get(key)
         if publisher is None:
-            publisher = self._session.declare_publisher(key)
+            # Zenoh drops data under congestion by default; a lost share costs a round,
+            # so publishers block instead (TCP links, bounded by the peers' draining).
+            publisher = self._session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
             self._publishers[key] = publisher
         publisher.put(data)
         self.bytes_sent += len(data)
