@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from protocol.arithmetic import Context, inverse_spd, multiply
 from protocol.errors import SchemeError
+from protocol.exact import affine_dd
 from protocol.rounds import Exchange, Received
 
 FloatArray = NDArray[np.float64]
@@ -367,26 +368,24 @@ def secure_gains(
 
 
 def output_shares(
-    gain_share: FloatArray | None,
-    public_gain: FloatArray | None,
-    x_share: FloatArray,
+    gain: FloatArray,
+    x_share: tuple[FloatArray, FloatArray],
     refs: FloatArray,
     *,
     zero_mask: FloatArray | None = None,
-) -> FloatArray:
+) -> tuple[FloatArray, FloatArray]:
     """This server's share of u_0 = G [x_0; r_1..r_Np] for the agents (local, no round).
 
-    With a public G (``state`` privacy) the result is a degree-t share. With a shared G
-    (``model`` privacy) it is the local product of two degree-t shares, a degree-2t share that
-    the agents reconstruct directly from 2t+1 or more shares; ``zero_mask`` (a degree-2t
-    sharing of zero) re-randomises its higher coefficients so they reveal nothing about the
-    operands.
+    ``gain`` is G itself (``state`` privacy: public) or this server's share of it
+    (``model``); ``x_share`` is the state share as a double-double (hi, lo). With a public G
+    the result is a degree-t share. With a shared G it is the local product of two degree-t
+    shares, a degree-2t share that the agents reconstruct directly from 2t+1 or more shares;
+    ``zero_mask`` (a degree-2t sharing of zero) re-randomises its higher coefficients so they
+    reveal nothing about the operands. Products and sums are exact (:mod:`protocol.exact`),
+    returned as a double-double, because the control is a small difference of large terms.
     """
-    n_state = x_share.shape[0]
+    x_hi, x_lo = x_share
     r_stack = refs[1:].reshape(-1)
-    if public_gain is not None:
-        return public_gain[:, :n_state] @ x_share + public_gain[:, n_state:] @ r_stack
-    if gain_share is None:
-        raise SchemeError("need either a public or a shared gain")
-    out = gain_share[:, :n_state] @ x_share + gain_share[:, n_state:] @ r_stack
-    return out if zero_mask is None else out + zero_mask
+    vec_hi = np.concatenate([x_hi, r_stack])
+    vec_lo = np.concatenate([x_lo, np.zeros_like(r_stack)])
+    return affine_dd(gain, vec_hi, vec_lo, zero_mask)

@@ -27,10 +27,12 @@ from protocol.control import (
     secure_gains,
 )
 from protocol.errors import LocalError, SchemeError
+from protocol.exact import reconstruct_dd, share_dd
 from protocol.rng import SeededGaussian
 from protocol.rounds import Failed, Finished, Machine, Output, Program, RoundMessage
 from protocol.sharing import (
     CONSISTENCY_RTOL,
+    Decoded,
     Scheme,
     default_points,
     robust_reconstruct,
@@ -252,27 +254,27 @@ class EncryptedLQR:
         s = self.settings
         if s.privacy == "model" and (s.riccati == "per-step" or self._gain_shares is None):
             self.compute_gains()
-        x_shares = share(x0, self.scheme, self._owner_rng, sigma=s.state_sigma)
+        x_hi, x_lo = share_dd(x0, self.scheme, self._owner_rng, sigma=s.state_sigma)
         degree = s.threshold if s.privacy == "state" else 2 * s.threshold
         masks = self._zero_masks(degree)
-        outputs = {}
+        outputs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for j in range(s.servers):
             if j in self.bus.down:
                 continue
-            gain = None if self._gain_shares is None else self._gain_shares[j]
-            out = output_shares(gain, self.public_gain, x_shares[j], refs, zero_mask=masks[j])
-            outputs[j] = self.tamper[j](self.steps, out) if j in self.tamper else out
-        parties = tuple(sorted(outputs))
-        decoded = robust_reconstruct(
-            np.stack([outputs[p] for p in parties]),
-            self.scheme,
-            parties,
-            degree=degree,
-            rtol=CONSISTENCY_RTOL if degree == s.threshold else PRODUCT_RTOL,
-        )
+            hi, lo = output_shares(self._gain(j), (x_hi[j], x_lo[j]), refs, zero_mask=masks[j])
+            outputs[j] = (self.tamper[j](self.steps, hi), lo) if j in self.tamper else (hi, lo)
+        decoded = decode_output(outputs, self.scheme, degree=degree)
         self.wrong_servers.update(decoded.wrong)
         self.steps += 1
         return decoded.value
+
+    def _gain(self, j: int) -> np.ndarray:
+        """G itself (``state``) or server j's share of it (``model``)."""
+        if self._gain_shares is not None:
+            return self._gain_shares[j]
+        if self.public_gain is None:
+            raise SchemeError("gains have not been computed")
+        return self.public_gain
 
     def _zero_masks(self, degree: int) -> dict[int, np.ndarray | None]:
         if degree == self.settings.threshold:
@@ -288,6 +290,30 @@ class EncryptedLQR:
 
 #: Degree-2t output shares are products of large shares; their rounding is relatively larger.
 PRODUCT_RTOL = 1e-9
+
+
+def decode_output(
+    outputs: dict[int, tuple[np.ndarray, np.ndarray]], scheme: Scheme, *, degree: int
+) -> Decoded:
+    """An agent's control from its output shares (double-doubles, by server).
+
+    Wrong shares are located on the float64 parts and excluded; the value is then
+    reconstructed from the double-doubles of the rest with exact weights.
+    """
+    parties = tuple(sorted(outputs))
+    rtol = CONSISTENCY_RTOL if degree == scheme.threshold else PRODUCT_RTOL
+    located = robust_reconstruct(
+        np.stack([outputs[p][0] for p in parties]), scheme, parties, degree=degree, rtol=rtol
+    )
+    used = located.used
+    value = reconstruct_dd(
+        np.stack([outputs[p][0] for p in used]),
+        np.stack([outputs[p][1] for p in used]),
+        scheme,
+        used,
+        degree=degree,
+    )
+    return Decoded(value, located.wrong, used)
 
 
 def zero_mask_scale(settings: Settings, scales: Scales) -> float:

@@ -23,9 +23,10 @@ from numpy.typing import NDArray
 
 from protocol.control import INPUT, Scales
 from protocol.errors import ReconstructionError, RemoteError
+from protocol.exact import share_dd
 from protocol.rng import ChaChaGaussian
-from protocol.sharing import CONSISTENCY_RTOL, robust_reconstruct, share
-from protocol.simulation import PRODUCT_RTOL
+from protocol.sharing import share
+from protocol.simulation import decode_output
 from protocol.wire import Payload, expect_array
 from services.config import Config, formation_of
 from services.mission import fallback_of, plan_of
@@ -69,7 +70,8 @@ class Agent:
             self.initial_state(), cfg.control.accel_limit_m_s2, cfg.control.speed_limit_m_s
         )
         self.degree = cfg.protocol.threshold * (2 if cfg.protocol.privacy == "model" else 1)
-        self.outputs: dict[int, dict[int, tuple[FloatArray, tuple[int, ...]]]] = defaultdict(dict)
+        self.outputs: dict[int, dict[int, tuple[tuple[FloatArray, FloatArray], tuple[int, ...]]]]
+        self.outputs = defaultdict(dict)
         self.arrived = asyncio.Event()
         self.live_servers: set[int] = set()
         self.ready: dict[str, int] = {}
@@ -197,6 +199,7 @@ class Agent:
             return
         try:
             u = expect_array(got.payload, "u", shape=(INPUT,))
+            u_lo = expect_array(got.payload, "u_lo", shape=(INPUT,))
             basis = expect_array(
                 got.payload, "basis", shape=(self.cfg.mission.agents,), dtype=np.int64
             )
@@ -207,7 +210,7 @@ class Agent:
         if env.sender in slot:
             self.node.counters["duplicate_output"] += 1
             return
-        slot[env.sender] = (np.array(u), tuple(int(b) for b in basis))
+        slot[env.sender] = ((np.array(u), np.array(u_lo)), tuple(int(b) for b in basis))
         self.arrived.set()
 
     async def collect(self, step: int, deadline: float) -> None:
@@ -232,24 +235,18 @@ class Agent:
         if not groups:
             return Decision(fallback, None, None, (), 0)
         basis, servers = max(groups.items(), key=lambda kv: (len(kv[1]), kv[0]))
-        parties = tuple(sorted(servers))
-        rtol = PRODUCT_RTOL if self.degree > self.cfg.protocol.threshold else CONSISTENCY_RTOL
         try:
-            decoded = robust_reconstruct(
-                np.stack([answers[p][0] for p in parties]),
-                self.scheme,
-                parties,
-                degree=self.degree,
-                rtol=rtol,
+            decoded = decode_output(
+                {p: answers[p][0] for p in servers}, self.scheme, degree=self.degree
             )
         except ReconstructionError as error:
             self.node.counters["undecodable_output"] += 1
             self.node.log("undecodable", step=step, error=str(error))
-            return Decision(fallback, None, basis, (), len(parties))
+            return Decision(fallback, None, basis, (), len(servers))
         if decoded.wrong:
             self.wrong_servers.update(decoded.wrong)
             self.node.counters["wrong_shares"] += len(decoded.wrong)
-        return Decision(decoded.value, decoded.value, basis, decoded.wrong, len(parties))
+        return Decision(decoded.value, decoded.value, basis, decoded.wrong, len(servers))
 
     # -- the mission -----------------------------------------------------------------------
 
@@ -301,9 +298,10 @@ class Agent:
 
     def send_input(self, step: int, x: FloatArray) -> None:
         """Share the state with every server, each share encrypted for its server."""
-        xs = share(x, self.scheme, self.rng, sigma=self.cfg.protocol.state_sigma)
+        hi, lo = share_dd(x, self.scheme, self.rng, sigma=self.cfg.protocol.state_sigma)
         payloads = {
-            server_name(j): Payload(arrays={"x": xs[j]}) for j in range(self.cfg.protocol.servers)
+            server_name(j): Payload(arrays={"x": hi[j], "x_lo": lo[j]})
+            for j in range(self.cfg.protocol.servers)
         }
         data = self.node.endpoint.seal("input", step=step, round=0, payloads=payloads)
         self.node.send(self.node.topics.inputs(self.node.name), data)

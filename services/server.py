@@ -56,7 +56,7 @@ SETUP_ROUND_TIMEOUT_S = 60.0
 class AgentInputs:
     """The state shares this server holds of one agent, by step."""
 
-    shares: dict[int, FloatArray] = field(default_factory=dict)
+    shares: dict[int, tuple[FloatArray, FloatArray]] = field(default_factory=dict)  # hi, lo
 
     def basis_for(self, step: int) -> int | None:
         """The step whose share stands in for ``step``: itself, else the latest earlier."""
@@ -312,6 +312,7 @@ class Server:
     def on_input(self, agent: int, step: int, payload: Payload) -> None:
         """Buffer one agent's shares for ``step``; process the step when complete or due."""
         x = expect_array(payload, "x", shape=(STATE,))
+        x_lo = expect_array(payload, "x_lo", shape=(STATE,))
         if step <= self.done_step:
             self.node.counters["late_input"] += 1
             return
@@ -319,7 +320,7 @@ class Server:
         if step in held.shares:
             self.node.counters["duplicate_input"] += 1
             return
-        held.shares[step] = np.array(x)
+        held.shares[step] = (np.array(x), np.array(x_lo))
         now = time.monotonic()
         state = self.pending.get(step)
         if state is None:
@@ -388,13 +389,21 @@ class Server:
                 self.node.counters["step_failed"] += 1
                 self.node.log("step_failed", step=step, error=repr(error))
 
-    def state_share(self, agent: int, step: int, basis: int) -> FloatArray:
-        """Agent's share for ``step``: received, or predicted from its ``basis`` share."""
-        share = self.inputs[agent].shares[basis]
+    def state_share(self, agent: int, step: int, basis: int) -> tuple[FloatArray, FloatArray]:
+        """Agent's share for ``step``: received, or predicted from its ``basis`` share.
+
+        The prediction is affine with public coefficients: the references enter the high
+        part once, the low part goes through the linear map alone.
+        """
+        hi, lo = self.inputs[agent].shares[basis]
         ahead = min(step - basis, self.cfg.protocol.prediction_steps)
         if ahead == 0:
-            return share
-        return self.fallback.predict(share, self.own_refs(agent, basis, ahead), ahead)
+            return hi, lo
+        refs = self.own_refs(agent, basis, ahead)
+        return (
+            self.fallback.predict(hi, refs, ahead),
+            self.fallback.predict(lo, np.zeros_like(refs), ahead),
+        )
 
     def own_refs(self, agent: int, step: int, ahead: int) -> FloatArray:
         """Agent's own references from ``step`` for a prediction ``ahead`` steps long."""
@@ -411,9 +420,8 @@ class Server:
         if any(b is None for b in basis):
             self.node.counters["step_without_inputs"] += 1
             return False
-        joint = np.concatenate(
-            [self.state_share(i, step, b) for i, b in enumerate(basis) if b is not None]
-        )
+        parts = [self.state_share(i, step, b) for i, b in enumerate(basis) if b is not None]
+        joint = (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]))
         refs = self.plan.horizon_refs(step, self.cfg.mission.dt_s, self.formation.horizon)
         mask = None
         if self.cfg.protocol.privacy == "model":
@@ -421,11 +429,15 @@ class Server:
                 self.gain_share = await self.compute_gains(step)
             await self.ensure_masks(step // MASK_BLOCK)
             mask = self.mask_deals[step // MASK_BLOCK].result()[step % MASK_BLOCK]
-        u = output_shares(self.gain_share, self.public_gain, joint, refs, zero_mask=mask)
+        gain = self.public_gain if self.gain_share is None else self.gain_share
+        if gain is None:
+            raise RuntimeError("no gains: setup did not finish")
+        u_hi, u_lo = output_shares(gain, joint, refs, zero_mask=mask)
         basis_array = np.array(basis, dtype=np.int64)
+        rows = [slice(INPUT * i, INPUT * (i + 1)) for i in range(self.agents)]
         payloads = {
             agent_name(i): Payload(
-                arrays={"u": u[INPUT * i : INPUT * (i + 1)], "basis": basis_array}
+                arrays={"u": u_hi[rows[i]], "u_lo": u_lo[rows[i]], "basis": basis_array}
             )
             for i in range(self.agents)
         }

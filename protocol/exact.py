@@ -1,0 +1,132 @@
+"""Error-free transformations for the output path (double-double precision).
+
+Output shares are products of two large shares (a gain share and a state share, each up to
+~1e5 times its secret), and the control is what is left after they cancel, so float64
+rounding in those products would dominate the error (~1e-6 m/s^2). The agents therefore
+share their state as double-doubles (hi + lo), the servers form output shares with exact
+products (Dekker's TwoProduct) and correctly rounded sums (``math.fsum``), and the agents
+reconstruct with exact rational Lagrange weights. Everything else stays float64.
+"""
+
+from __future__ import annotations
+
+import math
+from fractions import Fraction
+from functools import lru_cache
+
+import numpy as np
+from numpy.typing import NDArray
+
+from protocol.rng import GaussianSource
+from protocol.sharing import Scheme
+
+FloatArray = NDArray[np.float64]
+_SPLIT = 134217729.0  # 2**27 + 1, Veltkamp's splitter for float64
+
+
+def two_prod(a: FloatArray, b: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``a * b == p + e`` exactly (elementwise, broadcasting), barring overflow/underflow."""
+    p = a * b
+    ca, cb = _SPLIT * a, _SPLIT * b
+    ah = ca - (ca - a)
+    bh = cb - (cb - b)
+    al, bl = a - ah, b - bh
+    e = ((ah * bh - p) + ah * bl + al * bh) + al * bl
+    return p, e
+
+
+def sum_rows(terms: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Double-double sum over the last axis: ``hi`` correctly rounded, ``lo`` the remainder."""
+    flat = terms.reshape(-1, terms.shape[-1])
+    hi = np.array([math.fsum(row) for row in flat])
+    lo = np.array([math.fsum([*row, -h]) for row, h in zip(flat, hi, strict=True)])
+    return hi.reshape(terms.shape[:-1]), lo.reshape(terms.shape[:-1])
+
+
+def share_dd(
+    secret: FloatArray, scheme: Scheme, rng: GaussianSource, *, sigma: float
+) -> tuple[FloatArray, FloatArray]:
+    """Shamir shares of a 1-D ``secret`` as double-doubles, shape (n, k) each.
+
+    The same polynomial as :func:`protocol.sharing.share` (Gaussian coefficients of std
+    ``sigma``), evaluated without rounding loss: ``hi + lo`` is each share to ~1e-32.
+    """
+    t = scheme.threshold
+    coeffs = rng.normal((t, secret.shape[0])) * sigma  # (t, k)
+    pow_hi, pow_lo = _powers_dd(scheme.points, t)  # (n, t)
+    p, e = two_prod(pow_hi[:, :, None], coeffs[None, :, :])  # (n, t, k)
+    tail = pow_lo[:, :, None] * coeffs[None, :, :]
+    n, k = scheme.n, secret.shape[0]
+    terms = np.concatenate(
+        [np.broadcast_to(secret, (n, 1, k)), p, e, tail], axis=1
+    )  # (n, 3t + 1, k)
+    return sum_rows(np.swapaxes(terms, 1, 2))
+
+
+@lru_cache(maxsize=64)
+def _powers_dd(points: tuple[float, ...], degree: int) -> tuple[FloatArray, FloatArray]:
+    """``x_j ** k`` for k = 1..degree, exactly, as hi + lo (n, degree)."""
+    exact = [[Fraction(x) ** k for k in range(1, degree + 1)] for x in points]
+    hi = np.array([[float(v) for v in row] for row in exact]).reshape(len(points), degree)
+    lo = np.array([[float(v - Fraction(float(v))) for v in row] for row in exact]).reshape(
+        len(points), degree
+    )
+    return hi, lo
+
+
+def affine_dd(
+    matrix: FloatArray, x_hi: FloatArray, x_lo: FloatArray, offset: FloatArray | None = None
+) -> tuple[FloatArray, FloatArray]:
+    """``matrix @ (x_hi + x_lo) + offset`` as a double-double (exact products, exact sums)."""
+    p, e = two_prod(matrix, x_hi[None, :])
+    parts = [p, e, matrix * x_lo[None, :]]
+    if offset is not None:
+        parts.append(offset[:, None])
+    return sum_rows(np.concatenate(parts, axis=1))
+
+
+@lru_cache(maxsize=1024)
+def _exact_weights(
+    points: tuple[float, ...], parties: tuple[int, ...], degree: int
+) -> tuple[FloatArray, FloatArray]:
+    """Zero weights (least squares for extra shares) in exact rationals, as hi + lo."""
+    xs = [Fraction(points[p]) for p in parties]
+    vander = [[x**k for k in range(degree + 1)] for x in xs]
+    gram = [
+        [sum((row[a] * row[b] for row in vander), Fraction(0)) for b in range(degree + 1)]
+        for a in range(degree + 1)
+    ]
+    first = _solve(gram, [Fraction(1)] + [Fraction(0)] * degree)  # (V^T V)^{-1} e0
+    weights = [sum((row[k] * first[k] for k in range(degree + 1)), Fraction(0)) for row in vander]
+    hi = np.array([float(w) for w in weights])
+    lo = np.array([float(w - Fraction(h)) for w, h in zip(weights, hi, strict=True)])
+    hi.setflags(write=False)
+    lo.setflags(write=False)
+    return hi, lo
+
+
+def _solve(a: list[list[Fraction]], b: list[Fraction]) -> list[Fraction]:
+    """Gauss–Jordan elimination in exact arithmetic (small systems only)."""
+    n = len(b)
+    rows = [[*a[i], b[i]] for i in range(n)]
+    for col in range(n):
+        pivot = next(r for r in range(col, n) if rows[r][col] != 0)
+        rows[col], rows[pivot] = rows[pivot], rows[col]
+        lead = rows[col][col]
+        rows[col] = [v / lead for v in rows[col]]
+        for r in range(n):
+            if r != col and rows[r][col] != 0:
+                factor = rows[r][col]
+                rows[r] = [v - factor * w for v, w in zip(rows[r], rows[col], strict=True)]
+    return [rows[i][n] for i in range(n)]
+
+
+def reconstruct_dd(
+    hi: FloatArray, lo: FloatArray, scheme: Scheme, parties: tuple[int, ...], *, degree: int
+) -> FloatArray:
+    """The secret from double-double shares ``(m, k)``, correctly rounded to float64."""
+    w_hi, w_lo = _exact_weights(scheme.points, parties, degree)
+    p, e = two_prod(w_hi[:, None], hi)
+    terms = np.concatenate([p, e, w_hi[:, None] * lo, w_lo[:, None] * hi], axis=0)
+    value, _ = sum_rows(terms.T)
+    return value

@@ -1,0 +1,73 @@
+"""Error-free products and sums of the output path, checked against exact rationals."""
+
+from __future__ import annotations
+
+from fractions import Fraction
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from protocol.exact import affine_dd, reconstruct_dd, share_dd, sum_rows, two_prod
+from protocol.rng import SeededGaussian
+from protocol.sharing import Scheme, default_points
+
+# magnitudes whose products neither overflow nor underflow (TwoProduct's precondition)
+finite = st.one_of(
+    st.just(0.0),
+    st.floats(1e-100, 1e100).flatmap(lambda m: st.sampled_from([m, -m])),
+)
+
+
+@given(a=finite, b=finite)
+@settings(max_examples=500)
+def test_two_prod_is_exact(a: float, b: float) -> None:
+    p, e = two_prod(np.array(a), np.array(b))
+    assert Fraction(float(p)) + Fraction(float(e)) == Fraction(a) * Fraction(b)
+
+
+@given(
+    rows=st.lists(
+        st.lists(st.floats(-1e12, 1e12), min_size=1, max_size=30), min_size=1, max_size=5
+    ).filter(lambda r: len({len(x) for x in r}) == 1)
+)
+@settings(max_examples=200)
+def test_sum_rows_is_a_double_double_of_the_exact_sum(rows: list[list[float]]) -> None:
+    hi, lo = sum_rows(np.array(rows))
+    for row, h, lo_part in zip(rows, hi, lo, strict=True):
+        exact = sum((Fraction(v) for v in row), Fraction(0))
+        assert abs(Fraction(float(h)) + Fraction(float(lo_part)) - exact) <= abs(exact) * 2**-100
+
+
+def test_affine_dd_matches_rational_arithmetic() -> None:
+    gen = np.random.default_rng(0)
+    m, x_hi = gen.normal(0, 1e3, (3, 7)), gen.normal(0, 1e5, 7)
+    x_lo = x_hi * 1e-17
+    offset = gen.normal(0, 1e6, 3)
+    hi, lo = affine_dd(m, x_hi, x_lo, offset)
+    for r in range(3):
+        exact = sum(
+            (Fraction(m[r, c]) * (Fraction(x_hi[c]) + Fraction(x_lo[c])) for c in range(7)),
+            Fraction(offset[r]),
+        )
+        assert abs(Fraction(hi[r]) + Fraction(lo[r]) - exact) <= abs(exact) * 2**-100
+
+
+def test_dd_shares_reconstruct_exactly_and_products_keep_precision() -> None:
+    scheme = Scheme(default_points(13), 4)
+    gen = np.random.default_rng(1)
+    x = gen.normal(0, 10, 24)
+    g = gen.normal(0, 1, (12, 24))
+    hi, lo = share_dd(x, scheme, SeededGaussian(2), sigma=1000.0)
+    parties = tuple(range(13))
+    np.testing.assert_array_equal(reconstruct_dd(hi, lo, scheme, parties, degree=4), x)
+    # a public matrix times the shares: degree t, and the control-sized result is exact
+    outs = [affine_dd(g, hi[j], lo[j]) for j in parties]
+    u = reconstruct_dd(
+        np.stack([o[0] for o in outs]),
+        np.stack([o[1] for o in outs]),
+        scheme,
+        parties,
+        degree=4,
+    )
+    np.testing.assert_allclose(u, g @ x, rtol=0, atol=1e-12)
