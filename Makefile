@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/swarmshare bench core
+	$(BIN)/swarmshare run --scenario scenarios/paper.toml --out runs/paper
 
 test: $(STAMP)
 	$(BIN)/ruff check protocol services tests
@@ -22,7 +22,7 @@ test: $(STAMP)
 	$(BIN)/pytest -q
 
 bench: $(STAMP)
-	$(BIN)/swarmshare bench core --json
+	$(BIN)/swarmshare run --scenario scenarios/paper.toml --out runs/paper --json
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -28,9 +28,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.errors import SchemeError
+from protocol.exact import reconstruct_dd
 from protocol.rng import GaussianSource
 from protocol.rounds import Exchange, Received
-from protocol.sharing import Scheme, _zero_weights, robust_reconstruct, share
+from protocol.sharing import Scheme, robust_reconstruct, share
 
 FloatArray = NDArray[np.float64]
 Sub = Generator[Exchange, Received, Any]
@@ -176,21 +177,24 @@ def reshare_many(
         ``ctx.noise.share_ratio`` times it.
     """
     n, t = ctx.scheme.n, ctx.t
-    sub = {
-        name: share(h, ctx.scheme, ctx.rng, sigma=ctx.noise.share_ratio * scales[name])
-        for name, h in products.items()
-    }
     combiners = ctx.canonical(2 * t + 1)
-    outgoing: dict[int, Mapping[str, Any]] = {
-        p: {name: s[p] for name, s in sub.items()} for p in range(n)
-    }
+    outgoing: dict[int, Mapping[str, Any]] = {}
+    if ctx.party in combiners:  # only the canonical 2t+1 are combined, so only they send
+        sub = {
+            name: share(h, ctx.scheme, ctx.rng, sigma=ctx.noise.share_ratio * scales[name])
+            for name, h in products.items()
+        }
+        outgoing = {p: {name: s[p] for name, s in sub.items()} for p in range(n)}
     received = yield Exchange(outgoing, quorum=2 * t + 1, senders=combiners)
     parties = tuple(sorted(combiners))
-    weights = _zero_weights(ctx.scheme.points, parties, 2 * t)
-    return {
-        name: np.tensordot(weights, np.stack([received[p][name] for p in parties]), axes=1)
-        for name in products
-    }
+    out = {}
+    for name, h in products.items():
+        stacked = np.stack([received[p][name] for p in parties]).reshape(len(parties), -1)
+        # exact weights and sums: the sub-shares are large, so rounding here would make
+        # the new shares inconsistent and cost precision in every later product
+        value = reconstruct_dd(stacked, np.zeros_like(stacked), ctx.scheme, parties, degree=2 * t)
+        out[name] = value.reshape(h.shape)
+    return out
 
 
 def mul_reshare(

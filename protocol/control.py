@@ -175,6 +175,20 @@ def stack_inputs(x0: FloatArray, refs: FloatArray) -> FloatArray:
     return np.concatenate([x0, refs[1:].reshape(-1)])
 
 
+def origin(refs0: FloatArray) -> FloatArray:
+    """Per-agent origin of the relative coordinates: the reference positions, no velocity.
+
+    The controller is invariant to shifting an agent's position and all its references by
+    the same vector (the cost sees only tracking errors; the dynamics carry a constant
+    shift). Working relative to the current reference keeps the operands small, so the
+    secure gains' rounding error is not multiplied by positions of tens of metres.
+    ``refs0`` is the joint reference at the current step, shape (4N,).
+    """
+    shift = np.array(refs0, dtype=np.float64).reshape(-1, STATE)
+    shift[:, 2:] = 0.0
+    return shift.reshape(-1)
+
+
 # -- on shares ---------------------------------------------------------------------------
 
 
@@ -381,11 +395,15 @@ def output_shares(
     the result is a degree-t share. With a shared G it is the local product of two degree-t
     shares, a degree-2t share that the agents reconstruct directly from 2t+1 or more shares;
     ``zero_mask`` (a degree-2t sharing of zero) re-randomises its higher coefficients so they
-    reveal nothing about the operands. Products and sums are exact (:mod:`protocol.exact`),
-    returned as a double-double, because the control is a small difference of large terms.
+    reveal nothing about the operands. The state products and the sum are exact
+    (:mod:`protocol.exact`), returned as a double-double, because the control is a small
+    difference of large terms.
     """
     x_hi, x_lo = x_share
-    r_stack = refs[1:].reshape(-1)
-    vec_hi = np.concatenate([x_hi, r_stack])
-    vec_lo = np.concatenate([x_lo, np.zeros_like(r_stack)])
-    return affine_dd(gain, vec_hi, vec_lo, zero_mask)
+    n = x_hi.shape[0]
+    # Only the state product cancels catastrophically; the reference term is a public
+    # vector times shares of modest size, exact enough in float64.
+    offset = gain[:, n:] @ refs[1:].reshape(-1)
+    if zero_mask is not None:
+        offset = offset + zero_mask
+    return affine_dd(gain[:, :n], x_hi, x_lo, offset)

@@ -14,7 +14,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from protocol.control import STATE, Formation, agent_dynamics, formation_model, gain_matrix
+from protocol.control import (
+    STATE,
+    Formation,
+    agent_dynamics,
+    formation_model,
+    gain_matrix,
+    origin,
+)
 from protocol.errors import SchemeError
 
 FloatArray = NDArray[np.float64]
@@ -112,6 +119,11 @@ class Plan:
         slots = pos[:, None, :] + self.slot_offsets()[None, :, :]
         vels = np.broadcast_to(vel[:, None, :], slots.shape)
         return np.concatenate([slots, vels], axis=2)
+
+    def origins(self, step: int, dt_s: float) -> FloatArray:
+        """(N, 4) origins of the agents' relative coordinates at ``step`` (see
+        :func:`protocol.control.origin`): reference positions, zero velocity."""
+        return origin(self.agent_refs(step * dt_s)[0].reshape(-1)).reshape(self.agents, STATE)
 
     def horizon_refs(self, step: int, dt_s: float, horizon: int) -> FloatArray:
         """Joint references r_step .. r_step+horizon, shape (horizon + 1, 4N)."""

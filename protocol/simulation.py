@@ -23,6 +23,7 @@ from protocol.control import (
     Scales,
     formation_model,
     gain_matrix,
+    origin,
     output_shares,
     secure_gains,
 )
@@ -254,7 +255,9 @@ class EncryptedLQR:
         s = self.settings
         if s.privacy == "model" and (s.riccati == "per-step" or self._gain_shares is None):
             self.compute_gains()
-        x_hi, x_lo = share_dd(x0, self.scheme, self._owner_rng, sigma=s.state_sigma)
+        shift = origin(refs[0])
+        x_hi, x_lo = share_dd(x0 - shift, self.scheme, self._owner_rng, sigma=s.state_sigma)
+        refs = refs - shift[None, :]
         degree = s.threshold if s.privacy == "state" else 2 * s.threshold
         masks = self._zero_masks(degree)
         outputs: dict[int, tuple[np.ndarray, np.ndarray]] = {}

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.control import INPUT, Scales
-from protocol.errors import ReconstructionError, RemoteError
+from protocol.errors import ReconstructionError, RemoteError, SwarmshareError
 from protocol.exact import share_dd
 from protocol.rng import ChaChaGaussian
 from protocol.sharing import share
@@ -40,6 +40,14 @@ FloatArray = NDArray[np.float64]
 STARTUP_TIMEOUT_S = 120.0
 #: Lead time between "everyone ready" and the first step, so all agents start together.
 START_LEAD_S = 1.0
+#: How long agents wait for missing servers once a quorum is ready.
+STARTUP_GRACE_S = 15.0
+#: How often model shares are re-sent to servers that are up but not yet ready.
+MODEL_RESEND_S = 1.0
+
+
+class StartupError(SwarmshareError):
+    """The mission could not start: nodes did not come up or get ready in time."""
 
 
 @dataclass(frozen=True)
@@ -120,43 +128,48 @@ class Agent:
     async def join(self) -> float | None:
         """Wait for the servers, hand them the model if needed, agree on the start time.
 
-        Every agent computes the same start time from the nodes' ready announcements, so
-        they begin together without a coordinator. ``None`` if asked to stop meanwhile.
+        An agent announces itself ready once every server is ready, or a quorum of them
+        has been for :data:`STARTUP_GRACE_S` (a server that never comes up does not hold the
+        mission). Every agent then computes the same start time from the *agents'* ready
+        announcements, so they begin together without a coordinator. ``None`` if asked to
+        stop meanwhile.
         """
         n, cfg = self.cfg.protocol.servers, self.cfg
+        needed = self.degree + 1
+        servers = [server_name(j) for j in range(n)]
+        agents = [agent_name(i) for i in range(cfg.mission.agents)]
         deadline = time.monotonic() + STARTUP_TIMEOUT_S
-        await self._until(lambda: len(self.live_servers) == n, deadline, "servers to come up")
+        quorum_since: float | None = None
         announced = False
-        everyone = [server_name(j) for j in range(n)] + [
-            agent_name(i) for i in range(cfg.mission.agents)
-        ]
-        while not all(name in self.ready for name in everyone):
+        last_model = -1e9
+        while not (announced and all(a in self.ready for a in agents)):
             if self.node.stopping.is_set():
                 return None
-            if time.monotonic() > deadline:
-                missing = [name for name in everyone if name not in self.ready]
-                raise TimeoutError(f"nodes never became ready: {missing}")
-            if cfg.protocol.privacy == "model" and not all(
-                server_name(j) in self.ready for j in range(n)
+            now = time.monotonic()
+            if now > deadline:
+                missing = [name for name in servers + agents if name not in self.ready]
+                raise StartupError(f"timed out waiting for nodes to be ready: {missing}")
+            ready_servers = [name for name in servers if name in self.ready]
+            if (
+                cfg.protocol.privacy == "model"
+                and needed <= len(self.live_servers) != len(ready_servers)
+                and now - last_model >= MODEL_RESEND_S
             ):
                 self.send_model()
-            if not announced:
-                ready_ms = int(time.time() * 1e3)
+                last_model = now
+            if len(ready_servers) >= needed and quorum_since is None:
+                quorum_since = now
+            waited = quorum_since is not None and now - quorum_since >= STARTUP_GRACE_S
+            if not announced and (len(ready_servers) == n or waited):
                 self.node.transport.declare_token(
-                    ready_key(self.node.topics, self.node.name, ready_ms)
+                    ready_key(self.node.topics, self.node.name, int(time.time() * 1e3))
                 )
                 announced = True
-            await asyncio.sleep(1.0 if cfg.protocol.privacy == "model" else 0.05)
-        self.node.mark_setup_done()
-        t0 = max(self.ready.values()) / 1e3 + START_LEAD_S
-        self.node.log("start", t0=t0)
-        return t0
-
-    async def _until(self, condition: Any, deadline: float, what: str) -> None:
-        while not condition():
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"timed out waiting for {what}")
             await asyncio.sleep(0.05)
+        self.node.mark_setup_done()
+        t0 = max(self.ready[a] for a in agents) / 1e3 + START_LEAD_S
+        self.node.log("start", t0=t0, servers_ready=len(ready_servers))
+        return t0
 
     def send_model(self) -> None:
         """Share this agent's model (the owner also shares the formation weights)."""
@@ -297,8 +310,10 @@ class Agent:
         self.node.log("finished", steps=len(self.records), wall_s=round(time.time() - wall0, 2))
 
     def send_input(self, step: int, x: FloatArray) -> None:
-        """Share the state with every server, each share encrypted for its server."""
-        hi, lo = share_dd(x, self.scheme, self.rng, sigma=self.cfg.protocol.state_sigma)
+        """Share the state, relative to this step's reference origin, with every server (each
+        share encrypted for its server)."""
+        relative = x - self.plan.origins(step, self.cfg.mission.dt_s)[self.i]
+        hi, lo = share_dd(relative, self.scheme, self.rng, sigma=self.cfg.protocol.state_sigma)
         payloads = {
             server_name(j): Payload(arrays={"x": hi[j], "x_lo": lo[j]})
             for j in range(self.cfg.protocol.servers)

@@ -7,13 +7,15 @@ flag, config value or file) is one clear line on stderr and exit code 2.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from protocol.errors import LocalError
+from protocol.errors import LocalError, SwarmshareError
 
 EXIT_USAGE = 2
+EXIT_FAILURE = 1
 
 
 def _speed(text: str) -> str:
@@ -193,13 +195,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     handler: Callable[[argparse.Namespace], int] = args.handler
+    from services.launcher import Terminated
+
     try:
         return handler(args)
     except LocalError as error:
         print(f"swarmshare {args.command}: {error}", file=sys.stderr)
         return EXIT_USAGE
+    except SwarmshareError as error:
+        print(f"swarmshare {args.command}: {error}", file=sys.stderr)
+        return EXIT_FAILURE
     except KeyboardInterrupt:
-        return 130
+        return 128 + signal.SIGINT
+    except Terminated:
+        return 128 + signal.SIGTERM
 
 
 if __name__ == "__main__":

@@ -721,6 +721,11 @@ def _endpoints(t: _Table, name: str) -> tuple[str, ...]:
     return tuple(_endpoint(f"{key}[{i}]", item) for i, item in enumerate(items))
 
 
+def check_endpoint(key: str, value: object) -> str:
+    """A Zenoh endpoint ``<proto>/<host>:<port>``, or :class:`ConfigError` naming ``key``."""
+    return _endpoint(key, value)
+
+
 def _endpoint(key: str, value: object) -> str:
     text = _as_str(key, value)
     match = _ENDPOINT.fullmatch(text)

@@ -24,9 +24,9 @@ from typing import IO, Any
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-from protocol.errors import LocalError
+from protocol.errors import SwarmshareError
 from services import metrics
-from services.config import Config, config_to_toml
+from services.config import Config, check_endpoint, config_to_toml
 from services.keys import keygen
 from services.topics import Topics, agent_name, server_name
 from services.transport import Transport
@@ -36,8 +36,8 @@ STOP_GRACE_S = 10.0
 _PR_SET_PDEATHSIG = 1
 
 
-class LaunchError(LocalError):
-    """A child process failed or the run could not be set up."""
+class LaunchError(SwarmshareError):
+    """A child process the mission cannot do without failed (exit code 1, not 2)."""
 
 
 def free_port() -> int:
@@ -79,6 +79,13 @@ class Children:
             for n, p in self.procs.items()
             if p.poll() is not None and p.returncode != 0
         }
+
+    def fatal(self) -> dict[str, int]:
+        """Failed children the mission cannot go on without: agents and the router.
+
+        Servers may die: the others carry on while a quorum remains (SPEC §6).
+        """
+        return {n: c for n, c in self.failed().items() if not n.startswith("server-")}
 
     def stop(self, names: list[str] | None = None) -> None:
         """SIGINT the children, then SIGKILL whoever is still there after the grace time."""
@@ -173,10 +180,15 @@ async def _watch(cfg: Config, children: Children, console: Console) -> None:
             transient=False,
         ) as progress:
             task = progress.add_task("flying", total=total, latency="")
+            reported: set[str] = set()
             while any(children.procs[a].poll() is None for a in agents):
-                failed = children.failed()
-                if failed:
-                    raise LaunchError(f"child processes failed: {failed} (see logs/)")
+                fatal = children.fatal()
+                if fatal:
+                    raise LaunchError(f"child processes failed: {fatal} (see logs/)")
+                for name, code in children.failed().items():
+                    if name not in reported:
+                        progress.console.print(f"{name} exited with {code}; carrying on")
+                        reported.add(name)
                 steps = [int(s["step"]) for s in status.values()]
                 lat = [float(s["latency_ms"]) for s in status.values()]
                 progress.update(
@@ -186,9 +198,9 @@ async def _watch(cfg: Config, children: Children, console: Console) -> None:
                 )
                 await asyncio.sleep(0.2)
             progress.update(task, completed=total)
-        failed = children.failed()
-        if failed:
-            raise LaunchError(f"child processes failed: {failed} (see logs/)")
+        fatal = children.fatal()
+        if fatal:
+            raise LaunchError(f"child processes failed: {fatal} (see logs/)")
     finally:
         transport.close()
 
@@ -198,11 +210,13 @@ def run(
 ) -> dict[str, Any]:
     """Fly the mission with real processes; returns the metrics."""
     console = console or Console(stderr=True)
+    if listen is not None:
+        check_endpoint("--listen", listen)
     out.mkdir(parents=True, exist_ok=True)
     run_cfg, endpoint = prepare(cfg, out, listen)
     config_path = str((out / "run.toml").resolve())
     children = Children(out / "logs")
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         children.start("router", ["router", "--listen", endpoint])
         _wait_for_port(endpoint)
@@ -225,5 +239,9 @@ def run(
     return metrics.write(run_cfg, out)
 
 
-def _raise_interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
+class Terminated(Exception):
+    """SIGTERM arrived; unwinds like Ctrl-C so every child is stopped."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise Terminated

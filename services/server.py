@@ -326,9 +326,7 @@ class Server:
         if state is None:
             state = StepState(first_arrival=now)
             self.pending[step] = state
-            state.timer = self.node.loop.call_later(
-                self.cfg.timing.input_wait_s, self.step_due, step
-            )
+            state.timer = self.node.loop.call_later(self.input_wait_s, self.step_due, step)
         state.agents.add(agent)
         if len(state.agents) == self.agents:
             self.step_due(step)
@@ -357,8 +355,7 @@ class Server:
         }
         parts = {k: np.array(expect_array(payload, k, shape=shapes[k])) for k in names}
         if agent in self.model_parts:
-            self.node.counters["duplicate_model"] += 1
-            return
+            return  # agents resend until every server is ready; a repeat is expected
         self.model_parts[agent] = parts
         if len(self.model_parts) == self.agents:
             self.model_ready.set()
@@ -390,18 +387,22 @@ class Server:
                 self.node.log("step_failed", step=step, error=repr(error))
 
     def state_share(self, agent: int, step: int, basis: int) -> tuple[FloatArray, FloatArray]:
-        """Agent's share for ``step``: received, or predicted from its ``basis`` share.
+        """Agent's share for ``step`` relative to that step's origin: received, or predicted
+        from its ``basis`` share.
 
-        The prediction is affine with public coefficients: the references enter the high
-        part once, the low part goes through the linear map alone.
+        The prediction is affine with public coefficients: the origins and references enter
+        the high part once, the low part goes through the linear map alone.
         """
         hi, lo = self.inputs[agent].shares[basis]
         ahead = min(step - basis, self.cfg.protocol.prediction_steps)
         if ahead == 0:
             return hi, lo
+        dt = self.cfg.mission.dt_s
         refs = self.own_refs(agent, basis, ahead)
+        absolute = hi + self.plan.origins(basis, dt)[agent]
+        predicted = self.fallback.predict(absolute, refs, ahead)
         return (
-            self.fallback.predict(hi, refs, ahead),
+            predicted - self.plan.origins(step, dt)[agent],
             self.fallback.predict(lo, np.zeros_like(refs), ahead),
         )
 
@@ -422,7 +423,9 @@ class Server:
             return False
         parts = [self.state_share(i, step, b) for i, b in enumerate(basis) if b is not None]
         joint = (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]))
-        refs = self.plan.horizon_refs(step, self.cfg.mission.dt_s, self.formation.horizon)
+        dt = self.cfg.mission.dt_s
+        refs = self.plan.horizon_refs(step, dt, self.formation.horizon)
+        refs = refs - self.plan.origins(step, dt).reshape(1, -1)  # relative coordinates
         mask = None
         if self.cfg.protocol.privacy == "model":
             if self.cfg.protocol.riccati == "per-step":

@@ -1,0 +1,368 @@
+"""``swarmshare run`` end to end: real router, 13 servers and 6 agents as OS processes.
+
+Missions are short (3 s at speed "max") except where wall-clock pacing matters (signals,
+server crashes). Run one system test at a time on a small machine.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import struct
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.system.helpers import (
+    AGENTS,
+    DT_S,
+    SERVERS,
+    TRAJECTORY_HEADER,
+    Eavesdropper,
+    Finished,
+    agent_steps,
+    cmdline,
+    describe,
+    free_port,
+    launch,
+    node_pid,
+    read_json,
+    read_trajectories,
+    run_cli,
+    run_mission,
+    run_processes,
+    tracebacks,
+    undecodable,
+    wait_until,
+)
+
+pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
+
+SHORT_S = 3.0
+SHORT_STEPS = round(SHORT_S / DT_S)
+#: Secure controls reconstructed by the agents vs plaintext on the same inputs.
+NMSE_TOL = 1e-12
+SHORT = ("--speed", "max", "--duration", str(SHORT_S))
+
+
+# -- 1, 2: a mission completes and leaves nothing behind -------------------------------------
+
+MODES = {
+    "state-beaver": ("--privacy", "state", "--mult", "beaver"),
+    "model-beaver": ("--privacy", "model", "--mult", "beaver"),
+    "model-reshare": ("--privacy", "model", "--mult", "reshare"),
+}
+
+
+@pytest.fixture(scope="module", params=list(MODES))
+def mission(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Finished:
+    """One short mission per privacy/multiplication mode, shared by the tests below."""
+    out = tmp_path_factory.mktemp(request.param) / "run"
+    return run_mission(out, *SHORT, *MODES[request.param])
+
+
+def test_mission_completes(mission: Finished) -> None:
+    assert mission.returncode == 0, mission.tail
+    assert "Traceback" not in mission.stderr
+    assert tracebacks(mission.out) == []
+    m = mission.metrics
+    # Every check at once, so one failure does not hide the others.
+    problems = []
+    if m["steps"] != SHORT_STEPS:
+        problems.append(f"steps {m['steps']} != {SHORT_STEPS}")
+    if m["deadline_misses"] != 0:
+        problems.append(
+            f"deadline_misses {m['deadline_misses']}; agents said: {undecodable(mission.out)}"
+        )
+    if m["control_nmse"] is None or m["control_nmse"] > NMSE_TOL:
+        problems.append(f"control_nmse {m['control_nmse']} > {NMSE_TOL}")
+    if m["secure_steps"] != SHORT_STEPS * AGENTS:
+        problems.append(f"secure_steps {m['secure_steps']} != {SHORT_STEPS * AGENTS}")
+    if m["servers_flagged"]:
+        problems.append(f"servers_flagged {m['servers_flagged']}")
+    assert not problems, "\n".join([*problems, f"faults: {m['faults']}"])
+    header, rows = read_trajectories(mission.out)
+    assert header == TRAJECTORY_HEADER
+    assert len(rows) == SHORT_STEPS * AGENTS
+    assert Counter(int(r[1]) for r in rows) == dict.fromkeys(range(AGENTS), SHORT_STEPS)
+
+
+def test_no_process_left_behind(mission: Finished) -> None:
+    assert mission.endpoint is not None
+    assert mission.leftovers == {}, "still running right after the launcher exited:\n" + (
+        describe(mission.leftovers)
+    )
+    assert run_processes(mission.out, mission.endpoint) == {}
+
+
+def test_failure_window_flies_on_the_fallback(tmp_path: Path) -> None:
+    """Links cut from 1 s to 2 s: those steps fly locally; none is a deadline miss."""
+    run = run_mission(
+        tmp_path / "run",
+        *SHORT,
+        "--privacy",
+        "state",
+        "--set",
+        "mission.failure_window_s=[1.0,2.0]",
+    )
+    assert run.returncode == 0, run.tail
+    m = run.metrics
+    cut = range(10, 20)
+    assert m["steps"] == SHORT_STEPS
+    assert m["deadline_misses"] == 0
+    assert m["secure_steps"] == (SHORT_STEPS - len(cut)) * AGENTS
+    assert m["control_nmse"] <= NMSE_TOL
+    for records in agent_steps(run.out):
+        down = [r["step"] for r in records if not r["link_up"]]
+        assert down == list(cut)
+        assert all(r["secure"] is None for r in records if r["step"] in cut)
+        assert all(r["secure"] is not None for r in records if r["step"] not in cut)
+
+
+# -- 3: Ctrl-C and SIGTERM -------------------------------------------------------------------
+
+
+STOPS = {
+    "SIGINT": (signal.SIGINT, False),
+    "SIGTERM": (signal.SIGTERM, False),
+    # A terminal's Ctrl-C: SIGINT to the launcher and its children at once.
+    "ctrl-c-group": (signal.SIGINT, True),
+}
+
+
+@pytest.mark.parametrize("how", list(STOPS))
+def test_signal_stops_every_child(tmp_path: Path, how: str) -> None:
+    sig, group = STOPS[how]
+    out = tmp_path / "run"
+    run = launch(
+        out, "--privacy", "state", "--speed", "1.0", "--duration", "120", new_session=group
+    )
+    try:
+        run.wait_for_event("agent-0", "start")
+        endpoint = run.endpoint
+        children = dict(run_processes(out, endpoint))
+        children.pop(run.proc.pid, None)
+        assert len(children) == 1 + SERVERS + AGENTS, describe(children)
+        if group:
+            os.killpg(run.proc.pid, sig)
+        else:
+            run.proc.send_signal(sig)
+        started = time.monotonic()
+        returncode = run.wait(timeout=20)
+        took = time.monotonic() - started
+        assert returncode != 0  # interrupted, not a finished mission
+        assert "Traceback" not in run.stderr(), run.stderr_tail()
+        alive = {pid: argv for pid, argv in children.items() if cmdline(pid) == argv}
+        assert alive == {}, f"{took:.1f} s after {how}, still running:\n" + describe(alive)
+        assert run_processes(out, endpoint) == {}
+        # Children were stopped, not killed: every node wrote its result file on the way out.
+        results = {p.stem for p in (out / "nodes").glob("*.json")}
+        expected = {f"server-{j}" for j in range(SERVERS)} | {f"agent-{i}" for i in range(AGENTS)}
+        assert results == expected
+    finally:
+        run.stop()
+
+
+# -- 4: an eavesdropper on the router sees no state -----------------------------------------
+
+
+def _state_needles(steps: list[list[dict[str, Any]]]) -> dict[bytes, str]:
+    """Byte patterns of every true state value, each with a description.
+
+    Step 0 is skipped: agents start at rest on their public formation slots.
+    """
+    needles: dict[bytes, str] = {}
+    for i, records in enumerate(steps):
+        for rec in records:
+            if rec["step"] == 0:
+                continue
+            x = [float(v) for v in rec["x"]]
+            where = f"agent {i} step {rec['step']}"
+            for name, v in zip(("px", "py", "vx", "vy"), x, strict=True):
+                needles[struct.pack("<d", v)] = f"{where} {name}={v!r} as float64 LE"
+                needles[struct.pack(">d", v)] = f"{where} {name}={v!r} as float64 BE"
+                texts = {repr(v)}
+                if abs(v) >= 0.1:  # at least 4 significant digits
+                    texts.add(f"{v:.4f}")
+                if abs(v) >= 0.01:
+                    texts.add(f"{v:.6f}")  # as trajectories.csv writes it
+                for text in texts:
+                    needles[text.encode()] = f"{where} {name}={v!r} as text {text!r}"
+            # float32 scalars are only 4 bytes (random ciphertext matches by chance), so
+            # look for adjacent pairs, as any float32 state array would hold them.
+            for k in range(3):
+                pair = struct.pack("<2f", x[k], x[k + 1])
+                needles[pair] = f"{where} x[{k}:{k + 2}] as float32 LE"
+    return needles
+
+
+def _leaks(needles: dict[bytes, str], samples: list[tuple[str, bytes]]) -> list[str]:
+    blob = b"\n".join(payload for _, payload in samples)
+    return [what for needle, what in needles.items() if needle in blob]
+
+
+def test_eavesdropper_sees_no_state(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    run = launch(out, *SHORT, "--privacy", "state", "--listen", endpoint)
+    spy = None
+    try:
+        wait_until(lambda: run.info, 30, "run.json")
+        assert run.endpoint == endpoint
+        spy = Eavesdropper(endpoint)
+        assert run.wait() == 0, run.stderr_tail()
+    finally:
+        if spy is not None:
+            spy.close()
+        run.stop()
+    samples = spy.capture.snapshot()
+    kinds = Counter(key.split("/")[2] for key, _ in samples)
+    # Non-trivial: every agent's input at every step, the servers' outputs, and the public
+    # status from step 0 on (so the spy was connected before the first step).
+    assert kinds["in"] >= SHORT_STEPS * AGENTS, kinds
+    assert kinds["out"] >= SHORT_STEPS * SERVERS // 2, kinds
+    status = [payload for key, payload in samples if "/status/" in key]
+    assert sum(b'"step": 0,' in p for p in status) == AGENTS
+    assert sum(len(p) for _, p in samples) > 100_000
+
+    steps = agent_steps(out)
+    needles = _state_needles(steps)
+    assert len(needles) > 10 * SHORT_STEPS * AGENTS
+    # The detector finds a state value when it is there...
+    planted = next(n for n, what in needles.items() if "float64 LE" in what)
+    assert _leaks(needles, [("x", os.urandom(64) + planted + os.urandom(64))])
+    # ...and the real capture has none.
+    leaks = _leaks(needles, samples)
+    assert leaks == [], f"{len(leaks)} state values visible on swarmshare/**, e.g. {leaks[:5]}"
+    # The states compared are the ones trajectories.csv reports.
+    _, rows = read_trajectories(out)
+    assert len(rows) == SHORT_STEPS * AGENTS
+    row = next(r for r in rows if r[0] == "1.0000" and r[1] == "0")
+    assert [float(v) for v in row[2:6]] == pytest.approx(steps[0][10]["x"], abs=1e-6)
+
+
+# -- 5: servers crash down to the quorum ------------------------------------------------------
+
+
+def test_kill_servers_down_to_quorum(tmp_path: Path) -> None:
+    """kill -9 four of 13 servers mid-mission (t = 4: t + 1 = 5 suffice in state privacy)."""
+    out = tmp_path / "run"
+    duration, steps = 8.0, 80
+    run = launch(out, "--privacy", "state", "--speed", "1.0", "--duration", str(duration))
+    try:
+        start = run.wait_for_event("agent-0", "start")
+        t0 = float(start["t0"])  # wall clock of step 0
+        wait_until(lambda: time.time() > t0 + 1.5, 30, "the mission to be 1.5 s in")
+        victims = [node_pid(out, "server", j) for j in range(9, 13)]
+        killed_at = time.time()
+        for pid in victims:
+            os.kill(pid, signal.SIGKILL)
+        returncode = run.wait()
+        stderr = run.stderr_tail()
+    finally:
+        run.stop()
+    assert returncode == 0, f"killed at t = {killed_at - t0:.1f} s; launcher said:\n{stderr}"
+    metrics = read_json(out / "metrics.json")
+    assert metrics is not None
+    assert metrics["steps"] == steps
+    assert metrics["deadline_misses"] <= 3 * AGENTS, metrics["faults"]
+    assert metrics["secure_steps"] >= (steps - 3) * AGENTS
+    assert metrics["control_nmse"] <= NMSE_TOL
+
+
+# -- 6: a delayed server ----------------------------------------------------------------------
+
+
+def test_delayed_server_costs_no_step(tmp_path: Path) -> None:
+    """A server whose every answer is up to 0.1 s late (the process is frozen for 100 ms
+    out of every 150 ms with SIGSTOP/SIGCONT) costs no control step: the others answer."""
+    out = tmp_path / "run"
+    duration, steps = 5.0, 50
+    run = launch(out, "--privacy", "state", "--speed", "1.0", "--duration", str(duration))
+    try:
+        start = run.wait_for_event("agent-0", "start")
+        t0 = float(start["t0"])
+        wait_until(lambda: time.time() > t0 + 0.5, 30, "the mission to be under way")
+        pid = node_pid(out, "server", 3)
+        pauses = 0
+        while time.time() < t0 + duration - 0.5:
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(0.1)
+            os.kill(pid, signal.SIGCONT)
+            time.sleep(0.05)
+            pauses += 1
+        returncode = run.wait()
+        stderr = run.stderr_tail()
+    finally:
+        run.stop()
+    assert pauses > 10
+    assert returncode == 0, stderr
+    metrics = read_json(out / "metrics.json")
+    assert metrics is not None
+    assert metrics["steps"] == steps
+    assert metrics["deadline_misses"] == 0, metrics["faults"]
+    assert metrics["secure_steps"] == steps * AGENTS
+
+
+# -- 7: bad input is one line and exit code 2 -------------------------------------------------
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+BAD_RUNS: dict[str, tuple[Any, str]] = {
+    "missing-scenario": (lambda d: ["--scenario", "nonexistent.toml"], "nonexistent.toml"),
+    "unknown-key": (
+        lambda d: ["--scenario", str(_write(d / "s.toml", "[mission]\nbogus = 1\n"))],
+        "mission.bogus",
+    ),
+    "wrong-type": (
+        lambda d: ["--scenario", str(_write(d / "s.toml", '[mission]\nagents = "six"\n'))],
+        "mission.agents",
+    ),
+    "bad-privacy": (
+        lambda d: ["--scenario", "scenarios/paper.toml", "--privacy", "bogus"],
+        "bogus",
+    ),
+    "negative-speed": (
+        lambda d: ["--scenario", "scenarios/paper.toml", "--speed", "-1"],
+        "--speed",
+    ),
+    "bad-override": (
+        lambda d: ["--scenario", "scenarios/paper.toml", "--set", "mission.agents=many"],
+        "mission.agents",
+    ),
+    "bad-listen": (
+        lambda d: ["--scenario", "scenarios/paper.toml", "--listen", "garbage"],
+        "garbage",
+    ),
+}
+
+
+def _assert_usage_error(proc: Any, names: str) -> None:
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert lines, "nothing on stderr"
+    assert names in lines[-1]
+
+
+@pytest.mark.parametrize("case", list(BAD_RUNS))
+def test_bad_run_input_exits_2(tmp_path: Path, case: str) -> None:
+    make_args, names = BAD_RUNS[case]
+    out = tmp_path / "run"
+    proc = run_cli("run", *make_args(tmp_path), "--out", str(out), "--duration", "1")
+    _assert_usage_error(proc, names)
+    assert run_processes(out) == {}
+
+
+def test_server_without_key_file_exits_2(tmp_path: Path) -> None:
+    (tmp_path / "keys").mkdir()
+    config = _write(tmp_path / "node.toml", '[files]\nkeys_dir = "keys"\n')
+    proc = run_cli("server", "--id", "3", "--config", str(config))
+    _assert_usage_error(proc, "server-3")
