@@ -260,8 +260,8 @@ class TimingConfig:
     """
 
     speed: float | None = 1.0
-    input_wait_s: float = 0.03
-    output_wait_s: float = 0.08
+    input_wait_s: float = 0.05
+    output_wait_s: float = 0.09
     round_timeout_s: float = 0.5
     max_wait_s: float = 2.0
 
