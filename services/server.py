@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.arithmetic import Context, deal_zero, generate_triples
+from protocol.arithmetic import Context, Triple, deal_zero, generate_triples
 from protocol.control import INPUT, STATE, Model, Scales, output_shares, secure_gains
 from protocol.errors import RemoteError
 from protocol.rng import ChaChaGaussian
@@ -120,6 +120,7 @@ class Server:
         self.public_gain = public_gain(cfg) if cfg.protocol.privacy == "state" else None
         self.gain_share: FloatArray | None = None
         self.mask_deals: dict[int, asyncio.Task[FloatArray]] = {}
+        self.triple_batches: dict[int, asyncio.Task[list[Triple]]] = {}
         self.live_servers: set[int] = {index}
         self.rounds = 0
         self.setup_rounds = 0
@@ -171,6 +172,8 @@ class Server:
         self.node.log("model_received")
         if self.cfg.protocol.riccati == "cached":
             self.gain_share = await self.compute_gains(0, setup=True)
+        elif self.cfg.protocol.mult == "beaver":
+            self.triple_batches[0] = self.node.loop.create_task(self._make_triples(0, True))
         await self.ensure_masks(0, setup=True)
 
     def on_liveliness(self, key: str, alive: bool) -> None:
@@ -253,13 +256,15 @@ class Server:
         """The Riccati recursion on shares; returns this server's share of G."""
         model = self.joint_model()
         if self.cfg.protocol.mult == "beaver":
-            shapes = gain_triple_shapes(self.formation, self.settings.noise, self.scales)
-            self.ctx.triples = []
-            for k, chunk in enumerate(_chunks(shapes, TRIPLE_CHUNK_BYTES)):
-                made = await self.run_program(
-                    "triples", step * 1000 + k, generate_triples(self.ctx, chunk), setup=setup
-                )
-                self.ctx.triples.extend(made)
+            batch = self.triple_batches.pop(step, None)
+            if batch is None:
+                batch = self.node.loop.create_task(self._make_triples(step, setup))
+            self.ctx.triples = await batch
+            if self.cfg.protocol.riccati == "per-step":
+                # top up in the background for the next step while this one computes
+                self.triple_batches = {
+                    step + 1: self.node.loop.create_task(self._make_triples(step + 1, True))
+                }
         started = time.monotonic()
         share: FloatArray = await self.run_program(
             "gains",
@@ -271,6 +276,17 @@ class Server:
         )
         self.node.log("gains", step=step, seconds=round(time.monotonic() - started, 3))
         return share
+
+    async def _make_triples(self, batch: int, setup: bool) -> list[Triple]:
+        """One gain computation's worth of triples, made in codec-sized chunks."""
+        shapes = gain_triple_shapes(self.formation, self.settings.noise, self.scales)
+        triples: list[Triple] = []
+        for k, chunk in enumerate(_chunks(shapes, TRIPLE_CHUNK_BYTES)):
+            program = generate_triples(self.ctx, chunk)
+            triples.extend(
+                await self.run_program("triples", batch * 1000 + k, program, setup=setup)
+            )
+        return triples
 
     async def ensure_masks(self, block: int, *, setup: bool = False) -> None:
         """Have zero masks for ``block``, and start dealing the next one in the background."""
@@ -429,7 +445,9 @@ class Server:
         mask = None
         if self.cfg.protocol.privacy == "model":
             if self.cfg.protocol.riccati == "per-step":
-                self.gain_share = await self.compute_gains(step)
+                # servers reach a step up to an input deadline apart, and the recursion
+                # takes seconds anyway: its rounds wait like setup rounds
+                self.gain_share = await self.compute_gains(step, setup=True)
             await self.ensure_masks(step // MASK_BLOCK)
             mask = self.mask_deals[step // MASK_BLOCK].result()[step % MASK_BLOCK]
         gain = self.public_gain if self.gain_share is None else self.gain_share
