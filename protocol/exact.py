@@ -4,7 +4,7 @@ Output shares are products of two large shares (a gain share and a state share, 
 ~1e5 times its secret), and the control is what is left after they cancel, so float64
 rounding in those products would dominate the error (~1e-6 m/s^2). The agents therefore
 share their state as double-doubles (hi + lo), the servers form output shares with exact
-products (Dekker's TwoProduct) and correctly rounded sums (``math.fsum``), and the agents
+products (Dekker's TwoProduct) and compensated sums (Sum2), and the agents
 reconstruct with exact rational Lagrange weights. Everything else stays float64.
 """
 
@@ -22,6 +22,8 @@ from protocol.sharing import Scheme
 
 FloatArray = NDArray[np.float64]
 _SPLIT = 134217729.0  # 2**27 + 1, Veltkamp's splitter for float64
+#: Up to this many rows, sums use math.fsum (per-row Python calls); beyond, vectorised Sum2.
+FSUM_ROWS = 16
 
 
 def two_prod(a: FloatArray, b: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -35,12 +37,33 @@ def two_prod(a: FloatArray, b: FloatArray) -> tuple[FloatArray, FloatArray]:
     return p, e
 
 
+def two_sum(a: FloatArray, b: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``a + b == s + e`` exactly (Knuth's TwoSum, elementwise)."""
+    s = a + b
+    bb = s - a
+    return s, (a - (s - bb)) + (b - bb)
+
+
 def sum_rows(terms: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Double-double sum over the last axis: ``hi`` correctly rounded, ``lo`` the remainder."""
-    flat = terms.reshape(-1, terms.shape[-1])
-    hi = np.array([math.fsum(row) for row in flat])
-    lo = np.array([math.fsum([*row, -h]) for row, h in zip(flat, hi, strict=True)])
-    return hi.reshape(terms.shape[:-1]), lo.reshape(terms.shape[:-1])
+    """Double-double sum over the last axis (Ogita–Rump–Oishi Sum2, vectorised).
+
+    As accurate as summing in twice the working precision: the error is below
+    ``eps |sum| + (n eps)^2 sum |x|``, so cancellations of 1e16 and more survive. Few long
+    rows go through ``math.fsum`` instead (exact, and faster there).
+    """
+    rows = int(np.prod(terms.shape[:-1]))
+    if rows <= FSUM_ROWS:
+        flat = terms.reshape(rows, -1)
+        hi = np.array([math.fsum(row) for row in flat])
+        lo = np.array([math.fsum([*row, -h]) for row, h in zip(flat, hi, strict=True)])
+        return hi.reshape(terms.shape[:-1]), lo.reshape(terms.shape[:-1])
+    total = np.zeros(terms.shape[:-1])
+    carry = np.zeros(terms.shape[:-1])
+    for k in range(terms.shape[-1]):
+        total, err = two_sum(total, terms[..., k])
+        carry = carry + err
+    hi = total + carry
+    return hi, carry - (hi - total)
 
 
 def share_dd(

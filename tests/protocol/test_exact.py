@@ -36,7 +36,9 @@ def test_sum_rows_is_a_double_double_of_the_exact_sum(rows: list[list[float]]) -
     hi, lo = sum_rows(np.array(rows))
     for row, h, lo_part in zip(rows, hi, lo, strict=True):
         exact = sum((Fraction(v) for v in row), Fraction(0))
-        assert abs(Fraction(float(h)) + Fraction(float(lo_part)) - exact) <= abs(exact) * 2**-100
+        magnitude = sum((abs(Fraction(v)) for v in row), Fraction(0))
+        bound = abs(exact) * 2**-100 + (len(row) * Fraction(2) ** -53) ** 2 * magnitude
+        assert abs(Fraction(float(h)) + Fraction(float(lo_part)) - exact) <= bound
 
 
 def test_affine_dd_matches_rational_arithmetic() -> None:
@@ -50,7 +52,9 @@ def test_affine_dd_matches_rational_arithmetic() -> None:
             (Fraction(m[r, c]) * (Fraction(x_hi[c]) + Fraction(x_lo[c])) for c in range(7)),
             Fraction(offset[r]),
         )
-        assert abs(Fraction(hi[r]) + Fraction(lo[r]) - exact) <= abs(exact) * 2**-100
+        magnitude = sum((abs(Fraction(m[r, c]) * Fraction(x_hi[c])) for c in range(7)), Fraction(0))
+        bound = abs(exact) * 2**-100 + (30 * Fraction(2) ** -53) ** 2 * magnitude
+        assert abs(Fraction(hi[r]) + Fraction(lo[r]) - exact) <= bound
 
 
 def test_dd_shares_reconstruct_exactly_and_products_keep_precision() -> None:
@@ -71,3 +75,17 @@ def test_dd_shares_reconstruct_exactly_and_products_keep_precision() -> None:
         degree=4,
     )
     np.testing.assert_allclose(u, g @ x, rtol=0, atol=1e-12)
+
+
+def test_vectorised_sum_keeps_cancelling_terms() -> None:
+    """Many rows take the Sum2 path: 1e17 + x - 1e17 must still give x."""
+    gen = np.random.default_rng(3)
+    small = gen.normal(0, 1, (40, 1))
+    big = gen.normal(0, 1e17, (40, 1))
+    terms = np.concatenate([big, small, -big, small * 1e-20], axis=1)
+    hi, lo = sum_rows(terms)
+    for r in range(40):
+        exact = sum((Fraction(v) for v in terms[r]), Fraction(0))
+        magnitude = sum((abs(Fraction(v)) for v in terms[r]), Fraction(0))
+        bound = abs(exact) * 2**-100 + (4 * Fraction(2) ** -53) ** 2 * magnitude
+        assert abs(Fraction(hi[r]) + Fraction(lo[r]) - exact) <= bound
