@@ -34,7 +34,6 @@ from protocol.rounds import Exchange, Received
 from protocol.sharing import Scheme, robust_reconstruct, share
 
 FloatArray = NDArray[np.float64]
-Sub = Generator[Exchange, Received, Any]
 
 
 @dataclass(frozen=True)

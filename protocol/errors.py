@@ -208,23 +208,3 @@ class AuthenticationError(RemoteError):
 
 class ReplayError(RemoteError):
     """A message was seen before, or is too old for the replay window."""
-
-
-class ShareDecodeError(RemoteError):
-    """A share from a specific peer is unusable.
-
-    Attributes
-    ----------
-    sender:
-        The party whose share is wrong.
-    step:
-        Control step of the share.
-    reason:
-        What is wrong.
-    """
-
-    def __init__(self, *, sender: int, step: int, reason: str) -> None:
-        super().__init__(f"share from {sender} at step {step}: {reason}")
-        self.sender = sender
-        self.step = step
-        self.reason = reason

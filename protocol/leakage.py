@@ -117,3 +117,42 @@ class Ledger:
             name: {"bits": self.bits(name), "observations": float(self.openings[name])}
             for name in sorted(self.prior_var)
         }
+
+
+def mission_ledger(
+    scheme: Scheme,
+    *,
+    state_sigma: float,
+    steps: int,
+    model_share_ratio: float | None = None,
+    mask_ratio: float | None = None,
+    gain_computations: int = 0,
+) -> Ledger:
+    """What t colluding servers learn in a mission, secret by secret.
+
+    - ``position`` / ``velocity``: one fresh state scalar, shared once per step (priors 100 m^2
+      and 4 m^2/s^2, SPEC §5); the state never enters a multiplication round.
+    - ``position_if_constant``: the worst case of the same position shared at every step
+      (hovering): ``steps`` observations of one scalar accumulate.
+    - ``model_entry`` (``model`` privacy): an entry of A, B, Q, R, P_f, shared once with noise
+      ``model_share_ratio`` times its public scale (prior: that scale).
+    - ``riccati_intermediate`` (Beaver): an intermediate of the recursion, opened as X - A with
+      a mask of ``mask_ratio`` times its scale, once per gain computation; recomputing the same
+      gains every step (``per-step``) re-opens the same values under fresh masks.
+    """
+    ledger = Ledger()
+    state_noise = share_noise_var(scheme, state_sigma)
+    for name, prior in (("position", 100.0), ("velocity", 4.0)):
+        ledger.declare(name, prior)
+        ledger.observe(name, state_noise)
+    ledger.declare("position_if_constant", 100.0)
+    for _ in range(steps):
+        ledger.observe("position_if_constant", state_noise)
+    if model_share_ratio is not None:
+        ledger.declare("model_entry", 1.0)
+        ledger.observe("model_entry", share_noise_var(scheme, model_share_ratio))
+    if mask_ratio is not None and gain_computations > 0:
+        ledger.declare("riccati_intermediate", 1.0)
+        for _ in range(gain_computations):
+            ledger.observe("riccati_intermediate", opening_noise_var(scheme, mask_ratio**2))
+    return ledger

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from protocol.control import INPUT, stack_inputs
-from protocol.leakage import bits, opening_noise_var, share_bits
+from protocol.leakage import mission_ledger
 from services.config import Config, formation_of
 from services.mission import fallback_of, plan_of, public_gain
 from services.topics import agent_name
@@ -93,19 +93,20 @@ def _used_state(
     return np.asarray(fallback.predict(x, refs, ahead))
 
 
-def leakage(cfg: Config) -> dict[str, float]:
-    """Bits per scalar that the worst coalition of t servers learns (protocol/leakage.py)."""
-    scheme = cfg.protocol.scheme()
-    out = {
-        "position_per_step": share_bits(scheme, cfg.protocol.state_sigma, 100.0),
-        "velocity_per_step": share_bits(scheme, cfg.protocol.state_sigma, 4.0),
-    }
-    if cfg.protocol.privacy == "model":
-        out["model_entry"] = share_bits(scheme, cfg.protocol.share_ratio, 1.0)
-        if cfg.protocol.mult == "beaver":
-            noise = opening_noise_var(scheme, cfg.protocol.mask_ratio**2)
-            out["riccati_opening"] = bits(1.0, 1.0 / noise)
-    return out
+def leakage(cfg: Config, steps: int) -> dict[str, dict[str, float]]:
+    """Bits per scalar that the worst coalition of t servers learns, by secret."""
+    model = cfg.protocol.privacy == "model"
+    beaver = model and cfg.protocol.mult == "beaver"
+    gains = (steps if cfg.protocol.riccati == "per-step" else 1) if model else 0
+    ledger = mission_ledger(
+        cfg.protocol.scheme(),
+        state_sigma=cfg.protocol.state_sigma,
+        steps=steps,
+        model_share_ratio=cfg.protocol.share_ratio if model else None,
+        mask_ratio=cfg.protocol.mask_ratio if beaver else None,
+        gain_computations=gains,
+    )
+    return ledger.report()
 
 
 def _percentile(values: list[float], q: float) -> float | None:
@@ -147,7 +148,7 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
             float(np.mean(mission_rounds)) / n_steps if mission_rounds and n_steps else 0.0
         ),
         "bytes_per_step": mission_bytes / n_steps if n_steps else 0.0,
-        "leakage_bits_per_scalar": leakage(cfg),
+        "leakage_bits_per_scalar": leakage(cfg, n_steps),
         "faults": faults,
         "servers_flagged": wrong,
     }

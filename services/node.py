@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from services.config import Config
-from services.keys import load_node_keys, load_roster
+from services.keys import check_roster, load_node_keys, load_roster
 from services.messaging import Endpoint, Received
 from services.topics import Topics
 from services.transport import Transport
@@ -42,7 +42,9 @@ class Node:
         self.log = Log(name)
         self.topics = Topics(cfg.mission.name)
         keys = load_node_keys(cfg.files.keys_dir, name)
-        self.endpoint = Endpoint(keys, load_roster(cfg.files.keys_dir), cfg.mission.name)
+        roster = load_roster(cfg.files.keys_dir)
+        check_roster(roster, cfg.protocol.servers, cfg.mission.agents)
+        self.endpoint = Endpoint(keys, roster, cfg.mission.name)
         self.counters: Counter[str] = Counter()
         self.stopping = asyncio.Event()
         self.loop = asyncio.get_running_loop()

@@ -35,7 +35,7 @@ from protocol.rounds import (
     RoundMessage,
 )
 from protocol.simulation import Settings, gain_triple_shapes, zero_mask_scale
-from protocol.wire import Payload, expect_array
+from protocol.wire import Payload, expect_array, expect_meta
 from services.config import Config, formation_of
 from services.mission import fallback_of, plan_of, public_gain
 from services.node import Node, ready_key
@@ -76,7 +76,6 @@ class AgentInputs:
 class StepState:
     """Inputs arriving for one step."""
 
-    first_arrival: float
     agents: set[int] = field(default_factory=set)
     timer: asyncio.TimerHandle | None = None
 
@@ -197,9 +196,13 @@ class Server:
         if got is None:
             return
         env, payload = got.envelope, got.payload
-        tag = payload.meta.get("tag")
-        if env.kind != "round" or not isinstance(tag, str) or env.sender >= AGENT_BASE:
+        if env.kind != "round" or env.sender >= AGENT_BASE:
             self.node.counters["unexpected"] += 1
+            return
+        try:
+            tag = expect_meta(payload, "tag", str)
+        except RemoteError:
+            self.node.counters["invalid_round"] += 1
             return
         if any(a.dtype != np.float64 for a in payload.arrays.values()):
             self.node.counters["invalid_round"] += 1
@@ -337,10 +340,9 @@ class Server:
             self.node.counters["duplicate_input"] += 1
             return
         held.shares[step] = (np.array(x), np.array(x_lo))
-        now = time.monotonic()
         state = self.pending.get(step)
         if state is None:
-            state = StepState(first_arrival=now)
+            state = StepState()
             self.pending[step] = state
             state.timer = self.node.loop.call_later(self.input_wait_s, self.step_due, step)
         state.agents.add(agent)

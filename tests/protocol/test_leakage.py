@@ -10,6 +10,7 @@ import pytest
 from protocol.leakage import (
     Ledger,
     bits,
+    mission_ledger,
     opening_noise_var,
     share_bits,
     sigma_for,
@@ -77,8 +78,19 @@ def test_default_mission_leaks_at_most_a_hundredth_of_a_bit_per_state_scalar() -
     settings = Settings()
     scheme = Scheme(default_points(settings.servers), settings.threshold)
     # each state scalar is shared once and never opened (outputs are computed locally)
-    assert share_bits(scheme, settings.state_sigma, prior_var=100.0) <= 0.01
-    assert share_bits(scheme, settings.state_sigma, prior_var=4.0) <= 0.01
+    ledger = mission_ledger(
+        scheme,
+        state_sigma=settings.state_sigma,
+        steps=400,
+        model_share_ratio=settings.noise.share_ratio,
+        mask_ratio=settings.noise.mask_ratio,
+        gain_computations=1,
+    )
+    report = ledger.report()
+    assert report["position"]["bits"] <= 0.01
+    assert report["velocity"]["bits"] <= 0.01
+    # the honest worst case: one position shared at all 400 steps accumulates
+    assert report["position_if_constant"]["bits"] > 50 * report["position"]["bits"]
 
 
 def test_opening_noise_counts_one_hidden_dealer() -> None:
