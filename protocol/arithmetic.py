@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.errors import SchemeError
-from protocol.exact import reconstruct_dd
+from protocol.exact import matmul_dd, reconstruct_dd, share_dd
 from protocol.rng import GaussianSource
 from protocol.rounds import Exchange, Received
 from protocol.sharing import Scheme, robust_reconstruct, share
@@ -163,14 +163,21 @@ def deal_zero(
 
 
 def reshare_many(
-    ctx: Context, products: Mapping[str, FloatArray], scales: Mapping[str, float]
+    ctx: Context,
+    products: Mapping[str, tuple[FloatArray, FloatArray]],
+    scales: Mapping[str, float],
 ) -> Generator[Exchange, Received, dict[str, FloatArray]]:
     """Reduce degree-2t shares of several products to degree t in one round.
+
+    The local products of large shares are far larger than the product itself, so they are
+    formed, re-shared and recombined as double-doubles; the new degree-t shares are rounded
+    to float64 once.
 
     Parameters
     ----------
     products:
-        This server's degree-2t shares (local products of degree-t shares), by name.
+        This server's degree-2t shares (local products of degree-t shares), by name, as
+        double-doubles (hi, lo).
     scales:
         Public magnitude of each product's entries; the sub-sharing noise is
         ``ctx.noise.share_ratio`` times it.
@@ -179,20 +186,25 @@ def reshare_many(
     combiners = ctx.canonical(2 * t + 1)
     outgoing: dict[int, Mapping[str, Any]] = {}
     if ctx.party in combiners:  # only the canonical 2t+1 are combined, so only they send
-        sub = {
-            name: share(h, ctx.scheme, ctx.rng, sigma=ctx.noise.share_ratio * scales[name])
-            for name, h in products.items()
-        }
-        outgoing = {p: {name: s[p] for name, s in sub.items()} for p in range(n)}
+        outgoing = {p: {} for p in range(n)}
+        for name, (h_hi, h_lo) in products.items():
+            hi, lo = share_dd(
+                h_hi.reshape(-1),
+                ctx.scheme,
+                ctx.rng,
+                sigma=ctx.noise.share_ratio * scales[name],
+                secret_lo=h_lo.reshape(-1),
+            )
+            for p in range(n):
+                outgoing[p] = {**outgoing[p], name: hi[p], name + ".lo": lo[p]}
     received = yield Exchange(outgoing, quorum=2 * t + 1, senders=combiners)
     parties = tuple(sorted(combiners))
     out = {}
-    for name, h in products.items():
-        stacked = np.stack([received[p][name] for p in parties]).reshape(len(parties), -1)
-        # exact weights and sums: the sub-shares are large, so rounding here would make
-        # the new shares inconsistent and cost precision in every later product
-        value = reconstruct_dd(stacked, np.zeros_like(stacked), ctx.scheme, parties, degree=2 * t)
-        out[name] = value.reshape(h.shape)
+    for name, (h_hi, _) in products.items():
+        hi = np.stack([received[p][name] for p in parties])
+        lo = np.stack([received[p][name + ".lo"] for p in parties])
+        value = reconstruct_dd(hi, lo, ctx.scheme, parties, degree=2 * t)
+        out[name] = value.reshape(h_hi.shape)
     return out
 
 
@@ -200,7 +212,7 @@ def mul_reshare(
     ctx: Context, pairs: Mapping[str, tuple[FloatArray, FloatArray]], scales: Mapping[str, float]
 ) -> Generator[Exchange, Received, dict[str, FloatArray]]:
     """``[X @ Y]`` for several pairs at once by degree reduction (one round, opens nothing)."""
-    products = {name: x @ y for name, (x, y) in pairs.items()}
+    products = {name: matmul_dd(x, y) for name, (x, y) in pairs.items()}
     return (yield from reshare_many(ctx, products, scales))
 
 

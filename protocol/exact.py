@@ -67,9 +67,14 @@ def sum_rows(terms: FloatArray) -> tuple[FloatArray, FloatArray]:
 
 
 def share_dd(
-    secret: FloatArray, scheme: Scheme, rng: GaussianSource, *, sigma: float
+    secret: FloatArray,
+    scheme: Scheme,
+    rng: GaussianSource,
+    *,
+    sigma: float,
+    secret_lo: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray]:
-    """Shamir shares of a 1-D ``secret`` as double-doubles, shape (n, k) each.
+    """Shamir shares of a 1-D ``secret`` (+ ``secret_lo``) as double-doubles, (n, k) each.
 
     The same polynomial as :func:`protocol.sharing.share` (Gaussian coefficients of std
     ``sigma``), evaluated without rounding loss: ``hi + lo`` is each share to ~1e-32.
@@ -80,9 +85,9 @@ def share_dd(
     p, e = two_prod(pow_hi[:, :, None], coeffs[None, :, :])  # (n, t, k)
     tail = pow_lo[:, :, None] * coeffs[None, :, :]
     n, k = scheme.n, secret.shape[0]
-    terms = np.concatenate(
-        [np.broadcast_to(secret, (n, 1, k)), p, e, tail], axis=1
-    )  # (n, 3t + 1, k)
+    low = np.zeros(k) if secret_lo is None else secret_lo
+    constant = np.broadcast_to(np.stack([secret, low]), (n, 2, k))
+    terms = np.concatenate([constant, p, e, tail], axis=1)  # (n, 3t + 2, k)
     return sum_rows(np.swapaxes(terms, 1, 2))
 
 
@@ -95,6 +100,13 @@ def _powers_dd(points: tuple[float, ...], degree: int) -> tuple[FloatArray, Floa
         len(points), degree
     )
     return hi, lo
+
+
+def matmul_dd(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``x @ y`` (2-D) as a double-double: exact products, compensated sums."""
+    p, e = two_prod(x[:, :, None], y[None, :, :])  # (a, b, c)
+    terms = np.concatenate([p, e], axis=1)  # (a, 2b, c)
+    return sum_rows(np.swapaxes(terms, 1, 2))
 
 
 def affine_dd(

@@ -139,6 +139,98 @@ def straight_path(
 
 
 @dataclass(frozen=True)
+class Circle:
+    """A circular keep-out region (public map)."""
+
+    center_m: tuple[float, float]
+    radius_m: float
+
+
+def plan_path(
+    start_m: tuple[float, float],
+    goal_m: tuple[float, float],
+    obstacles: tuple[Circle, ...],
+    *,
+    clearance_m: float,
+    cruise_speed_m_s: float,
+    corners: int = 24,
+) -> Path:
+    """Shortest polyline from start to goal whose every point keeps ``clearance_m`` from
+    each obstacle's edge (the formation radius plus a margin, so the rigid formation clears).
+
+    A visibility graph over points on the inflated circles (placed on the circumscribed
+    polygon, so chords between neighbours stay outside), searched with Dijkstra. Where no
+    such path exists (an inflated obstacle covers the start or the goal, or they block every
+    way), the clearance is halved until one does: the safety filter handles the rest.
+    """
+    inflate = clearance_m
+    while True:
+        path = _visibility_path(start_m, goal_m, obstacles, inflate, corners)
+        if path is not None:
+            return Path(path, cruise_speed_m_s)
+        if inflate < 1e-3:
+            return straight_path(start_m, goal_m, cruise_speed_m_s=cruise_speed_m_s)
+        inflate /= 2
+
+
+def _visibility_path(
+    start_m: tuple[float, float],
+    goal_m: tuple[float, float],
+    obstacles: tuple[Circle, ...],
+    inflate: float,
+    corners: int,
+) -> FloatArray | None:
+    radii = [o.radius_m + inflate for o in obstacles]
+    centres = [np.asarray(o.center_m, dtype=np.float64) for o in obstacles]
+    ends = [np.asarray(start_m, dtype=np.float64), np.asarray(goal_m, dtype=np.float64)]
+    if any(np.linalg.norm(e - c) < r for e in ends for c, r in zip(centres, radii, strict=True)):
+        return None
+    angles = 2 * np.pi * np.arange(corners) / corners
+    ring = np.stack([np.cos(angles), np.sin(angles)], axis=1) / np.cos(np.pi / corners)
+    nodes = ends + [
+        c + r * 1.001 * ring[k] for c, r in zip(centres, radii, strict=True) for k in range(corners)
+    ]
+    nodes = [p for i, p in enumerate(nodes) if i < 2 or _outside(p, centres, radii)]
+    count = len(nodes)
+    dist = np.full(count, np.inf)
+    prev = np.full(count, -1)
+    dist[0] = 0.0
+    done = np.zeros(count, dtype=bool)
+    for _ in range(count):
+        u = int(np.argmin(np.where(done, np.inf, dist)))
+        if not np.isfinite(dist[u]) or u == 1:
+            break
+        done[u] = True
+        for v in range(count):
+            if done[v] or not _clear(nodes[u], nodes[v], centres, radii):
+                continue
+            alt = dist[u] + float(np.linalg.norm(nodes[v] - nodes[u]))
+            if alt < dist[v]:
+                dist[v], prev[v] = alt, u
+    if not np.isfinite(dist[1]):
+        return None
+    order = [1]
+    while order[-1] != 0:
+        order.append(int(prev[order[-1]]))
+    return np.array([nodes[i] for i in reversed(order)])
+
+
+def _outside(p: FloatArray, centres: list[FloatArray], radii: list[float]) -> bool:
+    return all(np.linalg.norm(p - c) >= r for c, r in zip(centres, radii, strict=True))
+
+
+def _clear(a: FloatArray, b: FloatArray, centres: list[FloatArray], radii: list[float]) -> bool:
+    """True when segment ab stays outside every circle (within a hair)."""
+    ab = b - a
+    length2 = float(ab @ ab)
+    for c, r in zip(centres, radii, strict=True):
+        s = 0.0 if length2 == 0 else float(np.clip((c - a) @ ab / length2, 0.0, 1.0))
+        if np.linalg.norm(a + s * ab - c) < r * (1 - 1e-9):
+            return False
+    return True
+
+
+@dataclass(frozen=True)
 class Fallback:
     """The agent's local controller: decoupled LQR on its own reference (public gains).
 

@@ -29,7 +29,7 @@ from protocol.sharing import share
 from protocol.simulation import decode_output
 from protocol.wire import Payload, expect_array
 from services.config import Config, formation_of
-from services.mission import fallback_of, plan_of
+from services.mission import fallback_of, plan_of, safety_of
 from services.node import Node, parse_ready, ready_key
 from services.topics import agent_name, party_of, server_name
 from services.vehicles import SimVehicle, Vehicle
@@ -71,6 +71,7 @@ class Agent:
         self.formation = formation_of(cfg)
         self.plan = plan_of(cfg)
         self.fallback = fallback_of(cfg)
+        self.safety = safety_of(cfg)
         self.scheme = cfg.protocol.scheme()
         self.rng = ChaChaGaussian(os.urandom(32))
         self.steps = cfg.mission.steps
@@ -84,6 +85,7 @@ class Agent:
         self.live_servers: set[int] = set()
         self.ready: dict[str, int] = {}
         self.records: list[dict[str, Any]] = []
+        self.model_payloads: dict[str, Payload] | None = None
         self.wrong_servers: set[int] = set()
 
     def initial_state(self) -> FloatArray:
@@ -172,21 +174,29 @@ class Agent:
         return t0
 
     def send_model(self) -> None:
-        """Share this agent's model (the owner also shares the formation weights)."""
-        model = self.formation_model_parts()
-        scales = Scales.nominal(self.formation)
-        ratio = self.cfg.protocol.share_ratio
-        shares = {
-            name: share(
-                value, self.scheme, self.rng, sigma=ratio * scales["q" if name == "pf" else name]
-            )
-            for name, value in model.items()
-        }
-        payloads = {
-            server_name(j): Payload(arrays={k: v[j] for k, v in shares.items()})
-            for j in range(self.cfg.protocol.servers)
-        }
-        data = self.node.endpoint.seal("control", step=0, round=0, payloads=payloads)
+        """Share this agent's model (the owner also shares the formation weights).
+
+        The sharing is made once: a resend must carry the *same* shares, or servers that
+        missed the first copy would hold shares of a different polynomial than the rest.
+        """
+        if self.model_payloads is None:
+            model = self.formation_model_parts()
+            scales = Scales.nominal(self.formation)
+            ratio = self.cfg.protocol.share_ratio
+            shares = {
+                name: share(
+                    value,
+                    self.scheme,
+                    self.rng,
+                    sigma=ratio * scales["q" if name == "pf" else name],
+                )
+                for name, value in model.items()
+            }
+            self.model_payloads = {
+                server_name(j): Payload(arrays={k: v[j] for k, v in shares.items()})
+                for j in range(self.cfg.protocol.servers)
+            }
+        data = self.node.endpoint.seal("control", step=0, round=0, payloads=self.model_payloads)
         self.node.send(self.node.topics.inputs(self.node.name), data)
 
     def formation_model_parts(self) -> dict[str, FloatArray]:
@@ -301,8 +311,9 @@ class Agent:
                 )
             )
             latency_ms = (time.monotonic() - sent) * 1e3
-            u = np.clip(decision.u, -cfg.control.accel_limit_m_s2, cfg.control.accel_limit_m_s2)
-            self.record(step, t_s, state, u, decision, latency_ms, up)
+            filtered = self.safety.filter(state, decision.u)
+            u = filtered.accel_m_s2
+            self.record(step, t_s, state, u, decision, latency_ms, up, filtered.status)
             state = await self.vehicle.fly(u, dt)
             if step % 10 == 0:
                 self.publish_status(step, latency_ms)
@@ -330,6 +341,7 @@ class Agent:
         d: Decision,
         latency_ms: float,
         up: bool,
+        safety: str,
     ) -> None:
         self.records.append(
             {
@@ -343,6 +355,7 @@ class Agent:
                 "shares": d.shares,
                 "latency_ms": latency_ms,
                 "link_up": up,
+                "safety": safety,
             }
         )
 

@@ -46,8 +46,10 @@ FloatArray = NDArray[np.float64]
 #: Steps of zero masks dealt per round program.
 MASK_BLOCK = 64
 #: Triples are made in batches of at most this many bytes of shares per recipient.
-TRIPLE_CHUNK_BYTES = 128 * 1024
+TRIPLE_CHUNK_BYTES = 96 * 1024  # x2 for the double-double re-sharing round
 TRIPLE_CHUNK_COUNT = 30  # two arrays each, within the codec's 64 arrays a message
+#: How long a server waits for every other server to be up before its setup.
+LIVE_VIEW_GRACE_S = 20.0
 #: Round deadline of setup programs (servers finish loading seconds apart).
 SETUP_ROUND_TIMEOUT_S = 60.0
 
@@ -169,6 +171,12 @@ class Server:
             return
         await self.model_ready.wait()
         self.node.log("model_received")
+        # Canonical dealer and combiner sets come from the live view; start from a full
+        # one so every server picks the same sets (a server that never came up is left out
+        # by all of them once the grace time has passed).
+        deadline = time.monotonic() + LIVE_VIEW_GRACE_S
+        while len(self.live_servers) < self.n and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
         if self.cfg.protocol.riccati == "cached":
             self.gain_share = await self.compute_gains(0, setup=True)
         elif self.cfg.protocol.mult == "beaver":
@@ -185,7 +193,6 @@ class Server:
             self.live_servers.add(party)
         else:
             self.live_servers.discard(party)
-        self.ctx.live = frozenset(self.live_servers)
         self.emit(self.machine.set_live(self.live_servers))
         self.node.log("liveliness", server=node, alive=alive, live=len(self.live_servers))
 
@@ -256,7 +263,12 @@ class Server:
             self.emit(self.machine.poll(now=time.monotonic()))
 
     async def compute_gains(self, step: int, *, setup: bool = False) -> FloatArray:
-        """The Riccati recursion on shares; returns this server's share of G."""
+        """The Riccati recursion on shares; returns this server's share of G.
+
+        The live view that picks canonical sets is frozen for the whole computation, so a
+        liveliness change noticed at slightly different moments cannot split the servers.
+        """
+        self.ctx.live = frozenset(self.live_servers)
         model = self.joint_model()
         if self.cfg.protocol.mult == "beaver":
             batch = self.triple_batches.pop(step, None)
@@ -301,6 +313,7 @@ class Server:
         await self.mask_deals[block]
 
     async def _deal_masks(self, block: int, setup: bool) -> FloatArray:
+        self.ctx.live = frozenset(self.live_servers)
         degree = 2 * self.cfg.protocol.threshold
         scale = zero_mask_scale(self.settings, self.scales)
         program = deal_zero(self.ctx, (MASK_BLOCK, INPUT * self.agents), degree=degree, scale=scale)
