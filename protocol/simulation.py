@@ -57,7 +57,6 @@ class Stats:
 
     messages: int = 0
     bytes: int = 0
-    rounds: int = 0
     anomalies: list[Any] = field(default_factory=list)
 
 
