@@ -31,7 +31,7 @@ from protocol.wire import Payload, expect_array
 from services.config import Config, formation_of
 from services.mission import fallback_of, plan_of, safety_of
 from services.node import Node, parse_ready, ready_key
-from services.topics import agent_name, party_of, server_name
+from services.topics import agent_name, server_name, server_party
 from services.vehicles import SimVehicle, Vehicle
 
 FloatArray = NDArray[np.float64]
@@ -118,9 +118,9 @@ class Agent:
             node.close()
 
     def on_liveliness(self, key: str, alive: bool) -> None:
-        name = key.rsplit("/", 1)[-1]
-        if name.startswith("server-"):
-            (self.live_servers.add if alive else self.live_servers.discard)(party_of(name))
+        party = server_party(key.rsplit("/", 1)[-1], self.cfg.protocol.servers)
+        if party is not None:
+            (self.live_servers.add if alive else self.live_servers.discard)(party)
 
     def on_ready(self, key: str, alive: bool) -> None:
         parsed = parse_ready(key)

@@ -39,7 +39,7 @@ from protocol.wire import Payload, expect_array, expect_meta
 from services.config import Config, formation_of
 from services.mission import fallback_of, plan_of, public_gain
 from services.node import Node, ready_key
-from services.topics import AGENT_BASE, agent_name, node_of, party_of, server_name
+from services.topics import AGENT_BASE, agent_name, node_of, server_name, server_party
 
 FloatArray = NDArray[np.float64]
 
@@ -185,10 +185,10 @@ class Server:
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         """Track which servers are up; rounds stop waiting for the dead."""
-        node = key.rsplit("/", 1)[-1]
-        if not node.startswith("server-"):
+        party = server_party(key.rsplit("/", 1)[-1], self.n)
+        if party is None:
             return
-        party = party_of(node)
+        node = server_name(party)
         if alive:
             self.live_servers.add(party)
         else:

@@ -41,6 +41,18 @@ def node_of(party: int) -> str:
     return agent_name(party - AGENT_BASE) if party >= AGENT_BASE else server_name(party)
 
 
+def server_party(node: str, servers: int) -> int | None:
+    """Party id of a server name from a liveliness key, or None for anything else.
+
+    Liveliness tokens are not authenticated (Zenoh ACLs are the deploy-time guard), so a
+    malformed or out-of-range name from an outsider is ignored rather than trusted.
+    """
+    role, _, index = node.partition("-")
+    if role != "server" or not index.isdigit() or not 0 <= int(index) < servers:
+        return None
+    return int(index)
+
+
 @dataclass(frozen=True)
 class Topics:
     """Key expressions of one mission."""
