@@ -109,6 +109,59 @@ def leakage(cfg: Config, steps: int) -> dict[str, dict[str, float]]:
     return ledger.report()
 
 
+def flight(cfg: Config, trajectory_csv: Path) -> dict[str, Any]:
+    """Formation and safety figures from the true states in ``trajectories.csv`` alone.
+
+    Formation error is ``||p_i - p_i_ref||`` over all agents and steps outside the
+    communication-failure window; shape error is the same around the actual centroid with the
+    slots' shape (centroid-relative), which ignores a common offset of the whole team.
+    """
+    with open(trajectory_csv, newline="") as f:
+        rows = [[float(v) for v in r] for r in list(csv.reader(f))[1:]]
+    data = np.array(rows).reshape(-1, cfg.mission.agents, len(TRAJECTORY_HEADER))
+    t = data[:, 0, 0]
+    pos = data[:, :, 2:4]
+    plan = plan_of(cfg)
+    refs = plan.agent_refs(t)[:, :, :2]
+    window = cfg.mission.failure_window_s
+    outside = (
+        np.ones(t.shape, dtype=bool) if window is None else ~((t >= window[0]) & (t < window[1]))
+    )
+    error = np.linalg.norm(pos - refs, axis=2)[outside]
+    slots = plan.slot_offsets() - plan.slot_offsets().mean(axis=0)
+    shape = np.linalg.norm(pos - pos.mean(axis=1, keepdims=True) - slots[None], axis=2)[outside]
+    n = cfg.mission.agents
+    pairs = [
+        np.linalg.norm(pos[:, i] - pos[:, j], axis=1) for i in range(n) for j in range(i + 1, n)
+    ]
+    min_pair = float(np.min(pairs)) if pairs else None
+    clearance = [
+        np.linalg.norm(pos - np.array(o.center_m), axis=2) - o.radius_m
+        for o in cfg.mission.obstacles
+    ]
+    min_clearance = float(np.min(clearance)) if clearance else None
+    collisions = sum(
+        int(
+            np.sum(
+                np.diff(np.concatenate([[0], d < cfg.control.min_separation_m, [0]]).astype(int))
+                == 1
+            )
+        )
+        for d in pairs
+    )
+    incursions = sum(int(np.sum(c < 0)) for c in clearance)
+    goal = np.asarray(cfg.mission.goal_m)
+    return {
+        "formation_error_rms_m": float(np.sqrt(np.mean(error**2))),
+        "formation_error_max_m": float(np.max(error)),
+        "shape_error_rms_m": float(np.sqrt(np.mean(shape**2))),
+        "min_pair_distance_m": min_pair,
+        "min_obstacle_clearance_m": min_clearance,
+        "collisions": collisions + incursions,
+        "reached_goal": bool(np.linalg.norm(pos[-1].mean(axis=0) - goal) < 0.5),
+    }
+
+
 def _percentile(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
@@ -116,7 +169,7 @@ def _percentile(values: list[float], q: float) -> float | None:
 def compute(cfg: Config, out: Path) -> dict[str, Any]:
     """Every metric of the run in ``out``; also writes ``trajectories.csv``."""
     steps = load_steps(out, cfg.mission.agents)
-    write_trajectories(out, steps)
+    trajectory_csv = write_trajectories(out, steps)
     nodes = {p.stem: json.loads(p.read_text()) for p in (out / "nodes").glob("*.json")}
     latencies = [r["latency_ms"] for recs in steps for r in recs if r["secure"] is not None]
     misses = sum(1 for recs in steps for r in recs if r["link_up"] and r["secure"] is None)
@@ -151,6 +204,7 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
         "leakage_bits_per_scalar": leakage(cfg, n_steps),
         "faults": faults,
         "servers_flagged": wrong,
+        **flight(cfg, trajectory_csv),
     }
 
 

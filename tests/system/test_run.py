@@ -6,6 +6,7 @@ server crashes). Run one system test at a time on a small machine.
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import struct
@@ -88,6 +89,32 @@ def test_mission_completes(mission: Finished) -> None:
     assert header == TRAJECTORY_HEADER
     assert len(rows) == SHORT_STEPS * AGENTS
     assert Counter(int(r[1]) for r in rows) == dict.fromkeys(range(AGENTS), SHORT_STEPS)
+
+
+def test_flight_metrics_agree_with_trajectories(mission: Finished) -> None:
+    """metrics.json's separation and clearance match a plain recomputation from the CSV."""
+    _, rows = read_trajectories(mission.out)
+    by_time: dict[str, dict[int, tuple[float, float]]] = {}
+    for r in rows:
+        by_time.setdefault(r[0], {})[int(r[1])] = (float(r[2]), float(r[3]))
+    pair = min(
+        math.dist(ps[i], ps[j])
+        for ps in by_time.values()
+        for i in range(AGENTS)
+        for j in range(i + 1, AGENTS)
+    )
+    obstacles = [((8.0, 5.0), 3.0), ((18.0, 7.0), 3.0)]  # scenarios/paper.toml
+    clearance = min(
+        math.dist(p, c) - radius
+        for ps in by_time.values()
+        for p in ps.values()
+        for c, radius in obstacles
+    )
+    m = mission.metrics
+    assert m["min_pair_distance_m"] == pytest.approx(pair, abs=1e-9)
+    assert m["min_obstacle_clearance_m"] == pytest.approx(clearance, abs=1e-9)
+    assert m["collisions"] == 0
+    assert m["min_pair_distance_m"] >= 0.8
 
 
 def test_no_process_left_behind(mission: Finished) -> None:
