@@ -251,6 +251,10 @@ class Scales:
         m_max = margin * seen.pop("m_max")
         return cls(tuple(sorted(seen.items())), m_max=m_max, m_min=formation.effort_weight)
 
+    def model_sigma(self, name: str, share_ratio: float) -> float:
+        """Coefficient std for sharing model matrix ``name`` (a, b, q, r, pf; P_f is Q-sized)."""
+        return share_ratio * self["q" if name == "pf" else name]
+
     def newton_iterations(self, tolerance: float = 1e-15) -> int:
         """Cold-start Newton iterations for ``||I - M X|| <= tolerance``."""
         contraction = 1.0 - self.m_min / self.m_max

@@ -56,14 +56,19 @@ class Path:
         """Arc length of the polyline."""
         return float(np.sum(np.linalg.norm(np.diff(self.waypoints_m, axis=0), axis=1)))
 
-    def _profile(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Arc length and speed along the path at times ``t_s``."""
+    def _phases(self) -> tuple[float, float, float]:
+        """(ramp time, cruise time, peak speed) of the trapezoidal profile."""
         length, v, a = self.length_m, self.cruise_speed_m_s, self.accel_m_s2
         ramp = v / a
         if a * ramp**2 > length:  # never reaches cruise speed: triangular profile
             ramp = float(np.sqrt(length / a))
             v = a * ramp
-        cruise = (length - a * ramp**2) / v
+        return ramp, (length - a * ramp**2) / v, v
+
+    def _profile(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Arc length and speed along the path at times ``t_s``."""
+        length, a = self.length_m, self.accel_m_s2
+        ramp, cruise, v = self._phases()
         t = np.clip(t_s, 0.0, 2 * ramp + cruise)
         s = np.where(
             t < ramp,
@@ -82,11 +87,8 @@ class Path:
     @property
     def duration_s(self) -> float:
         """Time to reach the goal."""
-        v, a = self.cruise_speed_m_s, self.accel_m_s2
-        ramp = v / a
-        if a * ramp**2 > self.length_m:
-            return 2 * float(np.sqrt(self.length_m / a))
-        return 2 * ramp + (self.length_m - a * ramp**2) / v
+        ramp, cruise, _ = self._phases()
+        return 2 * ramp + cruise
 
     def centre(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Centre position (T, 2) and velocity (T, 2) at times ``t_s`` (T,)."""

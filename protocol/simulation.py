@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -206,7 +207,7 @@ class EncryptedLQR:
                 getattr(self.model, name),
                 self.scheme,
                 self._owner_rng,
-                sigma=ratio * self.scales["q" if name == "pf" else name],
+                sigma=self.scales.model_sigma(name, ratio),
             )
             for name in ("a", "b", "q", "r", "pf")
         }
@@ -221,7 +222,7 @@ class EncryptedLQR:
             return 0
         shapes = gain_triple_shapes(self.formation, self.settings.noise, self.scales)
         made = self.bus.run(
-            "triples", self.steps, lambda j: generate_triples(self.contexts[j], shapes)
+            "triples", self.steps, lambda j: generate_triples(self.contexts[j], list(shapes))
         )
         for j, triples in made.items():
             self.contexts[j].triples.extend(triples)
@@ -324,16 +325,18 @@ def zero_mask_scale(settings: Settings, scales: Scales) -> float:
     return settings.noise.share_ratio * scales["g"] * settings.state_sigma
 
 
+@lru_cache(maxsize=16)
 def gain_triple_shapes(
     formation: Formation, noise: Noise, scales: Scales
-) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
+) -> tuple[tuple[tuple[int, ...], tuple[int, ...]], ...]:
     """Factor shapes of every triple one :func:`secure_gains` run consumes, in order.
 
     Found by running the program once on a single plaintext server (n = 1, t = 0), where
-    every round completes at once and the context records what it consumed.
+    every round completes at once and the context records what it consumed; cached, since
+    the per-step schedule asks for it every step.
     """
     solo = Context(0, Scheme((1.0,), 0), SeededGaussian(0), noise)
     model = formation_model(formation)
     bus = Bus([Machine(0, 1)])
     bus.run("dry", 0, lambda j: secure_gains(solo, "beaver", model, formation.horizon, scales))
-    return list(solo.consumed)
+    return tuple(solo.consumed)

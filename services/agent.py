@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.control import INPUT, Scales
+from protocol.control import INPUT, Scales, agent_dynamics, formation_model
 from protocol.errors import ReconstructionError, RemoteError, SwarmshareError
 from protocol.exact import share_dd
 from protocol.rng import ChaChaGaussian
@@ -188,7 +188,7 @@ class Agent:
                     value,
                     self.scheme,
                     self.rng,
-                    sigma=ratio * scales["q" if name == "pf" else name],
+                    sigma=scales.model_sigma(name, ratio),
                 )
                 for name, value in model.items()
             }
@@ -201,8 +201,6 @@ class Agent:
 
     def formation_model_parts(self) -> dict[str, FloatArray]:
         """This agent's A_i, B_i, and for the owner the joint weights."""
-        from protocol.control import agent_dynamics, formation_model
-
         a, b = agent_dynamics(self.cfg.mission.dt_s)
         parts = {"a": a, "b": b}
         if self.i == self.cfg.mission.owner:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import asyncio
 import os
 import time
-from collections.abc import Generator
+from collections.abc import Generator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -486,7 +486,7 @@ class Server:
 
 
 def _chunks(
-    shapes: list[tuple[tuple[int, ...], tuple[int, ...]]], budget: int
+    shapes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]], budget: int
 ) -> list[list[tuple[tuple[int, ...], tuple[int, ...]]]]:
     """Split triple shapes into batches that fit ``budget`` bytes per recipient and the
     codec's array count."""
