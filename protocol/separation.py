@@ -18,8 +18,10 @@ three sigma; what it still says about the distance is bounded in
 While alerted, i also gets a *bearing*: ``sigma_b (q_j - q_i)`` with ``sigma_b > 0`` secret, so
 a direction without a distance. Agent j grants it: it shares ``c = alert_ji sigma_b`` (0 when
 not alerted), the servers multiply ``[c] [q_j - q_i]`` locally and add j's zero mask. The
-grant uses j's alert from the previous step, which is i's too (same ``s``), so a bearing
-arrives one step after the alert. An agent cannot grant itself bearings; two agents that
+grant uses j's alert from the previous step, so a bearing arrives one step after the alert.
+j's alert tests ``s`` against the radius *i* put in its contribution: an agent that needs
+longer to stop asks for a wider radius and so gets its bearings earlier (with the default
+radius both alerts of a pair agree). An agent cannot grant itself bearings; two agents that
 collude already know both positions.
 
 Everything here is pure: shares in, shares out, randomness injected.
@@ -126,6 +128,7 @@ def contribution(
     grants: BoolArray,
     scheme: Scheme,
     rng: GaussianSource,
+    radius_m: float | None = None,
 ) -> dict[str, FloatArray]:
     """Agent ``index``'s separation shares for one step.
 
@@ -137,6 +140,11 @@ def contribution(
         The public anchor (2,) of this step.
     grants:
         (N,) which partners may have a bearing this step (this agent's alerts of last step).
+    radius_m:
+        The radius the partners' alerts test this agent against (default
+        ``sep.alert_radius_m``). Since a partner's alert grants this agent its bearing, an
+        agent that needs longer to stop (a fast one) asks with a larger radius to get its
+        bearings earlier; the partner learns only the alert bit, not the radius.
 
     Returns
     -------
@@ -144,6 +152,9 @@ def contribution(
     the agent itself are zero sharings, computed but never used.
     """
     n, t, ratio = sep.agents, sep.taus, sep.noise_ratio
+    radius = sep.alert_radius_m if radius_m is None else radius_m
+    if not np.isfinite(radius) or radius < sep.alert_radius_m:
+        raise SchemeError(f"radius_m must be at least {sep.alert_radius_m!r}, got {radius!r}")
     q = sep.predicted(x, anchor_m)  # (T, 2)
     sq = np.sum(q**2, axis=1)
     rho = _mask(rng, (n, t), sep.mask_log_std)
@@ -157,7 +168,7 @@ def contribution(
         "sq": (sq, np.full(t, ratio * pos2)),
         "rho": (rho, ratio * rho),
         "rho_q": (rho[..., None] * q, ratio * POSITION_SCALE_M * rho[..., None] * np.ones(2)),
-        "rho_c": (rho * (sq - sep.alert_radius_m**2), ratio * pos2 * rho),
+        "rho_c": (rho * (sq - radius**2), ratio * pos2 * rho),
         "grant": (grant, ratio * bearing_scale),
     }
     zeros = {

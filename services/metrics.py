@@ -471,8 +471,7 @@ def flight(cfg: Config, trajectory_csv: Path) -> dict[str, Any]:
     plan = plan_of(cfg)
     goals = plan.agent_refs(max(p.duration_s for p in plan.paths))[0, :, :2]
     reached = all(
-        np.linalg.norm(pos[-1, g].mean(axis=0) - goals[g].mean(axis=0)) < 0.5
-        for g in plan.groups()
+        np.linalg.norm(pos[-1, g].mean(axis=0) - goals[g].mean(axis=0)) < 0.5 for g in plan.groups()
     )
     return {
         "formation_error_rms_m": float(np.sqrt(np.mean(error**2))),

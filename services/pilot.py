@@ -56,6 +56,8 @@ class Decision:
     wrong: tuple[int, ...]
     shares: int
     reading: Reading | None = None
+    bearings: FloatArray | None = None  # (N, 2) what the safety filter obeys: read or held
+    held: bool = False  # the bearings are the last ones read, the test being unreadable
 
 
 class Pilot:
@@ -75,6 +77,7 @@ class Pilot:
         self.degree = cfg.protocol.threshold * (2 if cfg.protocol.privacy == "model" else 1)
         self.alerts = np.zeros(cfg.mission.agents, dtype=bool)  # last step's, = next grants
         self.wrong_servers: set[int] = set()
+        self.last_bearings = np.zeros((cfg.mission.agents, 2))  # last read, held when unread
 
     def initial_state(self) -> FloatArray:
         """Where this agent starts (:func:`services.mission.start_state`)."""
@@ -107,15 +110,36 @@ class Pilot:
                 self.alerts,
                 self.scheme,
                 self.rng,
+                radius_m=self.safety.alert_radius(
+                    x, self.separation.alert_radius_m, self.cfg.control.min_separation_m
+                ),
             )
             for j, arrays in enumerate(per_server):
                 arrays.update({f"sep_{k}": v[j] for k, v in parts.items()})
         return per_server
 
     def offline(self, step: int, x: FloatArray) -> Decision:
-        """The local fallback (no answer from the servers); separation is unknown."""
+        """The local fallback (no answer from the servers); separation is unknown, so the
+        last bearings are held (:meth:`obeyed`)."""
         self.alerts[:] = False
-        return Decision(self.fallback.control(x, self.own_refs(step)), None, None, (), 0)
+        bearings, held = self.obeyed(None)
+        return Decision(
+            self.fallback.control(x, self.own_refs(step)), None, None, (), 0, None, bearings, held
+        )
+
+    def obeyed(self, reading: Reading | None) -> tuple[FloatArray | None, bool]:
+        """The bearings to obey this step and whether they are held ones: the reading's, or
+        without one (too few answers, a link cut) the last ones read, until the test is read
+        again. Stale, they still keep the agent from closing in on the partners it was
+        alerted about, where the alternative is no separation constraint at all."""
+        if self.separation is None:
+            return None, False
+        if reading is not None:
+            self.last_bearings = reading.bearings
+            return reading.bearings, False
+        if not self.last_bearings.any():
+            return None, False
+        return self.last_bearings, True
 
     def decide(self, step: int, x: FloatArray, answers: dict[int, Answer]) -> Decision:
         """The secure control from the largest consistent group of answers (same basis,
@@ -136,15 +160,25 @@ class Pilot:
             return self.offline(step, x)
         basis, servers = max(groups.items(), key=lambda kv: (len(kv[1]), kv[0]))
         reading = self.read_separation({p: answers[p] for p in servers})
+        bearings, held = self.obeyed(reading)
         try:
             decoded = decode_output(
                 {p: answers[p].u for p in servers}, self.scheme, degree=self.degree
             )
         except ReconstructionError:
-            fallback = self.offline(step, x)
-            return Decision(fallback.u, None, basis, (), len(servers), reading)
+            u = self.fallback.control(x, self.own_refs(step))
+            return Decision(u, None, basis, (), len(servers), reading, bearings, held)
         self.wrong_servers.update(decoded.wrong)
-        return Decision(decoded.value, decoded.value, basis, decoded.wrong, len(servers), reading)
+        return Decision(
+            decoded.value,
+            decoded.value,
+            basis,
+            decoded.wrong,
+            len(servers),
+            reading,
+            bearings,
+            held,
+        )
 
     def read_separation(self, answers: dict[int, Answer]) -> Reading | None:
         """Alerts and bearings, or None (and no alerts) without enough valid shares."""
@@ -177,8 +211,8 @@ class Pilot:
     def safe(self, x: FloatArray, decision: Decision) -> Filtered:
         """The safety filter's acceleration for the decided control and bearings."""
         bearings = None
-        if decision.reading is not None:
-            rows = decision.reading.bearings
+        if decision.bearings is not None:
+            rows = decision.bearings
             bearings = rows[np.linalg.norm(rows, axis=1) > 0]
         return self.safety.filter(x, decision.u, bearings)
 
@@ -209,6 +243,9 @@ def record(
         if reading is None
         else np.flatnonzero(np.linalg.norm(reading.bearings, axis=1) > 0).tolist(),
         "separation_read": reading is not None,
+        "held_bearings": np.flatnonzero(np.linalg.norm(d.bearings, axis=1) > 0).tolist()
+        if d.held and d.bearings is not None
+        else [],
         "latency_ms": latency_ms,
         "link_up": up,
         "safety": safety,

@@ -5,10 +5,12 @@ the secure control, subject to the per-axis acceleration limit, the speed limit 
 inscribed in the speed circle) and the public obstacles' keep-out, linearised as half-planes
 facing the agent, over the prediction, and the separation bearings (SPEC §7): towards an
 alerted partner the agent may not close in (it brakes its approach to a standstill), and it
-sidesteps to its right so two agents meeting head-on pass instead of blocking. Each agent keeps
-one warm-started solver per number of bearings (sparsity fixed; only vectors and matrix
-values change). If the QP is infeasible or the solver
-fails, the filter brakes as hard as the limits allow.
+sidesteps to its right so two agents meeting head-on pass instead of blocking. It sheds
+approach speed at nearly the full acceleration limit, and where that cannot be met towards
+partners on several sides at once, at gentler rates (:data:`SHED`). Each agent keeps one
+warm-started solver per number of bearings (sparsity fixed; only vectors and matrix values
+change). If the QP is still infeasible or the solver fails, the filter brakes as hard as the
+limits allow.
 """
 
 from __future__ import annotations
@@ -36,9 +38,12 @@ BEARING_STEPS = 5
 #: back-off speed would be infeasible between two partners on opposite sides.
 SIDESTEP_M_S2 = 0.5
 REPEL_M_S2 = 0.5
-#: Fraction of the acceleration limit an alerted agent must shed its approach speed with
-#: (the rest leaves room for several bearings and obstacles at once).
-SHED = 0.6
+#: Fractions of the acceleration limit an alerted agent sheds its approach speed with, tried
+#: in turn: the first leaves room for the sidestep, the later ones for several bearings and
+#: obstacles at once.
+SHED = (0.9, 0.6, 0.3)
+#: Spare distance (m) in the speed-dependent separation radius (:meth:`SafetyFilter.alert_radius`).
+RADIUS_MARGIN_M = 0.2
 
 
 @dataclass(frozen=True)
@@ -130,9 +135,10 @@ class SafetyFilter:
         return self._solvers[bearings]
 
     def _constraint_rows(
-        self, state: FloatArray, bearings: FloatArray
+        self, state: FloatArray, bearings: FloatArray, shed: float = SHED[0]
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Dense A, l, u for the current state and bearings (fixed row layout)."""
+        """Dense A, l, u for the current state and bearings (fixed row layout), shedding
+        approach speed at ``shed`` times the acceleration limit."""
         n, pos, vel = 2 * self.h, state[:2], state[2:]
         ahead = np.arange(1, self.h + 1) * self.dt  # time of each predicted step
         speed_face = self.limits.speed_m_s * np.cos(np.pi / _FACES)
@@ -150,8 +156,8 @@ class SafetyFilter:
         steps = self._bearing_steps
         for e in bearings:
             closing = float(e @ vel)
-            # v_{k+1} . e <= max(0, closing speed shed at SHED times the limit)
-            bound = np.maximum(0.0, closing - SHED * self.limits.accel_m_s2 * ahead[:steps])
+            # v_{k+1} . e <= max(0, closing speed shed at `shed` times the limit)
+            bound = np.maximum(0.0, closing - shed * self.limits.accel_m_s2 * ahead[:steps])
             blocks.append(np.einsum("d,kdn->kn", e, self._vel_map[:steps]))
             lower.append(np.full(steps, -_INF))
             upper.append(bound - closing)
@@ -196,14 +202,23 @@ class SafetyFilter:
             if np.all(values >= lower - 1e-9) and np.all(values <= upper + 1e-9):
                 return Filtered(np.asarray(desired_m_s2, dtype=np.float64), "secure")
         solver, rows, cols = self._solver_for(len(units))
-        solver.update(q=q, l=lower, u=upper, Ax=a_mat[rows, cols])
-        result = solver.solve(raise_error=False)
-        solved = result.info.status in ("solved", "solved inaccurate") or (
-            # slow convergence, not infeasibility: take it when it violates nothing noticeably
-            result.info.status == "maximum iterations reached"
-            and result.info.prim_res < MAX_VIOLATION
-        )
-        if not solved or result.x is None:
+        for shed in SHED if len(units) else SHED[:1]:
+            if shed != SHED[0]:
+                a_mat, lower, upper = self._constraint_rows(state, units, shed)
+            solver.update(q=q, l=lower, u=upper, Ax=a_mat[rows, cols])
+            result = solver.solve(raise_error=False)
+            solved = result.x is not None and (
+                result.info.status in ("solved", "solved inaccurate")
+                # slow convergence, not infeasibility: take it when it violates nothing
+                # noticeably
+                or (
+                    result.info.status == "maximum iterations reached"
+                    and result.info.prim_res < MAX_VIOLATION
+                )
+            )
+            if solved:
+                break
+        else:
             return Filtered(self.brake(state), "braking")
         accel = np.clip(
             np.asarray(result.x[:2], dtype=np.float64),
@@ -212,6 +227,15 @@ class SafetyFilter:
         )
         changed = len(units) > 0 or not np.allclose(accel, desired_m_s2, atol=1e-4)
         return Filtered(accel, "adjusted" if changed else "secure")
+
+    def alert_radius(self, state: FloatArray, radius_m: float, min_separation_m: float) -> float:
+        """The separation radius this agent asks its partners to test it against: at least
+        ``radius_m``, and wide enough to stop short of ``min_separation_m`` from its speed at
+        the first shedding rate, after the bearing's step of lag and one of reaction, with
+        :data:`RADIUS_MARGIN_M` to spare (its partner may stop rather than give way)."""
+        speed = float(np.linalg.norm(state[2:]))
+        stop = speed**2 / (2.0 * SHED[0] * self.limits.accel_m_s2) + 2.0 * self.dt * speed
+        return max(radius_m, min_separation_m + stop + RADIUS_MARGIN_M)
 
     def brake(self, state: FloatArray) -> FloatArray:
         """Strongest deceleration within the limits (the infeasible-QP fallback)."""

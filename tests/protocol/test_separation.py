@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from protocol.errors import ReconstructionError
+from protocol.errors import ReconstructionError, SchemeError
 from protocol.rng import SeededGaussian
 from protocol.separation import (
     PairShares,
@@ -22,10 +22,25 @@ SEP = Separation(N, 1.5, (0.0, 0.5, 1.0), noise_ratio=100.0)
 ANCHOR = np.array([30.0, 10.0])
 
 
-def run_step(states: np.ndarray, grants: np.ndarray, seed: int) -> dict[int, dict[int, PairShares]]:
-    """Every server's output shares for states (N, 4) and grants[j, i] (j grants i)."""
+def run_step(
+    states: np.ndarray, grants: np.ndarray, seed: int, radii: np.ndarray | None = None
+) -> dict[int, dict[int, PairShares]]:
+    """Every server's output shares for states (N, 4) and grants[j, i] (j grants i); agent j
+    asks to be tested against ``radii[j]`` (default the public radius)."""
     rng = SeededGaussian(seed)
-    parts = {i: contribution(SEP, i, states[i], ANCHOR, grants[i], SCHEME, rng) for i in range(N)}
+    parts = {
+        i: contribution(
+            SEP,
+            i,
+            states[i],
+            ANCHOR,
+            grants[i],
+            SCHEME,
+            rng,
+            radius_m=None if radii is None else float(radii[i]),
+        )
+        for i in range(N)
+    }
     x = np.stack([share(states[i], SCHEME, rng, sigma=1000.0) for i in range(N)], axis=1)
     return {
         s: server_outputs(
@@ -35,10 +50,12 @@ def run_step(states: np.ndarray, grants: np.ndarray, seed: int) -> dict[int, dic
     }
 
 
-def plain_alerts(states: np.ndarray, i: int) -> np.ndarray:
+def plain_alerts(states: np.ndarray, i: int, radii: np.ndarray | None = None) -> np.ndarray:
+    """i's alerts: partner j is tested against the radius j asked for."""
     q = SEP.predicted(states, ANCHOR)
     d2 = np.sum((q[i][None] - q) ** 2, axis=2)
-    alerts = np.any(d2 < SEP.alert_radius_m**2, axis=1)
+    radius = np.full(N, SEP.alert_radius_m) if radii is None else radii
+    alerts = np.any(d2 < radius[:, None] ** 2, axis=1)
     alerts[i] = False
     return alerts
 
@@ -73,6 +90,34 @@ def test_alerts_and_bearings_match_plaintext() -> None:
                 else:
                     assert not reading.bearings[j].any()
     assert alerted > 20  # the random layouts did exercise both outcomes
+
+
+def test_a_partner_is_tested_against_the_radius_it_asks_for() -> None:
+    """An agent that asks for a larger radius (to stop in time from its speed) is alerted
+    about by its partners, and so granted bearings, from farther away; a smaller radius than
+    the public one is refused."""
+    gen = np.random.default_rng(3)
+    radii = np.array([1.5, 2.5, 1.5, 3.0, 1.5])
+    wider = 0
+    for trial in range(20):
+        states = random_states(gen)
+        outputs = run_step(states, np.zeros((N, N), bool), 100 + trial, radii)
+        for i in range(N):
+            reading = read(
+                SEP,
+                i,
+                {s: o[i] for s, o in outputs.items()},
+                np.ones(N, bool),
+                np.zeros(N, bool),
+                SCHEME,
+            )
+            assert np.array_equal(reading.alerts, plain_alerts(states, i, radii))
+            wider += int(np.sum(reading.alerts & ~plain_alerts(states, i)))
+    assert wider > 0  # some alerts came only from the wider radii
+    with pytest.raises(SchemeError, match="radius_m"):
+        contribution(
+            SEP, 0, states[0], ANCHOR, np.zeros(N, bool), SCHEME, SeededGaussian(0), radius_m=1.0
+        )
 
 
 def test_an_ungranted_bearing_decodes_to_nothing() -> None:

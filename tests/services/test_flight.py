@@ -73,3 +73,20 @@ def test_the_shipped_stress_scenarios_load() -> None:
     for path in stress.scenarios():
         cfg = load_config(path)
         assert cfg.mission.start_jitter_m > 0  # --seed perturbs the starts
+
+
+def test_bearings_are_held_while_the_separation_test_cannot_be_read(tmp_path: Path) -> None:
+    """Links cut while four swapping agents are alerted about each other: each keeps obeying
+    the bearings it read last for as long as it cannot read the test, and they stay apart
+    (flying the fallback with no bearings, the same cut comes to four collisions)."""
+    cfg = load_config(SWAP, {**COMPACT, "mission.failure_window_s": (5.0, 6.5)})
+    records = flight.fly(cfg, seed=3)
+    result = flight.summary(flight.write_run(cfg, tmp_path, records))
+    assert result["collisions"] == 0
+    assert result["min_pair_distance_m"] >= cfg.control.min_separation_m
+    for recs in records:
+        cut = [r for r in recs if not r["link_up"]]
+        last_read = next(r for r in reversed(recs) if r["link_up"] and r["t_s"] < 5.0)
+        assert last_read["bearings"]  # alerted when the links went down
+        assert all(r["held_bearings"] == last_read["bearings"] for r in cut)
+        assert all(r["held_bearings"] == [] for r in recs if r["link_up"])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.safety import Limits, SafetyFilter
+from services.safety import SHED, Limits, SafetyFilter
 
 OBSTACLE = ((8.0, 5.0), 3.0)
 
@@ -51,3 +51,36 @@ def test_infeasible_problem_brakes() -> None:
     out = f.filter(x, np.array([2.0, 0.0]))
     assert out.status == "braking"
     np.testing.assert_allclose(out.accel_m_s2, [-2.0, 0.0])
+
+
+def test_partners_on_several_sides_shed_at_a_gentler_rate_instead_of_braking() -> None:
+    """Approaching partners 120 degrees apart, the full shedding rate is beyond the limits;
+    the filter falls back to a gentler rate (still shedding on both), not to braking."""
+    f = SafetyFilter(Limits(2.0, 3.0, ()), 0.1)
+    x = np.array([0.0, 0.0, 0.2, 1.5])
+    bearings = np.array([[1.0, 0.0], [np.cos(2 * np.pi / 3), np.sin(2 * np.pi / 3)]])
+    out = f.filter(x, np.array([0.0, 2.0]), bearings)
+    assert out.status == "adjusted"
+    closing = bearings @ x[2:]
+    after = bearings @ (x[2:] + 0.1 * out.accel_m_s2)
+    assert np.all(after <= np.maximum(0.0, closing - SHED[-1] * 2.0 * 0.1) + 1e-4)
+
+
+@pytest.mark.parametrize("speed", [0.0, 1.0, 1.5, 2.0, 2.9])
+def test_an_agent_alerted_at_its_radius_stops_short_of_d_min(speed: float) -> None:
+    """Flying at a partner that stands still (the worst case: a partner it chased may stop),
+    an agent alerted when it crosses the radius it asked for, and bound by the bearing from
+    the step after, stops more than d_min away although its command pushes on."""
+    d_min = 0.8
+    f = SafetyFilter(Limits(2.0, 3.0, ()), 0.1)
+    partner = np.array([0.0, 0.0])
+    radius = f.alert_radius(np.array([0.0, 0.0, speed, 0.0]), 1.5, d_min)
+    assert radius >= 1.5 and (speed <= 1.0 or radius > 1.5)
+    x = np.array([-radius, 0.0, speed, 0.0])
+    closest = radius
+    for step in range(60):
+        e = (partner - x[:2]) / np.linalg.norm(partner - x[:2])
+        bearings = e[None] if step >= 1 else None  # the bearing arrives a step after the alert
+        x = _fly(x, f.filter(x, np.array([2.0, 0.0]), bearings).accel_m_s2)
+        closest = min(closest, float(np.linalg.norm(x[:2] - partner)))
+    assert closest > d_min
