@@ -6,8 +6,11 @@ any number of programs, one per ``(tag, step)``, and is the one place where roun
 phase: it buffers messages by ``(tag, step, round, sender)``, accepts early ones within a
 bounded window, keeps duplicates idempotent, flags conflicting duplicates, drops stale ones,
 and completes a round when every expected sender has answered, or at its deadline once a
-quorum has. It never reads a clock or does I/O: callers pass ``now`` and deliver the returned
-messages (h11's ``Connection``: bytes in, events out).
+quorum has. Messages can be lost: while a round waits, it asks the live senders still missing
+to send again (a :class:`Request`, at doubling intervals), and every machine keeps what it
+sent in the rounds of its window to answer such requests. It never reads a clock or does
+I/O: callers pass ``now`` and deliver the returned messages and requests (h11's
+``Connection``: bytes in, events out).
 
 Rounds are numbered by a program counter (MPyC): every server runs the same deterministic
 program, so ``(tag, step, round)`` names the same exchange everywhere without a coordinator.
@@ -62,6 +65,17 @@ class RoundMessage:
     sender: int
     recipient: int
     arrays: Arrays
+
+
+@dataclass(frozen=True)
+class Request:
+    """``sender`` asks ``recipient`` to send its contribution to one round again."""
+
+    tag: str
+    step: int
+    round: int
+    sender: int
+    recipient: int
 
 
 class Superseded(LocalError):
@@ -122,19 +136,28 @@ MAX_EARLY_BYTES = 256 * 1024 * 1024
 #: What one buffered contribution costs besides its arrays' bytes (keys, dicts), so that empty
 #: contributions cannot be buffered without bound either.
 _ENTRY_BYTES = 256
+#: Bound on the bytes of sent contributions kept for retransmission; beyond it the oldest
+#: rounds' are forgotten (a request for them goes unanswered and the round waits or fails as
+#: without retransmission).
+MAX_SENT_BYTES = 64 * 1024 * 1024
+#: A round's retransmission requests go out at doubling intervals, at most this many doublings.
+MAX_BACKOFF = 2
 
 
 @dataclass
 class Output:
-    """What a call into the machine produced: messages to deliver, events to handle."""
+    """What a call into the machine produced: messages and retransmission requests to
+    deliver, events to handle."""
 
     messages: list[RoundMessage] = field(default_factory=list)
     events: list[Event] = field(default_factory=list)
+    requests: list[Request] = field(default_factory=list)
 
     def extend(self, other: Output) -> None:
-        """Append ``other``'s messages and events."""
+        """Append ``other``'s messages, events and requests."""
         self.messages.extend(other.messages)
         self.events.extend(other.events)
+        self.requests.extend(other.requests)
 
 
 @dataclass
@@ -143,6 +166,8 @@ class _Running:
     round: int
     exchange: Exchange
     deadline: float
+    asked: float  # when the missing senders were last asked to send again (or it opened)
+    asks: int = 0  # how often they were asked (each wait doubles, up to MAX_BACKOFF times)
     received: dict[int, Arrays] = field(default_factory=dict)
     phase: Phase = Phase.WAITING
 
@@ -164,6 +189,9 @@ class Machine:
     max_early_bytes:
         Bound on the buffered early contributions (array bytes plus a small overhead each);
         beyond it an early message is dropped and reported as an ``"overflow"`` anomaly.
+    resend_after_s:
+        How long a round waits for a live sender before asking it to send again; each
+        further wait is twice the last (default: a quarter of the round timeout).
 
     Attributes
     ----------
@@ -179,13 +207,18 @@ class Machine:
         round_timeout_s: float = 0.05,
         window_steps: int = 8,
         max_early_bytes: int = MAX_EARLY_BYTES,
+        resend_after_s: float | None = None,
     ) -> None:
         self.party = party
         self.n = n
         self.round_timeout_s = round_timeout_s
         self.window_steps = window_steps
         self.max_early_bytes = max_early_bytes
+        self.resend_after_s = round_timeout_s / 4 if resend_after_s is None else resend_after_s
         self.early_bytes = 0
+        self.sent_bytes = 0
+        # what this machine sent, by (tag, step, round) and recipient, oldest first
+        self._sent: dict[tuple[str, int, int], dict[int, Arrays]] = {}
         self.live: frozenset[int] = frozenset(range(n))
         self._running: dict[tuple[str, int], _Running] = {}
         self._early: dict[tuple[str, int, int], dict[int, Arrays]] = {}
@@ -247,12 +280,40 @@ class Machine:
         return Output()
 
     def poll(self, *, now: float) -> Output:
-        """Complete or fail rounds whose deadline has passed."""
+        """Complete or fail rounds whose deadline has passed; ask the live senders a waiting
+        round still misses to send again, ``resend_after_s`` after it opened and then at
+        doubling intervals up to ``2**MAX_BACKOFF`` times that (a peer that has not started
+        yet is not asked at the full rate for long)."""
         out = Output()
         for key, run in list(self._running.items()):
-            if run.phase is Phase.WAITING and now >= run.deadline:
+            if run.phase is not Phase.WAITING:
+                continue
+            if now >= run.deadline:
                 out.extend(self._try_complete(key, now=now))
+            elif now - run.asked >= self.resend_after_s * 2 ** min(run.asks, MAX_BACKOFF):
+                run.asked, run.asks = now, run.asks + 1
+                wanted = run.exchange.senders if run.exchange.senders is not None else self.live
+                missing = (wanted & self.live) - run.received.keys() - {self.party}
+                out.requests.extend(
+                    Request(key[0], key[1], run.round, self.party, sender)
+                    for sender in sorted(missing)
+                )
         return out
+
+    def resend(self, request: Request) -> Output:
+        """This machine's contribution to ``request``'s round for its sender, sent again;
+        nothing if this machine has not reached that round (it will send it when it does) or
+        has forgotten it."""
+        arrays = self._sent.get((request.tag, request.step, request.round), {}).get(request.sender)
+        if arrays is None or request.recipient != self.party:
+            return Output()
+        return Output(
+            messages=[
+                RoundMessage(
+                    request.tag, request.step, request.round, self.party, request.sender, arrays
+                )
+            ]
+        )
 
     def phase(self, tag: str, step: int) -> Phase | None:
         """Phase of program ``(tag, step)``, or ``None`` if unknown here."""
@@ -286,15 +347,18 @@ class Machine:
                 self._close(key, failed=True)
                 out.events.append(Failed(self.party, tag, step, error))
                 return out
-            run = _Running(program, round_no, exchange, now + self._timeouts[key])
+            run = _Running(program, round_no, exchange, now + self._timeouts[key], asked=now)
             self._running[key] = run
+            sent: dict[int, Arrays] = {}
             for recipient, arrays in exchange.outgoing.items():
                 if recipient == self.party:
                     run.received[self.party] = arrays
                 else:
+                    sent[recipient] = arrays
                     out.messages.append(
                         RoundMessage(tag, step, round_no, self.party, recipient, arrays)
                     )
+            self._keep_sent((tag, step, round_no), sent)
             for sender, arrays in self._early.pop((tag, step, round_no), {}).items():
                 self.early_bytes -= _size(arrays)
                 run.received.setdefault(sender, arrays)
@@ -367,7 +431,19 @@ class Machine:
         self._finished = {k for k in self._finished if k[0] != tag or k[1] >= horizon}
         self._early = {k: v for k, v in self._early.items() if k[0] != tag or k[1] >= horizon}
         self.early_bytes = sum(_size(a) for slot in self._early.values() for a in slot.values())
+        for old in [k for k in self._sent if k[0] == tag and k[1] < horizon]:
+            self.sent_bytes -= sum(_size(a) for a in self._sent.pop(old).values())
         return out
+
+    def _keep_sent(self, key: tuple[str, int, int], sent: dict[int, Arrays]) -> None:
+        """Remember one round's sent contributions, forgetting the oldest beyond the bound."""
+        if not sent:
+            return
+        self._sent[key] = sent
+        self.sent_bytes += sum(_size(a) for a in sent.values())
+        while self.sent_bytes > MAX_SENT_BYTES and len(self._sent) > 1:
+            oldest = next(iter(self._sent))
+            self.sent_bytes -= sum(_size(a) for a in self._sent.pop(oldest).values())
 
     @staticmethod
     def _anomaly(kind: str, msg: RoundMessage) -> Anomaly:

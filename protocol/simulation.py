@@ -3,8 +3,8 @@
 :class:`Bus` runs one :class:`~protocol.rounds.Machine` per server in a single process and
 delivers their messages with optional reordering, loss and duplication (h11's
 ``ConnectionPair``). Time is simulated: each delivery advances a clock by ``latency_s``, and
-when nothing is in flight the clock jumps to the next round deadline, so timeouts fire
-without anyone sleeping.
+when nothing is in flight the clock jumps by the machines' resend interval, so requests for
+lost messages go out and timeouts fire without anyone sleeping.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from protocol.control import (
 from protocol.errors import LocalError, ReconstructionError, SchemeError
 from protocol.exact import reconstruct_dd, share_dd
 from protocol.rng import SeededGaussian
-from protocol.rounds import Failed, Finished, Machine, Output, Program, RoundMessage
+from protocol.rounds import Failed, Finished, Machine, Output, Program, Request, RoundMessage
 from protocol.sharing import (
     CONSISTENCY_RTOL,
     Decoded,
@@ -58,6 +58,7 @@ class Stats:
 
     messages: int = 0
     bytes: int = 0
+    requests: int = 0  # retransmission requests delivered
     anomalies: list[Any] = field(default_factory=list)
 
 
@@ -79,7 +80,7 @@ class Bus:
         self.now = 0.0
         self.stats = Stats()
         self._rng = np.random.default_rng(self.faults.seed)
-        self._queue: list[RoundMessage] = []
+        self._queue: list[RoundMessage | Request] = []
 
     def run(
         self, tag: str, step: int, programs: Callable[[int], Program], *, max_time_s: float = 60.0
@@ -104,7 +105,7 @@ class Bus:
             if self._queue:
                 self._deliver_one(results)
             else:
-                self.now += self.machines[0].round_timeout_s
+                self.now += self.machines[0].resend_after_s
                 for machine in live:
                     self._absorb(machine.poll(now=self.now), results)
         return results
@@ -115,15 +116,21 @@ class Bus:
         self.now += self.latency_s
         if msg.recipient in self.down or self._rng.random() < self.faults.drop:
             return
+        machine = self.machines[msg.recipient]
+        if isinstance(msg, Request):
+            self.stats.requests += 1
+            self._absorb(machine.resend(msg), results)
+            return
         copies = 2 if self._rng.random() < self.faults.duplicate else 1
         for _ in range(copies):
-            self._absorb(self.machines[msg.recipient].receive(msg, now=self.now), results)
+            self._absorb(machine.receive(msg, now=self.now), results)
 
     def _absorb(self, out: Output, results: dict[int, Any]) -> None:
         for msg in out.messages:
             self.stats.messages += 1
             self.stats.bytes += sum(np.asarray(a).nbytes for a in msg.arrays.values())
         self._queue.extend(out.messages)
+        self._queue.extend(out.requests)
         for event in out.events:
             if isinstance(event, Finished):
                 results[event.party] = event.result

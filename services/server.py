@@ -39,6 +39,7 @@ from protocol.rounds import (
     Machine,
     Output,
     Received,
+    Request,
     RoundMessage,
 )
 from protocol.separation import CONTRIBUTION, Separation, server_outputs
@@ -62,6 +63,10 @@ TRIPLE_CHUNK_COUNT = 30  # two arrays each, within the codec's 64 arrays a messa
 LIVE_VIEW_GRACE_S = 20.0
 #: Round deadline of setup programs (servers finish loading seconds apart).
 SETUP_ROUND_TIMEOUT_S = 60.0
+#: How long a round waits for a live server's message before asking it to send it again
+#: (then at doubling intervals, :class:`protocol.rounds.Machine`): a few times the ~5 ms an
+#: all-to-all round takes, so a lost message costs tens of milliseconds, not the deadline.
+ROUND_RESEND_S = 0.05
 #: How long a starting server looks for ready servers (a running mission) before its setup.
 REJOIN_PROBE_S = 1.5
 #: A rejoining server announces itself live only at a step at least this far into a block
@@ -141,7 +146,11 @@ class Server:
             index, cfg.protocol.scheme(), ChaChaGaussian(os.urandom(32)), cfg.protocol.noise()
         )
         self.machine = Machine(
-            index, self.n, round_timeout_s=cfg.timing.round_timeout_s, window_steps=64
+            index,
+            self.n,
+            round_timeout_s=cfg.timing.round_timeout_s,
+            window_steps=64,
+            resend_after_s=ROUND_RESEND_S,
         )
         self.inputs = {i: AgentInputs() for i in range(self.agents)}
         self.predicted: dict[int, Prediction] = {}
@@ -439,11 +448,17 @@ class Server:
         except RemoteError:
             self.node.counters["invalid_round"] += 1
             return
+        if payload.meta.get("request") is True:  # a retransmission request: no arrays
+            resent = self.machine.resend(Request(tag, env.step, env.round, env.sender, self.j))
+            self.node.counters["round_resent"] += len(resent.messages)
+            self.emit(resent)
+            return
         msg = RoundMessage(tag, env.step, env.round, env.sender, self.j, arrays)
         self.emit(self.machine.receive(msg, now=time.monotonic()))
 
     def emit(self, out: Output) -> None:
-        """Send the machine's messages (one batch per round) and handle its events."""
+        """Send the machine's messages and retransmission requests (one batch per round
+        each) and handle its events."""
         groups: dict[tuple[str, int, int], dict[str, Payload]] = {}
         for msg in out.messages:
             group = groups.setdefault((msg.tag, msg.step, msg.round), {})
@@ -454,10 +469,17 @@ class Server:
                     for k, v in arrays.items()
                 }
             group[server_name(msg.recipient)] = Payload(arrays=arrays, meta={"tag": msg.tag})
-        for (_, step, rnd), payloads in groups.items():
-            data = self.node.endpoint.seal("round", step=step, round=rnd, payloads=payloads)
-            self.node.send(self.node.topics.rounds(self.node.name), data)
-            self.rounds += 1
+        requests: dict[tuple[str, int, int], dict[str, Payload]] = {}
+        for req in out.requests:
+            requests.setdefault((req.tag, req.step, req.round), {})[server_name(req.recipient)] = (
+                Payload(arrays={}, meta={"tag": req.tag, "request": True})
+            )
+            self.node.counters["round_requests"] += 1
+        for batches in (groups, requests):
+            for (_, step, rnd), payloads in batches.items():
+                data = self.node.endpoint.seal("round", step=step, round=rnd, payloads=payloads)
+                self.node.send(self.node.topics.rounds(self.node.name), data)
+        self.rounds += len(groups)
         for event in out.events:
             if isinstance(event, Finished | Failed):
                 future = self.futures.pop((event.tag, event.step), None)

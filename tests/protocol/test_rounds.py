@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.errors import QuorumLost
+from protocol.errors import LocalError, QuorumLost
 from protocol.rounds import (
     Anomaly,
     Exchange,
@@ -18,6 +18,7 @@ from protocol.rounds import (
     Machine,
     Phase,
     Received,
+    Request,
     RoundMessage,
 )
 from protocol.simulation import Bus, Faults
@@ -150,3 +151,46 @@ def test_starting_the_same_program_twice_is_refused() -> None:
     m.start("t", 0, sum_rounds(0), now=0.0)
     with pytest.raises(ValueError, match="already started"):
         m.start("t", 0, sum_rounds(0), now=0.0)
+
+
+@pytest.mark.parametrize("drop", [0.05, 0.2])
+def test_lost_messages_are_sent_again_on_request(drop: float) -> None:
+    """Rounds that wait for every sender complete although messages (and requests) are
+    lost: a round asks the live senders it misses to send again until they have."""
+    for seed in range(10):
+        machines = [Machine(p, N, round_timeout_s=1.0, resend_after_s=0.02) for p in range(N)]
+        bus = Bus(machines, faults=Faults(True, drop, 0.0, seed))
+        assert bus.run("t", 0, sum_rounds) == dict.fromkeys(range(N), EXPECTED)
+    assert bus.stats.requests > 0
+
+
+def test_without_requests_a_lost_message_loses_the_round() -> None:
+    """The control: the same losses with requests never sent (resend after the deadline)."""
+    failures = 0
+    for seed in range(10):
+        machines = [Machine(p, N, round_timeout_s=1.0, resend_after_s=10.0) for p in range(N)]
+        bus = Bus(machines, faults=Faults(True, 0.3, 0.0, seed))
+        try:
+            bus.run("t", 0, sum_rounds)
+        except LocalError as error:
+            assert isinstance(error.__cause__, QuorumLost)
+            failures += 1
+    assert failures == 10
+
+
+def test_a_request_is_answered_with_the_same_contribution_only_for_its_recipient() -> None:
+    m = Machine(1, N, round_timeout_s=10.0, resend_after_s=0.1)
+    first = m.start("t", 0, sum_rounds(1), now=0.0).messages
+    to_zero = next(msg for msg in first if msg.recipient == 0)
+    again = m.resend(Request("t", 0, 0, sender=0, recipient=1)).messages
+    assert again == [to_zero]
+    assert m.resend(Request("t", 0, 5, sender=0, recipient=1)).messages == []  # not reached
+    assert m.resend(Request("t", 0, 0, sender=0, recipient=2)).messages == []  # not for m
+    # a waiting round asks the senders it misses, at doubling intervals
+    wait = m.resend_after_s
+    asked = m.poll(now=wait).requests
+    assert sorted(r.recipient for r in asked) == [0, 2, 3, 4]
+    assert m.poll(now=wait * 2.5).requests == []
+    assert len(m.poll(now=wait * 3).requests) == 4
+    assert len(m.poll(now=wait * 7).requests) == 4
+    assert len(m.poll(now=wait * 11).requests) == 4  # the wait stops growing

@@ -369,6 +369,36 @@ def test_delayed_server_costs_no_step(tmp_path: Path) -> None:
     assert metrics["control_nmse"] <= NMSE_TOL
 
 
+# -- 6b: messages lost on every key ----------------------------------------------------------
+
+
+def test_loss_on_every_key_including_rounds_is_repaired(tmp_path: Path) -> None:
+    """The transport drops 5 % of the samples on every key, the servers' round messages
+    included (model privacy: the Riccati recursion and the mask deals are rounds that wait
+    for every live server): the rounds ask for what they miss and get it again, so the
+    setup completes and the controls are right."""
+    run = run_mission(
+        tmp_path / "run",
+        *SHORT,
+        "--privacy",
+        "model",
+        "--set",
+        'faults.rules=[{keys = "swarmshare/**", drop = 0.05}]',
+    )
+    assert run.returncode == 0, run.tail
+    m = run.metrics
+    faults = m["faults"]
+    assert faults["injected_dropped"] > 0, faults
+    assert faults["round_requests"] > 0 and faults["round_resent"] > 0, faults
+    assert m["steps"] == SHORT_STEPS
+    assert m["control_nmse"] <= NMSE_TOL
+    assert m["collisions"] == 0
+    # A lost input or output costs its step (per-step samples are not asked for again), and
+    # a server that misses one agent's input answers on a different basis than the others,
+    # so fewer answers agree: about a third of the agent-steps stay secure at 5 % loss.
+    assert m["secure_steps"] >= 0.15 * SHORT_STEPS * AGENTS, faults
+
+
 # -- 7: bad input is one line and exit code 2 -------------------------------------------------
 
 
