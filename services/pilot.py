@@ -57,7 +57,11 @@ class Decision:
     shares: int
     reading: Reading | None = None
     bearings: FloatArray | None = None  # (N, 2) what the safety filter obeys: read or held
-    held: bool = False  # the bearings are the last ones read, the test being unreadable
+
+    @property
+    def held(self) -> bool:
+        """The bearings obeyed are the last ones read, the test being unreadable."""
+        return self.reading is None and self.bearings is not None
 
 
 class Pilot:
@@ -122,24 +126,20 @@ class Pilot:
         """The local fallback (no answer from the servers); separation is unknown, so the
         last bearings are held (:meth:`obeyed`)."""
         self.alerts[:] = False
-        bearings, held = self.obeyed(None)
-        return Decision(
-            self.fallback.control(x, self.own_refs(step)), None, None, (), 0, None, bearings, held
-        )
+        u = self.fallback.control(x, self.own_refs(step))
+        return Decision(u, None, None, (), 0, bearings=self.obeyed(None))
 
-    def obeyed(self, reading: Reading | None) -> tuple[FloatArray | None, bool]:
-        """The bearings to obey this step and whether they are held ones: the reading's, or
-        without one (too few answers, a link cut) the last ones read, until the test is read
-        again. Stale, they still keep the agent from closing in on the partners it was
-        alerted about, where the alternative is no separation constraint at all."""
+    def obeyed(self, reading: Reading | None) -> FloatArray | None:
+        """The bearings to obey this step: the reading's, or without one (too few answers,
+        a link cut) the last ones read, until the test is read again. Stale, they still keep
+        the agent from closing in on the partners it was alerted about, where the
+        alternative is no separation constraint at all."""
         if self.separation is None:
-            return None, False
+            return None
         if reading is not None:
             self.last_bearings = reading.bearings
-            return reading.bearings, False
-        if not self.last_bearings.any():
-            return None, False
-        return self.last_bearings, True
+            return reading.bearings
+        return self.last_bearings if self.last_bearings.any() else None
 
     def decide(self, step: int, x: FloatArray, answers: dict[int, Answer]) -> Decision:
         """The secure control from the largest consistent group of answers (same basis,
@@ -160,14 +160,14 @@ class Pilot:
             return self.offline(step, x)
         basis, servers = max(groups.items(), key=lambda kv: (len(kv[1]), kv[0]))
         reading = self.read_separation({p: answers[p] for p in servers})
-        bearings, held = self.obeyed(reading)
+        bearings = self.obeyed(reading)
         try:
             decoded = decode_output(
                 {p: answers[p].u for p in servers}, self.scheme, degree=self.degree
             )
         except ReconstructionError:
             u = self.fallback.control(x, self.own_refs(step))
-            return Decision(u, None, basis, (), len(servers), reading, bearings, held)
+            return Decision(u, None, basis, (), len(servers), reading, bearings)
         self.wrong_servers.update(decoded.wrong)
         return Decision(
             decoded.value,
@@ -177,7 +177,6 @@ class Pilot:
             len(servers),
             reading,
             bearings,
-            held,
         )
 
     def read_separation(self, answers: dict[int, Answer]) -> Reading | None:

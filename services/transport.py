@@ -116,7 +116,8 @@ class Transport:
         the routes' setup out of the first steps.
 
         ``block``: under congestion the sample waits for room rather than being dropped
-        (Zenoh's default). Round messages block: a lost one costs its round. Per-step
+        (Zenoh's default). Round messages block: a lost one costs its round a
+        retransmission request (:class:`protocol.rounds.Request`). Per-step
         samples do not: a blocked sample holds up the router's forwarding to *everyone*
         while one subscriber is slow (a stalled server stalled the whole mission), and a
         step's sample is worthless to a node that cannot take it in time anyway.
