@@ -449,7 +449,8 @@ def fig_efficiency(run: Run) -> Figure:
     _shade_links(top, run, label=True)
     top.plot(t, cumulative, color="tab:purple")
     top.set_ylabel("cumulative\nΣ‖u‖²Δt / distance\n[m/s³] (log)")
-    top.legend(fontsize=8, loc="upper right")
+    if top.get_legend_handles_labels()[0]:  # the link windows, when there are any
+        top.legend(fontsize=8, loc="upper right")
     w = max(1, round(EFFICIENCY_WINDOW_S / run.cfg.mission.dt_s))
     d_w = distance[w:] - distance[:-w]
     e_w = effort[w:] - effort[:-w]
