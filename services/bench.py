@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 from rich.console import Console
 
 from protocol.arithmetic import Context, Noise, generate_triples, inverse_spd, multiply
@@ -28,7 +29,8 @@ from protocol.rng import ChaChaGaussian, SeededGaussian
 from protocol.rounds import Exchange, Machine, Received
 from protocol.sharing import Scheme, default_points, reconstruct, robust_reconstruct, share
 from protocol.simulation import Bus, EncryptedLQR, Settings
-from services.config import load_config
+from services.config import NetworkConfig, load_config
+from services.transport import zenoh_config
 
 N, T = 13, 4
 
@@ -171,6 +173,63 @@ def _lqr_step(settings: Settings) -> dict[str, Any]:
     }
 
 
+def zenoh_message_cost(messages: int = 2000, size: int = 2048) -> dict[str, Any]:
+    """What one Zenoh sample costs, with a router and two client sessions in this process:
+    a burst of ``messages`` samples of ``size`` bytes (throughput: the cost amortised over
+    full batches), and ping-pong (one sample in flight, each wakes its receiver as a step's
+    samples do). CPU time is the whole process's (every Zenoh thread)."""
+    import threading
+
+    from services.launcher import free_port
+    from services.transport import Router, router_config
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = Router(router_config([endpoint]))
+    net = NetworkConfig(mode="client", connect=(endpoint,))
+    one, two = (zenoh.open(zenoh_config(net)) for _ in range(2))
+    got = [0]
+    burst_done, pong = threading.Event(), threading.Event()
+    keep: list[Any] = []
+
+    def on_burst(_: Any) -> None:
+        got[0] += 1
+        if got[0] == messages:
+            burst_done.set()
+
+    try:
+        keep.append(two.declare_subscriber("bench/burst", on_burst))
+        back = two.declare_publisher("bench/pong")
+        keep.append(two.declare_subscriber("bench/ping", lambda _: back.put(b"pong")))
+        keep.append(one.declare_subscriber("bench/pong", lambda _: pong.set()))
+        burst, ping = one.declare_publisher("bench/burst"), one.declare_publisher("bench/ping")
+        time.sleep(0.5)  # let the routes settle
+        data = bytes(size)
+        wall, cpu = time.perf_counter(), time.process_time()
+        for _ in range(messages):
+            burst.put(data)
+        received = burst_done.wait(30.0)
+        burst_cost = (time.perf_counter() - wall, time.process_time() - cpu)
+        trips = messages // 10
+        wall, cpu = time.perf_counter(), time.process_time()
+        for _ in range(trips):
+            pong.clear()
+            ping.put(data)
+            received = pong.wait(5.0) and received
+        trip_cost = (time.perf_counter() - wall, time.process_time() - cpu)
+    finally:
+        one.close()  # type: ignore[no-untyped-call]
+        two.close()  # type: ignore[no-untyped-call]
+        router.close()
+    return {
+        "bytes": size,
+        "all_received": received,
+        "burst_cpu_us_per_sample": burst_cost[1] / messages * 1e6,
+        "burst_wall_us_per_sample": burst_cost[0] / messages * 1e6,
+        "ping_pong_cpu_us_per_sample": trip_cost[1] / (2 * trips) * 1e6,
+        "ping_pong_wall_us_per_sample": trip_cost[0] / (2 * trips) * 1e6,
+    }
+
+
 def core() -> dict[str, Any]:
     """Run the core benchmark; returns the JSON-ready result."""
     scheme = Scheme(default_points(N), T)
@@ -185,6 +244,7 @@ def core() -> dict[str, Any]:
             for a, b in (((12, 24), (24, 1)), ((4, 4), (4, 4)))
         },
         "inverse_4x4": {p: _inverse(scheme, p) for p in ("beaver", "reshare")},
+        "zenoh_sample": zenoh_message_cost(),
         "lqr_step": {
             f"{s.privacy}_{s.riccati}_{s.mult}": _lqr_step(s)
             for s in (
@@ -201,7 +261,14 @@ def core() -> dict[str, Any]:
 
 def render(result: dict[str, Any]) -> str:
     """A short human-readable summary of :func:`core`'s result."""
-    lines = [f"13 in-memory servers, t = {T} (no network; per-message cost excluded)"]
+    z = result["zenoh_sample"]
+    lines = [
+        f"13 in-memory servers, t = {T} (no network; per-message cost excluded)",
+        f"  one Zenoh sample of {z['bytes']} B through a router (publisher, router and "
+        f"subscriber in one process): {z['burst_cpu_us_per_sample']:.0f} us CPU in a burst, "
+        f"{z['ping_pong_cpu_us_per_sample']:.0f} us CPU and "
+        f"{z['ping_pong_wall_us_per_sample']:.0f} us wall one at a time",
+    ]
     for name, r in result["lqr_step"].items():
         lines.append(
             f"  encrypted LQR {name:28s} first step {r['first_step_ms']:8.1f} ms, "
@@ -439,11 +506,15 @@ FAULTS: dict[str, dict[str, object]] = {
         "faults.byzantine": [3, 7],
     },
 }
+#: Rows that must also fly this share of their link-up agent-steps secure (a late answer's
+#: plan counts: it is the point of the row).
+SECURE_FLOORS: dict[str, float] = {"delay_100ms_jitter_30ms": 0.6}
 #: What the fault matrix reports of each run.
 FAULT_KEPT = (
     "steps",
     "agents",
     "secure_steps",
+    "secure_steps_from_plan",
     "deadline_misses",
     "formation_error_rms_m",
     "formation_error_max_m",
@@ -459,7 +530,8 @@ FAULT_KEPT = (
 
 
 class FaultMatrixFailure(SwarmshareError):
-    """A fault-matrix run collided, decoded a wrong control or lost its formation."""
+    """A fault-matrix run collided, decoded a wrong control, lost its formation or (a row
+    of :data:`SECURE_FLOORS`) too many secure steps."""
 
 
 def fault_matrix(seconds: float = 25.0) -> dict[str, Any]:
@@ -476,16 +548,26 @@ def fault_matrix(seconds: float = 25.0) -> dict[str, Any]:
             )
         row = {k: m.get(k) for k in FAULT_KEPT}
         row["steps_lost"] = m["steps"] * m["agents"] - m["secure_steps"]
+        link_up = m["secure_steps"] + m["deadline_misses"]
+        row["secure_share_of_link_up"] = m["secure_steps"] / link_up if link_up else None
         row["rejected"] = sum(v for k, v in m["faults"].items() if k.startswith("rejected_"))
         row["wall_s"] = round(time.perf_counter() - started, 1)
         out[name] = row
-    bad = [
-        name
-        for name, r in out.items()
-        if r["collisions"] or (r["control_nmse"] or 0.0) > 1e-12 or r["formation_error_rms_m"] > 0.5
-    ]
-    out["failed"] = bad
+    out["failed"] = failed_rows(out)
     return out
+
+
+def failed_rows(rows: dict[str, Any]) -> list[str]:
+    """The fault-matrix rows that collided, decoded a wrong control (NMSE above 1e-12), lost
+    the formation (RMS error above 0.5 m) or flew too few secure steps (:data:`SECURE_FLOORS`)."""
+    return [
+        name
+        for name, r in rows.items()
+        if r["collisions"]
+        or (r["control_nmse"] or 0.0) > 1e-12
+        or r["formation_error_rms_m"] > 0.5
+        or (r["secure_share_of_link_up"] or 0.0) < SECURE_FLOORS.get(name, 0.0)
+    ]
 
 
 def check_faults(result: dict[str, Any]) -> None:

@@ -55,3 +55,28 @@ def test_a_bad_faults_file_exits_2_naming_the_key(
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["swarmshare run: faults.rules[0].drop: must be in [0.0, 1.0], got 2.0"]
     assert not out.exists()  # rejected before anything was launched
+
+
+def test_fault_matrix_rows_fail_on_each_regression() -> None:
+    from services.bench import failed_rows
+
+    good = {
+        "collisions": 0,
+        "control_nmse": 1e-14,
+        "formation_error_rms_m": 0.04,
+        "secure_share_of_link_up": 0.9,
+    }
+    rows = {
+        "none": good,
+        "collided": {**good, "collisions": 1},
+        "wrong_control": {**good, "control_nmse": 1e-9},
+        "lost_formation": {**good, "formation_error_rms_m": 0.6},
+        "delay_100ms_jitter_30ms": {**good, "secure_share_of_link_up": 0.5},
+        "loss_5pct": {**good, "secure_share_of_link_up": 0.5},  # no floor on this row
+    }
+    assert failed_rows(rows) == [
+        "collided",
+        "wrong_control",
+        "lost_formation",
+        "delay_100ms_jitter_30ms",
+    ]
