@@ -57,6 +57,10 @@ class Formation:
         Weight of the control effort (R = effort_weight * I).
     neighbours:
         Undirected neighbour pairs; ``None`` means a ring.
+    plan_steps:
+        D: the servers answer each step with the first D inputs of the plan (u_0 .. u_{D-1}
+        of the receding-horizon loop from that step's state), so that an answer up to D - 1
+        steps late is still a control for the step at hand (see :func:`plan_matrix`).
     """
 
     agents: int
@@ -66,10 +70,13 @@ class Formation:
     shape_weight: float = 5.0
     effort_weight: float = 0.1
     neighbours: tuple[tuple[int, int], ...] | None = None
+    plan_steps: int = 1
 
     def __post_init__(self) -> None:
-        if self.agents < 1 or self.horizon < 1 or self.dt_s <= 0:
-            raise SchemeError("formation needs agents >= 1, horizon >= 1 and dt_s > 0")
+        if self.agents < 1 or self.horizon < 1 or self.dt_s <= 0 or self.plan_steps < 1:
+            raise SchemeError(
+                "formation needs agents >= 1, horizon >= 1, plan_steps >= 1 and dt_s > 0"
+            )
         if self.effort_weight <= 0:
             raise SchemeError("effort_weight must be positive (R must be positive definite)")
 
@@ -171,8 +178,40 @@ def gain_matrix(model: Model, horizon: int) -> FloatArray:
 
 
 def stack_inputs(x0: FloatArray, refs: FloatArray) -> FloatArray:
-    """``[x_0; r_1; ...; r_Np]`` for :func:`gain_matrix`; refs has shape (Np + 1, 4N)."""
+    """``[x_0; r_1; ...; r_L]`` for :func:`gain_matrix` (refs of shape (Np + 1, 4N)) or
+    :func:`plan_matrix` (refs of shape (Np + D, 4N))."""
     return np.concatenate([x0, refs[1:].reshape(-1)])
+
+
+def plan_matrix(model: Model, horizon: int, steps: int) -> FloatArray:
+    """The plan gain: ``[u_0; ...; u_{D-1}] = plan @ [x_0; r_1; ...; r_{Np+D-1}]``, shape
+    (2N D, 4N (Np + D)), where ``u_j = G [x_j; r_{j+1}; ...; r_{j+Np}]`` and
+    ``x_{j+1} = A x_j + B u_j``: the inputs the receding-horizon loop would apply over the
+    next D steps if the model held. ``steps = 1`` is G itself.
+    """
+    gain = gain_matrix(model, horizon)
+    state = model.a.shape[0]
+    s_j = plan_start(state, horizon, steps)  # x_j = s_j @ z
+    rows = []
+    for j in range(steps):
+        g_j = gain[:, :state] @ s_j + plan_feed(gain, state, j, steps)
+        rows.append(g_j)
+        s_j = model.a @ s_j + model.b @ g_j
+    return np.vstack(rows)
+
+
+def plan_start(state: int, horizon: int, steps: int) -> FloatArray:
+    """``x_0 = start @ [x_0; r_1; ...; r_{Np+D-1}]``: the selection of the state."""
+    return np.hstack([np.eye(state), np.zeros((state, state * (horizon + steps - 1)))])
+
+
+def plan_feed(gain: FloatArray, state: int, j: int, steps: int) -> FloatArray:
+    """G's reference columns (for r_1..r_Np) moved to those of r_{j+1}..r_{j+Np} of the plan
+    input: u_j's reference term. Linear in ``gain``, so it applies to a share of G too."""
+    feed = gain[:, state:]
+    out = np.zeros((gain.shape[0], gain.shape[1] + state * (steps - 1)))
+    out[:, state * (j + 1) : state * (j + 1) + feed.shape[1]] = feed
+    return out
 
 
 def origin(refs0: FloatArray) -> FloatArray:
@@ -212,6 +251,8 @@ SCALE_NAMES = (
     "chain",
     "f",
     "g",
+    "plan_state",
+    "plan_gain",
 )
 
 
@@ -247,7 +288,7 @@ class Scales:
         still has ``lambda_max(M_k) <= m_max``.
         """
         model = formation_model(formation)
-        seen = _recursion_magnitudes(model, formation.horizon)
+        seen = _recursion_magnitudes(model, formation.horizon, formation.plan_steps)
         m_max = margin * seen.pop("m_max")
         return cls(tuple(sorted(seen.items())), m_max=m_max, m_min=formation.effort_weight)
 
@@ -262,8 +303,9 @@ class Scales:
         return int(np.ceil(np.log2(needed))) + 1
 
 
-def _recursion_magnitudes(model: Model, horizon: int) -> dict[str, float]:
-    """Largest RMS over the stages of each quantity of :func:`secure_gains`, in plaintext."""
+def _recursion_magnitudes(model: Model, horizon: int, steps: int) -> dict[str, float]:
+    """Largest RMS over the stages of each quantity of :func:`secure_gains` and
+    :func:`secure_plan` (of ``steps``), in plaintext."""
     a, b, q, r, p = model.a, model.b, model.q, model.r, model.pf
     seen: dict[str, float] = {"a": _rms(a), "b": _rms(b), "q": _rms(q), "r": _rms(r)}
     m_max = 0.0
@@ -299,7 +341,15 @@ def _recursion_magnitudes(model: Model, horizon: int) -> dict[str, float]:
         note("chain", h)
         note("f", h @ q)
     note("f", m_inv0 @ b.T @ q)
-    note("g", gain_matrix(model, horizon))
+    gain = gain_matrix(model, horizon)
+    note("g", gain)
+    state = a.shape[0]
+    s_j = plan_start(state, horizon, steps)
+    for j in range(steps):
+        note("plan_state", s_j)
+        g_j = gain[:, :state] @ s_j + plan_feed(gain, state, j, steps)
+        note("plan_gain", g_j)
+        s_j = a @ s_j + b @ g_j
     seen.setdefault("bk", seen["b"])
     seen.setdefault("chain", seen["h"])
     seen["m_max"] = m_max
@@ -383,6 +433,48 @@ def secure_gains(
         ctx, protocol, weights, {name: (s["chain"], s["q"]) for name in weights}
     )
     return np.hstack([-k_gains[0], *(feeds[str(k)] for k in range(1, horizon + 1))])
+
+
+def secure_plan(
+    ctx: Context,
+    protocol: str,
+    model: Model,
+    gain: FloatArray,
+    steps: int,
+    scales: Scales,
+) -> Generator[Exchange, Received, FloatArray]:
+    """This server's share of the plan gain (see :func:`plan_matrix`) from its shares of the
+    model and of G: two rounds of products per plan step after the first (``B g_j`` with
+    ``A s_j``, then ``G_x s_{j+1}``); with ``steps = 1`` it is G, no round."""
+    state = model.a.shape[0]
+    horizon = (gain.shape[1] - state) // state
+    s = scales
+    s_j = plan_start(state, horizon, steps)
+    g_j = gain[:, :state] @ s_j + plan_feed(gain, state, 0, steps)
+    rows = [g_j]
+    for j in range(1, steps):
+        pairs = {"bg": (model.b, g_j)}
+        sizes = {"bg": (s["b"], s["plan_gain"])}
+        a_s = model.a @ s_j if j == 1 else None  # s_0 is public: a local product
+        if a_s is None:
+            pairs["as"] = (model.a, s_j)
+            sizes["as"] = (s["a"], s["plan_state"])
+        moved = yield from multiply(ctx, protocol, pairs, sizes)
+        s_j = (moved["as"] if a_s is None else a_s) + moved["bg"]
+        fed = yield from multiply(
+            ctx, protocol, {"g": (gain[:, :state], s_j)}, {"g": (s["g"], s["plan_state"])}
+        )
+        g_j = fed["g"] + plan_feed(gain, state, j, steps)
+        rows.append(g_j)
+    return np.vstack(rows)
+
+
+def secure_plan_gains(
+    ctx: Context, protocol: str, model: Model, horizon: int, steps: int, scales: Scales
+) -> Generator[Exchange, Received, FloatArray]:
+    """:func:`secure_gains` then :func:`secure_plan`: this server's share of the plan gain."""
+    gain = yield from secure_gains(ctx, protocol, model, horizon, scales)
+    return (yield from secure_plan(ctx, protocol, model, gain, steps, scales))
 
 
 def output_shares(

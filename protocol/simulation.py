@@ -23,10 +23,10 @@ from protocol.control import (
     Model,
     Scales,
     formation_model,
-    gain_matrix,
     origin,
     output_shares,
-    secure_gains,
+    plan_matrix,
+    secure_plan_gains,
 )
 from protocol.errors import LocalError, ReconstructionError, SchemeError
 from protocol.exact import reconstruct_dd, share_dd
@@ -200,7 +200,9 @@ class EncryptedLQR:
         ]
         self.bus = Bus([Machine(j, n) for j in range(n)], faults=faults)
         self.public_gain = (
-            gain_matrix(self.model, formation.horizon) if settings.privacy == "state" else None
+            plan_matrix(self.model, formation.horizon, formation.plan_steps)
+            if settings.privacy == "state"
+            else None
         )
         self._model_shares = self._share_model() if settings.privacy == "model" else None
         self._gain_shares: dict[int, np.ndarray] | None = None
@@ -244,20 +246,27 @@ class EncryptedLQR:
         self._gain_shares = self.bus.run(
             "gains",
             self.steps,
-            lambda j: secure_gains(
-                self.contexts[j], s.mult, shares[j], self.formation.horizon, self.scales
+            lambda j: secure_plan_gains(
+                self.contexts[j],
+                s.mult,
+                shares[j],
+                self.formation.horizon,
+                self.formation.plan_steps,
+                self.scales,
             ),
         )
 
     def step(self, x0: np.ndarray, refs: np.ndarray) -> np.ndarray:
-        """One control step: agents share ``x0``, servers answer, agents reconstruct u_0.
+        """One control step: agents share ``x0``, servers answer, agents reconstruct u_0
+        (with ``plan_steps`` D > 1, the plan ``[u_0; ...; u_{D-1}]``, see
+        :func:`protocol.control.plan_matrix`).
 
         Parameters
         ----------
         x0:
             Joint state (4N,).
         refs:
-            References r_0..r_Np, shape (Np + 1, 4N) (public).
+            References r_0..r_{Np+D-1}, shape (Np + D, 4N) (public).
         """
         s = self.settings
         if s.privacy == "model" and (s.riccati == "per-step" or self._gain_shares is None):
@@ -289,7 +298,7 @@ class EncryptedLQR:
     def _zero_masks(self, degree: int) -> dict[int, np.ndarray | None]:
         if degree == self.settings.threshold:
             return dict.fromkeys(range(self.settings.servers))
-        n_out = INPUT * self.formation.agents
+        n_out = INPUT * self.formation.agents * self.formation.plan_steps
         scale = zero_mask_scale(self.settings, self.scales)
         return self.bus.run(
             "zero",
@@ -346,7 +355,7 @@ def zero_mask_scale(settings: Settings, scales: Scales) -> float:
 def gain_triple_shapes(
     formation: Formation, noise: Noise, scales: Scales
 ) -> tuple[tuple[tuple[int, ...], tuple[int, ...]], ...]:
-    """Factor shapes of every triple one :func:`secure_gains` run consumes, in order.
+    """Factor shapes of every triple one :func:`secure_plan_gains` run consumes, in order.
 
     Found by running the program once on a single plaintext server (n = 1, t = 0), where
     every round completes at once and the context records what it consumed; cached, since
@@ -355,5 +364,11 @@ def gain_triple_shapes(
     solo = Context(0, Scheme((1.0,), 0), SeededGaussian(0), noise)
     model = formation_model(formation)
     bus = Bus([Machine(0, 1)])
-    bus.run("dry", 0, lambda j: secure_gains(solo, "beaver", model, formation.horizon, scales))
+    bus.run(
+        "dry",
+        0,
+        lambda j: secure_plan_gains(
+            solo, "beaver", model, formation.horizon, formation.plan_steps, scales
+        ),
+    )
     return tuple(solo.consumed)

@@ -323,7 +323,8 @@ class Agent:
             return
         if env.step < self.step:
             self.node.counters["late_output"] += 1  # the step is flown already
-            return
+            if env.step <= self.step - self.cfg.control.plan_steps:
+                return  # and too old for its plan to cover the step being flown
         slot = self.outputs[env.step]
         if env.sender in slot:
             self.node.counters["duplicate_output"] += 1
@@ -380,7 +381,7 @@ class Agent:
                 wait = cfg.timing.max_wait_s if speed is None else cfg.timing.output_wait_s / speed
                 deadline = sent + wait
                 await self.collect(step, deadline)
-                decision = self.pilot.decide(step, state, self.outputs.pop(step, {}))
+                decision = self.pilot.decide(step, state, self.outputs)
                 if decision.basis is not None and decision.secure is None:
                     self.node.counters["undecodable_output"] += 1
                 self.node.counters["wrong_shares"] += len(decision.wrong)
@@ -393,7 +394,8 @@ class Agent:
             state = await self.vehicle.fly(u, dt)
             if step % 10 == 0:
                 self.publish_status(step, latency_ms)
-            self.outputs.pop(step, None)
+            for old in [k for k in self.outputs if k <= step + 1 - cfg.control.plan_steps]:
+                del self.outputs[old]  # no plan reaches the next step from these
         self.node.log("finished", steps=len(self.records), wall_s=round(time.time() - wall0, 2))
 
     def open_steps_file(self) -> IO[str]:
@@ -487,9 +489,9 @@ def parse_output(cfg: Config, separation: Separation | None, payload: Payload) -
     WireError
         Naming the array that is missing or has the wrong dtype or shape.
     """
-    n = cfg.mission.agents
-    u = expect_array(payload, "u", shape=(INPUT,))
-    u_lo = expect_array(payload, "u_lo", shape=(INPUT,))
+    n, plan = cfg.mission.agents, cfg.control.plan_steps
+    u = expect_array(payload, "u", shape=(INPUT * plan,))
+    u_lo = expect_array(payload, "u_lo", shape=(INPUT * plan,))
     basis = expect_array(payload, "basis", shape=(n,), dtype=np.int64)
     pairs = valid = None
     if separation is not None and "sep_m" in payload.arrays:

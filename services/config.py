@@ -193,6 +193,10 @@ class ControlConfig:
         A pair is alerted when its predicted distance is below this, > ``min_separation_m``.
     lookahead_s:
         Prediction times of the separation test, 1..4 values in [0, 5] s.
+    plan_steps:
+        D, 1..10: each answer carries the next D inputs of the plan from its step's state, so
+        that an answer up to D - 1 steps late still gives a secure control (delays of up to
+        (D - 1) Ts end to end cost no step).
     """
 
     position_weight: float = 10.0
@@ -204,6 +208,7 @@ class ControlConfig:
     separation: bool = True
     alert_radius_m: float = 1.5
     lookahead_s: tuple[float, ...] = (0.0, 0.5, 1.0)
+    plan_steps: int = 4
 
     def formation(self, mission: MissionConfig) -> Formation:
         """The public formation-control problem of this mission.
@@ -225,6 +230,7 @@ class ControlConfig:
             position_weight=self.position_weight,
             shape_weight=self.shape_weight,
             effort_weight=self.effort_weight,
+            plan_steps=self.plan_steps,
         )
 
 
@@ -302,7 +308,7 @@ class TimingConfig:
     """
 
     speed: float | None = 1.0
-    input_wait_s: float = 0.05
+    input_wait_s: float = 0.09
     output_wait_s: float = 0.09
     round_timeout_s: float = 0.5
     max_wait_s: float = 2.0
@@ -763,6 +769,7 @@ def _control(t: _Table) -> ControlConfig:
         separation=t.flag("separation"),
         alert_radius_m=_alert_radius(t),
         lookahead_s=_lookahead(t),
+        plan_steps=t.integer("plan_steps", 1, 10),
     )
 
 

@@ -48,7 +48,7 @@ def fly(cfg: Config, *, seed: int = 0) -> list[list[dict[str, Any]]]:
         if up:
             sent = [p.inputs(step, x) for p, x in zip(pilots, states, strict=True)]
             basis = [step] * n_agents
-            frame = Frame.at(pilots[0].timeline, cfg.mission.horizon, step)
+            frame = Frame.at(pilots[0].timeline, pilots[0].formation, step)
             for j in range(cfg.protocol.servers):
                 arrays = step_outputs(
                     cfg,
@@ -67,7 +67,7 @@ def fly(cfg: Config, *, seed: int = 0) -> list[list[dict[str, Any]]]:
                     answers[i][j] = _answer(out)
         for i, (pilot, vehicle) in enumerate(zip(pilots, vehicles, strict=True)):
             x = states[i]
-            decision = pilot.decide(step, x, answers[i]) if up else pilot.offline(step, x)
+            decision = pilot.decide(step, x, {step: answers[i]}) if up else pilot.offline(step, x)
             filtered = pilot.safe(x, decision)
             records[i].append(
                 record(step, t_s, x, filtered.accel_m_s2, decision, 0.0, up, filtered.status)

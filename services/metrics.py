@@ -126,6 +126,9 @@ def _record_problem(rec: object, agents: int) -> str | None:
             return f"{name} is not a list of {size} numbers"
     if rec["secure"] is not None and rec["basis"] is None:
         return "a secure control needs the basis it was computed from"
+    ahead = rec.get("ahead", 0)  # absent from runs made before plans
+    if not isinstance(ahead, int) or isinstance(ahead, bool) or not 0 <= ahead <= rec["step"]:
+        return f"ahead is not a step count in [0, step], got {ahead!r}"
     return None
 
 
@@ -151,12 +154,14 @@ def plaintext_controls(
     Returns
     -------
     list of dict
-        Per agent: step -> (2,) acceleration in m/s², for every step with a secure control.
+        Per agent: step -> (2,) acceleration in m/s², for every step with a secure control
+        (for a step flown from the plan of an answer ``ahead`` steps late, that plan's input).
     """
     formation = formation_of(cfg)
     gain = public_gain(cfg)
     plan, fallback = plan_of(cfg), fallback_of(cfg)
-    dt, horizon = cfg.mission.dt_s, formation.horizon
+    dt, n = cfg.mission.dt_s, cfg.mission.agents
+    refs_length = formation.horizon + formation.plan_steps - 1
     states = [{rec["step"]: np.array(rec["x"]) for rec in recs} for recs in steps]
     refs_at: dict[int, FloatArray] = {}  # the same for every agent at a step
     plain: list[dict[int, FloatArray]] = []
@@ -165,16 +170,18 @@ def plaintext_controls(
         for rec in recs:
             if rec["secure"] is None:
                 continue
-            k = rec["step"]
+            ahead = rec.get("ahead", 0)
+            since = rec["step"] - ahead  # the step the servers answered
             joint = np.concatenate(
                 [
-                    _used_state(states[m], m, k, b, plan, fallback, cfg)
+                    _used_state(states[m], m, since, b, plan, fallback, cfg)
                     for m, b in enumerate(rec["basis"])
                 ]
             )
-            if k not in refs_at:
-                refs_at[k] = plan.horizon_refs(k, dt, horizon)
-            wants[k] = (gain @ stack_inputs(joint, refs_at[k]))[INPUT * i : INPUT * (i + 1)]
+            if since not in refs_at:
+                refs_at[since] = plan.horizon_refs(since, dt, refs_length)
+            row = INPUT * (ahead * n + i)
+            wants[rec["step"]] = (gain @ stack_inputs(joint, refs_at[since]))[row : row + INPUT]
         plain.append(wants)
     return plain
 
@@ -524,6 +531,9 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
             "max": max(latencies) if latencies else None,
         },
         "secure_steps": len(latencies),
+        "secure_steps_from_plan": sum(
+            1 for recs in steps for r in recs if r["secure"] is not None and r.get("ahead", 0)
+        ),
         "deadline_misses": misses,
         "rounds_per_step": (
             float(np.mean(mission_rounds)) / n_steps if mission_rounds and n_steps else 0.0

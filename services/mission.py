@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.control import formation_model, gain_matrix
+from protocol.control import formation_model, plan_matrix
 from protocol.mission import Circle, Fallback, Plan, Squeeze, Timeline, plan_path
 from protocol.separation import POSITION_SCALE_M, Separation
 from services.config import Config, formation_of
@@ -80,9 +80,10 @@ def safety_of(cfg: Config) -> SafetyFilter:
 
 
 def public_gain(cfg: Config) -> NDArray[np.float64]:
-    """The gain matrix G in plaintext (``state`` privacy, and for offline evaluation)."""
+    """The plan gain in plaintext (``state`` privacy, and for offline evaluation): G when
+    ``control.plan_steps`` is 1, else :func:`protocol.control.plan_matrix`."""
     formation = formation_of(cfg)
-    return gain_matrix(formation_model(formation), formation.horizon)
+    return plan_matrix(formation_model(formation), formation.horizon, formation.plan_steps)
 
 
 def fallback_of(cfg: Config) -> Fallback:

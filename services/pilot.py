@@ -9,17 +9,20 @@ from __future__ import annotations
 
 import os
 from collections import defaultdict
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from protocol.control import INPUT
 from protocol.errors import ReconstructionError
 from protocol.exact import share_dd
 from protocol.mission import anchor_of, origins_of
 from protocol.rng import ChaChaGaussian, GaussianSource
 from protocol.separation import PairShares, Reading, contribution, quorum, read
+from protocol.sharing import Decoded
 from protocol.simulation import decode_output
 from services.config import Config, formation_of
 from services.mission import (
@@ -57,6 +60,7 @@ class Decision:
     shares: int
     reading: Reading | None = None
     bearings: FloatArray | None = None  # (N, 2) what the safety filter obeys: read or held
+    ahead: int = 0  # the answers are for this many steps back: ``secure`` is their plan's
 
     @property
     def held(self) -> bool:
@@ -82,6 +86,7 @@ class Pilot:
         self.alerts = np.zeros(cfg.mission.agents, dtype=bool)  # last step's, = next grants
         self.wrong_servers: set[int] = set()
         self.last_bearings = np.zeros((cfg.mission.agents, 2))  # last read, held when unread
+        self.sent: dict[int, FloatArray] = {}  # the states shared, for the plans' corrections
 
     def initial_state(self) -> FloatArray:
         """Where this agent starts (:func:`services.mission.start_state`)."""
@@ -99,6 +104,9 @@ class Pilot:
     def inputs(self, step: int, x: FloatArray) -> list[dict[str, FloatArray]]:
         """Per server, the arrays this agent sends it for ``step``: its state shares relative
         to the step's origin (double-double), and its separation contribution."""
+        self.sent[step] = np.array(x, dtype=np.float64)
+        for old in [k for k in self.sent if k <= step - self.formation.plan_steps]:
+            del self.sent[old]
         refs = self.timeline.at(step)
         relative = x - origins_of(refs)[self.i]
         hi, lo = share_dd(relative, self.scheme, self.rng, sigma=self.cfg.protocol.state_sigma)
@@ -141,45 +149,90 @@ class Pilot:
             return reading.bearings
         return self.last_bearings if self.last_bearings.any() else None
 
-    def decide(self, step: int, x: FloatArray, answers: dict[int, Answer]) -> Decision:
-        """The secure control from the largest consistent group of answers (same basis,
-        computed from this agent's own shares of ``step``), and the separation reading from
-        the same group; the fallback if undecodable.
+    def decide(
+        self, step: int, x: FloatArray, answers: Mapping[int, Mapping[int, Answer]]
+    ) -> Decision:
+        """The secure control from the freshest step whose answers decode: this step's, or
+        (answers that came late) one of the last D - 1 steps', whose plan then gives the
+        input for this step, flown with a local :meth:`correction`. The separation reading
+        comes from the same group of answers; the fallback flies if nothing decodes.
 
-        Servers once found sending wrong shares are left out from then on, so each new
-        error meets the decoder's full correction budget.
+        ``answers`` maps a step to the servers' answers for it. A group is the largest set of
+        one step's answers with the same basis, computed from this agent's own shares of
+        that step. Servers once found sending wrong shares are left out from then on, so
+        each new error meets the decoder's full correction budget.
         """
+        tried: tuple[int, tuple[int, ...], list[int]] | None = None
+        for since in range(step, step - self.formation.plan_steps, -1):
+            group = self.group(since, answers.get(since, {}))
+            if group is None or since not in self.sent:
+                continue
+            basis, servers = group
+            decoded = self.decode({p: answers[since][p] for p in servers})
+            if decoded is not None:
+                reading = self.read_separation({p: answers[since][p] for p in servers})
+                self.wrong_servers.update(decoded.wrong)
+                ahead = step - since
+                planned = decoded.value[INPUT * ahead : INPUT * (ahead + 1)]
+                return Decision(
+                    planned + self.correction(since, decoded.value[: INPUT * ahead], x),
+                    planned,
+                    basis,
+                    decoded.wrong,
+                    len(servers),
+                    reading,
+                    self.obeyed(reading),
+                    ahead,
+                )
+            tried = tried or (since, basis, servers)
+        if tried is None:
+            return self.offline(step, x)
+        since, basis, servers = tried
+        reading = self.read_separation({p: answers[since][p] for p in servers})
+        u = self.fallback.control(x, self.own_refs(step))
+        return Decision(u, None, basis, (), len(servers), reading, self.obeyed(reading))
+
+    def correction(self, since: int, inputs: FloatArray, x: FloatArray) -> FloatArray:
+        """Local feedback on how far the agent is from where the plan of ``since`` put it.
+
+        The plan's later inputs are for the state the model predicts under the plan's own
+        earlier ``inputs``; wind and the steps flown otherwise move the agent off it. Its own
+        part of that prediction is its own: its state when it shared, its own dynamics and
+        inputs. The fallback's state gain closes the loop on the difference at once, where
+        the plan alone would correct it only in the next answer, steps later.
+        """
+        fb = self.fallback
+        predicted = self.sent[since]
+        for u in inputs.reshape(-1, INPUT):
+            predicted = fb.a @ predicted + fb.b @ u
+        return np.asarray(fb.gain[:, : fb.a.shape[0]] @ (x - predicted), dtype=np.float64)
+
+    def group(
+        self, since: int, answers: Mapping[int, Answer]
+    ) -> tuple[tuple[int, ...], list[int]] | None:
+        """The largest group of ``since``'s answers that agree on the basis and were computed
+        from this agent's own shares of ``since`` (None if there is none)."""
         groups: dict[tuple[int, ...], list[int]] = defaultdict(list)
         for server, answer in answers.items():
             # Once caught, a server is not heard again; and an answer computed from a
             # prediction of this agent's own state (its shares came too late) is a control
             # for where the servers guessed it is, not for where it is.
-            if server not in self.wrong_servers and answer.basis[self.i] == step:
+            if server not in self.wrong_servers and answer.basis[self.i] == since:
                 groups[answer.basis].append(server)
         if not groups:
-            return self.offline(step, x)
-        basis, servers = max(groups.items(), key=lambda kv: (len(kv[1]), kv[0]))
-        reading = self.read_separation({p: answers[p] for p in servers})
-        bearings = self.obeyed(reading)
+            return None
+        return max(groups.items(), key=lambda kv: (len(kv[1]), kv[0]))
+
+    def decode(self, answers: Mapping[int, Answer]) -> Decoded | None:
+        """The plan (D inputs) from one group's control shares, or None if undecodable."""
         try:
-            decoded = decode_output(
-                {p: answers[p].u for p in servers}, self.scheme, degree=self.degree
+            return decode_output(
+                {p: a.u for p, a in answers.items()}, self.scheme, degree=self.degree
             )
         except ReconstructionError:
-            u = self.fallback.control(x, self.own_refs(step))
-            return Decision(u, None, basis, (), len(servers), reading, bearings)
-        self.wrong_servers.update(decoded.wrong)
-        return Decision(
-            decoded.value,
-            decoded.value,
-            basis,
-            decoded.wrong,
-            len(servers),
-            reading,
-            bearings,
-        )
+            return None
 
-    def read_separation(self, answers: dict[int, Answer]) -> Reading | None:
+    def read_separation(self, answers: Mapping[int, Answer]) -> Reading | None:
         """Alerts and bearings, or None (and no alerts) without enough valid shares."""
         sep = self.separation
         granted = self.alerts.copy()
@@ -245,6 +298,7 @@ def record(
         "held_bearings": np.flatnonzero(np.linalg.norm(d.bearings, axis=1) > 0).tolist()
         if d.held and d.bearings is not None
         else [],
+        "ahead": d.ahead,
         "latency_ms": latency_ms,
         "link_up": up,
         "safety": safety,

@@ -26,7 +26,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.arithmetic import Context, Triple, deal_zero, generate_triples
-from protocol.control import INPUT, STATE, Model, Scales, output_shares, secure_gains
+from protocol.control import (
+    INPUT,
+    STATE,
+    Formation,
+    Model,
+    Scales,
+    output_shares,
+    secure_plan_gains,
+)
 from protocol.errors import RemoteError, SwarmshareError, WrongType
 from protocol.faults import tamper
 from protocol.mission import Timeline, anchor_of, origins_of
@@ -372,11 +380,12 @@ class Server:
         (self.ready_servers.add if alive else self.ready_servers.discard)(party)
 
     def item_shape(self, item: str) -> tuple[int, ...]:
-        """Public shape of a recoverable share: G (2N, 4N (Np + 1)) or a mask block."""
-        n = self.agents
+        """Public shape of a recoverable share: the plan gain (2N D, 4N (Np + D)) or a mask
+        block."""
+        n, plan = self.agents, self.formation.plan_steps
         if item == "gain":
-            return (INPUT * n, STATE * n * (self.formation.horizon + 1))
-        return (MASK_BLOCK, INPUT * n)
+            return (INPUT * n * plan, STATE * n * (self.formation.horizon + plan))
+        return (MASK_BLOCK, INPUT * n * plan)
 
     def item_degree(self, item: str) -> int | None:
         """Sharing degree of a recoverable item (None: not one)."""
@@ -513,7 +522,8 @@ class Server:
             self.emit(self.machine.poll(now=time.monotonic()))
 
     async def compute_gains(self, step: int, *, setup: bool = False) -> FloatArray:
-        """The Riccati recursion on shares; returns this server's share of G.
+        """The Riccati recursion and the plan on shares; returns this server's share of the
+        plan gain (G when ``control.plan_steps`` is 1).
 
         The live view that picks canonical sets is frozen for the whole computation, so a
         liveliness change noticed at slightly different moments cannot split the servers.
@@ -535,8 +545,13 @@ class Server:
             "gains",
             step,
             setup=setup,
-            program=secure_gains(
-                self.ctx, self.cfg.protocol.mult, model, self.formation.horizon, self.scales
+            program=secure_plan_gains(
+                self.ctx,
+                self.cfg.protocol.mult,
+                model,
+                self.formation.horizon,
+                self.formation.plan_steps,
+                self.scales,
             ),
         )
         self.node.log("gains", step=step, seconds=round(time.monotonic() - started, 3))
@@ -591,7 +606,8 @@ class Server:
         self.ctx.live = frozenset(self.live_servers)
         degree = 2 * self.cfg.protocol.threshold
         scale = zero_mask_scale(self.settings, self.scales)
-        program = deal_zero(self.ctx, (MASK_BLOCK, INPUT * self.agents), degree=degree, scale=scale)
+        width = INPUT * self.agents * self.formation.plan_steps
+        program = deal_zero(self.ctx, (MASK_BLOCK, width), degree=degree, scale=scale)
         masks: FloatArray = await self.run_program("zero", block, program, setup=setup)
         return masks
 
@@ -750,7 +766,7 @@ class Server:
             for i, held in self.inputs.items()
             if basis[i] == step and step in held.separation
         }
-        frame = Frame.at(self.timeline, self.cfg.mission.horizon, step)
+        frame = Frame.at(self.timeline, self.formation, step)
         arrays = step_outputs(
             self.cfg,
             frame,
@@ -838,16 +854,16 @@ def parse_model(cfg: Config, agent: int, payload: Payload) -> dict[str, FloatArr
 @dataclass(frozen=True)
 class Frame:
     """The public numbers of one step: origins (N, 4), relative references
-    (Np + 1, 4N) and the separation anchor (2,)."""
+    (Np + D, 4N) for the plan and the separation anchor (2,)."""
 
     origins: FloatArray
     refs: FloatArray
     anchor_m: FloatArray
 
     @classmethod
-    def at(cls, timeline: Timeline, horizon: int, step: int) -> Frame:
+    def at(cls, timeline: Timeline, formation: Formation, step: int) -> Frame:
         """The frame of ``step``."""
-        refs = timeline.window(step, horizon + 1)
+        refs = timeline.window(step, formation.horizon + formation.plan_steps)
         origins = origins_of(refs[0])
         relative = refs.reshape(len(refs), -1) - origins.reshape(1, -1)
         return cls(origins, relative, anchor_of(refs[0]))
@@ -886,9 +902,11 @@ def step_outputs(
     joint = (np.concatenate([p[0] for p in states]), np.concatenate([p[1] for p in states]))
     u_hi, u_lo = output_shares(gain, joint, frame.refs, zero_mask=mask)
     basis_array = np.array(basis, dtype=np.int64)
-    rows = [slice(INPUT * i, INPUT * (i + 1)) for i in range(n)]
+    # the plan's rows are [u_0 of agents 0..N-1; u_1 ...]: agent i gets (D, 2)
+    u_hi, u_lo = u_hi.reshape(-1, n, INPUT), u_lo.reshape(-1, n, INPUT)
     arrays: list[dict[str, NDArray[Any]]] = [
-        {"u": u_hi[rows[i]], "u_lo": u_lo[rows[i]], "basis": basis_array} for i in range(n)
+        {"u": u_hi[:, i].ravel(), "u_lo": u_lo[:, i].ravel(), "basis": basis_array}
+        for i in range(n)
     ]
     if separation is None:
         return arrays

@@ -11,6 +11,7 @@ from protocol.control import (
     formation_model,
     gain_matrix,
     lqr_control,
+    plan_matrix,
     stack_inputs,
 )
 from protocol.errors import ReconstructionError
@@ -118,3 +119,46 @@ def test_too_many_wrong_servers_is_an_error_not_a_value(privacy: str, too_many: 
     x0, refs = _states(10, 1)[0]
     with pytest.raises(ReconstructionError):
         lqr.step(x0, refs)
+
+
+def _receding(model, x0: np.ndarray, refs: np.ndarray, steps: int) -> np.ndarray:
+    """The oracle of a plan: the receding-horizon loop run on the model for ``steps``."""
+    horizon = refs.shape[0] - steps
+    x, out = x0, []
+    for j in range(steps):
+        u = lqr_control(model, x, refs[j : j + horizon + 1])
+        out.append(u)
+        x = model.a @ x + model.b @ u
+    return np.concatenate(out)
+
+
+def test_plan_matrix_is_the_receding_horizon_loop_on_the_model() -> None:
+    model = formation_model(PAPER)
+    assert np.array_equal(plan_matrix(model, PAPER.horizon, 1), gain_matrix(model, PAPER.horizon))
+    gen = np.random.default_rng(7)
+    plan = plan_matrix(model, PAPER.horizon, 4)
+    x0 = gen.normal(0.0, 2.0, 24)
+    refs = gen.normal(0.0, 2.0, (PAPER.horizon + 4, 24))
+    np.testing.assert_allclose(
+        plan @ stack_inputs(x0, refs), _receding(model, x0, refs, 4), rtol=1e-9, atol=1e-10
+    )
+
+
+@pytest.mark.parametrize(
+    ("privacy", "mult"), [("state", "beaver"), ("model", "beaver"), ("model", "reshare")]
+)
+def test_encrypted_plan_matches_the_receding_horizon_loop(privacy: str, mult: str) -> None:
+    formation = Formation(agents=6, horizon=10, plan_steps=4)
+    lqr = EncryptedLQR(formation, Settings(privacy=privacy, mult=mult), seed=8)
+    lqr.pregenerate_triples()
+    gen = np.random.default_rng(9)
+    err = ref = 0.0
+    for k in range(3):
+        centre = np.tile([3.0 * k, 1.0 * k, 3.0, 1.0], 6)
+        refs = centre[None, :] + gen.normal(0.0, 0.5, (formation.horizon + 4, 24))
+        x0 = refs[0] + gen.normal(0.0, 0.3, 24)
+        got = lqr.step(x0, refs)
+        want = _receding(lqr.model, x0, refs, 4)
+        err += float(np.sum((got - want) ** 2))
+        ref += float(np.sum(want**2))
+    assert err / ref <= NMSE_MAX

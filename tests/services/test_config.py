@@ -96,7 +96,13 @@ def test_scheme_noise_and_formation() -> None:
     noise = ProtocolConfig(share_ratio=3.0, mask_ratio=0.5).noise()
     assert (noise.share_ratio, noise.mask_ratio) == (3.0, 0.5)
     assert formation_of(cfg) == Formation(
-        agents=6, dt_s=0.1, horizon=10, position_weight=10.0, shape_weight=5.0, effort_weight=0.1
+        agents=6,
+        dt_s=0.1,
+        horizon=10,
+        position_weight=10.0,
+        shape_weight=5.0,
+        effort_weight=0.1,
+        plan_steps=4,
     )
     assert cfg.control.formation(replace(cfg.mission, agents=3)).agents == 3
 
@@ -121,7 +127,7 @@ EVERYTHING_CHANGED = Config(
         seed=12345678901,
         start_jitter_m=0.1,
     ),
-    control=ControlConfig(1.5, 2.5, 0.01, 4.0, 5.0, 1.2),
+    control=ControlConfig(1.5, 2.5, 0.01, 4.0, 5.0, 1.2, plan_steps=2),
     protocol=ProtocolConfig(
         servers=5,
         threshold=2,
@@ -302,6 +308,8 @@ BAD: list[tuple[str, dict[str, Any], str, str]] = [
         "must exceed control.min_separation_m",
     ),
     ("lookahead-empty", {"control": {"lookahead_s": []}}, "control.lookahead_s", "1 to 4"),
+    ("plan-steps-zero", {"control": {"plan_steps": 0}}, "control.plan_steps", "1"),
+    ("plan-steps-float", {"control": {"plan_steps": 2.5}}, "control.plan_steps", "integer"),
     (
         "lookahead-far",
         {"control": {"lookahead_s": [0.0, 9.0]}},

@@ -320,37 +320,50 @@ def test_fuzz_server_round_validation(payload: Payload) -> None:
 
 
 @st.composite
-def hostile_answers(draw: st.DrawFn) -> dict[int, Answer]:
-    """Answers of 0-13 servers, each well-formed, with shares of any magnitude, some bases
-    disagreeing, some with separation outputs."""
+def hostile_answers(draw: st.DrawFn) -> dict[int, dict[int, Answer]]:
+    """Answers of 0-13 servers to the step flown (3) and to the steps its plan reaches back
+    to, each well-formed, with shares of any magnitude, some bases disagreeing, some with
+    separation outputs."""
     assert SEP is not None
     gen = np.random.default_rng(draw(st.integers(0, 2**32)))
-    servers = gen.permutation(CFG.protocol.servers)[: draw(st.integers(0, CFG.protocol.servers))]
-    answers = {}
-    for j in servers.tolist():
-        scale = 10.0 ** float(gen.integers(-300, 308))
-        u = gen.normal(0.0, 1.0, 2) * scale
-        basis = tuple([3] * N_AGENTS) if gen.integers(0, 4) else tuple(gen.integers(0, 9, N_AGENTS))
-        pairs = valid = None
-        if gen.integers(0, 2):
-            pairs = PairShares(
-                gen.normal(0, 1, (N_AGENTS, SEP.taus)) * scale,
-                gen.normal(0, 1, (N_AGENTS, 2)) * scale,
+    plan = CFG.control.plan_steps
+    out: dict[int, dict[int, Answer]] = {}
+    for since in range(max(0, 4 - plan), 4):
+        servers = gen.permutation(CFG.protocol.servers)
+        servers = servers[: draw(st.integers(0, CFG.protocol.servers))]
+        answers = {}
+        for j in servers.tolist():
+            scale = 10.0 ** float(gen.integers(-300, 308))
+            u = gen.normal(0.0, 1.0, 2 * plan) * scale
+            basis = (
+                tuple([since] * N_AGENTS)
+                if gen.integers(0, 4)
+                else tuple(gen.integers(0, 9, N_AGENTS))
             )
-            valid = gen.integers(0, 2, N_AGENTS).astype(bool)
-        answers[j] = Answer((u, u * 1e-17), tuple(int(b) for b in basis), pairs, valid)
-    return answers
+            pairs = valid = None
+            if gen.integers(0, 2):
+                pairs = PairShares(
+                    gen.normal(0, 1, (N_AGENTS, SEP.taus)) * scale,
+                    gen.normal(0, 1, (N_AGENTS, 2)) * scale,
+                )
+                valid = gen.integers(0, 2, N_AGENTS).astype(bool)
+            answers[j] = Answer((u, u * 1e-17), tuple(int(b) for b in basis), pairs, valid)
+        out[since] = answers
+    return out
 
 
 @cases(100)
 @given(hostile_answers())
-def test_fuzz_agent_flies_only_finite_bounded_commands(answers: dict[int, Answer]) -> None:
+def test_fuzz_agent_flies_only_finite_bounded_commands(
+    answers: dict[int, dict[int, Answer]],
+) -> None:
     pilot = Pilot(CFG, 1, SeededGaussian(1))
     x = pilot.initial_state()
     with np.errstate(all="ignore"):
         decision = pilot.decide(3, x, answers)
         filtered = pilot.safe(x, decision)
     assert np.all(np.isfinite(decision.u)), decision
+    assert decision.u.shape == (2,) and 0 <= decision.ahead < CFG.control.plan_steps
     limit = CFG.control.accel_limit_m_s2
     assert np.all(np.isfinite(filtered.accel_m_s2)), (decision, filtered)
     assert np.all(np.abs(filtered.accel_m_s2) <= limit + 1e-9)

@@ -62,13 +62,19 @@ def _fly(cfg: Config) -> tuple[list[list[dict[str, Any]]], list[list[np.ndarray 
     x = [np.concatenate([plan.agent_refs(0.0)[0, i, :2], [0.0, 0.0]]) for i in range(AGENTS)]
     records: list[list[dict[str, Any]]] = [[] for _ in range(AGENTS)]
     plain: list[list[np.ndarray | None]] = [[] for _ in range(AGENTS)]
+    length = horizon + cfg.control.plan_steps - 1
+    before: np.ndarray | None = None  # last step's plans
     for k in range(cfg.mission.steps):
         t = k * dt
         up = not WINDOW_S[0] <= t < WINDOW_S[1]
-        u_all = gain @ stack_inputs(np.concatenate(x), plan.horizon_refs(k, dt, horizon))
+        u_all = gain @ stack_inputs(np.concatenate(x), plan.horizon_refs(k, dt, length))
         own = plan.agent_refs((k + np.arange(horizon + 1)) * dt)
+        # every fifth step flies the second input of the last step's plan, as when the
+        # answers came a step late
+        ahead = 1 if k % 5 == 4 and before is not None else 0
         for i in range(AGENTS):
-            want = u_all[INPUT * i : INPUT * (i + 1)]
+            row = INPUT * (ahead * AGENTS + i)
+            want = (before if ahead else u_all)[row : row + INPUT]
             secure = want + SECURE_ERROR if up else None
             u = np.clip(
                 secure if secure is not None else fallback.control(x[i], own[:, i]), -limit, limit
@@ -80,7 +86,8 @@ def _fly(cfg: Config) -> tuple[list[list[dict[str, Any]]], list[list[np.ndarray 
                     "x": x[i].tolist(),
                     "u": u.tolist(),
                     "secure": None if secure is None else secure.tolist(),
-                    "basis": [k] * AGENTS if up else None,
+                    "basis": [k - ahead] * AGENTS if up else None,
+                    "ahead": ahead if up else 0,
                     "wrong": [],
                     "shares": 13 if up else 0,
                     "latency_ms": 40.0 + 10.0 * np.sin(k) if up else 0.0,
@@ -89,6 +96,7 @@ def _fly(cfg: Config) -> tuple[list[list[dict[str, Any]]], list[list[np.ndarray 
                 }
             )
             plain[i].append(want if up else None)
+        before = u_all if up else None
         x = [a @ x[i] + b @ np.array(records[i][-1]["u"]) for i in range(AGENTS)]
     return records, plain
 

@@ -399,6 +399,34 @@ def test_loss_on_every_key_including_rounds_is_repaired(tmp_path: Path) -> None:
     assert m["secure_steps"] >= 0.15 * SHORT_STEPS * AGENTS, faults
 
 
+# -- 6c: every link delayed by about a sampling interval ------------------------------------
+
+
+def test_delay_on_every_link_is_flown_from_the_late_answers_plans(tmp_path: Path) -> None:
+    """100 ms +- 30 ms on every sample: an answer arrives two to three steps after its
+    inputs were sent, and the agents fly its plan's input for the step at hand (SPEC §6:
+    such a delay must not cost a control step)."""
+    duration = 6.0
+    run = run_mission(
+        tmp_path / "run",
+        "--privacy",
+        "state",
+        "--duration",
+        str(duration),
+        "--set",
+        'faults.rules=[{keys = "swarmshare/**", delay_ms = 100, jitter_ms = 30}]',
+    )
+    assert run.returncode == 0, run.tail
+    m = run.metrics
+    assert m["faults"]["injected_delayed"] > 0, m["faults"]
+    assert m["steps"] == round(duration / 0.1)
+    assert m["control_nmse"] <= NMSE_TOL
+    assert m["collisions"] == 0
+    # Without the plans every step but the odd fast one flies the fallback (4 of 2100 in
+    # the paper mission); the first three steps have no answer yet whatever is done.
+    assert m["secure_steps_from_plan"] >= 0.5 * m["steps"] * AGENTS, m["faults"]
+
+
 # -- 7: bad input is one line and exit code 2 -------------------------------------------------
 
 

@@ -1,0 +1,126 @@
+"""What a pilot flies from the servers' answers: this step's, or a late answer's plan."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from protocol.control import INPUT, agent_dynamics, stack_inputs
+from protocol.rng import SeededGaussian
+from services.config import Config, load_config
+from services.flight import _answer
+from services.mission import public_gain
+from services.pilot import Answer, Pilot
+from services.server import Frame, step_outputs
+
+PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
+STEP = 40  # the step being flown
+
+
+@pytest.fixture(scope="module")
+def cfg() -> Config:
+    return load_config(PAPER, {"protocol.privacy": "state", "control.separation": False})
+
+
+def _states(cfg: Config, step: int) -> np.ndarray:
+    """Every agent's state at ``step``: its reference slot, a little off, moving."""
+    pilots = [Pilot(cfg, i, SeededGaussian(i)) for i in range(cfg.mission.agents)]
+    gen = np.random.default_rng(step)
+    return np.stack([p.timeline.at(step)[p.i] for p in pilots]) + gen.normal(0.0, 0.2, (6, 4))
+
+
+def _answers(cfg: Config, step: int, basis: list[int] | None = None) -> dict[int, Answer]:
+    """Every server's answer to agent 0 for ``step``, computed from the states of ``step``."""
+    pilots = [Pilot(cfg, i, SeededGaussian(100 + i)) for i in range(cfg.mission.agents)]
+    x = _states(cfg, step)
+    sent = [p.inputs(step, x[p.i]) for p in pilots]
+    frame = Frame.at(pilots[0].timeline, pilots[0].formation, step)
+    out = {}
+    for j in range(cfg.protocol.servers):
+        arrays = step_outputs(
+            cfg,
+            frame,
+            public_gain(cfg),
+            [(s[j]["x"], s[j]["x_lo"]) for s in sent],
+            basis or [step] * cfg.mission.agents,
+            mask=None,
+            separation=None,
+            contributions={},
+        )
+        out[j] = _answer(arrays[0])
+    return out
+
+
+def _pilot(cfg: Config, shared: range) -> Pilot:
+    """Agent 0's pilot, having shared its states of the steps ``shared``."""
+    pilot = Pilot(cfg, 0, SeededGaussian(7))
+    for step in shared:
+        pilot.inputs(step, _states(cfg, step)[0])
+    return pilot
+
+
+def _plan_input(cfg: Config, step: int, ahead: int) -> np.ndarray:
+    """The plaintext plan's input ``ahead`` steps after ``step``, for agent 0."""
+    pilot = Pilot(cfg, 0)
+    length = pilot.formation.horizon + pilot.formation.plan_steps
+    refs = pilot.timeline.window(step, length).reshape(length, -1)
+    plan = public_gain(cfg) @ stack_inputs(_states(cfg, step).reshape(-1), refs)
+    row = INPUT * ahead * cfg.mission.agents
+    return plan[row : row + INPUT]
+
+
+def test_an_answer_in_time_flies_its_first_input(cfg: Config) -> None:
+    pilot = _pilot(cfg, range(STEP - 1, STEP + 1))
+    answers = {STEP: _answers(cfg, STEP), STEP - 1: _answers(cfg, STEP - 1)}
+    decision = pilot.decide(STEP, _states(cfg, STEP)[0], answers)
+    assert decision.ahead == 0 and decision.secure is not None
+    np.testing.assert_allclose(decision.secure, _plan_input(cfg, STEP, 0), rtol=1e-9, atol=1e-12)
+    assert np.array_equal(decision.u, decision.secure)  # no correction for the state it shared
+
+
+@pytest.mark.parametrize("late", [1, 2, 3])
+def test_a_late_answer_flies_its_plan_for_the_step_at_hand(cfg: Config, late: int) -> None:
+    since = STEP - late
+    pilot = _pilot(cfg, range(since, STEP + 1))
+    x = _states(cfg, STEP)[0]
+    decision = pilot.decide(STEP, x, {since: _answers(cfg, since)})
+    assert decision.ahead == late and decision.basis == (since,) * 6
+    assert decision.secure is not None
+    want = _plan_input(cfg, since, late)
+    np.testing.assert_allclose(decision.secure, want, rtol=1e-9, atol=1e-12)
+    # the plan's later inputs differ from its first: flying the first would be wrong
+    assert np.linalg.norm(want - _plan_input(cfg, since, 0)) > 1e-3
+    # flown: the plan's input plus the fallback's feedback on the agent's distance from
+    # where the plan's earlier inputs would have put it
+    a, b = agent_dynamics(cfg.mission.dt_s)
+    predicted = _states(cfg, since)[0]
+    for ahead in range(late):
+        predicted = a @ predicted + b @ _plan_input(cfg, since, ahead)
+    gain = pilot.fallback.gain[:, :4]
+    np.testing.assert_allclose(decision.u - decision.secure, gain @ (x - predicted), atol=1e-9)
+    assert np.linalg.norm(x - predicted) > 0.05  # this test's states are off the plan
+
+
+def test_a_late_answer_without_the_state_it_was_computed_from_is_not_flown(cfg: Config) -> None:
+    pilot = _pilot(cfg, range(STEP, STEP + 1))  # as after a restart: step - 1 not shared
+    decision = pilot.decide(STEP, _states(cfg, STEP)[0], {STEP - 1: _answers(cfg, STEP - 1)})
+    assert decision.secure is None
+
+
+def test_an_answer_older_than_the_plan_is_not_flown(cfg: Config) -> None:
+    since = STEP - cfg.control.plan_steps
+    pilot = _pilot(cfg, range(since, STEP + 1))
+    decision = pilot.decide(STEP, _states(cfg, STEP)[0], {since: _answers(cfg, since)})
+    assert decision.secure is None and decision.basis is None
+
+
+def test_a_plan_from_a_guess_of_the_agents_own_state_is_not_flown(cfg: Config) -> None:
+    """Servers that predicted agent 0 (its shares came too late) answer for a state it may
+    not be in; the older answer computed from its own shares wins."""
+    pilot = _pilot(cfg, range(STEP - 3, STEP + 1))
+    guessed = [STEP - 3] + [STEP - 1] * 5
+    answers = {STEP - 1: _answers(cfg, STEP - 1, guessed), STEP - 2: _answers(cfg, STEP - 2)}
+    decision = pilot.decide(STEP, _states(cfg, STEP)[0], answers)
+    assert decision.ahead == 2 and decision.basis == (STEP - 2,) * 6
