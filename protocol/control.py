@@ -191,25 +191,20 @@ def plan_matrix(model: Model, horizon: int, steps: int) -> FloatArray:
     """
     gain = gain_matrix(model, horizon)
     state = model.a.shape[0]
-    s_j = plan_start(state, horizon, steps)  # x_j = s_j @ z
+    # x_j = s_j @ [x_0; r_1; ...]: x_0 selects itself
+    s_j = np.hstack([np.eye(state), np.zeros((state, state * (horizon + steps - 1)))])
     rows = []
     for j in range(steps):
-        g_j = gain[:, :state] @ s_j + plan_feed(gain, state, j, steps)
+        g_j = gain[:, :state] @ s_j + plan_feed(gain[:, state:], state, j, steps)
         rows.append(g_j)
         s_j = model.a @ s_j + model.b @ g_j
     return np.vstack(rows)
 
 
-def plan_start(state: int, horizon: int, steps: int) -> FloatArray:
-    """``x_0 = start @ [x_0; r_1; ...; r_{Np+D-1}]``: the selection of the state."""
-    return np.hstack([np.eye(state), np.zeros((state, state * (horizon + steps - 1)))])
-
-
-def plan_feed(gain: FloatArray, state: int, j: int, steps: int) -> FloatArray:
-    """G's reference columns (for r_1..r_Np) moved to those of r_{j+1}..r_{j+Np} of the plan
-    input: u_j's reference term. Linear in ``gain``, so it applies to a share of G too."""
-    feed = gain[:, state:]
-    out = np.zeros((gain.shape[0], gain.shape[1] + state * (steps - 1)))
+def plan_feed(feed: FloatArray, state: int, j: int, steps: int) -> FloatArray:
+    """Reference columns for r_1..r_Np (such as G's) moved to those of r_{j+1}..r_{j+Np} of
+    the plan input ``[x; r_1; ...; r_{Np+D-1}]``. Linear, so it applies to shares too."""
+    out = np.zeros((feed.shape[0], state * steps + feed.shape[1]))
     out[:, state * (j + 1) : state * (j + 1) + feed.shape[1]] = feed
     return out
 
@@ -251,8 +246,9 @@ SCALE_NAMES = (
     "chain",
     "f",
     "g",
-    "plan_state",
-    "plan_gain",
+    "plan_phi",
+    "plan_l",
+    "plan_m",
 )
 
 
@@ -344,12 +340,13 @@ def _recursion_magnitudes(model: Model, horizon: int, steps: int) -> dict[str, f
     gain = gain_matrix(model, horizon)
     note("g", gain)
     state = a.shape[0]
-    s_j = plan_start(state, horizon, steps)
-    for j in range(steps):
-        note("plan_state", s_j)
-        g_j = gain[:, :state] @ s_j + plan_feed(gain, state, j, steps)
-        note("plan_gain", g_j)
-        s_j = a @ s_j + b @ g_j
+    phi = a + b @ gain[:, :state]
+    note("plan_phi", phi)
+    ell = gain[:, :state]
+    for _ in range(steps):
+        note("plan_l", ell)
+        note("plan_m", ell @ b)
+        ell = ell @ phi
     seen.setdefault("bk", seen["b"])
     seen.setdefault("chain", seen["h"])
     seen["m_max"] = m_max
@@ -444,28 +441,43 @@ def secure_plan(
     scales: Scales,
 ) -> Generator[Exchange, Received, FloatArray]:
     """This server's share of the plan gain (see :func:`plan_matrix`) from its shares of the
-    model and of G: two rounds of products per plan step after the first (``B g_j`` with
-    ``A s_j``, then ``G_x s_{j+1}``); with ``steps = 1`` it is G, no round."""
+    model and of ``G = [G_x | G_r]``; with ``steps = 1`` it is G, no round.
+
+    Unrolled, ``u_j = L_j x + sum_{m<j} M_{j-1-m} G_r r_{m+1..m+Np} + G_r r_{j+1..j+Np}`` with
+    the closed loop ``Phi = A + B G_x``, ``L_j = G_x Phi^j`` and ``M_i = L_i B``: the large
+    products are only the D - 1 ``M_i G_r`` (2N x 2N by 2N x 4N Np), the rest are small, in
+    D + 1 rounds.
+    """
     state = model.a.shape[0]
-    horizon = (gain.shape[1] - state) // state
+    g_x, g_r = gain[:, :state], gain[:, state:]
+    if steps == 1:
+        return gain
     s = scales
-    s_j = plan_start(state, horizon, steps)
-    g_j = gain[:, :state] @ s_j + plan_feed(gain, state, 0, steps)
-    rows = [g_j]
-    for j in range(1, steps):
-        pairs = {"bg": (model.b, g_j)}
-        sizes = {"bg": (s["b"], s["plan_gain"])}
-        a_s = model.a @ s_j if j == 1 else None  # s_0 is public: a local product
-        if a_s is None:
-            pairs["as"] = (model.a, s_j)
-            sizes["as"] = (s["a"], s["plan_state"])
-        moved = yield from multiply(ctx, protocol, pairs, sizes)
-        s_j = (moved["as"] if a_s is None else a_s) + moved["bg"]
-        fed = yield from multiply(
-            ctx, protocol, {"g": (gain[:, :state], s_j)}, {"g": (s["g"], s["plan_state"])}
+    closed = yield from multiply(ctx, protocol, {"bg": (model.b, g_x)}, {"bg": (s["b"], s["g"])})
+    phi = model.a + closed["bg"]
+    ells, ems = [g_x], []
+    for i in range(steps - 1):
+        got = yield from multiply(
+            ctx,
+            protocol,
+            {"m": (ells[i], model.b), "l": (ells[i], phi)},
+            {"m": (s["plan_l"], s["b"]), "l": (s["plan_l"], s["plan_phi"])},
         )
-        g_j = fed["g"] + plan_feed(gain, state, j, steps)
-        rows.append(g_j)
+        ems.append(got["m"])
+        ells.append(got["l"])
+    feeds = yield from multiply(
+        ctx,
+        protocol,
+        {str(i): (m, g_r) for i, m in enumerate(ems)},
+        {str(i): (s["plan_m"], s["g"]) for i in range(len(ems))},
+    )
+    rows = []
+    for j in range(steps):
+        row = plan_feed(g_r, state, j, steps)
+        row[:, :state] = ells[j]
+        for m in range(j):
+            row += plan_feed(feeds[str(j - 1 - m)], state, m, steps)
+        rows.append(row)
     return np.vstack(rows)
 
 
