@@ -326,14 +326,32 @@ def mission(overrides: dict[str, object], seconds: float) -> dict[str, Any]:
     }
     cfg = load_config(PAPER, settings)
     started = time.perf_counter()
+    result: dict[str, Any]
     with tempfile.TemporaryDirectory() as tmp:
-        metrics = launcher.run(
-            cfg, Path(tmp) / "run", console=Console(stderr=True, quiet=True), with_report=False
-        )
-    result = {k: metrics.get(k) for k in KEPT}
+        out = Path(tmp) / "run"
+        try:
+            metrics = launcher.run(
+                cfg, out, console=Console(stderr=True, quiet=True), with_report=False
+            )
+        except launcher.LaunchError as error:
+            # one failed mission is a result of its own, not the end of a long suite
+            result = {"error": str(error), "last_words": last_words(out / "logs")}
+        else:
+            result = {k: metrics.get(k) for k in KEPT}
     result["wall_s"] = round(time.perf_counter() - started, 1)
     result["overrides"] = {k: v for k, v in settings.items() if k != "mission.failure_window_s"}
     return result
+
+
+def last_words(logs: Path) -> dict[str, str]:
+    """The last line of every node log that did not end on a logged event (a process that
+    exited with an error prints it there)."""
+    words = {}
+    for path in sorted(logs.glob("*.log")):
+        lines = path.read_text(errors="replace").strip().splitlines()
+        if lines and not lines[-1].startswith("{"):
+            words[path.stem] = lines[-1][:500]
+    return words
 
 
 def latency(seconds: float = 20.0) -> dict[str, Any]:
@@ -422,11 +440,14 @@ def plot_scaling(result: dict[str, Any], path: Path) -> Path:
         ),
         strict=True,
     ):
-        runs = result[key]
+        runs = {k: r for k, r in result[key].items() if "error" not in r}  # failed: no point
         xs = [int(k) for k in runs]
         for q, style in (("p50", "o-"), ("p99", "s--")):
             ax.plot(
-                xs, [runs[k]["step_latency_ms"][q] for k in runs], style, label=f"step latency {q}"
+                xs,
+                [runs[k]["step_latency_ms"][q] or np.nan for k in runs],  # None: no secure step
+                style,
+                label=f"step latency {q}",
             )
         ax.axhline(100.0, color="r", lw=1, label="Ts = 100 ms")
         misses = [runs[k]["deadline_misses"] for k in runs]
@@ -466,7 +487,9 @@ def render_missions(result: dict[str, Any], prefix: str = "") -> str:
     for name, value in result.items():
         if not isinstance(value, dict):
             continue
-        if "step_latency_ms" in value:
+        if "error" in value:
+            lines.append(f"  {prefix}{name:24s} failed: {value['error']}")
+        elif "step_latency_ms" in value:
             lat = value["step_latency_ms"]
             cpu = value.get("processes", {}).get("server", {}).get("cpu_ms_per_step_mean")
             lines.append(
