@@ -360,10 +360,17 @@ def latency(seconds: float = 20.0) -> dict[str, Any]:
 
 
 def per_step(steps: int = 3) -> dict[str, Any]:
-    """The whole Riccati recursion on shares every step (paper-faithful), at speed "max"."""
+    """The whole Riccati recursion on shares every step (paper-faithful), at speed "max",
+    where agents wait up to 10 minutes for each step's answer (the recursion takes tens of
+    seconds over Zenoh; the default 2 s wait would time every step out)."""
     return {
         mult: mission(
-            {"protocol.riccati": "per-step", "protocol.mult": mult, "timing.speed": "max"},
+            {
+                "protocol.riccati": "per-step",
+                "protocol.mult": mult,
+                "timing.speed": "max",
+                "timing.max_wait_s": 600.0,
+            },
             steps * 0.1,
         )
         for mult in ("beaver", "reshare")
