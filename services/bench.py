@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import zenoh
 from rich.console import Console
 
 from protocol.arithmetic import Context, Noise, generate_triples, inverse_spd, multiply
@@ -30,7 +29,8 @@ from protocol.rounds import Exchange, Machine, Received
 from protocol.sharing import Scheme, default_points, reconstruct, robust_reconstruct, share
 from protocol.simulation import Bus, EncryptedLQR, Settings
 from services.config import NetworkConfig, load_config
-from services.transport import zenoh_config
+from services.launcher import free_port
+from services.transport import sample_cost
 
 N, T = 13, 4
 
@@ -173,63 +173,6 @@ def _lqr_step(settings: Settings) -> dict[str, Any]:
     }
 
 
-def zenoh_message_cost(messages: int = 2000, size: int = 2048) -> dict[str, Any]:
-    """What one Zenoh sample costs, with a router and two client sessions in this process:
-    a burst of ``messages`` samples of ``size`` bytes (throughput: the cost amortised over
-    full batches), and ping-pong (one sample in flight, each wakes its receiver as a step's
-    samples do). CPU time is the whole process's (every Zenoh thread)."""
-    import threading
-
-    from services.launcher import free_port
-    from services.transport import Router, router_config
-
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = Router(router_config([endpoint]))
-    net = NetworkConfig(mode="client", connect=(endpoint,))
-    one, two = (zenoh.open(zenoh_config(net)) for _ in range(2))
-    got = [0]
-    burst_done, pong = threading.Event(), threading.Event()
-    keep: list[Any] = []
-
-    def on_burst(_: Any) -> None:
-        got[0] += 1
-        if got[0] == messages:
-            burst_done.set()
-
-    try:
-        keep.append(two.declare_subscriber("bench/burst", on_burst))
-        back = two.declare_publisher("bench/pong")
-        keep.append(two.declare_subscriber("bench/ping", lambda _: back.put(b"pong")))
-        keep.append(one.declare_subscriber("bench/pong", lambda _: pong.set()))
-        burst, ping = one.declare_publisher("bench/burst"), one.declare_publisher("bench/ping")
-        time.sleep(0.5)  # let the routes settle
-        data = bytes(size)
-        wall, cpu = time.perf_counter(), time.process_time()
-        for _ in range(messages):
-            burst.put(data)
-        received = burst_done.wait(30.0)
-        burst_cost = (time.perf_counter() - wall, time.process_time() - cpu)
-        trips = messages // 10
-        wall, cpu = time.perf_counter(), time.process_time()
-        for _ in range(trips):
-            pong.clear()
-            ping.put(data)
-            received = pong.wait(5.0) and received
-        trip_cost = (time.perf_counter() - wall, time.process_time() - cpu)
-    finally:
-        one.close()  # type: ignore[no-untyped-call]
-        two.close()  # type: ignore[no-untyped-call]
-        router.close()
-    return {
-        "bytes": size,
-        "all_received": received,
-        "burst_cpu_us_per_sample": burst_cost[1] / messages * 1e6,
-        "burst_wall_us_per_sample": burst_cost[0] / messages * 1e6,
-        "ping_pong_cpu_us_per_sample": trip_cost[1] / (2 * trips) * 1e6,
-        "ping_pong_wall_us_per_sample": trip_cost[0] / (2 * trips) * 1e6,
-    }
-
-
 def core() -> dict[str, Any]:
     """Run the core benchmark; returns the JSON-ready result."""
     scheme = Scheme(default_points(N), T)
@@ -244,7 +187,7 @@ def core() -> dict[str, Any]:
             for a, b in (((12, 24), (24, 1)), ((4, 4), (4, 4)))
         },
         "inverse_4x4": {p: _inverse(scheme, p) for p in ("beaver", "reshare")},
-        "zenoh_sample": zenoh_message_cost(),
+        "zenoh_sample": sample_cost(NetworkConfig(mode="client"), free_port()),
         "lqr_step": {
             f"{s.privacy}_{s.riccati}_{s.mult}": _lqr_step(s)
             for s in (

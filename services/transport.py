@@ -14,8 +14,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -192,3 +194,72 @@ class Transport:
             publisher.undeclare()
         self._publishers.clear()
         self._session.close()
+
+
+def sample_cost(
+    net: NetworkConfig, port: int, *, messages: int = 2000, size: int = 2048
+) -> dict[str, Any]:
+    """What one Zenoh sample costs, with a router and two client sessions in this process:
+    a burst of ``messages`` samples of ``size`` bytes (throughput: the cost amortised over
+    full batches), and ping-pong (one sample in flight, each received by a callback that
+    wakes another thread, as a node's callbacks hand samples to its loop). CPU time is the
+    whole process's (every Zenoh thread). The router listens on ``tcp/127.0.0.1:port``;
+    ``net`` says how the two sessions join it (its endpoints are replaced by that one)."""
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = Router(router_config([endpoint]))
+    one, two = (
+        zenoh.open(zenoh_config(replace(net, connect=(endpoint,), listen=()))) for _ in range(2)
+    )
+    got = [0]
+    burst_done, ping_seen, pong_seen = threading.Event(), threading.Event(), threading.Event()
+    stop = threading.Event()
+
+    def on_burst(_: Any) -> None:
+        got[0] += 1
+        if got[0] == messages:
+            burst_done.set()
+
+    def responder(back: Any) -> None:  # answers each ping off the callback thread
+        while ping_seen.wait() and not stop.is_set():
+            ping_seen.clear()
+            back.put(b"pong")
+
+    keep = [
+        two.declare_subscriber("bench/burst", on_burst),
+        two.declare_subscriber("bench/ping", lambda _: ping_seen.set()),
+        one.declare_subscriber("bench/pong", lambda _: pong_seen.set()),
+    ]
+    thread = threading.Thread(target=responder, args=(two.declare_publisher("bench/pong"),))
+    thread.start()
+    try:
+        burst, ping = one.declare_publisher("bench/burst"), one.declare_publisher("bench/ping")
+        time.sleep(0.5)  # let the routes settle
+        data = bytes(size)
+        wall, cpu = time.perf_counter(), time.process_time()
+        for _ in range(messages):
+            burst.put(data)
+        received = burst_done.wait(30.0)
+        burst_cost = (time.perf_counter() - wall, time.process_time() - cpu)
+        trips = messages // 10
+        wall, cpu = time.perf_counter(), time.process_time()
+        for _ in range(trips):
+            pong_seen.clear()
+            ping.put(data)
+            received = pong_seen.wait(5.0) and received
+        trip_cost = (time.perf_counter() - wall, time.process_time() - cpu)
+    finally:
+        stop.set()
+        ping_seen.set()
+        thread.join()
+        del keep
+        one.close()
+        two.close()
+        router.close()
+    return {
+        "bytes": size,
+        "all_received": received,
+        "burst_cpu_us_per_sample": burst_cost[1] / messages * 1e6,
+        "burst_wall_us_per_sample": burst_cost[0] / messages * 1e6,
+        "ping_pong_cpu_us_per_sample": trip_cost[1] / (2 * trips) * 1e6,
+        "ping_pong_wall_us_per_sample": trip_cost[0] / (2 * trips) * 1e6,
+    }
