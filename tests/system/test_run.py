@@ -376,17 +376,12 @@ def test_loss_on_every_key_including_rounds_is_repaired(tmp_path: Path) -> None:
     """The transport drops 5 % of the samples on every key, the servers' round messages
     included (model privacy: the Riccati recursion and the mask deals are rounds that wait
     for every live server): the rounds ask for what they miss and get it again, so the
-    setup completes and the controls are right. Seven servers (t = 3) make the same rounds
-    with a quarter of the messages of thirteen."""
+    setup completes and the controls are right."""
     run = run_mission(
         tmp_path / "run",
         *SHORT,
         "--privacy",
         "model",
-        "--servers",
-        "7",
-        "--threshold",
-        "3",
         "--set",
         'faults.rules=[{keys = "swarmshare/**", drop = 0.05}]',
     )
