@@ -29,7 +29,6 @@ from protocol.rounds import Exchange, Machine, Received
 from protocol.sharing import Scheme, default_points, reconstruct, robust_reconstruct, share
 from protocol.simulation import Bus, EncryptedLQR, Settings
 from services.config import NetworkConfig, load_config
-from services.launcher import free_port
 from services.transport import sample_cost
 
 N, T = 13, 4
@@ -175,6 +174,8 @@ def _lqr_step(settings: Settings) -> dict[str, Any]:
 
 def core() -> dict[str, Any]:
     """Run the core benchmark; returns the JSON-ready result."""
+    from services.launcher import free_port  # like the missions', imported only when asked for
+
     scheme = Scheme(default_points(N), T)
     result: dict[str, Any] = {
         "machine": _machine(),

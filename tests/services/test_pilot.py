@@ -9,8 +9,9 @@ import pytest
 
 from protocol.control import INPUT, agent_dynamics, stack_inputs
 from protocol.rng import SeededGaussian
+from protocol.wire import Payload
+from services.agent import parse_output
 from services.config import Config, load_config
-from services.flight import _answer
 from services.mission import public_gain
 from services.pilot import Answer, Pilot
 from services.server import Frame, step_outputs
@@ -49,7 +50,7 @@ def _answers(cfg: Config, step: int, basis: list[int] | None = None) -> dict[int
             separation=None,
             contributions={},
         )
-        out[j] = _answer(arrays[0])
+        out[j] = parse_output(cfg, None, Payload(arrays=arrays[0]))
     return out
 
 
