@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test fuzz lint bench clean
+.PHONY: demo static check test fuzz bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -16,10 +16,20 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/swarmshare run --scenario scenarios/paper.toml --out runs/paper
 
-test: $(STAMP)
+# Lint, format check and types over protocol/, services/ and tests/.
+static: $(STAMP)
 	$(BIN)/ruff check protocol services tests
+	$(BIN)/ruff format --check protocol services tests
 	$(BIN)/mypy
-	$(BIN)/pytest -q
+
+# The everyday loop: static checks and every test that starts no process network, on every
+# core (under 2 minutes on 2 cores).
+check: static
+	$(BIN)/pytest -q -n auto -m "not system"
+
+# Everything: `check`, then the system tests one at a time (they time real missions).
+test: check
+	$(BIN)/pytest -q -m system
 
 # The malformed-input fuzz suites at full size (over 100 000 cases; `make test` runs them small).
 fuzz: $(STAMP)

@@ -7,6 +7,7 @@ import pytest
 
 from protocol.control import (
     Formation,
+    Model,
     agent_dynamics,
     formation_model,
     gain_matrix,
@@ -121,7 +122,7 @@ def test_too_many_wrong_servers_is_an_error_not_a_value(privacy: str, too_many: 
         lqr.step(x0, refs)
 
 
-def _receding(model, x0: np.ndarray, refs: np.ndarray, steps: int) -> np.ndarray:
+def _receding(model: Model, x0: np.ndarray, refs: np.ndarray, steps: int) -> np.ndarray:
     """The oracle of a plan: the receding-horizon loop run on the model for ``steps``."""
     horizon = refs.shape[0] - steps
     x, out = x0, []

@@ -57,7 +57,7 @@ def test_fuzz_open_arbitrary(header: bytes, blob: bytes, seq: Any) -> None:
 )
 def test_fuzz_open_tampered(part: str, header: bytes, blob: bytes, seq: Any) -> None:
     """Exactly one part of a sealed message replaced: it opens only if nothing changed."""
-    args = {"header": HEADER, "blob": BLOB, "seq": SEQ}
+    args: dict[str, Any] = {"header": HEADER, "blob": BLOB, "seq": SEQ}
     args[part] = {"header": header, "blob": blob, "seq": seq}[part]
     unchanged = args[part] == {"header": HEADER, "blob": BLOB, "seq": SEQ}[part]
     unchanged = unchanged and type(args["seq"]) is int

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import time
 import tracemalloc
+from collections.abc import Callable
 from typing import Any
 
 import msgpack
@@ -263,12 +264,16 @@ def check_payload(payload: Payload) -> None:
 
 def decode_all(data: bytes) -> None:
     """Both decoders: a WireError naming its field, or a message that checks out."""
-    for decoder, check in ((decode_envelope, check_envelope), (decode_payload, check_payload)):
+    checks: dict[str, Callable[[bytes], None]] = {
+        "decode_envelope": lambda raw: check_envelope(decode_envelope(raw)),
+        "decode_payload": lambda raw: check_payload(decode_payload(raw)),
+    }
+    for name, check in checks.items():
         with only_remote_errors() as errors:
-            check(decoder(data))  # type: ignore[operator]
+            check(data)
         assert all(isinstance(e, WireError) for e in errors)
         outcome = type(errors[0]).__name__ if errors else "accepted"
-        event(f"{decoder.__name__}: {outcome}")
+        event(f"{name}: {outcome}")
 
 
 # --- the fuzz tests -----------------------------------------------------------------------------

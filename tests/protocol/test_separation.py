@@ -57,7 +57,7 @@ def plain_alerts(states: np.ndarray, i: int, radii: np.ndarray | None = None) ->
     radius = np.full(N, SEP.alert_radius_m) if radii is None else radii
     alerts = np.any(d2 < radius[:, None] ** 2, axis=1)
     alerts[i] = False
-    return alerts
+    return np.asarray(alerts, dtype=bool)
 
 
 def random_states(gen: np.random.Generator) -> np.ndarray:

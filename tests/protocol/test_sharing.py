@@ -63,7 +63,7 @@ def _rounding_bound(scheme: Scheme, parties: tuple[int, ...], shares: np.ndarray
     pts = scheme.point_array(parties)
     vander = np.vander(pts, len(pts), increasing=True)
     lebesgue = np.abs(np.linalg.solve(vander.T, np.eye(len(pts))[:, 0])).sum()
-    return 1e-13 * lebesgue * (np.abs(shares).max() + 1.0)
+    return float(1e-13 * lebesgue * (np.abs(shares).max() + 1.0))
 
 
 def test_default_scheme_is_accurate_to_float64() -> None:

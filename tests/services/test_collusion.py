@@ -22,6 +22,7 @@ from protocol.sharing import Scheme, default_points, share
 from protocol.wire import Payload, decode_payload, encode_payload
 from services import collusion
 from services.config import Config, load_config
+from services.metrics import RunFolderError
 from services.mission import plan_of, separation_of
 from services.pilot import Pilot
 from services.server import parse_input, write_inputs
@@ -123,5 +124,5 @@ def test_a_noise_level_other_than_the_agents_is_caught(paper_run: tuple[Config, 
 
 def test_a_missing_recording_names_the_file(paper_run: tuple[Config, Path]) -> None:
     cfg, out = paper_run
-    with pytest.raises(collusion.RunFolderError, match=r"server-11\.inputs\.npz: missing"):
+    with pytest.raises(RunFolderError, match=r"server-11\.inputs\.npz: missing"):
         collusion.analyse(cfg, out, (0, 11))

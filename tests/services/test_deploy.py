@@ -1,9 +1,9 @@
-"""Deployment (SPEC §11): docker-compose.yml, deploy/ configs, keygen --tls, Zenoh mTLS + ACL.
+"""Deployment: docker-compose.yml, deploy/ configs, keygen --tls, Zenoh mTLS + ACL.
 
-No Docker engine runs here, so the compose file is checked for what it says (parsed with
-PyYAML, and by ``docker-compose config`` where that binary exists), never run. The mTLS and
-ACL router config from deploy/zenoh is run for real: a router from that file on loopback and
-client sessions through services.transport.
+The compose file is checked for what it says: parsed with PyYAML, and validated by
+``docker-compose config`` (a skip where docker-compose is not installed, a failure under
+CI). The mTLS and ACL router config from deploy/zenoh is run for real: a router from that file
+on loopback and client sessions through services.transport.
 """
 
 from __future__ import annotations
@@ -45,6 +45,7 @@ from services.keys import (
 from services.launcher import free_port
 from services.topics import Topics
 from services.transport import Router, Transport, router_config
+from tests.tools import require
 
 ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
@@ -255,9 +256,9 @@ def test_router_is_the_official_image_at_the_installed_zenoh_version(
 
 
 def _compose_commands() -> list[list[str]]:
-    commands = []
-    if shutil.which("docker-compose"):
-        commands.append(["docker-compose"])
+    """``docker-compose`` (required), and the ``docker compose`` plugin where it is installed."""
+    require("docker-compose")
+    commands = [["docker-compose"]]
     docker = shutil.which("docker")
     if docker:
         probe = subprocess.run(
@@ -270,10 +271,7 @@ def _compose_commands() -> list[list[str]]:
 
 @pytest.mark.parametrize("profiles", [[], ["--profile", "px4"]], ids=["default", "px4"])
 def test_docker_compose_config_validates_the_file(profiles: list[str]) -> None:
-    commands = _compose_commands()
-    if not commands:
-        pytest.skip("neither docker-compose nor the docker compose plugin is installed")
-    for command in commands:
+    for command in _compose_commands():
         proc = subprocess.run(
             [*command, "-f", str(COMPOSE), *profiles, "config", "--quiet"],
             cwd=ROOT,

@@ -11,7 +11,6 @@ import pytest
 from protocol.crypto import NodeKeys, Roster
 from protocol.errors import ConfigError, LocalError
 from services.keys import (
-    agent_name,
     check_roster,
     key_path,
     keygen,
@@ -19,8 +18,8 @@ from services.keys import (
     load_roster,
     node_names,
     roster_path,
-    server_name,
 )
+from services.topics import agent_name, server_name
 
 S, A = 3, 2
 SMALL_NODES = ("server-0", "server-1", "server-2", "agent-0", "agent-1")

@@ -40,7 +40,7 @@ from services.vehicle_sim import (
 )
 from services.vehicles import SimVehicle, VehicleError, make_vehicle
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = [pytest.mark.system, pytest.mark.timeout(60)]
 
 REPO = Path(__file__).resolve().parents[2]
 Z0_M = 0.5

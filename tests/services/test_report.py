@@ -74,7 +74,8 @@ def _fly(cfg: Config) -> tuple[list[list[dict[str, Any]]], list[list[np.ndarray 
         ahead = 1 if k % 5 == 4 and before is not None else 0
         for i in range(AGENTS):
             row = INPUT * (ahead * AGENTS + i)
-            want = (before if ahead else u_all)[row : row + INPUT]
+            source = before if ahead and before is not None else u_all
+            want = source[row : row + INPUT]
             secure = want + SECURE_ERROR if up else None
             u = np.clip(
                 secure if secure is not None else fallback.control(x[i], own[:, i]), -limit, limit

@@ -32,12 +32,12 @@ def _must(*argv: str) -> str:
 
 
 def namespaces_unavailable() -> str | None:
-    """Why this machine cannot make network namespaces, or ``None`` if it can."""
+    """Why this machine refuses network namespaces, or ``None`` if it makes them.
+
+    Needs ``ip`` (iproute2): ask :func:`tests.tools.require` for it first.
+    """
     name = f"ss-probe-{secrets.token_hex(3)}"
-    try:
-        done = _run("ip", "netns", "add", name)
-    except FileNotFoundError:
-        return "no 'ip' command (iproute2)"
+    done = _run("ip", "netns", "add", name)
     if done.returncode != 0:
         return f"'ip netns add' refused: {done.stderr.strip()}"
     _run("ip", "netns", "del", name)
@@ -45,10 +45,10 @@ def namespaces_unavailable() -> str | None:
 
 
 def netem_unavailable() -> str | None:
-    """Why ``tc qdisc add ... netem`` does not work here, or ``None`` if it does."""
-    reason = namespaces_unavailable()
-    if reason is not None:
-        return reason
+    """Why ``tc qdisc add ... netem`` does not work here, or ``None`` if it does.
+
+    Needs namespaces and ``tc`` (iproute2).
+    """
     name = f"ss-probe-{secrets.token_hex(3)}"
     _must("ip", "netns", "add", name)
     try:

@@ -31,6 +31,7 @@ from tests.system.helpers import (
     wait_until,
 )
 from tests.system.netns import Namespaces, namespaces_unavailable, netem_unavailable
+from tests.tools import require, unavailable
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
 
@@ -48,7 +49,10 @@ class Impairment:
     """A kernel fault put on both ends of a link, and how to read how much it dropped."""
 
     name: str
-    unavailable: Callable[[], str | None]
+    #: The programs that put the fault on (see tests.tools.PACKAGES).
+    tools: tuple[str, ...]
+    #: Why the kernel cannot apply the fault, or None (asked once the tools are there).
+    unsupported: Callable[[], str | None]
     apply: Callable[[Namespaces, str, str], None]
     dropped: Callable[[Namespaces, str, str], int]
     #: Least one-way delay one crossing of the link adds.
@@ -57,6 +61,7 @@ class Impairment:
 
 NETEM_IMPAIRMENT = Impairment(
     "netem-delay-jitter-loss",
+    ("tc",),
     netem_unavailable,
     lambda ns, name, dev: ns.netem(name, dev, *NETEM),
     lambda ns, name, dev: ns.netem_dropped(name, dev),
@@ -64,7 +69,8 @@ NETEM_IMPAIRMENT = Impairment(
 )
 LOSS_IMPAIRMENT = Impairment(
     "iptables-loss",
-    namespaces_unavailable,
+    ("iptables",),
+    lambda: None,  # the statistic match is part of every netfilter kernel
     lambda ns, name, dev: ns.random_loss(name, dev, LOSS),
     lambda ns, name, dev: ns.loss_dropped(name),
     0.0,
@@ -74,9 +80,10 @@ IMPAIRMENTS = [pytest.param(i, id=i.name) for i in (NETEM_IMPAIRMENT, LOSS_IMPAI
 
 @pytest.fixture
 def namespaces() -> Iterator[Namespaces]:
+    require("ip")
     reason = namespaces_unavailable()
     if reason is not None:
-        pytest.skip(f"network namespaces are not available: {reason}")
+        unavailable(f"network namespaces are not available: {reason}", tool=False)
     ns = Namespaces()
     try:
         yield ns
@@ -85,9 +92,10 @@ def namespaces() -> Iterator[Namespaces]:
 
 
 def skip_unless_available(impairment: Impairment) -> None:
-    reason = impairment.unavailable()
+    require(*impairment.tools)
+    reason = impairment.unsupported()
     if reason is not None:
-        pytest.skip(f"{impairment.name} cannot run here: {reason}")
+        unavailable(f"{impairment.name} cannot run here: {reason}", tool=False)
 
 
 def start_router(ns: Namespaces, name: str, addrs: list[str], log: Path) -> None:
