@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.errors import SchemeError
-from protocol.exact import matmul_dd, reconstruct_dd, share_dd
+from protocol.exact import DoubleDouble, combine_dd, exact_zero_weights, matmul_dd, share_dd
 from protocol.rng import GaussianSource
 from protocol.rounds import Exchange, Received
 from protocol.sharing import Scheme, robust_reconstruct, share
@@ -148,11 +148,13 @@ def open_values(
 
 def deal_zero(
     ctx: Context, shape: tuple[int, ...], *, degree: int, scale: float
-) -> Generator[Exchange, Received, FloatArray]:
+) -> Generator[Exchange, Received, DoubleDouble]:
     """A fresh sharing of zero of the given degree, summed over the canonical dealers.
 
     Added to a degree-2t output share it re-randomises the output polynomial's higher
-    coefficients without changing its value (one round).
+    coefficients without changing its value (one round). The sharings and their sum are
+    double-doubles (hi, lo), so the masked outputs stay on one polynomial to ~1e-32 and the
+    agents can check them at that precision (:mod:`protocol.decoding`).
 
     Each dealer names the dealer set it picked; a server whose own pick differs (its live view
     disagreed, e.g. around a server's restart) fails the program rather than sum
@@ -161,14 +163,18 @@ def deal_zero(
     Raises
     ------
     SchemeError
-        If a dealer picked another dealer set than this server.
+        If a dealer picked another dealer set than this server, or sent no low part.
     """
     dealers = ctx.dealers()
     picked = np.array(sorted(dealers), dtype=np.float64)
+    size = int(np.prod(shape))
     outgoing: dict[int, dict[str, FloatArray]] = {p: {} for p in range(ctx.scheme.n)}
     if ctx.party in dealers:
-        parts = share(np.zeros(shape), ctx.scheme, ctx.rng, sigma=scale, degree=degree)
-        outgoing = {p: {"z": parts[p], "dealers": picked} for p in range(ctx.scheme.n)}
+        hi, lo = share_dd(np.zeros(size), ctx.scheme, ctx.rng, sigma=scale, degree=degree)
+        outgoing = {
+            p: {"z": hi[p].reshape(shape), "z.lo": lo[p].reshape(shape), "dealers": picked}
+            for p in range(ctx.scheme.n)
+        }
     received = yield Exchange(outgoing, quorum=len(dealers), senders=dealers)
     for d in sorted(dealers):
         theirs = received[d].get("dealers")
@@ -178,8 +184,66 @@ def deal_zero(
                 f"server {d} dealt zero masks for dealers {named}, "
                 f"this server picked {sorted(dealers)}"
             )
-    total: FloatArray = np.sum([received[d]["z"] for d in sorted(dealers)], axis=0)
-    return total
+        if "z.lo" not in received[d]:
+            raise SchemeError(f"server {d} dealt a zero mask without its low part")
+    order = sorted(dealers)
+    ones = (np.ones(len(order)), np.zeros(len(order)))
+    return combine_dd(
+        ones,
+        np.stack([np.asarray(received[d]["z"]) for d in order]),
+        np.stack([np.asarray(received[d]["z.lo"]) for d in order]),
+    )
+
+
+def reshare_dd(
+    ctx: Context,
+    values: Mapping[str, DoubleDouble],
+    scales: Mapping[str, float],
+    *,
+    degree: int,
+) -> Generator[Exchange, Received, dict[str, DoubleDouble]]:
+    """Fresh degree-t shares of the secrets of degree-``degree`` shares (one round).
+
+    The ``degree + 1`` canonical servers re-share their shares (double-doubles) with fresh
+    degree-t polynomials, and every server combines what it got with the exact weights that
+    evaluate at zero, keeping the result as a double-double (hi, lo). So the new shares lie on
+    one polynomial to ~1e-32, whatever rounding the old ones carried.
+
+    Parameters
+    ----------
+    values:
+        This server's shares, by name, as double-doubles (hi, lo).
+    scales:
+        Public magnitude of each secret's entries; the sub-sharing noise is
+        ``ctx.noise.share_ratio`` times it.
+    """
+    n = ctx.scheme.n
+    combiners = ctx.canonical(degree + 1)
+    outgoing: dict[int, Mapping[str, Any]] = {}
+    if ctx.party in combiners:  # only the canonical ones are combined, so only they send
+        outgoing = {p: {} for p in range(n)}
+        for name, (v_hi, v_lo) in values.items():
+            hi, lo = share_dd(
+                v_hi.reshape(-1),
+                ctx.scheme,
+                ctx.rng,
+                sigma=ctx.noise.share_ratio * scales[name],
+                secret_lo=v_lo.reshape(-1),
+            )
+            for p in range(n):
+                outgoing[p] = {**outgoing[p], name: hi[p], name + ".lo": lo[p]}
+    received = yield Exchange(outgoing, quorum=degree + 1, senders=combiners)
+    parties = tuple(sorted(combiners))
+    weights = exact_zero_weights(ctx.scheme.points, parties, degree)
+    out = {}
+    for name, (v_hi, _) in values.items():
+        hi, lo = combine_dd(
+            weights,
+            np.stack([received[p][name] for p in parties]),
+            np.stack([received[p][name + ".lo"] for p in parties]),
+        )
+        out[name] = (hi.reshape(v_hi.shape), lo.reshape(v_hi.shape))
+    return out
 
 
 def reshare_many(
@@ -190,8 +254,8 @@ def reshare_many(
     """Reduce degree-2t shares of several products to degree t in one round.
 
     The local products of large shares are far larger than the product itself, so they are
-    formed, re-shared and recombined as double-doubles; the new degree-t shares are rounded
-    to float64 once.
+    formed, re-shared and recombined as double-doubles (:func:`reshare_dd`); the new degree-t
+    shares are rounded to float64 once.
 
     Parameters
     ----------
@@ -199,33 +263,10 @@ def reshare_many(
         This server's degree-2t shares (local products of degree-t shares), by name, as
         double-doubles (hi, lo).
     scales:
-        Public magnitude of each product's entries; the sub-sharing noise is
-        ``ctx.noise.share_ratio`` times it.
+        Public magnitude of each product's entries.
     """
-    n, t = ctx.scheme.n, ctx.t
-    combiners = ctx.canonical(2 * t + 1)
-    outgoing: dict[int, Mapping[str, Any]] = {}
-    if ctx.party in combiners:  # only the canonical 2t+1 are combined, so only they send
-        outgoing = {p: {} for p in range(n)}
-        for name, (h_hi, h_lo) in products.items():
-            hi, lo = share_dd(
-                h_hi.reshape(-1),
-                ctx.scheme,
-                ctx.rng,
-                sigma=ctx.noise.share_ratio * scales[name],
-                secret_lo=h_lo.reshape(-1),
-            )
-            for p in range(n):
-                outgoing[p] = {**outgoing[p], name: hi[p], name + ".lo": lo[p]}
-    received = yield Exchange(outgoing, quorum=2 * t + 1, senders=combiners)
-    parties = tuple(sorted(combiners))
-    out = {}
-    for name, (h_hi, _) in products.items():
-        hi = np.stack([received[p][name] for p in parties])
-        lo = np.stack([received[p][name + ".lo"] for p in parties])
-        value = reconstruct_dd(hi, lo, ctx.scheme, parties, degree=2 * t)
-        out[name] = value.reshape(h_hi.shape)
-    return out
+    reduced = yield from reshare_dd(ctx, products, scales, degree=2 * ctx.t)
+    return {name: hi for name, (hi, _) in reduced.items()}
 
 
 def mul_reshare(

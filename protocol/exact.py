@@ -21,6 +21,8 @@ from protocol.rng import GaussianSource
 from protocol.sharing import Scheme
 
 FloatArray = NDArray[np.float64]
+#: A value as hi + lo, ``|lo| <= ulp(hi) / 2``: about 106 bits.
+DoubleDouble = tuple[FloatArray, FloatArray]
 _SPLIT = 134217729.0  # 2**27 + 1, Veltkamp's splitter for float64
 #: Up to this many rows, sums use math.fsum (per-row Python calls); beyond, vectorised Sum2.
 FSUM_ROWS = 16
@@ -45,11 +47,13 @@ def two_sum(a: FloatArray, b: FloatArray) -> tuple[FloatArray, FloatArray]:
 
 
 def sum_rows(terms: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Double-double sum over the last axis (Ogita–Rump–Oishi Sum2, vectorised).
+    """Double-double sum over the last axis.
 
-    As accurate as summing in twice the working precision: the error is below
-    ``eps |sum| + (n eps)^2 sum |x|``, so cancellations of 1e16 and more survive. Few long
-    rows go through ``math.fsum`` instead (exact, and faster there).
+    A cascade of error-free TwoSums, pairwise over the columns (all rows at once, one numpy
+    call per level), with the errors summed alongside: the result ``hi + lo`` is within
+    ``eps |sum| + (levels + 1) eps^2 sum |x|`` of the exact sum (levels = log2 of the row
+    length), so cancellations of 1e16 and more survive. Few rows go through ``math.fsum``
+    instead (exact, and faster there).
     """
     rows = int(np.prod(terms.shape[:-1]))
     if rows <= FSUM_ROWS:
@@ -57,13 +61,18 @@ def sum_rows(terms: FloatArray) -> tuple[FloatArray, FloatArray]:
         hi = np.array([math.fsum(row) for row in flat])
         lo = np.array([math.fsum([*row, -h]) for row, h in zip(flat, hi, strict=True)])
         return hi.reshape(terms.shape[:-1]), lo.reshape(terms.shape[:-1])
-    total = np.zeros(terms.shape[:-1])
+    total = np.asarray(terms, dtype=np.float64)
     carry = np.zeros(terms.shape[:-1])
-    for k in range(terms.shape[-1]):
-        total, err = two_sum(total, terms[..., k])
-        carry = carry + err
-    hi = total + carry
-    return hi, carry - (hi - total)
+    while total.shape[-1] > 1:
+        odd = total[..., -1:] if total.shape[-1] % 2 else None
+        even = total[..., : total.shape[-1] - (odd is not None)]
+        total, err = two_sum(even[..., 0::2], even[..., 1::2])
+        carry = carry + err.sum(axis=-1)
+        if odd is not None:
+            total = np.concatenate([total, odd], axis=-1)
+    first = total[..., 0]
+    hi = first + carry
+    return hi, carry - (hi - first)
 
 
 def share_dd(
@@ -73,13 +82,15 @@ def share_dd(
     *,
     sigma: float,
     secret_lo: FloatArray | None = None,
+    degree: int | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Shamir shares of a 1-D ``secret`` (+ ``secret_lo``) as double-doubles, (n, k) each.
 
     The same polynomial as :func:`protocol.sharing.share` (Gaussian coefficients of std
-    ``sigma``), evaluated without rounding loss: ``hi + lo`` is each share to ~1e-32.
+    ``sigma``, degree ``degree``, by default the threshold), evaluated without rounding
+    loss: ``hi + lo`` is each share to ~1e-32.
     """
-    t = scheme.threshold
+    t = scheme.threshold if degree is None else degree
     coeffs = rng.normal((t, secret.shape[0])) * sigma  # (t, k)
     pow_hi, pow_lo = _powers_dd(scheme.points, t)  # (n, t)
     p, e = two_prod(pow_hi[:, :, None], coeffs[None, :, :])  # (n, t, k)
@@ -110,18 +121,44 @@ def matmul_dd(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
 
 
 def affine_dd(
-    matrix: FloatArray, x_hi: FloatArray, x_lo: FloatArray, offset: FloatArray | None = None
+    matrix: FloatArray,
+    x_hi: FloatArray,
+    x_lo: FloatArray,
+    offset: FloatArray | None = None,
+    *,
+    matrix_lo: FloatArray | None = None,
+    offset_lo: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray]:
-    """``matrix @ (x_hi + x_lo) + offset`` as a double-double (exact products, exact sums)."""
+    """``(matrix + matrix_lo) @ (x_hi + x_lo) + offset + offset_lo`` as a double-double.
+
+    The leading products are exact (TwoProduct), the cross terms with a low part are below
+    eps^2 of the leading ones, and the sum is compensated (:func:`sum_rows`).
+    """
     p, e = two_prod(matrix, x_hi[None, :])
     parts = [p, e, matrix * x_lo[None, :]]
-    if offset is not None:
-        parts.append(offset[:, None])
+    if matrix_lo is not None:
+        parts.append(matrix_lo * x_hi[None, :])
+    for extra in (offset, offset_lo):
+        if extra is not None:
+            parts.append(extra[:, None])
     return sum_rows(np.concatenate(parts, axis=1))
 
 
+def combine_dd(
+    weights: tuple[FloatArray, FloatArray], hi: FloatArray, lo: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """``sum_k w_k (hi_k + lo_k)`` over the first axis as a double-double (weights hi + lo)."""
+    w_hi, w_lo = weights
+    shape = hi.shape[1:]
+    flat_hi, flat_lo = hi.reshape(hi.shape[0], -1), lo.reshape(lo.shape[0], -1)
+    p, e = two_prod(w_hi[:, None], flat_hi)
+    terms = np.concatenate([p, e, w_hi[:, None] * flat_lo, w_lo[:, None] * flat_hi], axis=0)
+    out_hi, out_lo = sum_rows(terms.T)
+    return out_hi.reshape(shape), out_lo.reshape(shape)
+
+
 @lru_cache(maxsize=1024)
-def _exact_weights(
+def exact_zero_weights(
     points: tuple[float, ...], parties: tuple[int, ...], degree: int
 ) -> tuple[FloatArray, FloatArray]:
     """Zero weights (least squares for extra shares) in exact arithmetic, as hi + lo.
@@ -173,8 +210,5 @@ def reconstruct_dd(
     hi: FloatArray, lo: FloatArray, scheme: Scheme, parties: tuple[int, ...], *, degree: int
 ) -> FloatArray:
     """The secret from double-double shares ``(m, k)``, correctly rounded to float64."""
-    w_hi, w_lo = _exact_weights(scheme.points, parties, degree)
-    p, e = two_prod(w_hi[:, None], hi)
-    terms = np.concatenate([p, e, w_hi[:, None] * lo, w_lo[:, None] * hi], axis=0)
-    value, _ = sum_rows(terms.T)
+    value, _ = combine_dd(exact_zero_weights(scheme.points, parties, degree), hi, lo)
     return value

@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.errors import SchemeError
-from protocol.exact import sum_rows, two_prod
+from protocol.exact import DoubleDouble, sum_rows, two_prod
 from protocol.rng import ChaChaGaussian
 from protocol.sharing import Scheme
 
@@ -120,8 +120,12 @@ def mask_sigma(
     return MASK_RATIO * float(np.max(np.abs(hi))) * bound
 
 
+#: A helper's share of an item: float64, or a double-double (hi, lo).
+Share = FloatArray | DoubleDouble
+
+
 def answer(
-    shares: Mapping[str, FloatArray],
+    shares: Mapping[str, Share],
     *,
     scheme: Scheme,
     party: int,
@@ -168,9 +172,13 @@ def answer(
     streams = {k: ChaChaGaussian(seeds[k]) for k in others}
     out = {}
     for name in sorted(shares):  # every helper draws its streams in the same order
-        s = np.asarray(shares[name], dtype=np.float64)
+        held = shares[name]
+        s, s_lo = held if isinstance(held, tuple) else (held, None)
+        s = np.asarray(s, dtype=np.float64)
         p, e = two_prod(np.full(s.shape, lam_hi), s)
         terms = [p, e, lam_lo * s]
+        if s_lo is not None:
+            terms.append(lam_hi * np.asarray(s_lo, dtype=np.float64))
         for k in others:
             sign = 1.0 if party < k else -1.0
             terms.append(sign * (sigmas[name] * streams[k].normal(s.shape)))
@@ -178,8 +186,8 @@ def answer(
     return out
 
 
-def combine(answers: Mapping[int, Answer], items: Sequence[str]) -> dict[str, FloatArray]:
-    """The requester's shares: the sum of every helper's answer, by item.
+def combine(answers: Mapping[int, Answer], items: Sequence[str]) -> dict[str, DoubleDouble]:
+    """The requester's shares, by item: the sum of every helper's answer, a double-double.
 
     Raises
     ------
@@ -196,6 +204,5 @@ def combine(answers: Mapping[int, Answer], items: Sequence[str]) -> dict[str, Fl
             parts.extend(np.asarray(a, dtype=np.float64) for a in got)
         if len({p.shape for p in parts}) != 1:
             raise SchemeError(f"answers for {name!r} have different shapes")
-        hi, lo = sum_rows(np.stack(parts, axis=-1))
-        out[name] = hi + lo
+        out[name] = sum_rows(np.stack(parts, axis=-1))
     return out

@@ -325,5 +325,6 @@ def read(
 
 
 def quorum(scheme: Scheme) -> int:
-    """Shares an agent needs to read its separation outputs."""
-    return 2 * scheme.threshold + 1
+    """Shares an agent needs to read its separation outputs: the degree-2t sharing's
+    2t + 1, and one more, so that every share is checked against the others."""
+    return 2 * scheme.threshold + 2

@@ -20,6 +20,7 @@ from protocol.arithmetic import Context, Noise, deal_zero, generate_triples
 from protocol.control import (
     INPUT,
     Formation,
+    Gain,
     Model,
     Scales,
     formation_model,
@@ -28,18 +29,12 @@ from protocol.control import (
     plan_matrix,
     secure_plan_gains,
 )
-from protocol.errors import LocalError, ReconstructionError, SchemeError
-from protocol.exact import reconstruct_dd, share_dd
+from protocol.decoding import decode_output
+from protocol.errors import LocalError, SchemeError
+from protocol.exact import DoubleDouble, share_dd
 from protocol.rng import SeededGaussian
 from protocol.rounds import Failed, Finished, Machine, Output, Program, Request, RoundMessage
-from protocol.sharing import (
-    CONSISTENCY_RTOL,
-    Decoded,
-    Scheme,
-    default_points,
-    robust_reconstruct,
-    share,
-)
+from protocol.sharing import Scheme, default_points, share
 
 
 @dataclass
@@ -205,7 +200,7 @@ class EncryptedLQR:
             else None
         )
         self._model_shares = self._share_model() if settings.privacy == "model" else None
-        self._gain_shares: dict[int, np.ndarray] | None = None
+        self._gain_shares: dict[int, DoubleDouble] | None = None
         self.steps = 0
         self.wrong_servers: set[int] = set()
 
@@ -287,7 +282,7 @@ class EncryptedLQR:
         self.steps += 1
         return decoded.value
 
-    def _gain(self, j: int) -> np.ndarray:
+    def _gain(self, j: int) -> Gain:
         """G itself (``state``) or server j's share of it (``model``)."""
         if self._gain_shares is not None:
             return self._gain_shares[j]
@@ -295,7 +290,7 @@ class EncryptedLQR:
             raise SchemeError("gains have not been computed")
         return self.public_gain
 
-    def _zero_masks(self, degree: int) -> dict[int, np.ndarray | None]:
+    def _zero_masks(self, degree: int) -> dict[int, DoubleDouble | None]:
         if degree == self.settings.threshold:
             return dict.fromkeys(range(self.settings.servers))
         n_out = INPUT * self.formation.agents * self.formation.plan_steps
@@ -305,44 +300,6 @@ class EncryptedLQR:
             self.steps,
             lambda j: deal_zero(self.contexts[j], (n_out,), degree=degree, scale=scale),
         )
-
-
-#: Degree-2t output shares are products of large shares; their rounding is relatively larger.
-PRODUCT_RTOL = 1e-9
-
-
-def decode_output(
-    outputs: dict[int, tuple[np.ndarray, np.ndarray]], scheme: Scheme, *, degree: int
-) -> Decoded:
-    """An agent's control from its output shares (double-doubles, by server).
-
-    Wrong shares are located on the float64 parts and excluded; the value is then
-    reconstructed from the double-doubles of the rest with exact weights.
-    """
-    parties = tuple(sorted(outputs))
-    rtol = CONSISTENCY_RTOL if degree == scheme.threshold else PRODUCT_RTOL
-    located = robust_reconstruct(
-        np.stack([outputs[p][0] for p in parties]), scheme, parties, degree=degree, rtol=rtol
-    )
-    used = located.used
-    with np.errstate(over="ignore", invalid="ignore"):
-        value = reconstruct_dd(
-            np.stack([outputs[p][0] for p in used]),
-            np.stack([outputs[p][1] for p in used]),
-            scheme,
-            used,
-            degree=degree,
-        )
-    if not np.all(np.isfinite(value)):
-        # Shares near float64's range overflow: with no redundancy to locate the sender
-        # (exactly degree + 1 answers) a hostile share must not become a NaN control.
-        raise ReconstructionError(
-            "the shares overflow float64",
-            received=len(parties),
-            degree=degree,
-            correctable=(len(parties) - degree - 1) // 2,
-        )
-    return Decoded(value, located.wrong, used)
 
 
 def zero_mask_scale(settings: Settings, scales: Scales) -> float:

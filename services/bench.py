@@ -334,14 +334,14 @@ def scaling(
 ) -> dict[str, Any]:
     """Real-time cost against team size (``state`` privacy: the ``model`` setup of a 200-state
     joint system on shares would take hours) and against the number of servers (``model``
-    privacy, cached gains; t = min(4, (n - 1) // 2)), at Ts = 0.1 s."""
+    privacy, cached gains; t = min(4, (n - 2) // 2)), at Ts = 0.1 s."""
     return {
         "agents": {
             str(n): mission({"protocol.privacy": "state", **_team(n)}, seconds) for n in agents
         },
         "servers": {
             str(n): mission(
-                {"protocol.servers": n, "protocol.threshold": min(4, (n - 1) // 2)}, seconds
+                {"protocol.servers": n, "protocol.threshold": min(4, (n - 2) // 2)}, seconds
             )
             for n in servers
         },
@@ -349,7 +349,7 @@ def scaling(
 
 
 def suite() -> dict[str, Any]:
-    """Every figure of issue 7 in one go: core, latency, per-step, scaling (and MPyC when
+    """Every figure of the benchmark in one go: core, latency, per-step, scaling (and MPyC when
     installed)."""
     result: dict[str, Any] = {
         "machine": _machine(),

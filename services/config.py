@@ -243,8 +243,9 @@ class ProtocolConfig:
     servers:
         Number of servers n, 3..64.
     threshold:
-        Sharing degree t, ``1..servers-1``; ``model`` privacy and ``reshare`` multiplication
-        need ``servers >= 2 * threshold + 1``.
+        Sharing degree t, ``1..servers-1``; ``model`` privacy needs
+        ``servers >= 2 * threshold + 2`` and ``reshare`` multiplication
+        ``servers >= 2 * threshold + 1``.
     points:
         One distinct, finite, non-zero evaluation point per server, or ``None`` for
         :func:`protocol.sharing.default_points`.
@@ -795,12 +796,13 @@ def _lookahead(t: _Table) -> tuple[float, ...]:
 
 
 def _check_separation(control: ControlConfig, protocol: ProtocolConfig) -> None:
-    need = 2 * protocol.threshold + 1
+    need = 2 * protocol.threshold + 2
     if control.separation and protocol.servers < need:
         raise ConfigError(
             "control.separation",
-            f"needs protocol.servers >= 2 * threshold + 1 = {need} (degree-2t outputs), "
-            f"got {protocol.servers}; set it to false or use more servers",
+            f"needs protocol.servers >= 2 * threshold + 2 = {need} (degree-2t outputs, "
+            f"checked with a share to spare), got {protocol.servers}; set it to false or use "
+            "more servers",
         )
 
 
@@ -835,14 +837,20 @@ def _protocol(t: _Table) -> ProtocolConfig:
 
 
 def _check_quorum(key: str, servers: int, threshold: int, *, privacy: str, mult: str) -> None:
-    if servers >= 2 * threshold + 1 or (privacy != "model" and mult != "reshare"):
-        return
-    why = 'protocol.privacy = "model"' if privacy == "model" else 'protocol.mult = "reshare"'
-    raise ConfigError(
-        key,
-        f"{why} needs protocol.servers >= 2 * threshold + 1, so at most {(servers - 1) // 2} "
-        f"with {servers} servers, got {threshold}",
-    )
+    # Model privacy's outputs are degree 2t, and agents decode them only with a share to
+    # spare (2t + 2); degree reduction combines 2t + 1 servers' re-sharings.
+    if privacy == "model" and servers < 2 * threshold + 2:
+        raise ConfigError(
+            key,
+            'protocol.privacy = "model" needs protocol.servers >= 2 * threshold + 2, so at '
+            f"most {(servers - 2) // 2} with {servers} servers, got {threshold}",
+        )
+    if mult == "reshare" and servers < 2 * threshold + 1:
+        raise ConfigError(
+            key,
+            'protocol.mult = "reshare" needs protocol.servers >= 2 * threshold + 1, so at '
+            f"most {(servers - 1) // 2} with {servers} servers, got {threshold}",
+        )
 
 
 def _points(t: _Table, servers: int) -> tuple[float, ...] | None:

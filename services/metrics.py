@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,7 +25,7 @@ from protocol.leakage import alert_opening_bits, bearing_bits, mission_ledger
 from protocol.separation import BEARING_LOG_STD
 from services.config import Config, formation_of
 from services.mission import fallback_of, plan_of, public_gain
-from services.topics import agent_name
+from services.topics import agent_name, server_name
 
 FloatArray = NDArray[np.float64]
 TRAJECTORY_HEADER = ("t_s", "agent", "px_m", "py_m", "vx_m_s", "vy_m_s", "ax_m_s2", "ay_m_s2")
@@ -514,6 +515,15 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
         for key, count in v.get("faults", {}).items():
             faults[key] = faults.get(key, 0) + int(count)
     wrong = sorted({s for v in nodes.values() for s in v.get("wrong_servers", [])})
+    reasons = Counter(
+        r.get("why") or "unknown" for recs in steps for r in recs if r["secure"] is None
+    )
+    first_named: dict[str, int] = {}
+    for recs in steps:
+        for r in recs:
+            for server in r.get("wrong", []):
+                name = server_name(int(server))
+                first_named[name] = min(first_named.get(name, r["step"]), r["step"])
     return {
         "steps": n_steps,
         "agents": cfg.mission.agents,
@@ -547,6 +557,8 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
         "disclosures": disclosures(cfg, steps),
         "faults": faults,
         "servers_flagged": wrong,
+        "servers_first_named_at_step": dict(sorted(first_named.items())),
+        "fallback_reasons": dict(sorted(reasons.items())),
         **flight(cfg, trajectory_csv),
     }
 

@@ -71,8 +71,9 @@ def available() -> bool:
 
 
 def default_threshold(parties: int) -> int:
-    """The paper's t = 4, or the largest t with 2t + 1 <= parties if that is smaller."""
-    return min(4, (parties - 1) // 2)
+    """The paper's t = 4, or the largest t with 2t + 2 <= parties if that is smaller (our
+    agents decode degree-2t outputs with a share to spare)."""
+    return min(4, (parties - 2) // 2)
 
 
 def problem(horizon: int) -> tuple[Formation, Model, FloatArray]:
@@ -99,19 +100,19 @@ def run(
     Raises
     ------
     ConfigError
-        ``parties`` < 3, ``horizon`` < 1, or ``threshold`` out of range.
+        ``parties`` < 4, ``horizon`` < 1, or ``threshold`` out of range.
     LocalError
         MPyC is not installed.
     LaunchError
         An MPyC party failed or the run exceeded ``timeout_s``.
     """
-    if parties < 3:
-        raise ConfigError("--parties", f"needs at least 3 parties (t >= 1), got {parties}")
+    if parties < 4:
+        raise ConfigError("--parties", f"needs at least 4 parties (t >= 1), got {parties}")
     if horizon < 1:
         raise ConfigError("horizon", f"must be at least 1, got {horizon}")
     t = default_threshold(parties) if threshold is None else threshold
-    if not 1 <= t <= (parties - 1) // 2:
-        raise ConfigError("threshold", f"needs 1 <= t <= (parties - 1) / 2, got {t}")
+    if not 1 <= t <= (parties - 2) // 2:
+        raise ConfigError("threshold", f"needs 1 <= t <= (parties - 2) / 2, got {t}")
     if not available():
         raise LocalError(INSTALL_HINT)
     say = progress or (lambda _line: None)

@@ -10,20 +10,20 @@ from __future__ import annotations
 import os
 from collections import defaultdict
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from protocol.control import INPUT
+from protocol.decoding import decode_output
 from protocol.errors import ReconstructionError
 from protocol.exact import share_dd
 from protocol.mission import anchor_of, origins_of
 from protocol.rng import ChaChaGaussian, GaussianSource
 from protocol.separation import PairShares, Reading, contribution, quorum, read
 from protocol.sharing import Decoded
-from protocol.simulation import decode_output
 from services.config import Config, formation_of
 from services.mission import (
     fallback_of,
@@ -61,6 +61,9 @@ class Decision:
     reading: Reading | None = None
     bearings: FloatArray | None = None  # (N, 2) what the safety filter obeys: read or held
     ahead: int = 0  # the answers are for this many steps back: ``secure`` is their plan's
+    #: Why no secure control flies (None when one does): no answers, or why they did not
+    #: decode (e.g. no redundancy to check them, shares inconsistent beyond correction).
+    why: str | None = None
 
     @property
     def held(self) -> bool:
@@ -135,7 +138,7 @@ class Pilot:
         last bearings are held (:meth:`obeyed`)."""
         self.alerts[:] = False
         u = self.fallback.control(x, self.own_refs(step))
-        return Decision(u, None, None, (), 0, bearings=self.obeyed(None))
+        return Decision(u, None, None, (), 0, bearings=self.obeyed(None), why="no answers")
 
     def obeyed(self, reading: Reading | None) -> FloatArray | None:
         """The bearings to obey this step: the reading's, or without one (too few answers,
@@ -162,14 +165,16 @@ class Pilot:
         that step. Servers once found sending wrong shares are left out from then on, so
         each new error meets the decoder's full correction budget.
         """
-        tried: tuple[int, tuple[int, ...], list[int]] | None = None
+        tried: tuple[int, tuple[int, ...], list[int], str] | None = None
         for since in range(step, step - self.formation.plan_steps, -1):
             group = self.group(since, answers.get(since, {}))
             if group is None or since not in self.sent:
                 continue
             basis, servers = group
             decoded = self.decode({p: answers[since][p] for p in servers})
-            if decoded is not None:
+            if isinstance(decoded, str):
+                tried = tried or (since, basis, servers, decoded)
+            else:
                 reading = self.read_separation({p: answers[since][p] for p in servers})
                 self.wrong_servers.update(decoded.wrong)
                 ahead = step - since
@@ -184,13 +189,12 @@ class Pilot:
                     self.obeyed(reading),
                     ahead,
                 )
-            tried = tried or (since, basis, servers)
         if tried is None:
             return self.offline(step, x)
-        since, basis, servers = tried
+        since, basis, servers, why = tried
         reading = self.read_separation({p: answers[since][p] for p in servers})
         u = self.fallback.control(x, self.own_refs(step))
-        return Decision(u, None, basis, (), len(servers), reading, self.obeyed(reading))
+        return Decision(u, None, basis, (), len(servers), reading, self.obeyed(reading), why=why)
 
     def correction(self, since: int, inputs: FloatArray, x: FloatArray) -> FloatArray:
         """Local feedback on how far the agent is from where the plan of ``since`` put it.
@@ -223,33 +227,45 @@ class Pilot:
             return None
         return max(groups.items(), key=lambda kv: (len(kv[1]), kv[0]))
 
-    def decode(self, answers: Mapping[int, Answer]) -> Decoded | None:
-        """The plan (D inputs) from one group's control shares, or None if undecodable."""
+    def decode(self, answers: Mapping[int, Answer]) -> Decoded | str:
+        """The plan (D inputs) from one group's control shares, checked; or why not.
+
+        Only a group with a share to spare is decoded (:func:`protocol.decoding.decode`), so
+        a single wrong share can never pass for a control.
+        """
         try:
             return decode_output(
                 {p: a.u for p, a in answers.items()}, self.scheme, degree=self.degree
             )
-        except ReconstructionError:
-            return None
+        except ReconstructionError as error:
+            return error.reason
 
     def read_separation(self, answers: Mapping[int, Answer]) -> Reading | None:
         """Alerts and bearings, or None (and no alerts) without enough valid shares."""
         sep = self.separation
         granted = self.alerts.copy()
         self.alerts[:] = False
-        usable = {p: a for p, a in answers.items() if a.pairs is not None and a.valid is not None}
-        if sep is None or len(usable) < quorum(self.scheme):
+        if sep is None:
             return None
-        valid = next(iter(usable.values())).valid
-        if valid is None or any(
-            a.valid is None or not np.array_equal(a.valid, valid) for a in usable.values()
-        ):
+        # Which partners the test covers is decided by the most servers: one server's
+        # dissenting ``sep_valid`` can neither switch the test off nor change its scope, and
+        # names that server.
+        by_valid: dict[bytes, list[int]] = defaultdict(list)
+        for p, a in answers.items():
+            if a.pairs is not None and a.valid is not None:
+                by_valid[np.asarray(a.valid, dtype=bool).tobytes()].append(p)
+        if not by_valid:
             return None
+        agreed, servers = max(by_valid.items(), key=lambda kv: (len(kv[1]), kv[0]))
+        if len(servers) < quorum(self.scheme):
+            return None
+        valid = np.frombuffer(agreed, dtype=bool).copy()
+        dissenting = {p for members in by_valid.values() for p in members} - set(servers)
         try:
             reading = read(
                 sep,
                 self.i,
-                {p: a.pairs for p, a in usable.items() if a.pairs is not None},
+                {p: pairs for p in servers if (pairs := answers[p].pairs) is not None},
                 valid,
                 granted,
                 self.scheme,
@@ -258,7 +274,8 @@ class Pilot:
             return None
         self.alerts[:] = reading.alerts
         self.wrong_servers.update(reading.wrong)
-        return reading
+        self.wrong_servers.update(dissenting)
+        return replace(reading, wrong=tuple(sorted({*reading.wrong, *dissenting})))
 
     def safe(self, x: FloatArray, decision: Decision) -> Filtered:
         """The safety filter's acceleration for the decided control and bearings."""
@@ -299,6 +316,7 @@ def record(
         if d.held and d.bearings is not None
         else [],
         "ahead": d.ahead,
+        "why": d.why,
         "latency_ms": latency_ms,
         "link_up": up,
         "safety": safety,

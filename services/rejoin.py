@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from protocol import recovery
 from protocol.crypto import mask_seed
 from protocol.errors import RemoteError, SchemeError, SwarmshareError, WrongType
+from protocol.exact import DoubleDouble
 from protocol.sharing import Scheme
 from protocol.wire import Payload, expect_array, expect_meta
 from services.node import Node
@@ -65,7 +66,7 @@ class Pending:
 
 
 #: What a helper holds of an item: its share, or a reason it cannot give it.
-Holding = Callable[[str], Awaitable[FloatArray | str]]
+Holding = Callable[[str], Awaitable[recovery.Share | str]]
 
 
 class Recovery:
@@ -115,8 +116,8 @@ class Recovery:
 
     async def recover(
         self, items: Sequence[str], *, candidates: Callable[[], list[int]]
-    ) -> tuple[dict[str, FloatArray], tuple[int, ...]]:
-        """This server's shares of ``items``, and the helpers that gave them.
+    ) -> tuple[dict[str, DoubleDouble], tuple[int, ...]]:
+        """This server's shares of ``items`` (double-doubles), and the helpers that gave them.
 
         ``candidates`` lists the servers that may help (ready and live), best first. Each
         attempt asks the first ``degree + 1`` that have not failed an earlier one.
@@ -240,7 +241,7 @@ class Recovery:
     async def _try_answer(
         self, sender: int, nonce: int, helpers: tuple[int, ...], items: tuple[str, ...]
     ) -> None:
-        shares: dict[str, FloatArray] = {}
+        shares: dict[str, recovery.Share] = {}
         for item in items:
             held = await self.holding(item)
             if isinstance(held, str):

@@ -30,12 +30,14 @@ from protocol.control import (
     INPUT,
     STATE,
     Formation,
+    Gain,
     Model,
     Scales,
     output_shares,
     secure_plan_gains,
 )
 from protocol.errors import RemoteError, SwarmshareError, WrongType
+from protocol.exact import DoubleDouble
 from protocol.faults import tamper
 from protocol.mission import Timeline, anchor_of, origins_of
 from protocol.rng import ChaChaGaussian
@@ -169,8 +171,8 @@ class Server:
         self.model_parts: dict[int, dict[str, FloatArray]] = {}
         self.model_ready = asyncio.Event()
         self.public_gain = public_gain(cfg) if cfg.protocol.privacy == "state" else None
-        self.gain_share: FloatArray | None = None
-        self.mask_deals: dict[int, asyncio.Future[FloatArray]] = {}
+        self.gain_share: DoubleDouble | None = None
+        self.mask_deals: dict[int, asyncio.Future[DoubleDouble]] = {}
         self.failed_mask_blocks: set[int] = set()
         # Rejoining (services.rejoin): blocks before this one were dealt without this server.
         self.first_dealt_block = 0
@@ -344,7 +346,7 @@ class Server:
             except RecoveryFailed as error:
                 self.node.log("masks_not_recovered", block=b, error=str(error))
                 continue
-            done: asyncio.Future[FloatArray] = self.node.loop.create_future()
+            done: asyncio.Future[DoubleDouble] = self.node.loop.create_future()
             done.set_result(masks[f"zero.{b}"])
             self.mask_deals[b] = done
             recovered.append(b)
@@ -401,7 +403,7 @@ class Server:
         dealers = self.cfg.protocol.threshold + 1  # a mask is the sum of their sharings
         return zero_mask_scale(self.settings, self.scales) * float(np.sqrt(dealers))
 
-    async def holding(self, item: str) -> FloatArray | str:
+    async def holding(self, item: str) -> DoubleDouble | str:
         """This server's share of a recoverable item, or why it cannot give it."""
         if not self.serving:
             return "not serving yet"
@@ -521,9 +523,9 @@ class Server:
             await asyncio.sleep(0.005)
             self.emit(self.machine.poll(now=time.monotonic()))
 
-    async def compute_gains(self, step: int, *, setup: bool = False) -> FloatArray:
+    async def compute_gains(self, step: int, *, setup: bool = False) -> DoubleDouble:
         """The Riccati recursion and the plan on shares; returns this server's share of the
-        plan gain (G when ``control.plan_steps`` is 1).
+        plan gain (G when ``control.plan_steps`` is 1), a double-double.
 
         The live view that picks canonical sets is frozen for the whole computation, so a
         liveliness change noticed at slightly different moments cannot split the servers.
@@ -541,7 +543,7 @@ class Server:
                     step + 1: self.node.loop.create_task(self._make_triples(step + 1, True))
                 }
         started = time.monotonic()
-        share: FloatArray = await self.run_program(
+        share: DoubleDouble = await self.run_program(
             "gains",
             step,
             setup=setup,
@@ -584,7 +586,7 @@ class Server:
         for old in [b for b in self.mask_deals if b < block - 1]:
             del self.mask_deals[old]
 
-    async def step_mask(self, step: int) -> FloatArray | None:
+    async def step_mask(self, step: int) -> DoubleDouble | None:
         """This server's zero-mask share for ``step``; None without one: a block dealt
         before it rejoined and not recovered, or a failed deal (logged once a block)."""
         block = step // MASK_BLOCK
@@ -599,16 +601,16 @@ class Server:
                 self.failed_mask_blocks.add(block)
                 self.node.log("masks_failed", block=block, error=str(error))
             return None
-        mask: FloatArray = masks[step % MASK_BLOCK]
-        return mask
+        hi, lo = masks
+        return hi[step % MASK_BLOCK], lo[step % MASK_BLOCK]
 
-    async def _deal_masks(self, block: int, setup: bool) -> FloatArray:
+    async def _deal_masks(self, block: int, setup: bool) -> DoubleDouble:
         self.ctx.live = frozenset(self.live_servers)
         degree = 2 * self.cfg.protocol.threshold
         scale = zero_mask_scale(self.settings, self.scales)
         width = INPUT * self.agents * self.formation.plan_steps
         program = deal_zero(self.ctx, (MASK_BLOCK, width), degree=degree, scale=scale)
-        masks: FloatArray = await self.run_program("zero", block, program, setup=setup)
+        masks: DoubleDouble = await self.run_program("zero", block, program, setup=setup)
         return masks
 
     # -- agents' inputs ------------------------------------------------------------------
@@ -872,11 +874,11 @@ class Frame:
 def step_outputs(
     cfg: Config,
     frame: Frame,
-    gain: FloatArray,
+    gain: Gain,
     states: Sequence[tuple[FloatArray, FloatArray]],
     basis: Sequence[int | None],
     *,
-    mask: FloatArray | None,
+    mask: DoubleDouble | None,
     separation: Separation | None,
     contributions: Mapping[int, Mapping[str, FloatArray]],
 ) -> list[dict[str, NDArray[Any]]]:
@@ -940,7 +942,7 @@ def write_inputs(
     return path
 
 
-def _seen(task: asyncio.Future[FloatArray]) -> None:
+def _seen(task: asyncio.Future[DoubleDouble]) -> None:
     """Mark a finished deal's error as retrieved (a block nobody asks for again)."""
     if not task.cancelled():
         task.exception()

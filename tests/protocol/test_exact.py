@@ -8,7 +8,14 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.exact import _exact_weights, affine_dd, reconstruct_dd, share_dd, sum_rows, two_prod
+from protocol.exact import (
+    affine_dd,
+    exact_zero_weights,
+    reconstruct_dd,
+    share_dd,
+    sum_rows,
+    two_prod,
+)
 from protocol.rng import SeededGaussian
 from protocol.sharing import Scheme, default_points
 
@@ -104,7 +111,7 @@ def test_vectorised_sum_keeps_cancelling_terms() -> None:
 def test_zero_weights_are_the_exact_least_squares_weights(points: list[float], degree: int) -> None:
     """The integer elimination gives w = V (V^T V)^{-1} e0 exactly (rational oracle)."""
     degree = min(degree, len(points) - 1)
-    hi, lo = _exact_weights(tuple(points), tuple(range(len(points))), degree)
+    hi, lo = exact_zero_weights(tuple(points), tuple(range(len(points))), degree)
     xs = [Fraction(p) for p in points]
     vander = [[x**k for k in range(degree + 1)] for x in xs]
     gram = [

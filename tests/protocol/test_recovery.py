@@ -59,7 +59,7 @@ def recover(
         )
         for j in helpers
     }
-    return combine(answers, sorted(shares))
+    return {name: hi + lo for name, (hi, lo) in combine(answers, sorted(shares)).items()}
 
 
 @pytest.mark.parametrize(
@@ -209,7 +209,8 @@ def test_helpers_with_different_seeds_give_garbage_not_a_share() -> None:
         )
         for j in helpers
     }
-    got = combine(answers, ["g"])["g"]
+    hi, lo = combine(answers, ["g"])["g"]
+    got = hi + lo
     assert np.max(np.abs(got - s[0])) > 1e3 * np.max(np.abs(s[0]))
 
 

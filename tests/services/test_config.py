@@ -129,9 +129,9 @@ EVERYTHING_CHANGED = Config(
     ),
     control=ControlConfig(1.5, 2.5, 0.01, 4.0, 5.0, 1.2, plan_steps=2),
     protocol=ProtocolConfig(
-        servers=5,
+        servers=6,
         threshold=2,
-        points=(0.25, -0.25, 1.0 / 3.0, -2.0, 7.5),
+        points=(0.25, -0.25, 1.0 / 3.0, -2.0, 7.5, 3.0),
         state_sigma=10.0,
         share_ratio=2.0,
         mask_ratio=0.5,
@@ -299,7 +299,7 @@ BAD: list[tuple[str, dict[str, Any], str, str]] = [
         "separation-few-servers",
         {"protocol": {"threshold": 7, "privacy": "state"}},
         "control.separation",
-        "needs protocol.servers >= 2 * threshold + 1 = 15",
+        "needs protocol.servers >= 2 * threshold + 2 = 16",
     ),
     (
         "alert-inside-dmin",
@@ -326,7 +326,7 @@ BAD: list[tuple[str, dict[str, Any], str, str]] = [
         "threshold-model",
         {"protocol": {"threshold": 7}},
         "protocol.threshold",
-        'privacy = "model" needs protocol.servers >= 2 * threshold + 1, so at most 6',
+        'privacy = "model" needs protocol.servers >= 2 * threshold + 2, so at most 5',
     ),
     (
         "threshold-reshare",
@@ -338,25 +338,25 @@ BAD: list[tuple[str, dict[str, Any], str, str]] = [
     ("points-count", {"protocol": {"points": [1, 2, 3]}}, "protocol.points", "expected 13"),
     (
         "points-zero",
-        {"protocol": {"servers": 3, "threshold": 1, "points": [1, 0, 2]}},
+        {"protocol": {"servers": 4, "threshold": 1, "points": [1, 0, 2, 3]}},
         "protocol.points[1]",
         "non-zero",
     ),
     (
         "points-repeat",
-        {"protocol": {"servers": 3, "threshold": 1, "points": [1, 2, 1.0]}},
+        {"protocol": {"servers": 4, "threshold": 1, "points": [1, 2, 1.0, 3]}},
         "protocol.points[2]",
         "repeats protocol.points[0]",
     ),
     (
         "points-text",
-        {"protocol": {"servers": 3, "threshold": 1, "points": [1, "x", 2]}},
+        {"protocol": {"servers": 4, "threshold": 1, "points": [1, "x", 2, 3]}},
         "protocol.points[1]",
         "expected a number",
     ),
     (
         "points-inf",
-        {"protocol": {"servers": 3, "threshold": 1, "points": [1, float("inf"), 2]}},
+        {"protocol": {"servers": 4, "threshold": 1, "points": [1, float("inf"), 2, 3]}},
         "protocol.points[1]",
         "finite",
     ),
@@ -496,9 +496,9 @@ def test_type_error_message_reads_well() -> None:
 @pytest.mark.parametrize(
     "data",
     [
-        {"protocol": {"threshold": 6}},
+        {"protocol": {"threshold": 5}, "control": {"separation": False}},
         {"protocol": {"threshold": 12, "privacy": "state"}, "control": {"separation": False}},
-        {"protocol": {"servers": 3, "threshold": 1}},
+        {"protocol": {"servers": 4, "threshold": 1}},
         {"timing": {"speed": "max", "input_wait_s": 5.0, "output_wait_s": 5.0}},
         {"mission": {"failure_window_s": []}},
         {"mission": {"obstacles": []}},
@@ -582,11 +582,11 @@ def test_overrides_apply_before_validation(tmp_path: Path) -> None:
         {
             "protocol.privacy": "state",
             "timing.speed": "max",
-            "protocol.threshold": 6,
+            "protocol.threshold": 5,
             "mission.agents": 3,
         },
     )
-    assert cfg.protocol.privacy == "state" and cfg.protocol.threshold == 6
+    assert cfg.protocol.privacy == "state" and cfg.protocol.threshold == 5
     assert cfg.timing.speed is None
     assert cfg.mission.agents == 3
 

@@ -45,7 +45,7 @@ def _our_children() -> list[int]:
 
 @needs_mpyc
 def test_both_sides_compute_the_oracle_control() -> None:
-    result = mpyc_compare.run(parties=3, horizon=2)
+    result = mpyc_compare.run(parties=4, horizon=2)
     want = _oracle(2)
     assert result["problem"]["u0_plain"] == pytest.approx(want.tolist())
     assert result["threshold"] == 1
@@ -70,10 +70,10 @@ def test_cli_writes_the_side_by_side_json(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "mpyc.json"
-    assert main(["bench", "mpyc", "--parties", "3", "--json", "--out", str(out)]) == 0
+    assert main(["bench", "mpyc", "--parties", "4", "--json", "--out", str(out)]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert json.loads(out.read_text()) == printed
-    assert printed["parties"] == 3 and printed["problem"]["horizon"] == 10
+    assert printed["parties"] == 4 and printed["problem"]["horizon"] == 10
     assert printed["mpyc"]["nmse"] < MPYC_NMSE
     assert printed["ours"]["reshare"]["nmse"] < OUR_NMSE
 
@@ -81,7 +81,7 @@ def test_cli_writes_the_side_by_side_json(
 @needs_mpyc
 def test_a_party_that_overruns_is_reported_and_killed() -> None:
     with pytest.raises(LaunchError, match=r"MPyC party \d+ did not finish within 0.2 s"):
-        mpyc_compare.run(parties=3, horizon=2, timeout_s=0.2)
+        mpyc_compare.run(parties=4, horizon=2, timeout_s=0.2)
     assert _our_children() == []
 
 
@@ -94,11 +94,11 @@ def test_without_mpyc_the_cli_says_how_to_install_it(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     monkeypatch.setitem(sys.modules, "mpyc", None)  # blocks the import, as if absent
-    assert main(["bench", "mpyc", "--parties", "3"]) == 2
+    assert main(["bench", "mpyc", "--parties", "4"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["swarmshare bench: MPyC is not installed: pip install 'swarmshare[mpyc]'"]
 
 
 def test_too_few_parties_exit_2_naming_the_flag(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench", "mpyc", "--parties", "2"]) == 2
-    assert "--parties: needs at least 3 parties" in capsys.readouterr().err
+    assert main(["bench", "mpyc", "--parties", "3"]) == 2
+    assert "--parties: needs at least 4 parties" in capsys.readouterr().err

@@ -1,0 +1,186 @@
+"""Checked decoding of double-double shares: every wrong share that matters is caught.
+
+The servers' answers are shares of a polynomial of known degree ``d``; ``m`` of them satisfy
+``m - d - 1`` linear relations, and a wrong share breaks at least one. The check is only as
+strong as its tolerance: a share may be off by anything the tolerance lets through, and the
+decoded value moves with it. So the relations are exact and evaluated at the precision the
+honest computation has, not at float64's:
+
+- **Exact relations.** Over a base of ``d + 1`` shares and one more share ``k``, the
+  divided difference of order ``d + 1`` vanishes: ``sum_j c_j y_j = 0`` with
+  ``c_j = 1 / prod_{l != j} (x_j - x_l)``. The weights are rationals (the points are
+  dyadic), scaled so the largest is 1 and held as double-doubles (error below ``u^2 |c|``,
+  ``u = 2^-53``).
+- **Double-double residuals.** ``sum_j c_j (hi_j + lo_j)`` with exact products and a
+  compensated sum: its rounding is below ``(4m u)^2 sum_j |c_j| |y_j|``.
+- **Honest bound.** An honest share on an exact path (the state shared as double-doubles,
+  a public gain, exact products and sums) is within a few ``(k u)^2 |terms|`` of the
+  polynomial, with ``k`` the length of the sums that made it (tens) and ``|terms|`` within
+  a small factor of ``|y|``; a share recovered by a restarted server carries recovery masks
+  a million times its size, so ``1e6 (k u)^2``. The tolerance :data:`EXACT` = 2^-72 of
+  ``sum_j |c_j| |y_j|`` is over a hundred times that bound.
+
+What a wrong share can still do is the tolerance divided by its relation weight: see
+:func:`blind_shift`, which computes, for a set of answering servers, the largest move of the
+decoded value that a single share can cause without breaking a relation. Decoding also
+insists on redundancy: a value is decoded only from ``d + 2`` or more consistent shares, and
+``e`` wrong ones are corrected only from ``d + 1 + 2e`` (so no ``e`` liars can make another
+consistent polynomial of that size).
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Mapping
+from dataclasses import dataclass
+from fractions import Fraction
+from functools import lru_cache
+
+import numpy as np
+from numpy.typing import NDArray
+
+from protocol.errors import ReconstructionError
+from protocol.exact import reconstruct_dd, sum_rows, two_prod
+from protocol.sharing import Decoded, Scheme
+
+FloatArray = NDArray[np.float64]
+
+#: Tolerance of a relation's residual, relative to ``sum_j |c_j| |y_j|``, for shares made
+#: on an exact (double-double) path.
+EXACT = 2.0**-72
+
+
+@dataclass(frozen=True)
+class Relations:
+    """The exact parity relations of ``parties``' shares at one degree.
+
+    Attributes
+    ----------
+    hi, lo:
+        Weights as double-doubles, ``(m - d - 1, m)``: row ``r`` relates the ``d + 1`` base
+        shares (the first ones) and share ``d + 1 + r``.
+    """
+
+    hi: FloatArray
+    lo: FloatArray
+
+
+@lru_cache(maxsize=4096)
+def relations(points: tuple[float, ...], parties: tuple[int, ...], degree: int) -> Relations:
+    """The ``m - degree - 1`` exact relations between the shares of ``parties``."""
+    xs = [Fraction(points[p]) for p in parties]
+    m = len(parties)
+    rows = max(m - degree - 1, 0)
+    hi = np.zeros((rows, m))
+    lo = np.zeros((rows, m))
+    base = list(range(degree + 1))
+    for r in range(rows):
+        members = [*base, degree + 1 + r]
+        weights = {}
+        for j in members:
+            prod = Fraction(1)
+            for other in members:
+                if other != j:
+                    prod *= xs[j] - xs[other]
+            weights[j] = 1 / prod
+        top = max(abs(w) for w in weights.values())
+        for j, w in weights.items():
+            scaled = w / top
+            hi[r, j] = float(scaled)
+            lo[r, j] = float(scaled - Fraction(hi[r, j]))
+    hi.setflags(write=False)
+    lo.setflags(write=False)
+    return Relations(hi, lo)
+
+
+def residuals(hi: FloatArray, lo: FloatArray, rel: Relations) -> tuple[FloatArray, FloatArray]:
+    """Each relation's residual on shares ``(m, k)`` and its scale ``sum_j |c_j| |y_j|``."""
+    c_hi, c_lo = rel.hi[:, :, None], rel.lo[:, :, None]  # (r, m, 1)
+    p, e = two_prod(c_hi, hi[None])  # (r, m, k)
+    terms = np.concatenate([p, e, c_hi * lo[None], c_lo * hi[None]], axis=1)
+    value, _ = sum_rows(np.swapaxes(terms, 1, 2))  # (r, k)
+    scale = np.abs(rel.hi) @ np.abs(hi)
+    return np.abs(value), scale
+
+
+def consistent(
+    hi: FloatArray,
+    lo: FloatArray,
+    scheme: Scheme,
+    parties: tuple[int, ...],
+    degree: int,
+    bound: float = EXACT,
+) -> bool:
+    """Whether the shares lie on one degree-``degree`` polynomial, to ``bound``."""
+    rel = relations(scheme.points, parties, degree)
+    if rel.hi.shape[0] == 0:
+        return True
+    value, scale = residuals(hi, lo, rel)
+    return bool(np.all(value <= bound * scale))
+
+
+def decode(
+    hi: FloatArray,
+    lo: FloatArray,
+    scheme: Scheme,
+    parties: tuple[int, ...],
+    *,
+    degree: int,
+    bound: float = EXACT,
+) -> Decoded:
+    """The secret from double-double shares ``(m, k)``, checked, with wrong senders named.
+
+    Raises
+    ------
+    ReconstructionError
+        Fewer than ``degree + 2`` shares (nothing to check them with), or an inconsistency
+        that ``e = (m - degree - 1) // 2`` wrong senders cannot explain.
+    """
+    m = len(parties)
+    correctable = max((m - degree - 1) // 2, 0)
+    if m < degree + 2:
+        raise ReconstructionError(
+            "no redundancy to check the shares", received=m, degree=degree, correctable=0
+        )
+    for size in range(correctable + 1):
+        for drop in itertools.combinations(range(m), size):
+            keep = [k for k in range(m) if k not in drop]
+            kept = tuple(parties[k] for k in keep)
+            if consistent(hi[keep], lo[keep], scheme, kept, degree, bound):
+                value = reconstruct_dd(hi[keep], lo[keep], scheme, kept, degree=degree)
+                return Decoded(value, tuple(sorted(parties[k] for k in drop)), kept)
+    raise ReconstructionError(
+        "shares are inconsistent beyond what can be corrected",
+        received=m,
+        degree=degree,
+        correctable=correctable,
+    )
+
+
+def decode_output(
+    outputs: Mapping[int, tuple[FloatArray, FloatArray]], scheme: Scheme, *, degree: int
+) -> Decoded:
+    """An agent's plan from the servers' output shares (double-doubles, by server).
+
+    Checked at :data:`EXACT`: both privacy modes make their outputs on exact paths
+    (:func:`protocol.control.output_shares`). A value that overflows float64 (shares near its
+    range) is refused rather than returned as a NaN or infinite control.
+
+    Raises
+    ------
+    ReconstructionError
+        As :func:`decode`, or the shares overflow.
+    """
+    parties = tuple(sorted(outputs))
+    hi = np.stack([np.asarray(outputs[p][0], dtype=np.float64) for p in parties])
+    lo = np.stack([np.asarray(outputs[p][1], dtype=np.float64) for p in parties])
+    with np.errstate(over="ignore", invalid="ignore"):
+        decoded = decode(hi, lo, scheme, parties, degree=degree)
+    if not np.all(np.isfinite(decoded.value)):
+        raise ReconstructionError(
+            "the shares overflow float64",
+            received=len(parties),
+            degree=degree,
+            correctable=(len(parties) - degree - 1) // 2,
+        )
+    return decoded
