@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.errors import SchemeError
-from protocol.exact import DoubleDouble, combine_dd, exact_zero_weights, matmul_dd, share_dd
+from protocol.exact import DoubleDouble, combine_dd, matmul_dd, reconstruct_dd, share_dd
 from protocol.rng import GaussianSource
 from protocol.rounds import Exchange, Received
 from protocol.sharing import Scheme, robust_reconstruct, share
@@ -153,8 +153,8 @@ def deal_zero(
 
     Added to a degree-2t output share it re-randomises the output polynomial's higher
     coefficients without changing its value (one round). The sharings and their sum are
-    double-doubles (hi, lo), so the masked outputs stay on one polynomial to ~1e-32 and the
-    agents can check them at that precision (:mod:`protocol.decoding`).
+    double-doubles (hi, lo): a mask adds no rounding of its own to the output shares, which
+    the agents check against each other (:mod:`protocol.decoding`).
 
     Each dealer names the dealer set it picked; a server whose own pick differs (its live view
     disagreed, e.g. around a server's restart) fails the program rather than sum
@@ -195,67 +195,16 @@ def deal_zero(
     )
 
 
-def reshare_dd(
-    ctx: Context,
-    values: Mapping[str, DoubleDouble],
-    scales: Mapping[str, float],
-    *,
-    degree: int,
-) -> Generator[Exchange, Received, dict[str, DoubleDouble]]:
-    """Fresh degree-t shares of the secrets of degree-``degree`` shares (one round).
-
-    The ``degree + 1`` canonical servers re-share their shares (double-doubles) with fresh
-    degree-t polynomials, and every server combines what it got with the exact weights that
-    evaluate at zero, keeping the result as a double-double (hi, lo). So the new shares lie on
-    one polynomial to ~1e-32, whatever rounding the old ones carried.
-
-    Parameters
-    ----------
-    values:
-        This server's shares, by name, as double-doubles (hi, lo).
-    scales:
-        Public magnitude of each secret's entries; the sub-sharing noise is
-        ``ctx.noise.share_ratio`` times it.
-    """
-    n = ctx.scheme.n
-    combiners = ctx.canonical(degree + 1)
-    outgoing: dict[int, Mapping[str, Any]] = {}
-    if ctx.party in combiners:  # only the canonical ones are combined, so only they send
-        outgoing = {p: {} for p in range(n)}
-        for name, (v_hi, v_lo) in values.items():
-            hi, lo = share_dd(
-                v_hi.reshape(-1),
-                ctx.scheme,
-                ctx.rng,
-                sigma=ctx.noise.share_ratio * scales[name],
-                secret_lo=v_lo.reshape(-1),
-            )
-            for p in range(n):
-                outgoing[p] = {**outgoing[p], name: hi[p], name + ".lo": lo[p]}
-    received = yield Exchange(outgoing, quorum=degree + 1, senders=combiners)
-    parties = tuple(sorted(combiners))
-    weights = exact_zero_weights(ctx.scheme.points, parties, degree)
-    out = {}
-    for name, (v_hi, _) in values.items():
-        hi, lo = combine_dd(
-            weights,
-            np.stack([received[p][name] for p in parties]),
-            np.stack([received[p][name + ".lo"] for p in parties]),
-        )
-        out[name] = (hi.reshape(v_hi.shape), lo.reshape(v_hi.shape))
-    return out
-
-
 def reshare_many(
     ctx: Context,
-    products: Mapping[str, tuple[FloatArray, FloatArray]],
+    products: Mapping[str, DoubleDouble],
     scales: Mapping[str, float],
 ) -> Generator[Exchange, Received, dict[str, FloatArray]]:
     """Reduce degree-2t shares of several products to degree t in one round.
 
     The local products of large shares are far larger than the product itself, so they are
-    formed, re-shared and recombined as double-doubles (:func:`reshare_dd`); the new degree-t
-    shares are rounded to float64 once.
+    formed, re-shared and recombined as double-doubles; the new degree-t shares are rounded
+    to float64 once.
 
     Parameters
     ----------
@@ -263,10 +212,33 @@ def reshare_many(
         This server's degree-2t shares (local products of degree-t shares), by name, as
         double-doubles (hi, lo).
     scales:
-        Public magnitude of each product's entries.
+        Public magnitude of each product's entries; the sub-sharing noise is
+        ``ctx.noise.share_ratio`` times it.
     """
-    reduced = yield from reshare_dd(ctx, products, scales, degree=2 * ctx.t)
-    return {name: hi for name, (hi, _) in reduced.items()}
+    n, t = ctx.scheme.n, ctx.t
+    combiners = ctx.canonical(2 * t + 1)
+    outgoing: dict[int, Mapping[str, Any]] = {}
+    if ctx.party in combiners:  # only the canonical 2t+1 are combined, so only they send
+        outgoing = {p: {} for p in range(n)}
+        for name, (h_hi, h_lo) in products.items():
+            hi, lo = share_dd(
+                h_hi.reshape(-1),
+                ctx.scheme,
+                ctx.rng,
+                sigma=ctx.noise.share_ratio * scales[name],
+                secret_lo=h_lo.reshape(-1),
+            )
+            for p in range(n):
+                outgoing[p] = {**outgoing[p], name: hi[p], name + ".lo": lo[p]}
+    received = yield Exchange(outgoing, quorum=2 * t + 1, senders=combiners)
+    parties = tuple(sorted(combiners))
+    out = {}
+    for name, (h_hi, _) in products.items():
+        hi = np.stack([received[p][name] for p in parties])
+        lo = np.stack([received[p][name + ".lo"] for p in parties])
+        value = reconstruct_dd(hi, lo, ctx.scheme, parties, degree=2 * t)
+        out[name] = value.reshape(h_hi.shape)
+    return out
 
 
 def mul_reshare(

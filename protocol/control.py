@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.arithmetic import Context, inverse_spd, multiply, reshare_dd
+from protocol.arithmetic import Context, inverse_spd, multiply
 from protocol.errors import SchemeError
 from protocol.exact import DoubleDouble, affine_dd
 from protocol.rounds import Exchange, Received
@@ -481,40 +481,17 @@ def secure_plan(
     return np.vstack(rows)
 
 
-#: Plan entries re-shared per round: each server's message carries this many double-doubles
-#: per recipient (128 KiB).
-RESHARE_ENTRIES = 8192
-
-
 def secure_plan_gains(
     ctx: Context, protocol: str, model: Model, horizon: int, steps: int, scales: Scales
-) -> Generator[Exchange, Received, DoubleDouble]:
-    """:func:`secure_gains` then :func:`secure_plan`: this server's share of the plan gain,
-    re-shared once more as a double-double (:func:`protocol.arithmetic.reshare_dd`) so that
-    every server's share lies on one polynomial to ~1e-32 (the agents check the outputs at
-    that precision)."""
+) -> Generator[Exchange, Received, FloatArray]:
+    """:func:`secure_gains` then :func:`secure_plan`: this server's share of the plan gain."""
     gain = yield from secure_gains(ctx, protocol, model, horizon, scales)
-    plan = yield from secure_plan(ctx, protocol, model, gain, steps, scales)
-    scale = {"plan": max(scales["g"], scales["plan_l"])}
-    rows = max(1, RESHARE_ENTRIES // plan.shape[1])
-    his, los = [], []
-    for start in range(0, plan.shape[0], rows):  # a round's message stays well under 4 MiB
-        block = plan[start : start + rows]
-        exact = yield from reshare_dd(
-            ctx, {"plan": (block, np.zeros_like(block))}, scale, degree=ctx.t
-        )
-        his.append(exact["plan"][0])
-        los.append(exact["plan"][1])
-    return np.vstack(his), np.vstack(los)
-
-
-#: A gain share: the public G (``state`` privacy), or a server's share as a double-double.
-Gain = FloatArray | DoubleDouble
+    return (yield from secure_plan(ctx, protocol, model, gain, steps, scales))
 
 
 def output_shares(
-    gain: Gain,
-    x_share: tuple[FloatArray, FloatArray],
+    gain: FloatArray,
+    x_share: DoubleDouble,
     refs: FloatArray,
     *,
     zero_mask: DoubleDouble | None = None,
@@ -522,24 +499,21 @@ def output_shares(
     """This server's share of u_0 = G [x_0; r_1..r_Np] for the agents (local, no round).
 
     ``gain`` is G itself (``state`` privacy: public) or this server's share of it
-    (``model``, a double-double); ``x_share`` is the state share as a double-double
-    (hi, lo). With a public G the result is a degree-t share. With a shared G it is the
-    local product of two degree-t shares, a degree-2t share that the agents reconstruct
-    directly from 2t+1 or more shares; ``zero_mask`` (a degree-2t sharing of zero, a
-    double-double) re-randomises its higher coefficients so they reveal nothing about the
-    operands. Every product and the sum are exact to ~1e-32 (:mod:`protocol.exact`),
-    returned as a double-double: the control is a small difference of large terms, and the
-    agents check the shares against each other at that precision.
+    (``model``); ``x_share`` is the state share as a double-double (hi, lo). With a public G
+    the result is a degree-t share. With a shared G it is the local product of two degree-t
+    shares, a degree-2t share that the agents reconstruct directly from 2t+1 or more shares;
+    ``zero_mask`` (a degree-2t sharing of zero, a double-double) re-randomises its higher
+    coefficients so they reveal nothing about the operands. The state products and the sum
+    are exact (:mod:`protocol.exact`), returned as a double-double, because the control is a
+    small difference of large terms: with a public G the shares lie on one polynomial to
+    ~1e-32 of their size, with a shared G to the float64 rounding its shares carry
+    (:mod:`protocol.decoding` checks each at that precision).
     """
     x_hi, x_lo = x_share
     n = x_hi.shape[0]
-    r = refs[1:].reshape(-1)
-    if not isinstance(gain, tuple):
-        # A public G: the reference term is the same float64 on every server, so it moves
-        # the constant term alone and cannot break the shares' consistency.
-        return affine_dd(gain[:, :n], x_hi, x_lo, gain[:, n:] @ r)
-    g_hi, g_lo = gain
-    inputs_hi = np.concatenate([x_hi, r])
-    inputs_lo = np.concatenate([x_lo, np.zeros_like(r)])
-    mask_hi, mask_lo = (None, None) if zero_mask is None else zero_mask
-    return affine_dd(g_hi, inputs_hi, inputs_lo, mask_hi, matrix_lo=g_lo, offset_lo=mask_lo)
+    # The reference term is a public vector times shares of modest size: with a public G
+    # it is the same float64 on every server, so it moves only the constant term.
+    offset = gain[:, n:] @ refs[1:].reshape(-1)
+    if zero_mask is None:
+        return affine_dd(gain[:, :n], x_hi, x_lo, offset)
+    return affine_dd(gain[:, :n], x_hi, x_lo, offset, *zero_mask)

@@ -46,8 +46,12 @@ from protocol.sharing import Decoded, Scheme
 FloatArray = NDArray[np.float64]
 
 #: Tolerance of a relation's residual, relative to ``sum_j |c_j| |y_j|``, for shares made
-#: on an exact (double-double) path.
+#: on an exact (double-double) path: ``state`` privacy's outputs.
 EXACT = 2.0**-72
+#: The same for shares whose factors were rounded to float64 once: ``model`` privacy's
+#: outputs, products of float64 gain shares (each off its polynomial by about eps of its
+#: size) and exact state shares. Measured honest residuals are ~1e-15 of the scale.
+ROUNDED = 2.0**-44
 
 
 @dataclass(frozen=True)
@@ -158,13 +162,17 @@ def decode(
 
 
 def decode_output(
-    outputs: Mapping[int, tuple[FloatArray, FloatArray]], scheme: Scheme, *, degree: int
+    outputs: Mapping[int, tuple[FloatArray, FloatArray]],
+    scheme: Scheme,
+    *,
+    degree: int,
+    bound: float,
 ) -> Decoded:
     """An agent's plan from the servers' output shares (double-doubles, by server).
 
-    Checked at :data:`EXACT`: both privacy modes make their outputs on exact paths
-    (:func:`protocol.control.output_shares`). A value that overflows float64 (shares near its
-    range) is refused rather than returned as a NaN or infinite control.
+    Checked at ``bound`` (:data:`EXACT` for a public gain, :data:`ROUNDED` for a shared
+    one, see :func:`protocol.control.output_shares`). A value that overflows float64 (shares
+    near its range) is refused rather than returned as a NaN or infinite control.
 
     Raises
     ------
@@ -175,7 +183,7 @@ def decode_output(
     hi = np.stack([np.asarray(outputs[p][0], dtype=np.float64) for p in parties])
     lo = np.stack([np.asarray(outputs[p][1], dtype=np.float64) for p in parties])
     with np.errstate(over="ignore", invalid="ignore"):
-        decoded = decode(hi, lo, scheme, parties, degree=degree)
+        decoded = decode(hi, lo, scheme, parties, degree=degree, bound=bound)
     if not np.all(np.isfinite(decoded.value)):
         raise ReconstructionError(
             "the shares overflow float64",

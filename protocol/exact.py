@@ -121,26 +121,12 @@ def matmul_dd(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
 
 
 def affine_dd(
-    matrix: FloatArray,
-    x_hi: FloatArray,
-    x_lo: FloatArray,
-    offset: FloatArray | None = None,
-    *,
-    matrix_lo: FloatArray | None = None,
-    offset_lo: FloatArray | None = None,
-) -> tuple[FloatArray, FloatArray]:
-    """``(matrix + matrix_lo) @ (x_hi + x_lo) + offset + offset_lo`` as a double-double.
-
-    The leading products are exact (TwoProduct), the cross terms with a low part are below
-    eps^2 of the leading ones, and the sum is compensated (:func:`sum_rows`).
-    """
+    matrix: FloatArray, x_hi: FloatArray, x_lo: FloatArray, *offsets: FloatArray
+) -> DoubleDouble:
+    """``matrix @ (x_hi + x_lo) + sum(offsets)`` as a double-double (exact products, exact
+    sums)."""
     p, e = two_prod(matrix, x_hi[None, :])
-    parts = [p, e, matrix * x_lo[None, :]]
-    if matrix_lo is not None:
-        parts.append(matrix_lo * x_hi[None, :])
-    for extra in (offset, offset_lo):
-        if extra is not None:
-            parts.append(extra[:, None])
+    parts = [p, e, matrix * x_lo[None, :], *(offset[:, None] for offset in offsets)]
     return sum_rows(np.concatenate(parts, axis=1))
 
 

@@ -20,7 +20,6 @@ from protocol.arithmetic import Context, Noise, deal_zero, generate_triples
 from protocol.control import (
     INPUT,
     Formation,
-    Gain,
     Model,
     Scales,
     formation_model,
@@ -29,7 +28,7 @@ from protocol.control import (
     plan_matrix,
     secure_plan_gains,
 )
-from protocol.decoding import decode_output
+from protocol.decoding import EXACT, ROUNDED, decode_output
 from protocol.errors import LocalError, SchemeError
 from protocol.exact import DoubleDouble, share_dd
 from protocol.rng import SeededGaussian
@@ -200,7 +199,7 @@ class EncryptedLQR:
             else None
         )
         self._model_shares = self._share_model() if settings.privacy == "model" else None
-        self._gain_shares: dict[int, DoubleDouble] | None = None
+        self._gain_shares: dict[int, np.ndarray] | None = None
         self.steps = 0
         self.wrong_servers: set[int] = set()
 
@@ -277,12 +276,13 @@ class EncryptedLQR:
                 continue
             hi, lo = output_shares(self._gain(j), (x_hi[j], x_lo[j]), refs, zero_mask=masks[j])
             outputs[j] = (self.tamper[j](self.steps, hi), lo) if j in self.tamper else (hi, lo)
-        decoded = decode_output(outputs, self.scheme, degree=degree)
+        bound = EXACT if s.privacy == "state" else ROUNDED
+        decoded = decode_output(outputs, self.scheme, degree=degree, bound=bound)
         self.wrong_servers.update(decoded.wrong)
         self.steps += 1
         return decoded.value
 
-    def _gain(self, j: int) -> Gain:
+    def _gain(self, j: int) -> np.ndarray:
         """G itself (``state``) or server j's share of it (``model``)."""
         if self._gain_shares is not None:
             return self._gain_shares[j]

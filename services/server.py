@@ -30,7 +30,6 @@ from protocol.control import (
     INPUT,
     STATE,
     Formation,
-    Gain,
     Model,
     Scales,
     output_shares,
@@ -40,6 +39,7 @@ from protocol.errors import RemoteError, SwarmshareError, WrongType
 from protocol.exact import DoubleDouble
 from protocol.faults import tamper
 from protocol.mission import Timeline, anchor_of, origins_of
+from protocol.recovery import Share
 from protocol.rng import ChaChaGaussian
 from protocol.rounds import (
     Anomaly,
@@ -171,7 +171,7 @@ class Server:
         self.model_parts: dict[int, dict[str, FloatArray]] = {}
         self.model_ready = asyncio.Event()
         self.public_gain = public_gain(cfg) if cfg.protocol.privacy == "state" else None
-        self.gain_share: DoubleDouble | None = None
+        self.gain_share: FloatArray | None = None
         self.mask_deals: dict[int, asyncio.Future[DoubleDouble]] = {}
         self.failed_mask_blocks: set[int] = set()
         # Rejoining (services.rejoin): blocks before this one were dealt without this server.
@@ -328,7 +328,7 @@ class Server:
         self.rejoined = True
         self.node.log("rejoining", ready=sorted(self.ready_servers))
         shares, helpers = await self.recovery.recover(["gain"], candidates=self.helpers)
-        self.gain_share = shares["gain"]
+        self.gain_share, _ = shares["gain"]  # G shares are float64 (see output_shares)
         self.node.log("gain_recovered", helpers=list(helpers))
         step = await self.rejoin_step()
         if step is None:
@@ -403,7 +403,7 @@ class Server:
         dealers = self.cfg.protocol.threshold + 1  # a mask is the sum of their sharings
         return zero_mask_scale(self.settings, self.scales) * float(np.sqrt(dealers))
 
-    async def holding(self, item: str) -> DoubleDouble | str:
+    async def holding(self, item: str) -> Share | str:
         """This server's share of a recoverable item, or why it cannot give it."""
         if not self.serving:
             return "not serving yet"
@@ -523,9 +523,9 @@ class Server:
             await asyncio.sleep(0.005)
             self.emit(self.machine.poll(now=time.monotonic()))
 
-    async def compute_gains(self, step: int, *, setup: bool = False) -> DoubleDouble:
+    async def compute_gains(self, step: int, *, setup: bool = False) -> FloatArray:
         """The Riccati recursion and the plan on shares; returns this server's share of the
-        plan gain (G when ``control.plan_steps`` is 1), a double-double.
+        plan gain (G when ``control.plan_steps`` is 1).
 
         The live view that picks canonical sets is frozen for the whole computation, so a
         liveliness change noticed at slightly different moments cannot split the servers.
@@ -543,7 +543,7 @@ class Server:
                     step + 1: self.node.loop.create_task(self._make_triples(step + 1, True))
                 }
         started = time.monotonic()
-        share: DoubleDouble = await self.run_program(
+        share: FloatArray = await self.run_program(
             "gains",
             step,
             setup=setup,
@@ -874,7 +874,7 @@ class Frame:
 def step_outputs(
     cfg: Config,
     frame: Frame,
-    gain: Gain,
+    gain: FloatArray,
     states: Sequence[tuple[FloatArray, FloatArray]],
     basis: Sequence[int | None],
     *,

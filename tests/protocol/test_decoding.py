@@ -1,0 +1,195 @@
+"""The output check against the strongest corruption it still accepts.
+
+An attacker controlling some servers knows the honest shares and the check's tolerance. Its
+best move is the error vector, on its own shares only, that moves the decoded control the
+most while every parity relation stays within tolerance: a linear programme, solved here
+with the check's own relations and tolerance. The test then sends that corruption (at
+0.999 of the boundary) through the decoder, and asserts what the README claims: in ``state``
+privacy (exact outputs) no accepted corruption moves the control by 1e-6 m/s^2 (the worst
+found is ~2e-14); in ``model`` privacy by at most the measured bound below; and anything
+larger is caught and named.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy.optimize import linprog
+
+from protocol.control import Formation
+from protocol.decoding import EXACT, ROUNDED, decode, decode_output, relations, residuals
+from protocol.errors import ReconstructionError
+from protocol.exact import exact_zero_weights
+from protocol.simulation import EncryptedLQR, Settings
+from tests.fuzzing import cases
+
+PAPER = Formation(agents=6, dt_s=0.1, horizon=10, position_weight=10.0, effort_weight=0.1)
+#: The accuracy budget of a control (NMSE 1e-12 is a 1e-6 relative error).
+BUDGET = 1e-6
+#: What an undetected corruption can do in ``model`` privacy (shared gains rounded to
+#: float64): the largest optimum of the attack below over group sizes 10-13 and every
+#: attacker count was 2.5e-3 m/s^2; with a margin. Above the budget: gain shares exactly
+#: consistent (a checked re-sharing) would bring it to the ``state`` figure.
+MODEL_BOUND = 5e-3
+
+
+Outputs = dict[int, tuple[np.ndarray, np.ndarray]]
+
+
+def _honest(privacy: str) -> tuple[EncryptedLQR, Outputs]:
+    """One step's real output shares (every server's, the whole plan) and the controller."""
+    captured: list[Outputs] = []
+
+    def spy(outputs: Outputs, scheme: object, *, degree: int, bound: float) -> object:
+        captured.append(dict(outputs))
+        return decode_output(outputs, scheme, degree=degree, bound=bound)  # type: ignore[arg-type]
+
+    lqr = EncryptedLQR(PAPER, Settings(privacy=privacy), seed=5)
+    gen = np.random.default_rng(3)
+    centre = np.tile([3.0, 1.0, 3.0, 1.0], PAPER.agents)
+    refs = centre[None, :] + gen.normal(0.0, 0.5, (PAPER.horizon + PAPER.plan_steps, centre.size))
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr("protocol.simulation.decode_output", spy)
+        lqr.step(refs[0] + gen.normal(0.0, 0.3, centre.size), refs)
+    return lqr, captured[0]
+
+
+@functools.cache
+def honest(privacy: str) -> tuple[EncryptedLQR, Outputs]:
+    """:func:`_honest`, once per privacy mode (the model setup takes seconds)."""
+    return _honest(privacy)
+
+
+def _stack(outputs: Outputs, parties: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    return (
+        np.stack([outputs[p][0] for p in parties]),
+        np.stack([outputs[p][1] for p in parties]),
+    )
+
+
+def best_attack(
+    hi: np.ndarray,
+    lo: np.ndarray,
+    points: tuple[float, ...],
+    parties: tuple[int, ...],
+    liars: tuple[int, ...],
+    degree: int,
+    bound: float,
+    sign: float,
+) -> tuple[np.ndarray, float]:
+    """The error on ``liars``' shares (``(m, k)``, zero elsewhere) that moves each decoded
+    element the most in direction ``sign`` while every relation stays within 0.999 of the
+    tolerance; and the largest move it achieves."""
+    rel = relations(points, parties, degree)
+    value, scale = residuals(hi, lo, rel)
+    w_hi, w_lo = exact_zero_weights(points, parties, degree)
+    cols = [parties.index(p) for p in liars]
+    c = rel.hi[:, cols]
+    error = np.zeros_like(hi)
+    worst = 0.0
+    for k in range(hi.shape[1]):
+        room = np.maximum(0.999 * bound * scale[:, k] - value[:, k], 0.0)
+        unit = float(room.max())  # solved in units of the room: the solver's tolerances
+        if unit == 0.0:  # are absolute, and the room can be 1e-18
+            continue
+        weights = (w_hi + w_lo)[cols]
+        lp = linprog(
+            -sign * weights,
+            A_ub=np.vstack([c, -c]),
+            b_ub=np.concatenate([room, room]) / unit,
+            bounds=[(None, None)] * len(cols),
+            method="highs",
+        )
+        assert lp.status == 0, lp.message
+        error[cols, k] = unit * lp.x
+        worst = max(worst, float(abs(weights @ error[cols, k])))
+    return error, worst
+
+
+def _limit(privacy: str) -> tuple[float, float]:
+    return (EXACT, BUDGET) if privacy == "state" else (ROUNDED, MODEL_BOUND)
+
+
+@cases(60)
+@given(
+    privacy=st.sampled_from(["state", "model"]),
+    data=st.data(),
+    sign=st.sampled_from([1.0, -1.0]),
+)
+def test_the_largest_accepted_corruption_stays_within_the_claimed_bound(
+    privacy: str, data: st.DataObject, sign: float
+) -> None:
+    lqr, outputs = honest(privacy)
+    degree = lqr.settings.threshold * (1 if privacy == "state" else 2)
+    n = lqr.settings.servers
+    m = data.draw(st.integers(degree + 2, n), label="answers")
+    parties = tuple(sorted(data.draw(st.permutations(range(n)), label="order")[:m]))
+    # up to m - degree - 1 liars: past that a consistent wrong polynomial exists, which only
+    # exceeds what the threshold model tolerates
+    count = data.draw(st.integers(1, m - degree - 1), label="liars")
+    liars = tuple(sorted(data.draw(st.permutations(parties), label="who")[:count]))
+    bound, claimed = _limit(privacy)
+    hi, lo = _stack(outputs, parties)
+    expected = decode(hi, lo, lqr.scheme, parties, degree=degree, bound=bound).value
+    error, worst = best_attack(hi, lo, lqr.scheme.points, parties, liars, degree, bound, sign)
+    assert worst < claimed
+    # ...and the decoder, fed that corruption (the liars' low parts carry it), agrees
+    attacked = decode(hi, lo + error, lqr.scheme, parties, degree=degree, bound=bound)
+    assert np.max(np.abs(attacked.value - expected)) < claimed
+
+
+@pytest.mark.parametrize("privacy", ["state", "model"])
+@pytest.mark.parametrize("answers", [10, 11, 13])
+def test_a_corruption_past_the_tolerance_is_caught_and_its_sender_named(
+    privacy: str, answers: int
+) -> None:
+    """The same attacker at 1.01 times what the LP found (twice over, so beyond the
+    boundary in every relation it touches) on one server: corrected and named, or refused."""
+    lqr, outputs = honest(privacy)
+    degree = lqr.settings.threshold * (1 if privacy == "state" else 2)
+    parties = tuple(range(answers))
+    bound, claimed = _limit(privacy)
+    hi, lo = _stack(outputs, parties)
+    expected = decode(hi, lo, lqr.scheme, parties, degree=degree, bound=bound).value
+    liar = (parties[2],)
+    error, _ = best_attack(hi, lo, lqr.scheme.points, parties, liar, degree, bound, 1.0)
+    # a move of the budget itself, in the LP's direction
+    push = error * (10 * claimed / max(np.max(np.abs(error)), 1e-300))
+    try:
+        got = decode(hi, lo + push, lqr.scheme, parties, degree=degree, bound=bound)
+    except ReconstructionError:
+        assert answers - degree - 1 < 2  # only when there is nothing left to correct with
+        return
+    assert got.wrong == liar
+    assert np.max(np.abs(got.value - expected)) < claimed
+
+
+@pytest.mark.parametrize("privacy", ["state", "model"])
+def test_exactly_degree_plus_one_answers_are_never_a_control(privacy: str) -> None:
+    """No redundancy: one share off by 1e6 would decode to -3e5 m/s^2, so nothing decodes."""
+    lqr, outputs = honest(privacy)
+    degree = lqr.settings.threshold * (1 if privacy == "state" else 2)
+    parties = tuple(range(degree + 1))
+    bound, _ = _limit(privacy)
+    hi, lo = _stack(outputs, parties)
+    hi[0] += 1e6
+    with pytest.raises(ReconstructionError, match="no redundancy"):
+        decode(hi, lo, lqr.scheme, parties, degree=degree, bound=bound)
+
+
+@pytest.mark.parametrize("privacy", ["state", "model"])
+def test_todays_attack_under_the_old_relative_tolerance_is_caught(privacy: str) -> None:
+    """One server offsets every share by just under 1e-9 of the largest share (what the old
+    relative check let through, moving u by ~3 m/s^2): now named at once."""
+    lqr, outputs = honest(privacy)
+    degree = lqr.settings.threshold * (1 if privacy == "state" else 2)
+    parties = tuple(range(13))
+    bound, _ = _limit(privacy)
+    hi, lo = _stack(outputs, parties)
+    hi[4] += 0.99e-9 * np.abs(hi).max()
+    got = decode(hi, lo, lqr.scheme, parties, degree=degree, bound=bound)
+    assert got.wrong == (4,)
