@@ -46,6 +46,12 @@ def two_sum(a: FloatArray, b: FloatArray) -> tuple[FloatArray, FloatArray]:
     return s, (a - (s - bb)) + (b - bb)
 
 
+def shift_dd(hi: FloatArray, lo: FloatArray, offset: FloatArray) -> DoubleDouble:
+    """``(hi + lo) + offset`` as a double-double: exact but for ~eps^2 of the result."""
+    s, e = two_sum(hi, offset)
+    return s, e + lo
+
+
 def sum_rows(terms: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Double-double sum over the last axis.
 

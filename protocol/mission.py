@@ -24,6 +24,7 @@ from protocol.control import (
     origin,
 )
 from protocol.errors import SchemeError
+from protocol.exact import DoubleDouble, affine_dd
 
 FloatArray = NDArray[np.float64]
 
@@ -439,18 +440,23 @@ class Fallback:
         """Input for state ``x`` (4,) with own references ``refs`` (Np + 1, 4).
 
         Unclipped, the control is affine in ``x`` with public coefficients, so it may be
-        applied to a *share* of x (servers predict silent agents that way, SPEC §4).
+        applied to a *share* of x (servers predict silent agents that way).
         """
         u = np.asarray(self.gain @ np.concatenate([x, refs[1:].reshape(-1)]), dtype=np.float64)
         return np.clip(u, -self.accel_limit_m_s2, self.accel_limit_m_s2) if clip else u
 
-    def predict(self, x: FloatArray, refs: FloatArray, steps: int) -> FloatArray:
-        """State after ``steps`` steps of the unclipped closed loop (affine in ``x``).
+    def predict(self, x: DoubleDouble, refs: FloatArray, steps: int) -> DoubleDouble:
+        """State after ``steps`` steps of the unclipped closed loop, as a double-double.
 
-        Valid on a share of x as on x itself. ``refs`` are the agent's own references from
-        the current step on, shape (steps + Np + 1, 4).
+        The loop is affine, ``x' = (A + B G_x) x + B G_r r``, with public coefficients, so it
+        is valid on a share of x as on x itself; the product is exact (:func:`affine_dd`),
+        so predicted shares stay on one polynomial as the shares they come from do. ``refs``
+        are the agent's own references from the current step on, (steps + Np + 1, 4).
         """
+        hi, lo = x
+        state = self.a.shape[0]
+        closed = self.a + self.b @ self.gain[:, :state]
         for k in range(steps):
-            u = self.control(x, refs[k : k + self.horizon + 1], clip=False)
-            x = self.a @ x + self.b @ u
-        return np.asarray(x, dtype=np.float64)
+            offset = self.b @ (self.gain[:, state:] @ refs[k + 1 : k + self.horizon + 1].ravel())
+            hi, lo = affine_dd(closed, hi, lo, offset)
+        return hi, lo

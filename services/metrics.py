@@ -269,7 +269,8 @@ def _used_state(
         return x
     times = (basis + np.arange(ahead + fallback.horizon + 1)) * cfg.mission.dt_s
     refs = plan.agent_refs(times)[:, agent, :]
-    return np.asarray(fallback.predict(x, refs, ahead))
+    hi, lo = fallback.predict((x, np.zeros_like(x)), refs, ahead)
+    return np.asarray(hi + lo)
 
 
 def leakage(cfg: Config, steps: int) -> dict[str, dict[str, float]]:

@@ -36,7 +36,7 @@ from protocol.control import (
     secure_plan_gains,
 )
 from protocol.errors import RemoteError, SwarmshareError, WrongType
-from protocol.exact import DoubleDouble
+from protocol.exact import DoubleDouble, shift_dd
 from protocol.faults import tamper
 from protocol.mission import Timeline, anchor_of, origins_of
 from protocol.recovery import Share
@@ -111,13 +111,12 @@ class AgentInputs:
 
 @dataclass(frozen=True)
 class Prediction:
-    """A silent agent's state share predicted from its ``basis`` step to ``step``: the high
-    part absolute (origin added), the low part as is."""
+    """A silent agent's state share predicted from its ``basis`` step to ``step``, absolute
+    (origin added), as a double-double."""
 
     basis: int
     step: int
-    absolute: FloatArray
-    lo: FloatArray
+    absolute: DoubleDouble
 
 
 @dataclass
@@ -723,18 +722,13 @@ class Server:
             return hi, lo
         made = self.predicted.get(agent)
         if made is None or made.basis != basis or made.step > target:
-            made = Prediction(basis, basis, hi + self.timeline.origins(basis)[agent], lo)
+            made = Prediction(basis, basis, shift_dd(hi, lo, self.timeline.origins(basis)[agent]))
         if made.step < target:
             ahead = target - made.step
             refs = self.timeline.window(made.step, ahead + self.formation.horizon + 1)[:, agent]
-            made = Prediction(
-                basis,
-                target,
-                self.fallback.predict(made.absolute, refs, ahead),
-                self.fallback.predict(made.lo, np.zeros_like(refs), ahead),
-            )
+            made = Prediction(basis, target, self.fallback.predict(made.absolute, refs, ahead))
             self.predicted[agent] = made
-        return made.absolute - self.timeline.origins(step)[agent], made.lo
+        return shift_dd(*made.absolute, -self.timeline.origins(step)[agent])
 
     async def serve(self, step: int) -> bool:
         """Compute and send every agent's output share for ``step``.

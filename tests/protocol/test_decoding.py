@@ -21,9 +21,20 @@ from hypothesis import strategies as st
 from scipy.optimize import linprog
 
 from protocol.control import Formation
-from protocol.decoding import EXACT, ROUNDED, decode, decode_output, relations, residuals
+from protocol.decoding import (
+    EXACT,
+    ROUNDED,
+    consistent,
+    decode,
+    decode_output,
+    relations,
+    residuals,
+)
 from protocol.errors import ReconstructionError
-from protocol.exact import exact_zero_weights
+from protocol.exact import exact_zero_weights, share_dd
+from protocol.mission import Fallback
+from protocol.rng import SeededGaussian
+from protocol.sharing import Scheme, default_points
 from protocol.simulation import EncryptedLQR, Settings
 from tests.fuzzing import cases
 
@@ -193,3 +204,23 @@ def test_todays_attack_under_the_old_relative_tolerance_is_caught(privacy: str) 
     hi[4] += 0.99e-9 * np.abs(hi).max()
     got = decode(hi, lo, lqr.scheme, parties, degree=degree, bound=bound)
     assert got.wrong == (4,)
+
+
+def test_predicted_shares_stay_exactly_consistent() -> None:
+    """Servers predict a silent agent's state share with the fallback's affine loop: the
+    predictions of every server still lie on one polynomial at the exact tolerance (else an
+    honest server answering on a prediction would be flagged), and decode to the plaintext
+    prediction."""
+    fallback = Fallback.for_formation(PAPER, accel_limit_m_s2=2.0)
+    scheme = Scheme(default_points(13), 4)
+    x = np.array([12.0, -3.0, 0.7, 0.2])
+    refs = np.tile([13.0, -2.5, 1.0, 0.5], (5 + PAPER.horizon + 1, 1))
+    hi, lo = share_dd(x, scheme, SeededGaussian(1), sigma=1000.0)
+    predicted = [fallback.predict((hi[j], lo[j]), refs, 5) for j in range(13)]
+    p_hi = np.stack([p[0] for p in predicted])
+    p_lo = np.stack([p[1] for p in predicted])
+    parties = tuple(range(13))
+    assert consistent(p_hi, p_lo, scheme, parties, 4, EXACT)
+    plain_hi, plain_lo = fallback.predict((x, np.zeros(4)), refs, 5)
+    got = decode(p_hi, p_lo, scheme, parties, degree=4, bound=EXACT).value
+    np.testing.assert_allclose(got, plain_hi + plain_lo, rtol=1e-12, atol=1e-9)

@@ -14,7 +14,7 @@ from services.agent import parse_output
 from services.config import Config, load_config
 from services.mission import public_gain
 from services.pilot import Answer, Pilot
-from services.server import Frame, step_outputs
+from services.server import Frame, parse_input, step_outputs
 
 PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
 STEP = 40  # the step being flown
@@ -125,3 +125,86 @@ def test_a_plan_from_a_guess_of_the_agents_own_state_is_not_flown(cfg: Config) -
     answers = {STEP - 1: _answers(cfg, STEP - 1, guessed), STEP - 2: _answers(cfg, STEP - 2)}
     decision = pilot.decide(STEP, _states(cfg, STEP)[0], answers)
     assert decision.ahead == 2 and decision.basis == (STEP - 2,) * 6
+
+
+def test_exactly_degree_plus_one_answers_fly_the_fallback_and_say_why(cfg: Config) -> None:
+    """t + 1 = 5 answers (state privacy) decode, but nothing checks them: one share off by
+    1e6 would be flown as a control of ~3e5 m/s^2. The agent flies the fallback instead."""
+    pilot = _pilot(cfg, range(STEP, STEP + 1))
+    answers = _answers(cfg, STEP)
+    few = {j: answers[j] for j in range(cfg.protocol.threshold + 1)}
+    few[0].u[0][0] += 1e6
+    decision = pilot.decide(STEP, _states(cfg, STEP)[0], {STEP: few})
+    assert decision.secure is None
+    assert decision.why == "no redundancy to check the shares"
+    assert np.all(np.abs(decision.u) < 10.0)
+
+
+def test_one_share_to_spare_decodes_and_names_nobody(cfg: Config) -> None:
+    pilot = _pilot(cfg, range(STEP, STEP + 1))
+    answers = _answers(cfg, STEP)
+    spare = {j: answers[j] for j in range(cfg.protocol.threshold + 2)}
+    decision = pilot.decide(STEP, _states(cfg, STEP)[0], {STEP: spare})
+    assert decision.secure is not None and decision.why is None and decision.wrong == ()
+    np.testing.assert_allclose(decision.secure, _plan_input(cfg, STEP, 0), rtol=1e-9, atol=1e-12)
+
+
+def test_a_just_detectable_offset_is_named(cfg: Config) -> None:
+    """A server adds 1e-8 of its share's size to one element: far below float64 tolerances
+    of old, far above the exact check's. It is corrected and named."""
+    pilot = _pilot(cfg, range(STEP, STEP + 1))
+    answers = _answers(cfg, STEP)
+    answers[6].u[0][1] += 1e-8 * abs(answers[6].u[0][1])
+    decision = pilot.decide(STEP, _states(cfg, STEP)[0], {STEP: answers})
+    assert decision.wrong == (6,) and 6 in pilot.wrong_servers
+    assert decision.secure is not None
+    np.testing.assert_allclose(decision.secure, _plan_input(cfg, STEP, 0), rtol=1e-9, atol=1e-12)
+
+
+def _separation_answers(cfg: Config, step: int, states: np.ndarray) -> dict[int, Answer]:
+    """Every server's answer to agent 0 with the separation test on (state privacy)."""
+    pilots = [Pilot(cfg, i, SeededGaussian(200 + i)) for i in range(cfg.mission.agents)]
+    sent = [p.inputs(step, states[p.i]) for p in pilots]
+    frame = Frame.at(pilots[0].timeline, pilots[0].formation, step)
+    sep = pilots[0].separation
+    out = {}
+    for j in range(cfg.protocol.servers):
+        contributions = {
+            i: parse_input(cfg, sep, step, Payload(arrays=s[j]))[2] for i, s in enumerate(sent)
+        }
+        arrays = step_outputs(
+            cfg,
+            frame,
+            public_gain(cfg),
+            [(s[j]["x"], s[j]["x_lo"]) for s in sent],
+            [step] * cfg.mission.agents,
+            mask=None,
+            separation=sep,
+            contributions={i: c for i, c in contributions.items() if c is not None},
+        )
+        out[j] = parse_output(cfg, sep, Payload(arrays=arrays[0]))
+    return out
+
+
+def test_one_dissenting_sep_valid_cannot_switch_the_test_off_and_is_named() -> None:
+    """Agent 1 is 0.85 m from agent 0 (alert radius 1.5 m). One server claims agent 1 did
+    not take part (a ``sep_valid`` unlike the others'): the majority's scope stands, the
+    alert is raised, and that server is named."""
+    cfg = load_config(PAPER, {"protocol.privacy": "state"})
+    states = _states(cfg, STEP)
+    states[1, :2] = states[0, :2] + np.array([0.85, 0.0])
+    states[1, 2:] = states[0, 2:]
+    answers = _separation_answers(cfg, STEP, states)
+    lying = answers[5]
+    valid = np.array(lying.valid, dtype=bool)
+    valid[1] = False
+    answers[5] = Answer(lying.u, lying.basis, lying.pairs, valid)
+    pilot = Pilot(cfg, 0, SeededGaussian(7))
+    pilot.inputs(STEP, states[0])
+    reading = pilot.read_separation(answers)
+    assert reading is not None and bool(reading.alerts[1])
+    assert 5 in reading.wrong and 5 in pilot.wrong_servers
+    # with the dissenter alone the majority still reads the test; with exactly 2t + 1
+    # agreeing answers there is no share to spare, and nothing is read
+    few = {j: answers[j] for j in range(2 * cfg.protocol.threshold + 1)}
+    assert Pilot(cfg, 0, SeededGaussian(8)).read_separation(few) is None
