@@ -252,10 +252,12 @@ class FaultInjector:
 
 
 def tamper(array: NDArray[np.float64], mode: str, rng: np.random.Generator) -> NDArray[np.float64]:
-    """A Byzantine server's version of a share it sends (SPEC §12's tampering test mode).
+    """A Byzantine server's version of a share it sends (the tampering test modes).
 
     ``"random"``: replaced by noise as large as the share; ``"scaled"``: three times the share;
-    ``"offset"``: the share plus 1e-6 of its own size, a wrong value that looks plausible.
+    ``"offset"``: the share plus 1e-6 of its own size, a wrong value that looks plausible;
+    ``"subtle"``: the share plus 0.99e-9 of its size, just inside what a check at a relative
+    tolerance of 1e-9 accepts (on an output share, a move of about 3 m/s^2 in the control).
     """
     a = np.asarray(array, dtype=np.float64)
     size = float(np.max(np.abs(a))) if a.size else 0.0
@@ -265,4 +267,6 @@ def tamper(array: NDArray[np.float64], mode: str, rng: np.random.Generator) -> N
         return 3.0 * a
     if mode == "offset":
         return a + 1e-6 * max(size, 1.0)
+    if mode == "subtle":
+        return a + 0.99e-9 * max(size, 1.0)
     raise SchemeError(f"unknown tampering mode {mode!r}")

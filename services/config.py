@@ -395,10 +395,11 @@ class FaultsConfig:
     partitions:
         Nodes cut from everyone for a window (``[[faults.partitions]]``).
     byzantine:
-        Server indices that send wrong shares (a test mode, SPEC §12).
+        Server indices that send wrong shares (a test mode).
     byzantine_mode:
         How they are wrong: ``"random"`` (noise as large as the share), ``"scaled"`` (3x the
-        share) or ``"offset"`` (the share plus 1e-6 of itself: small, consistent-looking).
+        share), ``"offset"`` (the share plus 1e-6 of itself: small, consistent-looking) or
+        ``"subtle"`` (plus 0.99e-9 of itself, inside a 1e-9 relative tolerance).
     byzantine_in:
         Where: ``"outputs"`` (to agents), ``"rounds"`` (to servers), or both.
     """
@@ -1048,7 +1049,7 @@ def _faults(t: _Table, mission: MissionConfig, protocol: ProtocolConfig) -> Faul
 
 
 #: How a Byzantine test server corrupts its shares, and where.
-BYZANTINE_MODES: Final = ("random", "scaled", "offset")
+BYZANTINE_MODES: Final = ("random", "scaled", "offset", "subtle")
 BYZANTINE_TARGETS: Final = ("outputs", "rounds")
 
 

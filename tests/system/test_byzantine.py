@@ -1,4 +1,4 @@
-"""Byzantine servers (SPEC §12): tampered shares in rounds and outputs, through the runtime."""
+"""Byzantine servers: tampered shares in rounds and outputs, through the runtime."""
 
 from __future__ import annotations
 
@@ -28,6 +28,7 @@ def test_two_byzantine_servers_are_corrected_and_named(tmp_path: Path) -> None:
     assert run.returncode == 0, run.tail
     m = run.metrics
     assert m["servers_flagged"] == [3, 7]
+    assert m["servers_first_named_at_step"] == {"server-3": 0, "server-7": 0}
     assert m["deadline_misses"] == 0 and m["secure_steps"] == m["steps"] * m["agents"]
     assert m["control_nmse"] <= 1e-12
     assert m["collisions"] == 0
@@ -41,11 +42,12 @@ def test_two_byzantine_servers_are_corrected_and_named(tmp_path: Path) -> None:
 
 def test_too_many_byzantine_servers_make_agents_fall_back(tmp_path: Path) -> None:
     """Three tampering servers exceed what degree-2t outputs from 13 servers can correct (2):
-    decoding fails, and the agents fly their local fallback instead of a wrong control."""
+    decoding fails, and the agents fly their local fallback instead of a wrong control (the
+    outputs are all that is tampered, so the cheaper ``reshare`` setup does)."""
     run = run_mission(
         tmp_path / "byz3",
         *SHORT,
-        "--privacy", "model", "--mult", "beaver",
+        "--privacy", "model", "--mult", "reshare",
         "--set", "faults.byzantine=[1, 5, 9]", "--set", 'faults.byzantine_mode="scaled"',
         "--set", 'faults.byzantine_in=["outputs"]',
     )  # fmt: skip
@@ -53,6 +55,30 @@ def test_too_many_byzantine_servers_make_agents_fall_back(tmp_path: Path) -> Non
     m = run.metrics
     assert m["secure_steps"] == 0  # never a control decoded from tampered shares
     assert m["deadline_misses"] == m["steps"] * m["agents"]
+    assert m["fallback_reasons"] == {
+        "shares are inconsistent beyond what can be corrected": m["steps"] * m["agents"]
+    }
     assert m["collisions"] == 0
     steps = agent_steps(run.out)
     assert all(r["secure"] is None and r["shares"] > 0 for recs in steps for r in recs)
+
+
+def test_two_subtle_byzantine_servers_are_named_at_their_first_lie(tmp_path: Path) -> None:
+    """model/reshare, n = 13: servers 4 and 9 add 0.99e-9 of each output share's size to it,
+    just inside what the former relative check (1e-9) accepted, where the control moved by
+    about 3 m/s^2. The exact check names both at the first step, corrects them, and every
+    control stays exact."""
+    run = run_mission(
+        tmp_path / "subtle",
+        *SHORT,
+        "--privacy", "model", "--mult", "reshare",
+        "--set", "faults.byzantine=[4, 9]", "--set", 'faults.byzantine_mode="subtle"',
+        "--set", 'faults.byzantine_in=["outputs"]',
+    )  # fmt: skip
+    assert run.returncode == 0, run.tail
+    m = run.metrics
+    assert m["servers_flagged"] == [4, 9]
+    assert m["servers_first_named_at_step"] == {"server-4": 0, "server-9": 0}
+    assert m["secure_steps"] == m["steps"] * m["agents"]
+    assert m["control_nmse"] <= 1e-12
+    assert m["collisions"] == 0

@@ -376,12 +376,15 @@ def test_loss_on_every_key_including_rounds_is_repaired(tmp_path: Path) -> None:
     """The transport drops 5 % of the samples on every key, the servers' round messages
     included (model privacy: the Riccati recursion and the mask deals are rounds that wait
     for every live server): the rounds ask for what they miss and get it again, so the
-    setup completes and the controls are right."""
+    setup completes and the controls are right. Degree reduction (``reshare``) needs half
+    the rounds of Beaver and no triples: every lost message still costs a request."""
     run = run_mission(
         tmp_path / "run",
         *SHORT,
         "--privacy",
         "model",
+        "--mult",
+        "reshare",
         "--set",
         'faults.rules=[{keys = "swarmshare/**", drop = 0.05}]',
     )
