@@ -27,8 +27,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.errors import SchemeError
-from protocol.exact import DoubleDouble, combine_dd, matmul_dd, reconstruct_dd, share_dd
+from protocol.decoding import EXACT, decode
+from protocol.errors import ReconstructionError, SchemeError
+from protocol.exact import (
+    DoubleDouble,
+    affine_dd,
+    combine_dd,
+    matmul_dd,
+    reconstruct_dd,
+    share_dd,
+)
 from protocol.rng import GaussianSource
 from protocol.rounds import Exchange, Received
 from protocol.sharing import Scheme, robust_reconstruct, share
@@ -146,15 +154,36 @@ def open_values(
     return opened
 
 
+#: Random linear checks of each dealer's zero sharing per deal.
+ZERO_CHECKS = 8
+#: The blinding sharing of a check is this much larger than the combination it hides.
+CHECK_BLIND = 1e3
+#: Std of each dealer's part of the check's coin (the coin is their sum, rounded).
+COIN_STD = 1e9
+#: A check's opened value counts as zero up to this fraction of its shares' magnitude
+#: (honest rounding of the double-double combination is below 2^-90 of it).
+ZERO_TOLERANCE = 2.0**-80
+
+
 def deal_zero(
     ctx: Context, shape: tuple[int, ...], *, degree: int, scale: float
 ) -> Generator[Exchange, Received, DoubleDouble]:
-    """A fresh sharing of zero of the given degree, summed over the canonical dealers.
+    """A fresh sharing of zero of the given degree, summed over the canonical dealers whose
+    sharing checks out (three rounds).
 
     Added to a degree-2t output share it re-randomises the output polynomial's higher
-    coefficients without changing its value (one round). The sharings and their sum are
-    double-doubles (hi, lo): a mask adds no rounding of its own to the output shares, which
-    the agents check against each other (:mod:`protocol.decoding`).
+    coefficients without changing its value. A dealer that shared ``c`` instead of zero would
+    add ``c`` to every control, consistently, so no agent could see it: each deal is checked.
+
+    1. Each dealer deals its zero sharing Z_d (a double-double, so it adds no rounding to the
+       outputs), a blinding sharing of :data:`ZERO_CHECKS` zeros K_d, and a degree-t sharing
+       of a random coin part.
+    2. Every server opens the coin (robustly: wrong openings are corrected and named). The
+       coin, unknown to any dealer when it dealt, seeds a public random matrix rho.
+    3. Every server opens ``rho Z_d + K_d`` for each dealer, in double-double; each must
+       decode to zero. K_d hides the combination it opens. A dealer whose check is not zero
+       is named (``ctx.flagged``) and left out of the sum; at least one of the t + 1 dealers is
+       honest, so the rest is still a sharing of zero no coalition of t knows.
 
     Each dealer names the dealer set it picked; a server whose own pick differs (its live view
     disagreed, e.g. around a server's restart) fails the program rather than sum
@@ -163,35 +192,79 @@ def deal_zero(
     Raises
     ------
     SchemeError
-        If a dealer picked another dealer set than this server, or sent no low part.
+        If a dealer picked another dealer set than this server, sent an incomplete deal, or
+        the checks could not be decoded (too few servers answered, or too many lied).
     """
     dealers = ctx.dealers()
-    picked = np.array(sorted(dealers), dtype=np.float64)
+    order = sorted(dealers)
+    picked = np.array(order, dtype=np.float64)
     size = int(np.prod(shape))
-    outgoing: dict[int, dict[str, FloatArray]] = {p: {} for p in range(ctx.scheme.n)}
+    n = ctx.scheme.n
+    outgoing: dict[int, dict[str, FloatArray]] = {p: {} for p in range(n)}
     if ctx.party in dealers:
-        hi, lo = share_dd(np.zeros(size), ctx.scheme, ctx.rng, sigma=scale, degree=degree)
+        z_hi, z_lo = share_dd(np.zeros(size), ctx.scheme, ctx.rng, sigma=scale, degree=degree)
+        blind = scale * np.sqrt(size) * CHECK_BLIND
+        k_hi, k_lo = share_dd(
+            np.zeros(ZERO_CHECKS), ctx.scheme, ctx.rng, sigma=blind, degree=degree
+        )
+        coin = share(COIN_STD * ctx.rng.normal((1,)), ctx.scheme, ctx.rng, sigma=COIN_STD)
         outgoing = {
-            p: {"z": hi[p].reshape(shape), "z.lo": lo[p].reshape(shape), "dealers": picked}
-            for p in range(ctx.scheme.n)
+            p: {
+                "z": z_hi[p].reshape(shape),
+                "z.lo": z_lo[p].reshape(shape),
+                "k": k_hi[p],
+                "k.lo": k_lo[p],
+                "coin": coin[p],
+                "dealers": picked,
+            }
+            for p in range(n)
         }
-    received = yield Exchange(outgoing, quorum=len(dealers), senders=dealers)
-    for d in sorted(dealers):
-        theirs = received[d].get("dealers")
+    dealt = yield Exchange(outgoing, quorum=len(dealers), senders=dealers)
+    for d in order:
+        theirs = dealt[d].get("dealers")
         if theirs is None or not np.array_equal(theirs, picked):
             named = None if theirs is None else [int(v) for v in np.ravel(theirs)]
             raise SchemeError(
                 f"server {d} dealt zero masks for dealers {named}, "
                 f"this server picked {sorted(dealers)}"
             )
-        if "z.lo" not in received[d]:
-            raise SchemeError(f"server {d} dealt a zero mask without its low part")
-    order = sorted(dealers)
-    ones = (np.ones(len(order)), np.zeros(len(order)))
+        missing = {"z", "z.lo", "k", "k.lo", "coin"} - set(dealt[d])
+        if missing:
+            raise SchemeError(f"server {d}'s zero-mask deal lacks {sorted(missing)}")
+    coin_share = np.sum([np.asarray(dealt[d]["coin"]) for d in order], axis=0)
+    opened = yield from open_values(ctx, {"coin": coin_share})
+    rho = np.random.default_rng(int(abs(round(float(opened["coin"][0]))))).standard_normal(
+        (ZERO_CHECKS, size)
+    )
+    checks: dict[str, FloatArray] = {}
+    for d in order:
+        z_hi, z_lo = (np.asarray(dealt[d][k]).reshape(-1) for k in ("z", "z.lo"))
+        v_hi, v_lo = affine_dd(rho, z_hi, z_lo, np.asarray(dealt[d]["k"]), dealt[d]["k.lo"])
+        checks[f"{d}"], checks[f"{d}.lo"] = v_hi, v_lo
+    answers = yield Exchange(broadcast(ctx, checks), quorum=degree + 2)
+    parties = tuple(sorted(answers))
+    honest = []
+    for d in order:
+        try:
+            his = np.stack([np.asarray(answers[p][f"{d}"]) for p in parties])
+            los = np.stack([np.asarray(answers[p][f"{d}.lo"]) for p in parties])
+            decoded = decode(his, los, ctx.scheme, parties, degree=degree, bound=EXACT)
+        except (KeyError, ValueError, ReconstructionError) as error:
+            raise SchemeError(
+                f"the zero-mask checks of dealer {d} cannot be read: {error}"
+            ) from error
+        ctx.flagged.update(decoded.wrong)
+        if np.all(np.abs(decoded.value) <= ZERO_TOLERANCE * np.abs(his).max()):
+            honest.append(d)
+        else:
+            ctx.flagged.add(d)
+    if not honest:
+        raise SchemeError(f"no dealer's zero mask passed its check (dealers {order})")
+    ones = (np.ones(len(honest)), np.zeros(len(honest)))
     return combine_dd(
         ones,
-        np.stack([np.asarray(received[d]["z"]) for d in order]),
-        np.stack([np.asarray(received[d]["z.lo"]) for d in order]),
+        np.stack([np.asarray(dealt[d]["z"]) for d in honest]),
+        np.stack([np.asarray(dealt[d]["z.lo"]) for d in honest]),
     )
 
 

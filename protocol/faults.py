@@ -19,7 +19,7 @@ from __future__ import annotations
 import itertools
 import re
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.errors import SchemeError
+from protocol.exact import two_sum
 
 #: How many uniforms one received sample consumes: drop, duplicate, then (jitter, reorder) for
 #: each of the two possible copies. Fixed, so one rate's decisions do not depend on the others.
@@ -270,3 +271,20 @@ def tamper(array: NDArray[np.float64], mode: str, rng: np.random.Generator) -> N
     if mode == "subtle":
         return a + 0.99e-9 * max(size, 1.0)
     raise SchemeError(f"unknown tampering mode {mode!r}")
+
+
+#: What a Byzantine dealer shares instead of zero (``faults.byzantine_in = ["masks"]``).
+MASK_BIAS = 1.5
+
+
+def biased_zero_deal(
+    arrays: Mapping[str, NDArray[np.float64]], bias: float = MASK_BIAS
+) -> dict[str, NDArray[np.float64]]:
+    """A Byzantine dealer's zero-mask deal to one server: its share of a sharing of ``bias``
+    instead of zero, exactly (the shifted polynomial, so every share stays consistent):
+    unchecked, it would add the bias to every control."""
+    out = dict(arrays)
+    if "z" in out and "z.lo" in out:
+        hi, err = two_sum(out["z"], np.full_like(out["z"], bias))
+        out["z"], out["z.lo"] = hi, out["z.lo"] + err
+    return out

@@ -401,7 +401,9 @@ class FaultsConfig:
         share), ``"offset"`` (the share plus 1e-6 of itself: small, consistent-looking) or
         ``"subtle"`` (plus 0.99e-9 of itself, inside a 1e-9 relative tolerance).
     byzantine_in:
-        Where: ``"outputs"`` (to agents), ``"rounds"`` (to servers), or both.
+        Where: ``"outputs"`` (to agents), ``"rounds"`` (the gain computation's messages to
+        servers), ``"masks"`` (as a zero-mask dealer, a sharing of
+        :data:`protocol.faults.MASK_BIAS` instead of zero), or several.
     """
 
     seed: int = 0
@@ -1050,7 +1052,7 @@ def _faults(t: _Table, mission: MissionConfig, protocol: ProtocolConfig) -> Faul
 
 #: How a Byzantine test server corrupts its shares, and where.
 BYZANTINE_MODES: Final = ("random", "scaled", "offset", "subtle")
-BYZANTINE_TARGETS: Final = ("outputs", "rounds")
+BYZANTINE_TARGETS: Final = ("outputs", "rounds", "masks")
 
 
 def _byzantine(t: _Table, servers: int) -> tuple[int, ...]:

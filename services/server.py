@@ -37,7 +37,7 @@ from protocol.control import (
 )
 from protocol.errors import RemoteError, SwarmshareError, WrongType
 from protocol.exact import DoubleDouble, shift_dd
-from protocol.faults import tamper
+from protocol.faults import biased_zero_deal, tamper
 from protocol.mission import Timeline, anchor_of, origins_of
 from protocol.recovery import Share
 from protocol.rng import ChaChaGaussian
@@ -478,6 +478,8 @@ class Server:
                     k: tamper(v, self.cfg.faults.byzantine_mode, self.byzantine_rng)
                     for k, v in arrays.items()
                 }
+            if self.tampering("masks") and msg.tag == "zero":
+                arrays = biased_zero_deal(arrays)
             group[server_name(msg.recipient)] = Payload(arrays=arrays, meta={"tag": msg.tag})
         requests: dict[tuple[str, int, int], dict[str, Payload]] = {}
         for req in out.requests:

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
-from collections.abc import Generator
+from collections.abc import Callable, Generator
+from typing import Any
 
 import numpy as np
 import pytest
 
-from protocol.arithmetic import Context, Noise, generate_triples, inverse_spd, multiply
+from protocol.arithmetic import Context, Noise, deal_zero, generate_triples, inverse_spd, multiply
+from protocol.decoding import EXACT, decode
+from protocol.errors import LocalError
+from protocol.faults import biased_zero_deal
 from protocol.rng import SeededGaussian
 from protocol.rounds import Exchange, Machine, Received
 from protocol.sharing import Scheme, default_points, reconstruct, share
@@ -112,3 +116,81 @@ def test_newton_inverse_of_spd_matrix(protocol: str, size: int) -> None:
     got = bus.run("inv", 0, program)
     inv = reconstruct(np.stack([got[j] for j in range(N)]), SCHEME, tuple(range(N)))
     assert nmse(inv, np.linalg.inv(m)) <= NMSE_MAX
+
+
+# -- zero masks: a dealer that shares something other than zero ---------------------------
+
+
+Deal = Generator[Exchange, Received, Any]
+
+
+def _dealing(program: Deal, change: Callable[[dict[str, Any]], dict[str, Any]]) -> Deal:
+    """``program`` (a dealer's deal_zero) with ``change`` applied to what it deals to each
+    server; every later round as the program says."""
+    first = next(program)
+    outgoing = {p: change(dict(a)) for p, a in first.outgoing.items()}
+    received = yield Exchange(outgoing, first.quorum, first.senders)
+    try:
+        while True:
+            received = yield program.send(received)
+    except StopIteration as done:
+        return done.value
+
+
+@pytest.mark.parametrize("bias", [1.5, 1e-6])
+def test_a_dealer_sharing_a_nonzero_mask_is_named_and_left_out(bias: float) -> None:
+    """Dealer 2 of the canonical five shares ``bias`` instead of zero (which would add it to
+    every control): the checks name it, every server leaves it out, and the masks are a
+    sharing of zero again."""
+    n, t = 13, 4
+    scheme = Scheme(default_points(n), t)
+    contexts = [Context(j, scheme, SeededGaussian(40 + j), Noise()) for j in range(n)]
+    bus = Bus([Machine(j, n) for j in range(n)])
+
+    def deal(j: int) -> Deal:
+        program = deal_zero(contexts[j], (64, 8), degree=2 * t, scale=1e5)
+        return _dealing(program, lambda a: biased_zero_deal(a, bias)) if j == 2 else program
+
+    masks = bus.run("zero", 0, deal)
+    assert all(ctx.flagged == {2} for ctx in contexts)
+    parties = tuple(range(n))
+    hi = np.stack([masks[j][0].reshape(-1) for j in parties])
+    lo = np.stack([masks[j][1].reshape(-1) for j in parties])
+    value = decode(hi, lo, scheme, parties, degree=2 * t, bound=EXACT).value
+    assert np.max(np.abs(value)) < 1e-12
+
+
+def test_honest_zero_masks_pass_their_checks() -> None:
+    n, t = 13, 4
+    scheme = Scheme(default_points(n), t)
+    contexts = [Context(j, scheme, SeededGaussian(60 + j), Noise()) for j in range(n)]
+    bus = Bus([Machine(j, n) for j in range(n)])
+    masks = bus.run("zero", 0, lambda j: deal_zero(contexts[j], (64, 8), degree=2 * t, scale=1e5))
+    assert all(not ctx.flagged for ctx in contexts)
+    parties = tuple(range(n))
+    hi = np.stack([masks[j][0].reshape(-1) for j in parties])
+    lo = np.stack([masks[j][1].reshape(-1) for j in parties])
+    decoded = decode(hi, lo, scheme, parties, degree=2 * t, bound=EXACT)
+    assert decoded.wrong == () and np.max(np.abs(decoded.value)) < 1e-12
+    assert np.std(hi) > 1e5  # and they mask something
+
+
+def test_a_dealer_whose_sharing_is_inconsistent_fails_the_deal() -> None:
+    """Dealer 2 sends every server an unrelated share: its check cannot be read, and no
+    server uses masks that are not one sharing of zero (the step flies without an output
+    rather than with a wrong one)."""
+    n, t = 13, 4
+    scheme = Scheme(default_points(n), t)
+    contexts = [Context(j, scheme, SeededGaussian(80 + j), Noise()) for j in range(n)]
+    bus = Bus([Machine(j, n) for j in range(n)])
+    gen = np.random.default_rng(1)
+
+    def scramble(a: dict[str, Any]) -> dict[str, Any]:
+        return {**a, "z": gen.normal(0.0, 1e9, a["z"].shape)}
+
+    def deal(j: int) -> Deal:
+        program = deal_zero(contexts[j], (64, 8), degree=2 * t, scale=1e5)
+        return _dealing(program, scramble) if j == 2 else program
+
+    with pytest.raises(LocalError, match="checks of dealer 2 cannot be read"):
+        bus.run("zero", 0, deal)

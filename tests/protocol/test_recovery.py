@@ -301,6 +301,8 @@ def test_a_server_whose_dealer_set_differs_fails_instead_of_mixing_sharings() ->
     for ctx in contexts:
         ctx.live = frozenset(range(n)) if ctx.party == 0 else frozenset(range(1, n))
     machines = [Machine(j, n) for j in range(n)]
+    for machine in machines[1:]:
+        machine.set_live(range(1, n))  # their rounds do not wait for server 0 either
     outputs = [
         machines[j].start("zero", 0, deal_zero(contexts[j], (4,), degree=2 * t, scale=5.0), now=0.0)
         for j in range(n)
@@ -309,6 +311,6 @@ def test_a_server_whose_dealer_set_differs_fails_instead_of_mixing_sharings() ->
     assert isinstance(results[0], SchemeError)
     assert "picked [0, 1, 2]" in str(results[0])
     others = tuple(range(1, n))
-    masks = np.stack([np.asarray(results[j]) for j in others])
+    masks = np.stack([np.asarray(results[j])[0] for j in others])  # (hi, lo): the hi parts
     assert np.allclose(reconstruct(masks, scheme, others, degree=2 * t), 0.0, atol=1e-9)
     assert np.std(masks) > 1.0

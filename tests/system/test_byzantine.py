@@ -63,17 +63,20 @@ def test_too_many_byzantine_servers_make_agents_fall_back(tmp_path: Path) -> Non
     assert all(r["secure"] is None and r["shares"] > 0 for recs in steps for r in recs)
 
 
-def test_two_subtle_byzantine_servers_are_named_at_their_first_lie(tmp_path: Path) -> None:
+def test_subtle_liars_are_named_at_once_and_a_biased_dealer_is_left_out(tmp_path: Path) -> None:
     """model/reshare, n = 13: servers 4 and 9 add 0.99e-9 of each output share's size to it,
     just inside what the former relative check (1e-9) accepted, where the control moved by
-    about 3 m/s^2. The exact check names both at the first step, corrects them, and every
-    control stays exact."""
+    about 3 m/s^2; and server 4, one of the canonical zero-mask dealers, shares 1.5 instead
+    of zero in every deal (exactly: every share consistent, so no agent could see it, and
+    every control would be off by 1.5 m/s^2). The agents' exact check names both liars at
+    the first step and corrects them; the deals' checks name 4 and every server leaves its
+    sharing out; every control stays exact."""
     run = run_mission(
         tmp_path / "subtle",
         *SHORT,
         "--privacy", "model", "--mult", "reshare",
         "--set", "faults.byzantine=[4, 9]", "--set", 'faults.byzantine_mode="subtle"',
-        "--set", 'faults.byzantine_in=["outputs"]',
+        "--set", 'faults.byzantine_in=["outputs", "masks"]',
     )  # fmt: skip
     assert run.returncode == 0, run.tail
     m = run.metrics
@@ -82,3 +85,5 @@ def test_two_subtle_byzantine_servers_are_named_at_their_first_lie(tmp_path: Pat
     assert m["secure_steps"] == m["steps"] * m["agents"]
     assert m["control_nmse"] <= 1e-12
     assert m["collisions"] == 0
+    servers = [run.out / "nodes" / f"server-{j}.json" for j in range(13)]
+    assert {s for p in servers for s in json.loads(p.read_text())["wrong_servers"]} == {4}
