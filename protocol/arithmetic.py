@@ -135,11 +135,13 @@ def open_values(
 ) -> Generator[Exchange, Received, dict[str, FloatArray]]:
     """Reveal shared values to every server, correcting wrong shares (one round).
 
-    Each server broadcasts its shares; the value is decoded robustly from all that arrived.
+    Each server broadcasts its shares; the value is decoded robustly from all that arrived,
+    which is at least one share more than the degree needs, so that a wrong one is always
+    seen (a single server, as in the dry run that counts triples, has nothing to spare).
     Servers named wrong are excluded and added to ``ctx.flagged``.
     """
     deg = ctx.t if degree is None else degree
-    received = yield Exchange(broadcast(ctx, shares), quorum=deg + 1)
+    received = yield Exchange(broadcast(ctx, shares), quorum=min(deg + 2, ctx.scheme.n))
     parties = tuple(sorted(received))
     opened = {}
     for name in shares:
