@@ -73,6 +73,11 @@ TRIPLE_CHUNK_COUNT = 30  # two arrays each, within the codec's 64 arrays a messa
 LIVE_VIEW_GRACE_S = 20.0
 #: Round deadline of setup programs (servers finish loading seconds apart).
 SETUP_ROUND_TIMEOUT_S = 60.0
+#: How long a round of a zero-mask deal waits for every live server. A block is dealt a
+#: block (6.4 s) before it is used, and its three rounds wait for every server, which on a
+#: busy machine start the deal up to several steps apart (with the step deadline of 0.5 s,
+#: early starters gave up on the check round before late ones reached it).
+MASK_ROUND_TIMEOUT_S = 2.0
 #: How long a round waits for a live server's message before asking it to send it again
 #: (then at doubling intervals, :class:`protocol.rounds.Machine`): a few times the ~5 ms an
 #: all-to-all round takes, so a lost message costs tens of milliseconds, not the deadline.
@@ -510,11 +515,13 @@ class Server:
         program: Generator[Exchange, Received, Any],
         *,
         setup: bool = False,
+        timeout_s: float | None = None,
     ) -> Any:
-        """Run one round program to completion (``setup``: peers may start seconds apart)."""
+        """Run one round program to completion (``setup``: peers may start seconds apart;
+        else each round waits ``timeout_s``, by default ``timing.round_timeout_s``)."""
         future: asyncio.Future[Any] = self.node.loop.create_future()
         self.futures[(tag, step)] = future
-        timeout = SETUP_ROUND_TIMEOUT_S if setup else None
+        timeout = SETUP_ROUND_TIMEOUT_S if setup else timeout_s
         self.emit(self.machine.start(tag, step, program, now=time.monotonic(), timeout_s=timeout))
         return await future
 
@@ -611,7 +618,9 @@ class Server:
         scale = zero_mask_scale(self.settings, self.scales)
         width = INPUT * self.agents * self.formation.plan_steps
         program = deal_zero(self.ctx, (MASK_BLOCK, width), degree=degree, scale=scale)
-        masks: DoubleDouble = await self.run_program("zero", block, program, setup=setup)
+        masks: DoubleDouble = await self.run_program(
+            "zero", block, program, setup=setup, timeout_s=MASK_ROUND_TIMEOUT_S
+        )
         return masks
 
     # -- agents' inputs ------------------------------------------------------------------
