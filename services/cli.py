@@ -74,15 +74,16 @@ def _run(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.scenario, _overrides(args))
     out = args.out or Path("runs") / cfg.mission.name
-    result = launcher.run(cfg, out, listen=args.listen)
+    result = launcher.run(cfg, out, listen=args.listen, with_report=not args.no_report)
     latency = result["step_latency_ms"]
     print(
         f"done: {result['steps']} steps, control NMSE {result['control_nmse']}, "
         f"latency p50 {latency['p50']} ms p99 {latency['p99']} ms, "
         f"deadline misses {result['deadline_misses']}\n"
-        f"results: {out / 'metrics.json'}, {out / 'trajectories.csv'}, logs in {out / 'logs'}\n"
-        f"report: {out / report.REPORT_NAME}"
+        f"results: {out / 'metrics.json'}, {out / 'trajectories.csv'}, logs in {out / 'logs'}"
     )
+    if not args.no_report:
+        print(f"report: {out / report.REPORT_NAME}")
     return 0
 
 
@@ -267,6 +268,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--listen",
         default=None,
         help="router endpoint other tools may join, e.g. tcp/127.0.0.1:7447",
+    )
+    run.add_argument(
+        "--no-report",
+        action="store_true",
+        help="write metrics.json and the recordings but not the plots and report.html "
+        "(`swarmshare report DIR` makes them later)",
     )
     run.set_defaults(handler=_run)
 

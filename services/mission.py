@@ -9,7 +9,6 @@ from protocol.control import formation_model, plan_matrix
 from protocol.mission import Circle, Fallback, Plan, Squeeze, Timeline, plan_path
 from protocol.separation import POSITION_SCALE_M, Separation
 from services.config import Config, formation_of
-from services.safety import Limits, SafetyFilter
 
 #: How far inside the free space the formation circle keeps (the squeeze's margin).
 SQUEEZE_MARGIN_M = 0.5
@@ -67,16 +66,6 @@ def _shift_right(
     d = np.subtract(b, a)
     right = np.array([d[1], -d[0]]) / max(float(np.linalg.norm(d)), 1e-9) * by_m
     return (a[0] + right[0], a[1] + right[1]), (b[0] + right[0], b[1] + right[1])
-
-
-def safety_of(cfg: Config) -> SafetyFilter:
-    """An agent's safety filter for the public limits and map."""
-    limits = Limits(
-        accel_m_s2=cfg.control.accel_limit_m_s2,
-        speed_m_s=cfg.control.speed_limit_m_s,
-        obstacles=tuple((o.center_m, o.radius_m) for o in cfg.mission.obstacles),
-    )
-    return SafetyFilter(limits, cfg.mission.dt_s)
 
 
 def public_gain(cfg: Config) -> NDArray[np.float64]:

@@ -28,12 +28,11 @@ from services.config import Config, formation_of
 from services.mission import (
     fallback_of,
     plan_of,
-    safety_of,
     separation_of,
     start_state,
     timeline_of,
 )
-from services.safety import Filtered
+from services.safety import Filtered, safety_of
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

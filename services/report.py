@@ -29,7 +29,8 @@ from matplotlib.ticker import LogLocator, MaxNLocator, NullFormatter, ScalarForm
 from services import metrics
 from services.config import Config, load_config
 from services.metrics import Effort, Flight, FloatArray, RunFolderError
-from services.mission import plan_of, safety_of
+from services.mission import plan_of
+from services.safety import safety_of
 
 REPORT_NAME = "report.html"
 PLOTS_DIR = "plots"

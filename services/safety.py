@@ -22,6 +22,8 @@ import osqp
 from numpy.typing import NDArray
 from scipy import sparse
 
+from services.config import Config
+
 FloatArray = NDArray[np.float64]
 _FACES = 16
 #: Unit normals of the faces of the polygon inscribed in the speed circle.
@@ -240,3 +242,13 @@ class SafetyFilter:
     def brake(self, state: FloatArray) -> FloatArray:
         """Strongest deceleration within the limits (the infeasible-QP fallback)."""
         return np.clip(-state[2:] / self.dt, -self.limits.accel_m_s2, self.limits.accel_m_s2)
+
+
+def safety_of(cfg: Config) -> SafetyFilter:
+    """An agent's safety filter for the public limits and map."""
+    limits = Limits(
+        accel_m_s2=cfg.control.accel_limit_m_s2,
+        speed_m_s=cfg.control.speed_limit_m_s,
+        obstacles=tuple((o.center_m, o.radius_m) for o in cfg.mission.obstacles),
+    )
+    return SafetyFilter(limits, cfg.mission.dt_s)

@@ -287,13 +287,16 @@ class Launch:
         kill_leftovers(self.out, endpoint)
 
 
-def launch(out: Path, *flags: str, new_session: bool = False) -> Launch:
+def launch(out: Path, *flags: str, new_session: bool = False, report: bool = False) -> Launch:
     """Start ``swarmshare run --scenario paper.toml --out <out> <flags>`` in the background.
 
     The launcher's own stdout and stderr go to files next to the run folder. With
     ``new_session`` it leads its own process group (as a shell job would), so a test can
-    signal the whole group like a terminal's Ctrl-C does.
+    signal the whole group like a terminal's Ctrl-C does. Without ``report`` the run skips
+    the plots and report.html (``--no-report``: 4 s of matplotlib a mission).
     """
+    if not report:
+        flags = (*flags, "--no-report")
     out.parent.mkdir(parents=True, exist_ok=True)
     stdout_path = out.parent / f"{out.name}.launcher.stdout"
     stderr_path = out.parent / f"{out.name}.launcher.stderr"
@@ -333,10 +336,12 @@ class Finished:
         return "\n".join(self.stderr.splitlines()[-15:])
 
 
-def run_mission(out: Path, *flags: str, timeout: float = RUN_TIMEOUT_S) -> Finished:
+def run_mission(
+    out: Path, *flags: str, timeout: float = RUN_TIMEOUT_S, report: bool = False
+) -> Finished:
     """Fly a mission to completion and scan for processes it left behind."""
     started = time.monotonic()
-    run = launch(out, *flags)
+    run = launch(out, *flags, report=report)
     try:
         returncode = run.wait(timeout)
         endpoint = run.endpoint

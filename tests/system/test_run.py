@@ -63,7 +63,7 @@ MODES = {
 def mission(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Finished:
     """One short mission per privacy/multiplication mode, shared by the tests below."""
     out = tmp_path_factory.mktemp(request.param) / "run"
-    return run_mission(out, *SHORT, *MODES[request.param])
+    return run_mission(out, *SHORT, *MODES[request.param], report=True)
 
 
 def test_mission_completes(mission: Finished) -> None:
