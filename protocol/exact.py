@@ -53,13 +53,11 @@ def shift_dd(hi: FloatArray, lo: FloatArray, offset: FloatArray) -> DoubleDouble
 
 
 def sum_rows(terms: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Double-double sum over the last axis.
+    """Double-double sum over the last axis (Ogita–Rump–Oishi Sum2, vectorised).
 
-    A cascade of error-free TwoSums, pairwise over the columns (all rows at once, one numpy
-    call per level), with the errors summed alongside: the result ``hi + lo`` is within
-    ``eps |sum| + (levels + 1) eps^2 sum |x|`` of the exact sum (levels = log2 of the row
-    length), so cancellations of 1e16 and more survive. Few rows go through ``math.fsum``
-    instead (exact, and faster there).
+    As accurate as summing in twice the working precision: the error is below
+    ``eps |sum| + (n eps)^2 sum |x|``, so cancellations of 1e16 and more survive. Few long
+    rows go through ``math.fsum`` instead (exact, and faster there).
     """
     rows = int(np.prod(terms.shape[:-1]))
     if rows <= FSUM_ROWS:
@@ -67,18 +65,13 @@ def sum_rows(terms: FloatArray) -> tuple[FloatArray, FloatArray]:
         hi = np.array([math.fsum(row) for row in flat])
         lo = np.array([math.fsum([*row, -h]) for row, h in zip(flat, hi, strict=True)])
         return hi.reshape(terms.shape[:-1]), lo.reshape(terms.shape[:-1])
-    total = np.asarray(terms, dtype=np.float64)
+    total = np.zeros(terms.shape[:-1])
     carry = np.zeros(terms.shape[:-1])
-    while total.shape[-1] > 1:
-        odd = total[..., -1:] if total.shape[-1] % 2 else None
-        even = total[..., : total.shape[-1] - (odd is not None)]
-        total, err = two_sum(even[..., 0::2], even[..., 1::2])
-        carry = carry + err.sum(axis=-1)
-        if odd is not None:
-            total = np.concatenate([total, odd], axis=-1)
-    first = total[..., 0]
-    hi = first + carry
-    return hi, carry - (hi - first)
+    for k in range(terms.shape[-1]):
+        total, err = two_sum(total, terms[..., k])
+        carry = carry + err
+    hi = total + carry
+    return hi, carry - (hi - total)
 
 
 def share_dd(

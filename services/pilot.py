@@ -174,7 +174,9 @@ class Pilot:
             basis, servers = group
             decoded = self.decode({p: answers[since][p] for p in servers})
             if isinstance(decoded, str):
-                tried = tried or (since, basis, servers, decoded)
+                # the largest group that failed says best why nothing decoded
+                if tried is None or len(servers) > len(tried[2]):
+                    tried = (since, basis, servers, decoded)
             else:
                 reading = self.read_separation({p: answers[since][p] for p in servers})
                 self.wrong_servers.update(decoded.wrong)
