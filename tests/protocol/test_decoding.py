@@ -42,10 +42,12 @@ PAPER = Formation(agents=6, dt_s=0.1, horizon=10, position_weight=10.0, effort_w
 #: The accuracy budget of a control (NMSE 1e-12 is a 1e-6 relative error).
 BUDGET = 1e-6
 #: What an undetected corruption can do in ``model`` privacy (shared gains rounded to
-#: float64): the largest optimum of the attack below over group sizes 10-13 and every
-#: attacker count was 2.5e-3 m/s^2; with a margin. Above the budget: gain shares exactly
-#: consistent (a checked re-sharing) would bring it to the ``state`` figure.
-MODEL_BOUND = 5e-3
+#: float64): the largest optimum of the attack below found over group sizes 10-13, attacker
+#: counts and sets was 6.1e-3 m/s^2 (three liars among twelve answers); asserted with a
+#: margin. Above the budget:
+#: gain shares exactly consistent (a checked re-sharing) would bring it to the ``state``
+#: figure.
+MODEL_BOUND = 2e-2
 
 
 Outputs = dict[int, tuple[np.ndarray, np.ndarray]]
