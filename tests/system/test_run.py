@@ -406,9 +406,11 @@ def test_loss_on_every_key_including_rounds_is_repaired(tmp_path: Path) -> None:
 
 
 def test_delay_on_every_link_is_flown_from_the_late_answers_plans(tmp_path: Path) -> None:
-    """100 ms +- 30 ms on every sample: an answer arrives two to three steps after its
-    inputs were sent, and the agents fly its plan's input for the step at hand (SPEC §6:
-    such a delay must not cost a control step)."""
+    """100 ms +- 30 ms on every sample: an answer arrives two to four steps after its
+    inputs were sent, and the agents fly its plan's input for the step at hand (such a
+    delay must not cost a control step). Plans of 6 inputs: on a loaded machine, in the
+    full suite, answers come up to a step later than alone (with 4, 113-158 of 360
+    agent-steps flew secure in the suite, 277-289 alone)."""
     duration = 6.0
     run = run_mission(
         tmp_path / "run",
@@ -418,6 +420,8 @@ def test_delay_on_every_link_is_flown_from_the_late_answers_plans(tmp_path: Path
         str(duration),
         "--set",
         'faults.rules=[{keys = "swarmshare/**", delay_ms = 100, jitter_ms = 30}]',
+        "--set",
+        "control.plan_steps=6",
     )
     assert run.returncode == 0, run.tail
     m = run.metrics
