@@ -62,6 +62,8 @@ def test_under_ci_a_missing_tool_fails_the_test(tmp_path: Path) -> None:
 @pytest.mark.parametrize("tool", sorted(PACKAGES))
 def test_ci_installs_the_package_of_every_tool(tool: str) -> None:
     """.ci/run installs what PACKAGES names; under CI every tool must then be there."""
-    assert "tests.tools import PACKAGES" in (REPO / ".ci" / "run").read_text()
+    lines = (REPO / ".ci" / "run").read_text().splitlines()
+    (install,) = [line for line in lines if line.startswith("apt-get install")]
+    assert PACKAGES[tool] in install.split(), f".ci/run does not install {PACKAGES[tool]}"
     if os.environ.get("CI") == "true":
         assert shutil.which(tool) is not None, f"{tool}: .ci/run did not install {PACKAGES[tool]}"
