@@ -168,7 +168,8 @@ def decode_output(
     degree: int,
     bound: float,
 ) -> Decoded:
-    """An agent's plan from the servers' output shares (double-doubles, by server).
+    """What an agent reads from the servers' output shares (double-doubles, by server): its
+    plan, or its separation outputs.
 
     Checked at ``bound`` (:data:`EXACT` for a public gain, :data:`ROUNDED` for a shared
     one, see :func:`protocol.control.output_shares`). A value that overflows float64 (shares

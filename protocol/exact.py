@@ -79,15 +79,15 @@ def share_dd(
     scheme: Scheme,
     rng: GaussianSource,
     *,
-    sigma: float,
+    sigma: float | FloatArray,
     secret_lo: FloatArray | None = None,
     degree: int | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Shamir shares of a 1-D ``secret`` (+ ``secret_lo``) as double-doubles, (n, k) each.
 
     The same polynomial as :func:`protocol.sharing.share` (Gaussian coefficients of std
-    ``sigma``, degree ``degree``, by default the threshold), evaluated without rounding
-    loss: ``hi + lo`` is each share to ~1e-32.
+    ``sigma``, a scalar or one per entry, degree ``degree``, by default the threshold),
+    evaluated without rounding loss: ``hi + lo`` is each share to ~1e-32.
     """
     t = scheme.threshold if degree is None else degree
     coeffs = rng.normal((t, secret.shape[0])) * sigma  # (t, k)

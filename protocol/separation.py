@@ -1,4 +1,4 @@
-"""Private inter-agent separation (SPEC §7): which pairs are, or are about to be, too close,
+"""Private inter-agent separation: which pairs are, or are about to be, too close,
 decided on shares without any server or agent learning a position.
 
 For a pair (i, j) and a lookahead ``tau`` let ``q_i(tau) = p_i + tau v_i - a`` (``a`` a public
@@ -35,9 +35,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from protocol.decoding import EXACT, decode_output
 from protocol.errors import SchemeError
+from protocol.exact import DoubleDouble, share_dd, sum_rows, two_prod
 from protocol.rng import GaussianSource
-from protocol.sharing import Scheme, robust_reconstruct, share
+from protocol.sharing import Scheme
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -46,15 +48,18 @@ BoolArray = NDArray[np.bool_]
 POSITION_SCALE_M = 10.0
 #: Clip of the masks' log-normal exponent, in standard deviations (keeps float64 in range).
 MASK_CLIP = 3.0
-#: Consistency tolerance of degree-2t product shares (as for the control outputs).
-PRODUCT_RTOL = 1e-9
 #: Std of log sigma_b. Narrower than the alert masks' so that a granted bearing
-#: (|sigma_b (q_j - q_i)| >= e^-3 * 0.1 m) stands well above an ungranted one's rounding
-#: noise (~1e-6 of it), which a reader discards below :data:`BEARING_FLOOR`.
+#: (|sigma_b (q_j - q_i)| >= e^-3 * 0.1 m) stands well above :data:`BEARING_FLOOR`, below
+#: which a reader discards a decoded bearing (an ungranted one decodes to ~0).
 BEARING_LOG_STD = 1.0
 BEARING_FLOOR = 1e-3
-#: Names of an agent's contribution arrays, in wire order.
-CONTRIBUTION = ("sq", "rho", "rho_q", "rho_c", "zero_m", "grant", "zero_b")
+#: Names of an agent's contribution arrays, in wire order: each a double-double, its low
+#: part under the name with ``_lo`` appended.
+CONTRIBUTION = tuple(
+    name + part
+    for name in ("sq", "rho", "rho_q", "rho_c", "zero_m", "grant", "zero_b")
+    for part in ("", "_lo")
+)
 
 
 @dataclass(frozen=True)
@@ -98,7 +103,7 @@ class Separation:
     def shapes(self) -> dict[str, tuple[int, ...]]:
         """Shape of one share of each contribution array."""
         n, t = self.agents, self.taus
-        return {
+        high = {
             "sq": (t,),
             "rho": (n, t),
             "rho_q": (n, t, 2),
@@ -107,12 +112,27 @@ class Separation:
             "grant": (n,),
             "zero_b": (n, 2),
         }
+        return {name + part: shape for name, shape in high.items() for part in ("", "_lo")}
 
     def predicted(self, x: FloatArray, anchor_m: FloatArray) -> FloatArray:
         """(..., T, 2) positions ``p + tau v - anchor`` of state(s) ``x`` (..., 4)."""
         tau = np.asarray(self.lookahead_s)[:, None]
         x = np.asarray(x, dtype=np.float64)
         return x[..., None, :2] + tau * x[..., None, 2:] - anchor_m
+
+    def predicted_shares(
+        self, hi: FloatArray, lo: FloatArray, origins: FloatArray, anchor_m: FloatArray
+    ) -> DoubleDouble:
+        """(N, T, 2) shares of ``p + tau v - anchor``, as double-doubles, from double-double
+        shares ``(N, 4)`` of the states relative to public ``origins`` (N, 4). Exact but for
+        ~eps^2 of the terms, so the shares stay on one polynomial."""
+        tau = np.asarray(self.lookahead_s)[:, None]
+        offset = self.predicted(origins, anchor_m)  # public, the same on every server
+        moved, moved_err = two_prod(tau, hi[:, None, 2:])
+        terms = np.broadcast_arrays(
+            hi[:, None, :2], lo[:, None, :2], moved, moved_err, tau * lo[:, None, 2:], offset
+        )
+        return sum_rows(np.stack(terms, axis=-1))
 
 
 def _mask(rng: GaussianSource, shape: tuple[int, ...], log_std: float) -> FloatArray:
@@ -179,60 +199,70 @@ def contribution(
         * bearing_scale[:, None]
         * np.ones(2),
     }
+    values = np.concatenate([v.ravel() for v, _ in plain.values()])
+    sigmas = np.concatenate([s.ravel() for _, s in plain.values()])
     out = _split(
-        share(
-            np.concatenate([v.ravel() for v, _ in plain.values()]),
-            scheme,
-            rng,
-            sigma=np.concatenate([s.ravel() for _, s in plain.values()]),
-        ),
-        {k: v.shape for k, (v, _) in plain.items()},
+        share_dd(values, scheme, rng, sigma=sigmas), {k: v.shape for k, (v, _) in plain.items()}
     )
+    masks = np.concatenate([z.ravel() for z in zeros.values()])
     out.update(
         _split(
-            share(
-                np.zeros(sum(z.size for z in zeros.values())),
-                scheme,
-                rng,
-                sigma=np.concatenate([z.ravel() for z in zeros.values()]),
-                degree=2 * scheme.threshold,
-            ),
+            share_dd(np.zeros(masks.size), scheme, rng, sigma=masks, degree=2 * scheme.threshold),
             {k: z.shape for k, z in zeros.items()},
         )
     )
     return out
 
 
-def _split(shares: FloatArray, shapes: dict[str, tuple[int, ...]]) -> dict[str, FloatArray]:
-    """(n, L) shares of a concatenation back into named (n, *shape) arrays."""
+def _split(shares: DoubleDouble, shapes: dict[str, tuple[int, ...]]) -> dict[str, FloatArray]:
+    """(n, L) double-double shares of a concatenation back into named (n, *shape) arrays,
+    each low part under its name with ``_lo`` appended."""
     out, at = {}, 0
     for name, shape in shapes.items():
         size = int(np.prod(shape))
-        out[name] = shares[:, at : at + size].reshape(shares.shape[0], *shape)
+        for part, values in zip(("", "_lo"), shares, strict=True):
+            out[name + part] = values[:, at : at + size].reshape(values.shape[0], *shape)
         at += size
     return out
 
 
+def _product(a: DoubleDouble, b: DoubleDouble) -> list[FloatArray]:
+    """Terms whose sum is ``a * b`` but for ~eps^2 of it (elementwise, broadcasting)."""
+    p, e = two_prod(a[0], b[0])
+    return [p, e, a[0] * b[1], a[1] * b[0]]
+
+
 @dataclass(frozen=True)
 class PairShares:
-    """One server's output shares for one agent: ``m`` (N, T) and ``bearing`` (N, 2)."""
+    """One server's output shares for one agent, double-doubles: ``m`` (N, T) and
+    ``bearing`` (N, 2), their low parts ``m_lo`` and ``bearing_lo``."""
 
     m: FloatArray
+    m_lo: FloatArray
     bearing: FloatArray
+    bearing_lo: FloatArray
 
 
 def server_outputs(
     sep: Separation,
-    states: FloatArray,
+    states: DoubleDouble,
+    origins: FloatArray,
     parts: Mapping[int, Mapping[str, FloatArray]],
     anchor_m: FloatArray,
 ) -> dict[int, PairShares]:
     """This server's separation output shares, for every agent with a fresh contribution.
 
+    Every product and sum is formed without rounding loss (double-double), so honest output
+    shares lie on one degree-2t polynomial to ~eps^2 and the agents check them at
+    :data:`protocol.decoding.EXACT`: a wrong share cannot hide in float64's rounding.
+
     Parameters
     ----------
     states:
-        (N, 4) this server's shares of the agents' absolute states.
+        (N, 4) this server's double-double shares of the agents' states relative to
+        ``origins``.
+    origins:
+        (N, 4) the step's public origins.
     parts:
         Agent -> this server's shares of its contribution (one share each, shapes of
         :meth:`Separation.shapes`). Only these agents take part; pairs with an absent agent
@@ -243,28 +273,62 @@ def server_outputs(
     n, shapes = sep.agents, sep.shapes()
     present = np.zeros(n, dtype=bool)
     present[list(parts)] = True
-    # stack every contribution as [j, i, ...] (partner j's arrays about agent i), zeros if absent
-    c = {
-        k: np.stack(
-            [np.asarray(parts[j][k]) if present[j] else np.zeros(shapes[k]) for j in range(n)]
+
+    # every contribution as [i, j, ...]: partner j's arrays about agent i, zeros if absent
+    def about(name: str) -> DoubleDouble:
+        hi, lo = (
+            np.stack(
+                [np.asarray(parts[j][k]) if present[j] else np.zeros(shapes[k]) for j in range(n)]
+            ).swapaxes(0, 1)
+            for k in (name, name + "_lo")
         )
-        for k in CONTRIBUTION
-    }
-    q = sep.predicted(states, anchor_m)  # (N, T, 2); a public shift of a share is a share
-    m = (
-        c["rho"].swapaxes(0, 1) * c["sq"][:, None, :]
-        - 2.0 * np.einsum("itc,jitc->ijt", q, c["rho_q"])
-        + c["rho_c"].swapaxes(0, 1)
-        + c["zero_m"].swapaxes(0, 1)
-    )
-    now = q[:, 0, :]
-    bearing = c["grant"].T[:, :, None] * (now[None, :, :] - now[:, None, :]) + c["zero_b"].swapaxes(
-        0, 1
+        return hi, lo
+
+    def own(name: str) -> DoubleDouble:  # agent i's array, as [i, 1, ...]
+        hi, lo = (
+            np.stack(
+                [np.asarray(parts[i][k]) if present[i] else np.zeros(shapes[k]) for i in range(n)]
+            )[:, None]
+            for k in (name, name + "_lo")
+        )
+        return hi, lo
+
+    q_hi, q_lo = sep.predicted_shares(*states, origins, anchor_m)  # (N, T, 2)
+    rho_q = about("rho_q")  # (i, j, T, 2)
+    cross = [
+        -2.0 * term
+        for c in range(2)
+        for term in _product(
+            (q_hi[:, None, :, c], q_lo[:, None, :, c]), (rho_q[0][..., c], rho_q[1][..., c])
+        )
+    ]
+    m_terms = [
+        *_product(about("rho"), own("sq")),
+        *cross,
+        *about("rho_c"),
+        *about("zero_m"),
+    ]
+    m_hi, m_lo = sum_rows(np.stack(np.broadcast_arrays(*m_terms), axis=-1))
+    now_hi, now_lo = q_hi[:, 0, :], q_lo[:, 0, :]  # (N, 2)
+    apart = sum_rows(
+        np.stack(
+            np.broadcast_arrays(now_hi[None], now_lo[None], -now_hi[:, None], -now_lo[:, None]),
+            axis=-1,
+        )
+    )  # [i, j] = q_j - q_i
+    grant = tuple(g[..., None] for g in about("grant"))
+    b_hi, b_lo = sum_rows(
+        np.stack(
+            np.broadcast_arrays(*_product((grant[0], grant[1]), apart), *about("zero_b")),
+            axis=-1,
+        )
     )
     pair = present[:, None] & present[None, :] & ~np.eye(n, dtype=bool)
-    m[~pair] = 0.0
-    bearing[~pair] = 0.0
-    return {i: PairShares(m[i], bearing[i]) for i in np.flatnonzero(present).tolist()}
+    for values in (m_hi, m_lo, b_hi, b_lo):
+        values[~pair] = 0.0
+    return {
+        i: PairShares(m_hi[i], m_lo[i], b_hi[i], b_lo[i]) for i in np.flatnonzero(present).tolist()
+    }
 
 
 @dataclass(frozen=True)
@@ -302,15 +366,17 @@ def read(
     Raises
     ------
     ReconstructionError
-        Fewer than 2t + 1 shares, or more wrong ones than can be corrected.
+        Fewer than 2t + 2 shares (nothing to check them with), more wrong ones than can be
+        corrected, or shares that overflow.
     """
-    parties = tuple(sorted(shares))
-    stacked = np.stack(
-        [np.concatenate([shares[p].m.ravel(), shares[p].bearing.ravel()]) for p in parties]
-    )
-    decoded = robust_reconstruct(
-        stacked, scheme, parties, degree=2 * scheme.threshold, rtol=PRODUCT_RTOL
-    )
+    stacked = {
+        p: (
+            np.concatenate([s.m.ravel(), s.bearing.ravel()]),
+            np.concatenate([s.m_lo.ravel(), s.bearing_lo.ravel()]),
+        )
+        for p, s in shares.items()
+    }
+    decoded = decode_output(stacked, scheme, degree=2 * scheme.threshold, bound=EXACT)
     n, t = sep.agents, sep.taus
     m = decoded.value[: n * t].reshape(n, t)
     raw = decoded.value[n * t :].reshape(n, 2)

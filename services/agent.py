@@ -498,8 +498,15 @@ def parse_output(cfg: Config, separation: Separation | None, payload: Payload) -
     pairs = valid = None
     if separation is not None and "sep_m" in payload.arrays:
         pairs = PairShares(
-            np.array(expect_array(payload, "sep_m", shape=(n, separation.taus))),
-            np.array(expect_array(payload, "sep_b", shape=(n, 2))),
+            *(
+                np.array(expect_array(payload, name, shape=shape))
+                for name, shape in (
+                    ("sep_m", (n, separation.taus)),
+                    ("sep_m_lo", (n, separation.taus)),
+                    ("sep_b", (n, 2)),
+                    ("sep_b_lo", (n, 2)),
+                )
+            )
         )
         valid = np.array(expect_array(payload, "sep_valid", shape=(n,), dtype=np.bool_))
     return Answer((np.array(u), np.array(u_lo)), tuple(basis.tolist()), pairs, valid)

@@ -79,7 +79,7 @@ def fly(cfg: Config, *, seed: int = 0) -> list[list[dict[str, Any]]]:
 def _answer(arrays: dict[str, Any]) -> Answer:
     pairs = valid = None
     if "sep_m" in arrays:
-        pairs = PairShares(arrays["sep_m"], arrays["sep_b"])
+        pairs = PairShares(*(arrays[k] for k in ("sep_m", "sep_m_lo", "sep_b", "sep_b_lo")))
         valid = arrays["sep_valid"]
     return Answer(
         (arrays["u"], arrays["u_lo"]), tuple(int(b) for b in arrays["basis"]), pairs, valid

@@ -52,7 +52,7 @@ from protocol.rounds import (
     Request,
     RoundMessage,
 )
-from protocol.separation import CONTRIBUTION, Separation, server_outputs
+from protocol.separation import CONTRIBUTION, PairShares, Separation, server_outputs
 from protocol.simulation import Settings, gain_triple_shapes, zero_mask_scale
 from protocol.wire import Payload, expect_array, expect_meta
 from services.config import Config, formation_of
@@ -917,15 +917,17 @@ def step_outputs(
     ]
     if separation is None:
         return arrays
-    absolute = np.stack([hi + lo for hi, lo in states]) + frame.origins
-    outputs = server_outputs(separation, absolute, contributions, frame.anchor_m)
+    stacked = (np.stack([p[0] for p in states]), np.stack([p[1] for p in states]))
+    outputs = server_outputs(separation, stacked, frame.origins, contributions, frame.anchor_m)
     valid = np.zeros(n, dtype=np.bool_)
     valid[list(contributions)] = True
     for i, out in enumerate(arrays):
         pairs = outputs.get(i)
         out["sep_valid"] = valid
-        out["sep_m"] = pairs.m if pairs is not None else np.zeros((n, separation.taus))
-        out["sep_b"] = pairs.bearing if pairs is not None else np.zeros((n, 2))
+        if pairs is None:
+            pairs = PairShares(*(np.zeros((n, k)) for k in (separation.taus,) * 2 + (2,) * 2))
+        out["sep_m"], out["sep_m_lo"] = pairs.m, pairs.m_lo
+        out["sep_b"], out["sep_b_lo"] = pairs.bearing, pairs.bearing_lo
     return arrays
 
 

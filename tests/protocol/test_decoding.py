@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-from scipy.optimize import linprog
 
 from protocol.control import Formation
 from protocol.decoding import (
@@ -27,15 +26,14 @@ from protocol.decoding import (
     consistent,
     decode,
     decode_output,
-    relations,
-    residuals,
 )
 from protocol.errors import ReconstructionError
-from protocol.exact import exact_zero_weights, share_dd
+from protocol.exact import share_dd
 from protocol.mission import Fallback
 from protocol.rng import SeededGaussian
 from protocol.sharing import Scheme, default_points
 from protocol.simulation import EncryptedLQR, Settings
+from tests.attacks import best_attack
 from tests.fuzzing import cases
 
 PAPER = Formation(agents=6, dt_s=0.1, horizon=10, position_weight=10.0, effort_weight=0.1)
@@ -82,45 +80,6 @@ def _stack(outputs: Outputs, parties: tuple[int, ...]) -> tuple[np.ndarray, np.n
         np.stack([outputs[p][0] for p in parties]),
         np.stack([outputs[p][1] for p in parties]),
     )
-
-
-def best_attack(
-    hi: np.ndarray,
-    lo: np.ndarray,
-    points: tuple[float, ...],
-    parties: tuple[int, ...],
-    liars: tuple[int, ...],
-    degree: int,
-    bound: float,
-    sign: float,
-) -> tuple[np.ndarray, float]:
-    """The error on ``liars``' shares (``(m, k)``, zero elsewhere) that moves each decoded
-    element the most in direction ``sign`` while every relation stays within 0.999 of the
-    tolerance; and the largest move it achieves."""
-    rel = relations(points, parties, degree)
-    value, scale = residuals(hi, lo, rel)
-    w_hi, w_lo = exact_zero_weights(points, parties, degree)
-    cols = [parties.index(p) for p in liars]
-    c = rel.hi[:, cols]
-    error = np.zeros_like(hi)
-    worst = 0.0
-    for k in range(hi.shape[1]):
-        room = np.maximum(0.999 * bound * scale[:, k] - value[:, k], 0.0)
-        unit = float(room.max())  # solved in units of the room: the solver's tolerances
-        if unit == 0.0:  # are absolute, and the room can be 1e-18
-            continue
-        weights = (w_hi + w_lo)[cols]
-        lp = linprog(
-            -sign * weights,
-            A_ub=np.vstack([c, -c]),
-            b_ub=np.concatenate([room, room]) / unit,
-            bounds=[(None, None)] * len(cols),
-            method="highs",
-        )
-        assert lp.status == 0, lp.message
-        error[cols, k] = unit * lp.x
-        worst = max(worst, float(abs(weights @ error[cols, k])))
-    return error, worst
 
 
 def _limit(privacy: str) -> tuple[float, float]:

@@ -1,11 +1,18 @@
-"""The separation test on shares (SPEC §7) against plaintext distances."""
+"""The separation test on shares against plaintext distances and against the strongest
+corruption its check accepts."""
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
+from protocol.decoding import EXACT, decode
 from protocol.errors import ReconstructionError, SchemeError
+from protocol.exact import share_dd
 from protocol.rng import SeededGaussian
 from protocol.separation import (
     PairShares,
@@ -14,7 +21,9 @@ from protocol.separation import (
     read,
     server_outputs,
 )
-from protocol.sharing import Scheme, default_points, share
+from protocol.sharing import Scheme, default_points
+from tests.attacks import best_attack
+from tests.fuzzing import cases
 
 N, SERVERS, T = 5, 13, 4
 SCHEME = Scheme(default_points(SERVERS), T)
@@ -41,10 +50,16 @@ def run_step(
         )
         for i in range(N)
     }
-    x = np.stack([share(states[i], SCHEME, rng, sigma=1000.0) for i in range(N)], axis=1)
+    dealt = [share_dd(states[i], SCHEME, rng, sigma=1000.0) for i in range(N)]
+    hi, lo = (np.stack([d[k] for d in dealt], axis=1) for k in (0, 1))
+    origins = np.zeros((N, 4))
     return {
         s: server_outputs(
-            SEP, x[s], {i: {k: v[s] for k, v in parts[i].items()} for i in parts}, ANCHOR
+            SEP,
+            (hi[s], lo[s]),
+            origins,
+            {i: {k: v[s] for k, v in parts[i].items()} for i in parts},
+            ANCHOR,
         )
         for s in range(SERVERS)
     }
@@ -165,7 +180,8 @@ def test_wrong_servers_are_corrected_and_named() -> None:
     outputs = run_step(states, grants, 5)
     answers = {s: o[2] for s, o in outputs.items()}
     for bad in (4, 9):
-        answers[bad] = PairShares(answers[bad].m * 3.0 + 1.0, answers[bad].bearing)
+        a = answers[bad]
+        answers[bad] = PairShares(a.m * 3.0 + 1.0, a.m_lo, a.bearing, a.bearing_lo)
     reading = read(SEP, 2, answers, np.ones(N, bool), grants[:, 2], SCHEME)
     assert reading.wrong == (4, 9)
     assert np.array_equal(reading.alerts, plain_alerts(states, 2))
@@ -187,3 +203,98 @@ def test_invalid_partners_are_never_alerted() -> None:
     valid[1] = False
     reading = read(SEP, 0, {s: o[0] for s, o in outputs.items()}, valid, np.ones(N, bool), SCHEME)
     assert not reading.alerts[1] and not reading.bearings[1].any()
+
+
+def _stack(answers: dict[int, PairShares], parties: tuple[int, ...]) -> tuple[np.ndarray, ...]:
+    hi = np.stack(
+        [np.concatenate([answers[p].m.ravel(), answers[p].bearing.ravel()]) for p in parties]
+    )
+    lo = np.stack(
+        [np.concatenate([answers[p].m_lo.ravel(), answers[p].bearing_lo.ravel()]) for p in parties]
+    )
+    return hi, lo
+
+
+def _unstack(hi: np.ndarray, lo: np.ndarray, parties: tuple[int, ...]) -> dict[int, PairShares]:
+    k = N * SEP.taus
+    return {
+        p: PairShares(
+            hi[r, :k].reshape(N, SEP.taus),
+            lo[r, :k].reshape(N, SEP.taus),
+            hi[r, k:].reshape(N, 2),
+            lo[r, k:].reshape(N, 2),
+        )
+        for r, p in enumerate(parties)
+    }
+
+
+@functools.cache
+def close_call(seed: int) -> tuple[np.ndarray, dict[int, PairShares]]:
+    """Agent 0's honest answers with partner 1 at 0.85 m (alerted: radius 1.5 m) and
+    partner 2 at 1.52 m, standing (just clear)."""
+    states = random_states(np.random.default_rng(seed))
+    states[:, :2] += 10.0 * np.arange(N)[:, None]  # the others far away
+    states[1] = states[0] + [0.85, 0.0, 0.0, 0.0]
+    states[2] = states[0] + [0.0, 1.52, 0.0, 0.0]
+    states[[0, 1, 2], 2:] = 0.0
+    outputs = run_step(states, np.ones((N, N), bool), seed)
+    return states, {s: o[0] for s, o in outputs.items()}
+
+
+@cases(40)
+@given(seed=st.integers(0, 5), sign=st.sampled_from([1.0, -1.0]), data=st.data())
+def test_the_largest_accepted_corruption_neither_clears_nor_raises_an_alert(
+    seed: int, sign: float, data: st.DataObject
+) -> None:
+    """The strongest attacker on agent 0's separation outputs (every relation at 0.999 of
+    the tolerance, along the checks' blind directions; ``sign`` +1 pushes every m up, which
+    would clear partner 1's alert, -1 down, which would raise partner 2's): the alerts are
+    the plaintext ones, and no distance test moves by 1e-9 m^2."""
+    states, answers = close_call(seed)
+    degree = 2 * T
+    m = data.draw(st.integers(degree + 2, SERVERS), label="answers")
+    parties = tuple(sorted(data.draw(st.permutations(range(SERVERS)), label="order")[:m]))
+    count = data.draw(st.integers(1, m - degree - 1), label="liars")
+    liars = tuple(sorted(data.draw(st.permutations(parties), label="who")[:count]))
+    hi, lo = _stack(answers, parties)
+    error, _ = best_attack(hi, lo, SCHEME.points, parties, liars, degree, EXACT, sign)
+    honest = read(SEP, 0, _unstack(hi, lo, parties), np.ones(N, bool), np.ones(N, bool), SCHEME)
+    attacked = read(
+        SEP, 0, _unstack(hi, lo + error, parties), np.ones(N, bool), np.ones(N, bool), SCHEME
+    )
+    expected = plain_alerts(states, 0)
+    assert expected[1] and not expected[2]
+    assert np.array_equal(honest.alerts, expected)
+    assert np.array_equal(attacked.alerts, expected)
+    # the move of each decoded m in units of the distance test it masks (rho (s - R^2))
+    k = N * SEP.taus
+    full = tuple(range(SERVERS))
+    every_hi, every_lo = _stack(answers, full)
+    true_m = decode(every_hi, every_lo, SCHEME, full, degree=degree, bound=EXACT).value[:k]
+    got = decode(hi, lo + error, SCHEME, parties, degree=degree, bound=EXACT).value[:k]
+    q = SEP.predicted(states, ANCHOR)
+    s = np.sum((q[0][None] - q) ** 2, axis=2).ravel() - SEP.alert_radius_m**2
+    others = slice(SEP.taus, None)  # the first T entries are agent 0 with itself: zeros
+    moved_m2 = np.abs(got - true_m)[others] / np.abs(true_m / s)[others]
+    assert np.max(moved_m2) < 1e-9
+
+
+def test_the_old_tolerances_attack_is_named_and_the_alert_kept() -> None:
+    """One server offsets its m shares by just under 1e-9 of the largest share, what the
+    float64 check let through (it cleared a 0.85 m alert in 40 of 40 seeds): named at once."""
+    states, answers = close_call(0)
+    bad = answers[4]
+    push = 0.99e-9 * np.abs(bad.m).max()
+    answers = {**answers, 4: PairShares(bad.m + push, bad.m_lo, bad.bearing, bad.bearing_lo)}
+    reading = read(SEP, 0, answers, np.ones(N, bool), np.ones(N, bool), SCHEME)
+    assert reading.wrong == (4,)
+    assert np.array_equal(reading.alerts, plain_alerts(states, 0))
+
+
+def test_without_a_spare_share_nothing_is_read() -> None:
+    """2t + 1 answers decode, but nothing checks them: refused, so one liar cannot clear an
+    alert unseen."""
+    _, answers = close_call(1)
+    few = {s: answers[s] for s in range(2 * T + 1)}
+    with pytest.raises(ReconstructionError, match="no redundancy"):
+        read(SEP, 0, few, np.ones(N, bool), np.ones(N, bool), SCHEME)

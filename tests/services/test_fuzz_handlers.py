@@ -281,8 +281,8 @@ def test_fuzz_agent_output_validation(payload: Payload) -> None:
         assert answer.u[0].shape == answer.u[1].shape == (2,)
         assert len(answer.basis) == N_AGENTS
         if answer.pairs is not None:
-            assert answer.pairs.m.shape == (N_AGENTS, SEP.taus)
-            assert answer.pairs.bearing.shape == (N_AGENTS, 2)
+            assert answer.pairs.m.shape == answer.pairs.m_lo.shape == (N_AGENTS, SEP.taus)
+            assert answer.pairs.bearing.shape == answer.pairs.bearing_lo.shape == (N_AGENTS, 2)
             assert answer.valid is not None and answer.valid.dtype == np.bool_
 
 
@@ -342,10 +342,9 @@ def hostile_answers(draw: st.DrawFn) -> dict[int, dict[int, Answer]]:
             )
             pairs = valid = None
             if gen.integers(0, 2):
-                pairs = PairShares(
-                    gen.normal(0, 1, (N_AGENTS, SEP.taus)) * scale,
-                    gen.normal(0, 1, (N_AGENTS, 2)) * scale,
-                )
+                m = gen.normal(0, 1, (N_AGENTS, SEP.taus)) * scale
+                b = gen.normal(0, 1, (N_AGENTS, 2)) * scale
+                pairs = PairShares(m, m * 1e-17, b, b * 1e-17)
                 valid = gen.integers(0, 2, N_AGENTS).astype(bool)
             answers[j] = Answer((u, u * 1e-17), tuple(int(b) for b in basis), pairs, valid)
         out[since] = answers
