@@ -33,8 +33,8 @@ from protocol.exact import (
     DoubleDouble,
     affine_dd,
     combine_dd,
+    exact_zero_weights,
     matmul_dd,
-    reconstruct_dd,
     share_dd,
 )
 from protocol.rng import GaussianSource
@@ -270,32 +270,36 @@ def deal_zero(
     )
 
 
-def reshare_many(
+def reshare_exact(
     ctx: Context,
-    products: Mapping[str, DoubleDouble],
+    shares: Mapping[str, DoubleDouble],
     scales: Mapping[str, float],
-) -> Generator[Exchange, Received, dict[str, FloatArray]]:
-    """Reduce degree-2t shares of several products to degree t in one round.
+    *,
+    degree: int,
+) -> Generator[Exchange, Received, dict[str, DoubleDouble]]:
+    """Degree-``degree`` shares re-shared as degree-t shares, double-doubles (one round).
 
-    The local products of large shares are far larger than the product itself, so they are
-    formed, re-shared and recombined as double-doubles; the new degree-t shares are rounded
-    to float64 once.
+    Each of the ``degree + 1`` canonical combiners re-shares its share with a fresh degree-t
+    polynomial (a double-double, so nothing is rounded), and every server recombines the
+    sub-shares with the exact Lagrange weights at zero. The new shares lie on one degree-t
+    polynomial to ~eps^2 of their size, however far from one the old shares were (a float64
+    computation leaves them off by its rounding): its value is the old shares' interpolation
+    over the combiners. Nothing is opened.
 
     Parameters
     ----------
-    products:
-        This server's degree-2t shares (local products of degree-t shares), by name, as
-        double-doubles (hi, lo).
+    shares:
+        This server's shares, by name, as double-doubles (hi, lo).
     scales:
-        Public magnitude of each product's entries; the sub-sharing noise is
+        Public magnitude of each value's entries; the sub-sharing noise is
         ``ctx.noise.share_ratio`` times it.
     """
-    n, t = ctx.scheme.n, ctx.t
-    combiners = ctx.canonical(2 * t + 1)
+    n = ctx.scheme.n
+    combiners = ctx.canonical(degree + 1)
     outgoing: dict[int, Mapping[str, Any]] = {}
-    if ctx.party in combiners:  # only the canonical 2t+1 are combined, so only they send
+    if ctx.party in combiners:  # only the canonical combiners are combined, so only they send
         outgoing = {p: {} for p in range(n)}
-        for name, (h_hi, h_lo) in products.items():
+        for name, (h_hi, h_lo) in shares.items():
             hi, lo = share_dd(
                 h_hi.reshape(-1),
                 ctx.scheme,
@@ -305,15 +309,39 @@ def reshare_many(
             )
             for p in range(n):
                 outgoing[p] = {**outgoing[p], name: hi[p], name + ".lo": lo[p]}
-    received = yield Exchange(outgoing, quorum=2 * t + 1, senders=combiners)
+    received = yield Exchange(outgoing, quorum=degree + 1, senders=combiners)
     parties = tuple(sorted(combiners))
+    weights = exact_zero_weights(ctx.scheme.points, parties, degree)
     out = {}
-    for name, (h_hi, _) in products.items():
+    for name, (h_hi, _) in shares.items():
         hi = np.stack([received[p][name] for p in parties])
         lo = np.stack([received[p][name + ".lo"] for p in parties])
-        value = reconstruct_dd(hi, lo, ctx.scheme, parties, degree=2 * t)
-        out[name] = value.reshape(h_hi.shape)
+        v_hi, v_lo = combine_dd(weights, hi, lo)
+        out[name] = (v_hi.reshape(h_hi.shape), v_lo.reshape(h_hi.shape))
     return out
+
+
+def reshare_many(
+    ctx: Context,
+    products: Mapping[str, DoubleDouble],
+    scales: Mapping[str, float],
+) -> Generator[Exchange, Received, dict[str, FloatArray]]:
+    """Reduce degree-2t shares of several products to degree t in one round.
+
+    The local products of large shares are far larger than the product itself, so they are
+    formed, re-shared and recombined as double-doubles (:func:`reshare_exact`); the new
+    degree-t shares are rounded to float64 once.
+
+    Parameters
+    ----------
+    products:
+        This server's degree-2t shares (local products of degree-t shares), by name, as
+        double-doubles (hi, lo).
+    scales:
+        Public magnitude of each product's entries.
+    """
+    out = yield from reshare_exact(ctx, products, scales, degree=2 * ctx.t)
+    return {name: hi for name, (hi, _) in out.items()}
 
 
 def mul_reshare(

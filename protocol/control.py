@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.arithmetic import Context, inverse_spd, multiply
+from protocol.arithmetic import Context, inverse_spd, multiply, reshare_exact
 from protocol.errors import SchemeError
 from protocol.exact import DoubleDouble, affine_dd
 from protocol.rounds import Exchange, Received
@@ -483,14 +483,28 @@ def secure_plan(
 
 def secure_plan_gains(
     ctx: Context, protocol: str, model: Model, horizon: int, steps: int, scales: Scales
-) -> Generator[Exchange, Received, FloatArray]:
-    """:func:`secure_gains` then :func:`secure_plan`: this server's share of the plan gain."""
+) -> Generator[Exchange, Received, DoubleDouble]:
+    """:func:`secure_gains` then :func:`secure_plan`: this server's share of the plan gain,
+    made exactly consistent.
+
+    The recursion runs in float64, so its shares are off their polynomial by its rounding
+    (~1e-15 of their size). An output share is such a share times a state share a hundred
+    thousand times the state, so that rounding would be the agents' check tolerance, and a
+    Byzantine server could hide an offset of up to ~6e-3 m/s^2 in it. One more round
+    re-shares the result as double-doubles (:func:`protocol.arithmetic.reshare_exact`), whose
+    products with the state shares lie on one polynomial to ~eps^2: the check is then as
+    tight as with a public gain.
+    """
     gain = yield from secure_gains(ctx, protocol, model, horizon, scales)
-    return (yield from secure_plan(ctx, protocol, model, gain, steps, scales))
+    plan = yield from secure_plan(ctx, protocol, model, gain, steps, scales)
+    exact = yield from reshare_exact(
+        ctx, {"plan": (plan, np.zeros_like(plan))}, {"plan": scales["g"]}, degree=ctx.t
+    )
+    return exact["plan"]
 
 
 def output_shares(
-    gain: FloatArray,
+    gain: FloatArray | DoubleDouble,
     x_share: DoubleDouble,
     refs: FloatArray,
     *,
@@ -498,22 +512,26 @@ def output_shares(
 ) -> DoubleDouble:
     """This server's share of u_0 = G [x_0; r_1..r_Np] for the agents (local, no round).
 
-    ``gain`` is G itself (``state`` privacy: public) or this server's share of it
-    (``model``); ``x_share`` is the state share as a double-double (hi, lo). With a public G
-    the result is a degree-t share. With a shared G it is the local product of two degree-t
-    shares, a degree-2t share that the agents reconstruct directly from 2t+1 or more shares;
+    ``gain`` is G itself (``state`` privacy: public, float64) or this server's share of it
+    (``model``: a double-double, exactly consistent, see :func:`secure_plan_gains`);
+    ``x_share`` is the state share as a double-double (hi, lo). With a public G the result
+    is a degree-t share. With a shared G it is the local product of two degree-t shares, a
+    degree-2t share that the agents reconstruct directly from 2t+1 or more shares;
     ``zero_mask`` (a degree-2t sharing of zero, a double-double) re-randomises its higher
-    coefficients so they reveal nothing about the operands. The state products and the sum
-    are exact (:mod:`protocol.exact`), returned as a double-double, because the control is a
-    small difference of large terms: with a public G the shares lie on one polynomial to
-    ~1e-32 of their size, with a shared G to the float64 rounding its shares carry
-    (:mod:`protocol.decoding` checks each at that precision).
+    coefficients so they reveal nothing about the operands. Every product and sum is exact
+    (:mod:`protocol.exact`), returned as a double-double, because the control is a small
+    difference of large terms: the shares lie on one polynomial to ~1e-32 of their size,
+    and :mod:`protocol.decoding` checks them at that precision.
     """
     x_hi, x_lo = x_share
     n = x_hi.shape[0]
-    # The reference term is a public vector times shares of modest size: with a public G
-    # it is the same float64 on every server, so it moves only the constant term.
+    masks = () if zero_mask is None else zero_mask
+    if isinstance(gain, tuple):
+        # a shared G: its reference columns times the public references are shares too
+        feed = refs[1:].reshape(-1)
+        full_hi, full_lo = np.concatenate([x_hi, feed]), np.concatenate([x_lo, np.zeros_like(feed)])
+        return affine_dd(gain, full_hi, full_lo, *masks)
+    # The reference term of a public G is the same float64 on every server, so it moves
+    # only the constant term.
     offset = gain[:, n:] @ refs[1:].reshape(-1)
-    if zero_mask is None:
-        return affine_dd(gain[:, :n], x_hi, x_lo, offset)
-    return affine_dd(gain[:, :n], x_hi, x_lo, offset, *zero_mask)
+    return affine_dd(gain[:, :n], x_hi, x_lo, offset, *masks)

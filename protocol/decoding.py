@@ -14,15 +14,17 @@ honest computation has, not at float64's:
 - **Double-double residuals.** ``sum_j c_j (hi_j + lo_j)`` with exact products and a
   compensated sum: its rounding is below ``(4m u)^2 sum_j |c_j| |y_j|``.
 - **Honest bound.** An honest share on an exact path (the state shared as double-doubles,
-  a public gain, exact products and sums) is within a few ``(k u)^2 |terms|`` of the
-  polynomial, with ``k`` the length of the sums that made it (tens) and ``|terms|`` within
-  a small factor of ``|y|``; a share recovered by a restarted server carries recovery masks
+  a public gain or gain shares re-shared as double-doubles, exact products and sums) is
+  within a few ``(k u)^2 |terms|`` of the polynomial, with ``k`` the length of the sums that
+  made it (up to ~1 300 for a plan row on a shared gain) and ``|terms|`` within a few tens
+  of ``|y|``; a share recovered by a restarted server carries recovery masks
   a million times its size, so ``1e6 (k u)^2``. The tolerance :data:`EXACT` = 2^-72 of
-  ``sum_j |c_j| |y_j|`` is over a hundred times that bound.
+  ``sum_j |c_j| |y_j|`` is over a hundred times that bound (measured honest residuals are
+  below 2^-90 of it).
 
-What a wrong share can still do is the tolerance divided by its relation weight: see
-:func:`blind_shift`, which computes, for a set of answering servers, the largest move of the
-decoded value that a single share can cause without breaking a relation. Decoding also
+What wrong shares can still do is what the tolerance lets through: the adversarial tests
+solve for the corruption of the liars' shares that moves the decoded value most while every
+relation holds (a linear programme) and measure that move. Decoding also
 insists on redundancy: a value is decoded only from ``d + 2`` or more consistent shares, and
 ``e`` wrong ones are corrected only from ``d + 1 + 2e`` (so no ``e`` liars can make another
 consistent polynomial of that size).
@@ -46,12 +48,8 @@ from protocol.sharing import Decoded, Scheme
 FloatArray = NDArray[np.float64]
 
 #: Tolerance of a relation's residual, relative to ``sum_j |c_j| |y_j|``, for shares made
-#: on an exact (double-double) path: ``state`` privacy's outputs.
+#: on an exact (double-double) path: every output the agents decode.
 EXACT = 2.0**-72
-#: The same for shares whose factors were rounded to float64 once: ``model`` privacy's
-#: outputs, products of float64 gain shares (each off its polynomial by about eps of its
-#: size) and exact state shares. Measured honest residuals are ~1e-15 of the scale.
-ROUNDED = 2.0**-44
 
 
 @dataclass(frozen=True)
@@ -166,13 +164,13 @@ def decode_output(
     scheme: Scheme,
     *,
     degree: int,
-    bound: float,
+    bound: float = EXACT,
 ) -> Decoded:
     """What an agent reads from the servers' output shares (double-doubles, by server): its
     plan, or its separation outputs.
 
-    Checked at ``bound`` (:data:`EXACT` for a public gain, :data:`ROUNDED` for a shared
-    one, see :func:`protocol.control.output_shares`). A value that overflows float64 (shares
+    Checked at ``bound`` (see :func:`protocol.control.output_shares` for why every output
+    is exact). A value that overflows float64 (shares
     near its range) is refused rather than returned as a NaN or infinite control.
 
     Raises

@@ -26,6 +26,9 @@ DoubleDouble = tuple[FloatArray, FloatArray]
 _SPLIT = 134217729.0  # 2**27 + 1, Veltkamp's splitter for float64
 #: Up to this many rows, sums use math.fsum (per-row Python calls); beyond, vectorised Sum2.
 FSUM_ROWS = 16
+#: From this many terms per row, vectorised sums pair the terms up level by level (a few
+#: array operations per level) instead of adding them one by one (one per term).
+CASCADE_TERMS = 16
 
 
 def two_prod(a: FloatArray, b: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -65,11 +68,30 @@ def sum_rows(terms: FloatArray) -> tuple[FloatArray, FloatArray]:
         hi = np.array([math.fsum(row) for row in flat])
         lo = np.array([math.fsum([*row, -h]) for row, h in zip(flat, hi, strict=True)])
         return hi.reshape(terms.shape[:-1]), lo.reshape(terms.shape[:-1])
+    if terms.shape[-1] >= CASCADE_TERMS:
+        return _cascade(terms)
     total = np.zeros(terms.shape[:-1])
     carry = np.zeros(terms.shape[:-1])
     for k in range(terms.shape[-1]):
         total, err = two_sum(total, terms[..., k])
         carry = carry + err
+    hi = total + carry
+    return hi, carry - (hi - total)
+
+
+def _cascade(terms: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """:func:`sum_rows` for long rows: TwoSum of the two halves, level by level, the exact
+    errors of each level summed in float64 (they are ~eps of the terms, so their rounding
+    is ~eps^2): the same accuracy as Sum2 in log2(k) steps instead of k."""
+    level = terms
+    carry = np.zeros(terms.shape[:-1])
+    while level.shape[-1] > 1:
+        if level.shape[-1] % 2:
+            level = np.concatenate([level, np.zeros((*level.shape[:-1], 1))], axis=-1)
+        half = level.shape[-1] // 2
+        level, err = two_sum(level[..., :half], level[..., half:])
+        carry = carry + err.sum(axis=-1)
+    total = level[..., 0]
     hi = total + carry
     return hi, carry - (hi - total)
 
@@ -120,12 +142,22 @@ def matmul_dd(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
 
 
 def affine_dd(
-    matrix: FloatArray, x_hi: FloatArray, x_lo: FloatArray, *offsets: FloatArray
+    matrix: FloatArray | DoubleDouble, x_hi: FloatArray, x_lo: FloatArray, *offsets: FloatArray
 ) -> DoubleDouble:
-    """``matrix @ (x_hi + x_lo) + sum(offsets)`` as a double-double (exact products, exact
-    sums)."""
-    p, e = two_prod(matrix, x_hi[None, :])
-    parts = [p, e, matrix * x_lo[None, :], *(offset[:, None] for offset in offsets)]
+    """``matrix @ (x_hi + x_lo) + sum(offsets)`` as a double-double; ``matrix`` is a
+    float64 array or a double-double (hi, lo).
+
+    Ogita–Rump–Oishi's Dot2: the leading products are exact (TwoProduct) and summed exactly
+    with the offsets; their errors and the low parts' products, each ~eps of a term, are
+    summed in float64, which costs ~eps^2 of the terms (the same bound as summing all of
+    it in double-double).
+    """
+    m_hi, m_lo = matrix if isinstance(matrix, tuple) else (matrix, None)
+    p, e = two_prod(m_hi, x_hi[None, :])
+    small = e.sum(axis=1) + m_hi @ x_lo
+    if m_lo is not None:
+        small = small + m_lo @ x_hi
+    parts = [p, small[:, None], *(offset[:, None] for offset in offsets)]
     return sum_rows(np.concatenate(parts, axis=1))
 
 

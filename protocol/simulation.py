@@ -28,7 +28,7 @@ from protocol.control import (
     plan_matrix,
     secure_plan_gains,
 )
-from protocol.decoding import EXACT, ROUNDED, decode_output
+from protocol.decoding import EXACT, decode_output
 from protocol.errors import LocalError, SchemeError
 from protocol.exact import DoubleDouble, share_dd
 from protocol.rng import SeededGaussian
@@ -199,7 +199,7 @@ class EncryptedLQR:
             else None
         )
         self._model_shares = self._share_model() if settings.privacy == "model" else None
-        self._gain_shares: dict[int, np.ndarray] | None = None
+        self._gain_shares: dict[int, DoubleDouble] | None = None
         self.steps = 0
         self.wrong_servers: set[int] = set()
 
@@ -276,13 +276,12 @@ class EncryptedLQR:
                 continue
             hi, lo = output_shares(self._gain(j), (x_hi[j], x_lo[j]), refs, zero_mask=masks[j])
             outputs[j] = (self.tamper[j](self.steps, hi), lo) if j in self.tamper else (hi, lo)
-        bound = EXACT if s.privacy == "state" else ROUNDED
-        decoded = decode_output(outputs, self.scheme, degree=degree, bound=bound)
+        decoded = decode_output(outputs, self.scheme, degree=degree, bound=EXACT)
         self.wrong_servers.update(decoded.wrong)
         self.steps += 1
         return decoded.value
 
-    def _gain(self, j: int) -> np.ndarray:
+    def _gain(self, j: int) -> np.ndarray | DoubleDouble:
         """G itself (``state``) or server j's share of it (``model``)."""
         if self._gain_shares is not None:
             return self._gain_shares[j]

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.control import INPUT
-from protocol.decoding import EXACT, ROUNDED, decode_output
+from protocol.decoding import EXACT, decode_output
 from protocol.errors import ReconstructionError
 from protocol.exact import share_dd
 from protocol.mission import anchor_of, origins_of
@@ -86,7 +86,6 @@ class Pilot:
         self.rng = rng or ChaChaGaussian(os.urandom(32))
         self.degree = cfg.protocol.threshold * (2 if cfg.protocol.privacy == "model" else 1)
         # what the output check tolerates: a public gain makes them exact, a shared one rounded
-        self.bound = EXACT if cfg.protocol.privacy == "state" else ROUNDED
         self.alerts = np.zeros(cfg.mission.agents, dtype=bool)  # last step's, = next grants
         self.wrong_servers: set[int] = set()
         self.last_bearings = np.zeros((cfg.mission.agents, 2))  # last read, held when unread
@@ -241,7 +240,7 @@ class Pilot:
                 {p: a.u for p, a in answers.items()},
                 self.scheme,
                 degree=self.degree,
-                bound=self.bound,
+                bound=EXACT,
             )
         except ReconstructionError as error:
             return error.reason

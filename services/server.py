@@ -175,7 +175,7 @@ class Server:
         self.model_parts: dict[int, dict[str, FloatArray]] = {}
         self.model_ready = asyncio.Event()
         self.public_gain = public_gain(cfg) if cfg.protocol.privacy == "state" else None
-        self.gain_share: FloatArray | None = None
+        self.gain_share: DoubleDouble | None = None
         self.mask_deals: dict[int, asyncio.Future[DoubleDouble]] = {}
         self.failed_mask_blocks: set[int] = set()
         # Rejoining (services.rejoin): blocks before this one were dealt without this server.
@@ -332,7 +332,7 @@ class Server:
         self.rejoined = True
         self.node.log("rejoining", ready=sorted(self.ready_servers))
         shares, helpers = await self.recovery.recover(["gain"], candidates=self.helpers)
-        self.gain_share, _ = shares["gain"]  # G shares are float64 (see output_shares)
+        self.gain_share = shares["gain"]
         self.node.log("gain_recovered", helpers=list(helpers))
         step = await self.rejoin_step()
         if step is None:
@@ -531,7 +531,7 @@ class Server:
             await asyncio.sleep(0.005)
             self.emit(self.machine.poll(now=time.monotonic()))
 
-    async def compute_gains(self, step: int, *, setup: bool = False) -> FloatArray:
+    async def compute_gains(self, step: int, *, setup: bool = False) -> DoubleDouble:
         """The Riccati recursion and the plan on shares; returns this server's share of the
         plan gain (G when ``control.plan_steps`` is 1).
 
@@ -551,7 +551,7 @@ class Server:
                     step + 1: self.node.loop.create_task(self._make_triples(step + 1, True))
                 }
         started = time.monotonic()
-        share: FloatArray = await self.run_program(
+        share: DoubleDouble = await self.run_program(
             "gains",
             step,
             setup=setup,
@@ -879,7 +879,7 @@ class Frame:
 def step_outputs(
     cfg: Config,
     frame: Frame,
-    gain: FloatArray,
+    gain: FloatArray | DoubleDouble,
     states: Sequence[tuple[FloatArray, FloatArray]],
     basis: Sequence[int | None],
     *,
@@ -892,7 +892,7 @@ def step_outputs(
     Parameters
     ----------
     gain:
-        This server's share of G (or the public G).
+        This server's share of G, a double-double (or the public G).
     states:
         Per agent, this server's double-double share of its state relative to the step's
         origin (received, or predicted from ``basis``).

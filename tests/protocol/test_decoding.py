@@ -4,10 +4,10 @@ An attacker controlling some servers knows the honest shares and the check's tol
 best move is the error vector, on its own shares only, that moves the decoded control the
 most while every parity relation stays within tolerance: a linear programme, solved here
 with the check's own relations and tolerance. The test then sends that corruption (at
-0.999 of the boundary) through the decoder, and asserts what the README claims: in ``state``
-privacy (exact outputs) no accepted corruption moves the control by 1e-6 m/s^2 (the worst
-found is ~2e-14); in ``model`` privacy by at most the measured bound below; and anything
-larger is caught and named.
+0.999 of the boundary) through the decoder, and asserts what the README claims: in both
+privacy modes (exact outputs: a public gain, or gain shares re-shared exactly) no accepted
+corruption moves the control by 1e-6 m/s^2 (the worst found is ~1e-13); anything larger is
+caught and named.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ from hypothesis import strategies as st
 from protocol.control import Formation
 from protocol.decoding import (
     EXACT,
-    ROUNDED,
     consistent,
     decode,
     decode_output,
@@ -39,13 +38,6 @@ from tests.fuzzing import cases
 PAPER = Formation(agents=6, dt_s=0.1, horizon=10, position_weight=10.0, effort_weight=0.1)
 #: The accuracy budget of a control (NMSE 1e-12 is a 1e-6 relative error).
 BUDGET = 1e-6
-#: What an undetected corruption can do in ``model`` privacy (shared gains rounded to
-#: float64): the largest optimum of the attack below found over group sizes 10-13, attacker
-#: counts and sets was 6.1e-3 m/s^2 (three liars among twelve answers); asserted with a
-#: margin. Above the budget:
-#: gain shares exactly consistent (a checked re-sharing) would bring it to the ``state``
-#: figure.
-MODEL_BOUND = 2e-2
 
 
 Outputs = dict[int, tuple[np.ndarray, np.ndarray]]
@@ -82,10 +74,6 @@ def _stack(outputs: Outputs, parties: tuple[int, ...]) -> tuple[np.ndarray, np.n
     )
 
 
-def _limit(privacy: str) -> tuple[float, float]:
-    return (EXACT, BUDGET) if privacy == "state" else (ROUNDED, MODEL_BOUND)
-
-
 @cases(60)
 @given(
     privacy=st.sampled_from(["state", "model"]),
@@ -104,7 +92,7 @@ def test_the_largest_accepted_corruption_stays_within_the_claimed_bound(
     # exceeds what the threshold model tolerates
     count = data.draw(st.integers(1, m - degree - 1), label="liars")
     liars = tuple(sorted(data.draw(st.permutations(parties), label="who")[:count]))
-    bound, claimed = _limit(privacy)
+    bound, claimed = EXACT, BUDGET
     hi, lo = _stack(outputs, parties)
     expected = decode(hi, lo, lqr.scheme, parties, degree=degree, bound=bound).value
     error, worst = best_attack(hi, lo, lqr.scheme.points, parties, liars, degree, bound, sign)
@@ -124,7 +112,7 @@ def test_a_corruption_past_the_tolerance_is_caught_and_its_sender_named(
     lqr, outputs = honest(privacy)
     degree = lqr.settings.threshold * (1 if privacy == "state" else 2)
     parties = tuple(range(answers))
-    bound, claimed = _limit(privacy)
+    bound, claimed = EXACT, BUDGET
     hi, lo = _stack(outputs, parties)
     expected = decode(hi, lo, lqr.scheme, parties, degree=degree, bound=bound).value
     liar = (parties[2],)
@@ -146,7 +134,7 @@ def test_exactly_degree_plus_one_answers_are_never_a_control(privacy: str) -> No
     lqr, outputs = honest(privacy)
     degree = lqr.settings.threshold * (1 if privacy == "state" else 2)
     parties = tuple(range(degree + 1))
-    bound, _ = _limit(privacy)
+    bound = EXACT
     hi, lo = _stack(outputs, parties)
     hi[0] += 1e6
     with pytest.raises(ReconstructionError, match="no redundancy"):
@@ -160,7 +148,7 @@ def test_todays_attack_under_the_old_relative_tolerance_is_caught(privacy: str) 
     lqr, outputs = honest(privacy)
     degree = lqr.settings.threshold * (1 if privacy == "state" else 2)
     parties = tuple(range(13))
-    bound, _ = _limit(privacy)
+    bound = EXACT
     hi, lo = _stack(outputs, parties)
     hi[4] += 0.99e-9 * np.abs(hi).max()
     got = decode(hi, lo, lqr.scheme, parties, degree=degree, bound=bound)

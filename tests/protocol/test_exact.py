@@ -48,6 +48,50 @@ def test_sum_rows_is_a_double_double_of_the_exact_sum(rows: list[list[float]]) -
         assert abs(Fraction(float(h)) + Fraction(float(lo_part)) - exact) <= bound
 
 
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    rows=st.integers(17, 40),
+    columns=st.integers(16, 700),
+    spread=st.integers(0, 30),
+)
+@settings(max_examples=30, deadline=None)
+def test_long_rows_sum_as_exactly_as_short_ones(
+    seed: int, rows: int, columns: int, spread: int
+) -> None:
+    """Many rows of many terms (the pairwise path), magnitudes over ``spread`` decades and
+    cancelling: within the same bound as Sum2's."""
+    gen = np.random.default_rng(seed)
+    terms = gen.normal(0.0, 1.0, (rows, columns)) * 10.0 ** gen.integers(0, spread + 1, columns)
+    terms[:, -1] = -np.sum(terms[:, :-1], axis=1)  # most of each row cancels
+    hi, lo = sum_rows(terms)
+    for row, h, lo_part in list(zip(terms, hi, lo, strict=True))[::8]:
+        exact = sum((Fraction(float(v)) for v in row), Fraction(0))
+        magnitude = sum((abs(Fraction(float(v))) for v in row), Fraction(0))
+        bound = abs(exact) * 2**-100 + (len(row) * Fraction(2) ** -53) ** 2 * magnitude
+        assert abs(Fraction(float(h)) + Fraction(float(lo_part)) - exact) <= bound
+
+
+def test_affine_dd_with_a_double_double_matrix_matches_rational_arithmetic() -> None:
+    gen = np.random.default_rng(4)
+    m_hi, x_hi = gen.normal(0, 1e4, (20, 300)), gen.normal(0, 1e5, 300)
+    m_lo, x_lo = m_hi * 3e-17, x_hi * -2e-17
+    hi, lo = affine_dd((m_hi, m_lo), x_hi, x_lo)
+    for r in range(0, 20, 7):
+        exact = sum(
+            (
+                (Fraction(m_hi[r, c]) + Fraction(m_lo[r, c]))
+                * (Fraction(x_hi[c]) + Fraction(x_lo[c]))
+                for c in range(300)
+            ),
+            Fraction(0),
+        )
+        magnitude = sum(
+            (abs(Fraction(m_hi[r, c]) * Fraction(x_hi[c])) for c in range(300)), Fraction(0)
+        )
+        bound = abs(exact) * 2**-100 + (2000 * Fraction(2) ** -53) ** 2 * magnitude
+        assert abs(Fraction(hi[r]) + Fraction(lo[r]) - exact) <= bound
+
+
 def test_affine_dd_matches_rational_arithmetic() -> None:
     gen = np.random.default_rng(0)
     m, x_hi = gen.normal(0, 1e3, (3, 7)), gen.normal(0, 1e5, 7)
