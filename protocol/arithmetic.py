@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.decoding import EXACT, decode
+from protocol.decoding import EXACT, ROUNDED, decode, relation_values, relations
 from protocol.errors import ReconstructionError, SchemeError
 from protocol.exact import (
     DoubleDouble,
@@ -72,7 +72,8 @@ class Context:
     triples: list[Triple] = field(default_factory=list)
     live: frozenset[int] | None = None
     consumed: list[tuple[tuple[int, ...], tuple[int, ...]]] = field(default_factory=list)
-    flagged: set[int] = field(default_factory=set)  # servers caught sending wrong openings
+    flagged: set[int] = field(default_factory=set)  # servers caught sending wrong values
+    checks: list[ReshareCheck] = field(default_factory=list)  # re-sharings not yet checked
 
     @property
     def t(self) -> int:
@@ -84,14 +85,19 @@ class Context:
         """All server ids."""
         return frozenset(range(self.scheme.n))
 
+    def available(self) -> frozenset[int]:
+        """Live servers not caught sending a wrong value (:attr:`flagged`)."""
+        return (self.everyone if self.live is None else self.live) - self.flagged
+
     def canonical(self, count: int) -> frozenset[int]:
-        """The ``count`` lowest-numbered live servers.
+        """The ``count`` lowest-numbered :meth:`available` servers.
 
         Rounds whose result depends on *which* servers contributed (sums of dealt sharings,
         degree reduction) wait for exactly this set, so every server combines the same
-        contributions without a coordinator.
+        contributions without a coordinator. A server caught lying is left out: the same
+        lie reaches every server, so they all leave it out at the same round.
         """
-        live = sorted(self.everyone if self.live is None else self.live)
+        live = sorted(self.available())
         if len(live) < count:
             raise SchemeError(f"{len(live)} live servers, {count} needed")
         return frozenset(live[:count])
@@ -270,6 +276,57 @@ def deal_zero(
     )
 
 
+#: A combiner's re-shared value may be off the others' polynomial by this fraction of the
+#: public magnitude of the shares it re-shares (see :func:`share_magnitude`); honest float64
+#: rounding reaches 2^-49.6 of it (measured over a paper gain computation). What a liar can
+#: hide below it is a shift of a product by up to ~6e-8 of its scale (degree 2t, 13
+#: servers) and ~1e-10 for the final degree-t re-sharing.
+RESHARE_TOLERANCE = 2.0**-44
+#: Combiners a re-sharing check can locate among the combiners (each costs two more of
+#: them and two more relations everybody broadcasts).
+LOCATED = 2
+
+
+@dataclass(frozen=True)
+class ReshareCheck:
+    """This server's part of checking one re-sharing, sent with the next round.
+
+    Attributes
+    ----------
+    combiners:
+        Who re-shared, in order; ``degree`` the degree of the shares they re-shared.
+    syndromes:
+        By name, this server's float64 shares ``(r, k)`` of the
+        ``r = len(combiners) - degree - 1`` parity relations over the combiners' values
+        (float64 is ample: they are compared with :data:`RESHARE_TOLERANCE`).
+    magnitudes:
+        By name, the public magnitude of each combiner's share, ``(len(combiners),)``.
+    """
+
+    combiners: tuple[int, ...]
+    degree: int
+    syndromes: dict[str, FloatArray]
+    magnitudes: dict[str, FloatArray]
+
+
+def share_magnitude(
+    ctx: Context, parties: tuple[int, ...], degree: int, scale: float
+) -> FloatArray:
+    """Public size of the parties' shares of a degree-``degree`` sharing whose value has
+    entries of size ``scale``: a degree-t share (noise ``share_ratio`` times its scale) or
+    a local product of two, ``(share_ratio sum_k |x|^k)^(degree / t) scale``."""
+    t = max(ctx.t, 1)
+    x = np.abs(ctx.scheme.point_array(parties))
+    per_factor = ctx.noise.share_ratio * sum(x**k for k in range(t + 1))
+    return np.asarray(scale * per_factor ** (degree / t), dtype=np.float64)
+
+
+def combiners_of(ctx: Context, degree: int) -> frozenset[int]:
+    """Who re-shares degree-``degree`` shares (see :func:`reshare_exact`)."""
+    wanted = min(len(ctx.available()), degree + 1 + 2 * LOCATED)
+    return ctx.canonical(max(degree + 1, wanted))
+
+
 def reshare_exact(
     ctx: Context,
     shares: Mapping[str, DoubleDouble],
@@ -279,12 +336,22 @@ def reshare_exact(
 ) -> Generator[Exchange, Received, dict[str, DoubleDouble]]:
     """Degree-``degree`` shares re-shared as degree-t shares, double-doubles (one round).
 
-    Each of the ``degree + 1`` canonical combiners re-shares its share with a fresh degree-t
+    The ``degree + 1 + 2`` :data:`LOCATED` lowest-numbered available servers (or all of
+    them, if fewer) are the combiners: each re-shares its share with a fresh degree-t
     polynomial (a double-double, so nothing is rounded), and every server recombines the
-    sub-shares with the exact Lagrange weights at zero. The new shares lie on one degree-t
-    polynomial to ~eps^2 of their size, however far from one the old shares were (a float64
-    computation leaves them off by its rounding): its value is the old shares' interpolation
-    over the combiners. Nothing is opened.
+    sub-shares with the exact least-squares weights at zero. The new shares lie on one
+    degree-t polynomial to ~eps^2 of their size, however far from one the old shares were
+    (a float64 computation leaves them off by its rounding). Nothing is opened.
+
+    A combiner that re-shared a wrong value ``h + delta`` would shift the result for
+    everyone, consistently. So with at least ``degree + 2`` combiners every re-sharing is
+    checked: each server forms its shares of the parity relations over the combiners'
+    values (:func:`protocol.decoding.relations`: zero for values on one polynomial) and
+    sends them with its next round (:func:`flush_checks` sends the last ones); the
+    relations are opened, and combiners whose values break them beyond
+    :data:`RESHARE_TOLERANCE` are located, named in ``ctx.flagged`` and the program fails
+    (the caller computes again without them). What the opened relations show is the honest
+    shares' rounding (~1e-15 of their size) and the lies.
 
     Parameters
     ----------
@@ -293,12 +360,17 @@ def reshare_exact(
     scales:
         Public magnitude of each value's entries; the sub-sharing noise is
         ``ctx.noise.share_ratio`` times it.
+
+    Raises
+    ------
+    SchemeError
+        A check of an earlier re-sharing failed (see :func:`verify_checks`).
     """
     n = ctx.scheme.n
-    combiners = ctx.canonical(degree + 1)
-    outgoing: dict[int, Mapping[str, Any]] = {}
-    if ctx.party in combiners:  # only the canonical combiners are combined, so only they send
-        outgoing = {p: {} for p in range(n)}
+    combiners = combiners_of(ctx, degree)
+    pending, ctx.checks = ctx.checks, []
+    outgoing: dict[int, dict[str, Any]] = {p: _check_arrays(pending) for p in range(n)}
+    if ctx.party in combiners:
         for name, (h_hi, h_lo) in shares.items():
             hi, lo = share_dd(
                 h_hi.reshape(-1),
@@ -308,17 +380,117 @@ def reshare_exact(
                 secret_lo=h_lo.reshape(-1),
             )
             for p in range(n):
-                outgoing[p] = {**outgoing[p], name: hi[p], name + ".lo": lo[p]}
-    received = yield Exchange(outgoing, quorum=degree + 1, senders=combiners)
+                outgoing[p][name], outgoing[p][name + ".lo"] = hi[p], lo[p]
+    received = yield Exchange(outgoing, quorum=len(combiners), senders=combiners)
+    verify_checks(ctx, pending, received)
     parties = tuple(sorted(combiners))
     weights = exact_zero_weights(ctx.scheme.points, parties, degree)
     out = {}
+    syndromes = {}
+    rel = relations(ctx.scheme.points, parties, degree)
     for name, (h_hi, _) in shares.items():
-        hi = np.stack([received[p][name] for p in parties])
-        lo = np.stack([received[p][name + ".lo"] for p in parties])
+        hi = np.stack([np.asarray(received[p][name]) for p in parties])
+        lo = np.stack([np.asarray(received[p][name + ".lo"]) for p in parties])
         v_hi, v_lo = combine_dd(weights, hi, lo)
         out[name] = (v_hi.reshape(h_hi.shape), v_lo.reshape(h_hi.shape))
+        if rel.hi.shape[0]:
+            syndromes[name] = relation_values(hi, lo, rel)
+    if syndromes:
+        ctx.checks.append(
+            ReshareCheck(
+                parties,
+                degree,
+                syndromes,
+                {name: share_magnitude(ctx, parties, degree, scales[name]) for name in syndromes},
+            )
+        )
     return out
+
+
+def flush_checks(ctx: Context) -> Generator[Exchange, Received, None]:
+    """Send and verify the checks of the last re-sharings (one round, none if there are
+    none): a program that re-shares ends with this.
+
+    Raises
+    ------
+    SchemeError
+        See :func:`verify_checks`.
+    """
+    pending, ctx.checks = ctx.checks, []
+    if not pending:
+        return
+    senders = frozenset(pending[-1].combiners)
+    received = yield Exchange(
+        broadcast(ctx, _check_arrays(pending)), quorum=len(senders), senders=senders
+    )
+    verify_checks(ctx, pending, received)
+
+
+def _check_arrays(pending: list[ReshareCheck]) -> dict[str, Any]:
+    arrays: dict[str, Any] = {}
+    for k, check in enumerate(pending):
+        for name, values in check.syndromes.items():
+            arrays[f"check{k}.{name}"] = values.ravel()
+    return arrays
+
+
+def verify_checks(ctx: Context, pending: list[ReshareCheck], received: Received) -> None:
+    """Open the parity relations of earlier re-sharings from everyone's shares of them and
+    locate combiners whose values break them.
+
+    Raises
+    ------
+    SchemeError
+        If a combiner re-shared a wrong value (it is added to ``ctx.flagged``), or the
+        relations cannot be opened (a sub-sharing that is no sharing at all, or too many
+        wrong shares of the relations): the re-sharings' results cannot be trusted.
+    """
+    t = ctx.t
+    parties = tuple(sorted(received))
+    for k, check in enumerate(pending):
+        combiners, degree = check.combiners, check.degree
+        rel = relations(ctx.scheme.points, combiners, degree)
+        rows = rel.hi.shape[0]
+        values, sizes = [], []
+        for name in check.syndromes:
+            try:
+                hi = np.stack([np.asarray(received[p][f"check{k}.{name}"]) for p in parties])
+                opened = decode(hi, None, ctx.scheme, parties, degree=t, bound=ROUNDED)
+            except (KeyError, ValueError, ReconstructionError) as error:
+                raise SchemeError(f"the re-sharing checks cannot be opened: {error}") from error
+            ctx.flagged.update(opened.wrong)
+            values.append(opened.value.reshape(rows, -1))
+            sizes.append(
+                np.broadcast_to(
+                    check.magnitudes[name][:, None], (len(combiners), values[-1].shape[1])
+                )
+            )
+        syndrome = np.concatenate(values, axis=1)  # (rows, K): relation r's value
+        # values that differ from the combiners' by a degree-``degree`` polynomial: zero on
+        # the base, and on combiner d + 1 + r what makes relation r hold
+        pivots = rel.hi[np.arange(rows), degree + 1 + np.arange(rows)]
+        shifted = np.zeros((len(combiners), syndrome.shape[1]))
+        shifted[degree + 1 :] = syndrome / pivots[:, None]
+        try:
+            located = decode(
+                shifted,
+                None,
+                ctx.scheme,
+                combiners,
+                degree=degree,
+                bound=RESHARE_TOLERANCE,
+                magnitude=np.concatenate(sizes, axis=1),
+            )
+        except ReconstructionError as error:
+            raise SchemeError(
+                f"more combiners among {list(combiners)} re-shared wrong values than can be "
+                f"located: {error}"
+            ) from error
+        if located.wrong:
+            ctx.flagged.update(located.wrong)
+            raise SchemeError(
+                f"servers {list(located.wrong)} re-shared values off the others' polynomial"
+            )
 
 
 def reshare_many(
@@ -417,6 +589,7 @@ def generate_triples(
         {str(k): (sums[f"{k}.a"], sums[f"{k}.b"]) for k in range(len(shapes))},
         {str(k): float(np.sqrt(inner[k])) for k in range(len(shapes))},
     )
+    yield from flush_checks(ctx)
     return [Triple(sums[f"{k}.a"], sums[f"{k}.b"], c[str(k)]) for k in range(len(shapes))]
 
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.arithmetic import Context, inverse_spd, multiply, reshare_exact
+from protocol.arithmetic import Context, flush_checks, inverse_spd, multiply, reshare_exact
 from protocol.errors import SchemeError
 from protocol.exact import DoubleDouble, affine_dd
 from protocol.rounds import Exchange, Received
@@ -500,6 +500,7 @@ def secure_plan_gains(
     exact = yield from reshare_exact(
         ctx, {"plan": (plan, np.zeros_like(plan))}, {"plan": scales["g"]}, degree=ctx.t
     )
+    yield from flush_checks(ctx)
     return exact["plan"]
 
 

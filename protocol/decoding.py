@@ -50,6 +50,9 @@ FloatArray = NDArray[np.float64]
 #: Tolerance of a relation's residual, relative to ``sum_j |c_j| |y_j|``, for shares made
 #: on an exact (double-double) path: every output the agents decode.
 EXACT = 2.0**-72
+#: The same for float64 shares whose computation rounded each once or a few times (honest
+#: residuals ~1e-16 of the scale): the re-sharing checks' own shares.
+ROUNDED = 2.0**-44
 
 
 @dataclass(frozen=True)
@@ -95,42 +98,67 @@ def relations(points: tuple[float, ...], parties: tuple[int, ...], degree: int) 
     return Relations(hi, lo)
 
 
-def residuals(hi: FloatArray, lo: FloatArray, rel: Relations) -> tuple[FloatArray, FloatArray]:
-    """Each relation's residual on shares ``(m, k)`` and its scale ``sum_j |c_j| |y_j|``."""
+def relation_values(hi: FloatArray, lo: FloatArray, rel: Relations) -> FloatArray:
+    """Each relation's value ``sum_j c_j (hi_j + lo_j)`` on double-double shares ``(m, k)``,
+    ``(r, k)``, correctly rounded but for ~``(4m u)^2`` of its terms."""
     c_hi, c_lo = rel.hi[:, :, None], rel.lo[:, :, None]  # (r, m, 1)
     p, e = two_prod(c_hi, hi[None])  # (r, m, k)
     terms = np.concatenate([p, e, c_hi * lo[None], c_lo * hi[None]], axis=1)
-    value, _ = sum_rows(np.swapaxes(terms, 1, 2))  # (r, k)
-    scale = np.abs(rel.hi) @ np.abs(hi)
+    value, _ = sum_rows(np.swapaxes(terms, 1, 2))
+    return value
+
+
+def residuals(
+    hi: FloatArray, lo: FloatArray | None, rel: Relations, magnitude: FloatArray | None = None
+) -> tuple[FloatArray, FloatArray]:
+    """Each relation's residual on shares ``(m, k)`` and its scale ``sum_j |c_j| |y_j|``
+    (or ``sum_j |c_j| magnitude_j``, for a public ``magnitude`` of each share, (m,) or
+    (m, k)).
+
+    Double-double shares (``lo`` given) are related exactly; float64 shares (``lo`` None)
+    in float64, to ~``m eps`` of the scale: enough for shares that carry float64 rounding
+    anyway (checked at :data:`ROUNDED`).
+    """
+    value = rel.hi @ hi if lo is None else relation_values(hi, lo, rel)
+    size = (
+        np.abs(hi)
+        if magnitude is None
+        else np.broadcast_to(magnitude.reshape(len(magnitude), -1), hi.shape)
+    )
+    scale = np.abs(rel.hi) @ size
     return np.abs(value), scale
 
 
 def consistent(
     hi: FloatArray,
-    lo: FloatArray,
+    lo: FloatArray | None,
     scheme: Scheme,
     parties: tuple[int, ...],
     degree: int,
     bound: float = EXACT,
+    magnitude: FloatArray | None = None,
 ) -> bool:
-    """Whether the shares lie on one degree-``degree`` polynomial, to ``bound``."""
+    """Whether the shares lie on one degree-``degree`` polynomial, to ``bound`` (relative to
+    the shares' size, or to a public ``magnitude`` of each, see :func:`residuals`)."""
     rel = relations(scheme.points, parties, degree)
     if rel.hi.shape[0] == 0:
         return True
-    value, scale = residuals(hi, lo, rel)
+    value, scale = residuals(hi, lo, rel, magnitude)
     return bool(np.all(value <= bound * scale))
 
 
 def decode(
     hi: FloatArray,
-    lo: FloatArray,
+    lo: FloatArray | None,
     scheme: Scheme,
     parties: tuple[int, ...],
     *,
     degree: int,
     bound: float = EXACT,
+    magnitude: FloatArray | None = None,
 ) -> Decoded:
-    """The secret from double-double shares ``(m, k)``, checked, with wrong senders named.
+    """The secret from double-double shares ``(m, k)`` (or float64 ones, ``lo`` None),
+    checked (see :func:`consistent`), with wrong senders named.
 
     Raises
     ------
@@ -148,8 +176,11 @@ def decode(
         for drop in itertools.combinations(range(m), size):
             keep = [k for k in range(m) if k not in drop]
             kept = tuple(parties[k] for k in keep)
-            if consistent(hi[keep], lo[keep], scheme, kept, degree, bound):
-                value = reconstruct_dd(hi[keep], lo[keep], scheme, kept, degree=degree)
+            known = None if magnitude is None else magnitude[keep]
+            low = None if lo is None else lo[keep]
+            if consistent(hi[keep], low, scheme, kept, degree, bound, known):
+                zeros = np.zeros_like(hi[keep]) if low is None else low
+                value = reconstruct_dd(hi[keep], zeros, scheme, kept, degree=degree)
                 return Decoded(value, tuple(sorted(parties[k] for k in drop)), kept)
     raise ReconstructionError(
         "shares are inconsistent beyond what can be corrected",

@@ -273,6 +273,26 @@ def tamper(array: NDArray[np.float64], mode: str, rng: np.random.Generator) -> N
     raise SchemeError(f"unknown tampering mode {mode!r}")
 
 
+#: How far a Byzantine combiner moves every entry it re-shares
+#: (``faults.byzantine_in = ["resharing"]``): small next to the products (~1e-3 of them),
+#: far above the re-sharing check's tolerance.
+RESHARE_SHIFT = 1e-3
+
+
+def shifted_resharing(
+    arrays: Mapping[str, NDArray[np.float64]], shift: float = RESHARE_SHIFT
+) -> dict[str, NDArray[np.float64]]:
+    """A Byzantine combiner's re-sharing to one server: every double-double sub-share
+    (an array ``name`` with its ``name.lo``) moved by ``shift``, for every recipient alike,
+    so it re-shares ``h + shift``, consistently: unchecked, the product would be off for
+    everyone."""
+    out = dict(arrays)
+    for name, values in arrays.items():
+        if name + ".lo" in arrays and not name.startswith("check"):
+            out[name] = values + shift
+    return out
+
+
 #: What a Byzantine dealer shares instead of zero (``faults.byzantine_in = ["masks"]``).
 MASK_BIAS = 1.5
 

@@ -75,6 +75,7 @@ class Bus:
         self.stats = Stats()
         self._rng = np.random.default_rng(self.faults.seed)
         self._queue: list[RoundMessage | Request] = []
+        self._failed: list[Failed] = []
 
     def run(
         self, tag: str, step: int, programs: Callable[[int], Program], *, max_time_s: float = 60.0
@@ -86,14 +87,16 @@ class Bus:
         Raises
         ------
         LocalError
-            A program failed (the first failure is chained) or time ran out.
+            A program failed (once every program has finished or failed, so each server
+            has reached its verdict; the first failure is chained), or time ran out.
         """
         live = [m for m in self.machines if m.party not in self.down]
         results: dict[int, Any] = {}
+        self._failed = []
         for machine in live:
             self._absorb(machine.start(tag, step, programs(machine.party), now=self.now), results)
         deadline = self.now + max_time_s
-        while len(results) < len(live):
+        while len(results) + len(self._failed) < len(live):
             if self.now > deadline:
                 raise LocalError(f"{tag}/{step}: simulation ran out of time")
             if self._queue:
@@ -102,6 +105,9 @@ class Bus:
                 self.now += self.machines[0].resend_after_s
                 for machine in live:
                     self._absorb(machine.poll(now=self.now), results)
+        if self._failed:
+            first = self._failed[0]
+            raise LocalError(f"{first.tag}/{first.step} failed: {first.error}") from first.error
         return results
 
     def _deliver_one(self, results: dict[int, Any]) -> None:
@@ -129,9 +135,7 @@ class Bus:
             if isinstance(event, Finished):
                 results[event.party] = event.result
             elif isinstance(event, Failed):
-                raise LocalError(f"{event.tag}/{event.step} failed: {event.error}") from (
-                    event.error
-                )
+                self._failed.append(event)
             else:
                 self.stats.anomalies.append(event)
 

@@ -403,7 +403,9 @@ class FaultsConfig:
     byzantine_in:
         Where: ``"outputs"`` (to agents), ``"rounds"`` (the gain computation's messages to
         servers), ``"masks"`` (as a zero-mask dealer, a sharing of
-        :data:`protocol.faults.MASK_BIAS` instead of zero), or several.
+        :data:`protocol.faults.MASK_BIAS` instead of zero), ``"resharing"`` (as a combiner
+        of the gain computation's re-sharings, ``h +`` :data:`protocol.faults.RESHARE_SHIFT`
+        instead of its share h, consistently), or several.
     """
 
     seed: int = 0
@@ -1052,7 +1054,7 @@ def _faults(t: _Table, mission: MissionConfig, protocol: ProtocolConfig) -> Faul
 
 #: How a Byzantine test server corrupts its shares, and where.
 BYZANTINE_MODES: Final = ("random", "scaled", "offset", "subtle")
-BYZANTINE_TARGETS: Final = ("outputs", "rounds", "masks")
+BYZANTINE_TARGETS: Final = ("outputs", "rounds", "masks", "resharing")
 
 
 def _byzantine(t: _Table, servers: int) -> tuple[int, ...]:
@@ -1075,7 +1077,8 @@ def _byzantine_in(t: _Table) -> tuple[str, ...]:
     items = [_as_str(f"{key}[{k}]", v) for k, v in enumerate(_as_list(key, t.get("byzantine_in")))]
     for k, v in enumerate(items):
         if v not in BYZANTINE_TARGETS:
-            raise ConfigError(f"{key}[{k}]", f'must be "outputs" or "rounds", got {v!r}')
+            allowed = ", ".join(f'"{target}"' for target in BYZANTINE_TARGETS)
+            raise ConfigError(f"{key}[{k}]", f"must be one of {allowed}, got {v!r}")
     return tuple(items)
 
 

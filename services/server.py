@@ -37,7 +37,7 @@ from protocol.control import (
 )
 from protocol.errors import RemoteError, SwarmshareError, WrongType
 from protocol.exact import DoubleDouble, shift_dd
-from protocol.faults import biased_zero_deal, tamper
+from protocol.faults import biased_zero_deal, shifted_resharing, tamper
 from protocol.mission import Timeline, anchor_of, origins_of
 from protocol.recovery import Share
 from protocol.rng import ChaChaGaussian
@@ -66,6 +66,9 @@ FloatArray = NDArray[np.float64]
 
 #: Steps of zero masks dealt per round program.
 MASK_BLOCK = 64
+#: A round's payloads go out in messages of at most this many bytes of arrays (the codec
+#: refuses messages over 4 MiB).
+ROUND_MESSAGE_BYTES = 3 * 1024 * 1024
 #: Triples are made in batches of at most this many bytes of shares per recipient.
 TRIPLE_CHUNK_BYTES = 96 * 1024  # x2 for the double-double re-sharing round
 TRIPLE_CHUNK_COUNT = 30  # two arrays each, within the codec's 64 arrays a message
@@ -156,8 +159,14 @@ class Server:
             noise=cfg.protocol.noise(),
             scales=self.scales,
         )
-        self.ctx = Context(
-            index, cfg.protocol.scheme(), ChaChaGaussian(os.urandom(32)), cfg.protocol.noise()
+        # One context per kind of program: gains, triples and zero-mask deals run
+        # concurrently, and each kind's record of liars (which leaves them out of its
+        # canonical sets) must change only between its own rounds, alike on every server.
+        self.ctx, self.triple_ctx, self.mask_ctx = (
+            Context(
+                index, cfg.protocol.scheme(), ChaChaGaussian(os.urandom(32)), cfg.protocol.noise()
+            )
+            for _ in range(3)
         )
         self.machine = Machine(
             index,
@@ -243,7 +252,7 @@ class Server:
                     "steps_served": self.steps_served,
                     "rounds": self.rounds,
                     "setup_rounds": self.setup_rounds,
-                    "wrong_servers": sorted(self.ctx.flagged),
+                    "wrong_servers": sorted(self.liars()),
                     "rejoined": self.rejoined,
                 }
             )
@@ -278,7 +287,7 @@ class Server:
         while len(self.live_servers) < self.n and time.monotonic() < deadline:
             await asyncio.sleep(0.05)
         if self.cfg.protocol.riccati == "cached":
-            self.gain_share = await self.compute_gains(0, setup=True)
+            self.gain_share = await self.setup_gains()
         elif self.cfg.protocol.mult == "beaver":
             self.triple_batches[0] = self.node.loop.create_task(self._make_triples(0, True))
         await self.ensure_masks(0, setup=True)
@@ -485,6 +494,8 @@ class Server:
                 }
             if self.tampering("masks") and msg.tag == "zero":
                 arrays = biased_zero_deal(arrays)
+            if self.tampering("resharing") and msg.tag in ("gains", "triples"):
+                arrays = shifted_resharing(arrays)
             group[server_name(msg.recipient)] = Payload(arrays=arrays, meta={"tag": msg.tag})
         requests: dict[tuple[str, int, int], dict[str, Payload]] = {}
         for req in out.requests:
@@ -494,8 +505,9 @@ class Server:
             self.node.counters["round_requests"] += 1
         for batches in (groups, requests):
             for (_, step, rnd), payloads in batches.items():
-                data = self.node.endpoint.seal("round", step=step, round=rnd, payloads=payloads)
-                self.node.send(self.node.topics.rounds(self.node.name), data)
+                for part in _split_payloads(payloads, ROUND_MESSAGE_BYTES):
+                    data = self.node.endpoint.seal("round", step=step, round=rnd, payloads=part)
+                    self.node.send(self.node.topics.rounds(self.node.name), data)
         self.rounds += len(groups)
         for event in out.events:
             if isinstance(event, Finished | Failed):
@@ -538,7 +550,7 @@ class Server:
         The live view that picks canonical sets is frozen for the whole computation, so a
         liveliness change noticed at slightly different moments cannot split the servers.
         """
-        self.ctx.live = frozenset(self.live_servers)
+        self.ctx.live = frozenset(self.live_servers) - self.triple_ctx.flagged
         model = self.joint_model()
         if self.cfg.protocol.mult == "beaver":
             batch = self.triple_batches.pop(step, None)
@@ -567,12 +579,39 @@ class Server:
         self.node.log("gains", step=step, seconds=round(time.monotonic() - started, 3))
         return share
 
+    async def setup_gains(self) -> DoubleDouble:
+        """The cached gains, computed again without any server caught re-sharing a wrong
+        value (every server catches the same lie, so they all compute again without it); at
+        most t + 1 attempts.
+
+        Raises
+        ------
+        SwarmshareError
+            If an attempt failed without naming anybody new, or the last one failed.
+        """
+        attempts = self.cfg.protocol.threshold + 1
+        for attempt in range(attempts):
+            caught = self.liars()
+            try:
+                return await self.compute_gains(attempt, setup=True)
+            except SwarmshareError as error:
+                named = self.liars() - caught
+                if not named or attempt == attempts - 1:
+                    raise
+                self.node.log("gains_again", named=sorted(named), error=str(error))
+        raise AssertionError("unreachable")
+
+    def liars(self) -> set[int]:
+        """Servers this one caught sending a wrong value, in any program."""
+        return self.ctx.flagged | self.triple_ctx.flagged | self.mask_ctx.flagged
+
     async def _make_triples(self, batch: int, setup: bool) -> list[Triple]:
         """One gain computation's worth of triples, made in codec-sized chunks."""
         shapes = gain_triple_shapes(self.formation, self.settings.noise, self.scales)
         triples: list[Triple] = []
         for k, chunk in enumerate(_chunks(shapes, TRIPLE_CHUNK_BYTES)):
-            program = generate_triples(self.ctx, chunk)
+            self.triple_ctx.live = frozenset(self.live_servers) - self.ctx.flagged
+            program = generate_triples(self.triple_ctx, chunk)
             triples.extend(
                 await self.run_program("triples", batch * 1000 + k, program, setup=setup)
             )
@@ -613,11 +652,11 @@ class Server:
         return hi[step % MASK_BLOCK], lo[step % MASK_BLOCK]
 
     async def _deal_masks(self, block: int, setup: bool) -> DoubleDouble:
-        self.ctx.live = frozenset(self.live_servers)
+        self.mask_ctx.live = frozenset(self.live_servers)
         degree = 2 * self.cfg.protocol.threshold
         scale = zero_mask_scale(self.settings, self.scales)
         width = INPUT * self.agents * self.formation.plan_steps
-        program = deal_zero(self.ctx, (MASK_BLOCK, width), degree=degree, scale=scale)
+        program = deal_zero(self.mask_ctx, (MASK_BLOCK, width), degree=degree, scale=scale)
         masks: DoubleDouble = await self.run_program(
             "zero", block, program, setup=setup, timeout_s=MASK_ROUND_TIMEOUT_S
         )
@@ -947,6 +986,21 @@ def write_inputs(
     path = folder / f"{node}.inputs.npz"
     np.savez(path, **arrays)
     return path
+
+
+def _split_payloads(payloads: Mapping[str, Payload], budget: int) -> list[dict[str, Payload]]:
+    """Recipients' payloads in groups of at most ``budget`` bytes of arrays each (a payload
+    larger than that alone): one round's messages stay under the codec's size limit."""
+    parts: list[dict[str, Payload]] = [{}]
+    used = 0
+    for recipient, payload in payloads.items():
+        size = sum(np.asarray(a).nbytes for a in payload.arrays.values())
+        if parts[-1] and used + size > budget:
+            parts.append({})
+            used = 0
+        parts[-1][recipient] = payload
+        used += size
+    return parts
 
 
 def _seen(task: asyncio.Future[DoubleDouble]) -> None:

@@ -87,3 +87,30 @@ def test_subtle_liars_are_named_at_once_and_a_biased_dealer_is_left_out(tmp_path
     assert m["collisions"] == 0
     servers = [run.out / "nodes" / f"server-{j}.json" for j in range(13)]
     assert {s for p in servers for s in json.loads(p.read_text())["wrong_servers"]} == {4}
+
+
+def test_a_combiner_resharing_a_shifted_value_is_named_and_the_gains_computed_without_it(
+    tmp_path: Path,
+) -> None:
+    """model/reshare, n = 13: server 6 re-shares h + 1e-3 instead of its share h in every
+    degree reduction of the gain computation and in the final exact re-sharing, the same
+    to every server (consistent: unchecked, the gain would be off for the whole mission and
+    no agent could see it). The re-sharing checks name it at setup; every honest server
+    computes the gains again without it, and every control is exact."""
+    run = run_mission(
+        tmp_path / "combiner",
+        *SHORT,
+        "--privacy", "model", "--mult", "reshare",
+        "--set", "faults.byzantine=[6]", "--set", 'faults.byzantine_in=["resharing"]',
+    )  # fmt: skip
+    assert run.returncode == 0, run.tail
+    m = run.metrics
+    assert m["secure_steps"] == m["steps"] * m["agents"]
+    assert m["control_nmse"] <= 1e-12
+    assert m["collisions"] == 0
+    for j in (0, 5, 12):
+        result = json.loads((run.out / "nodes" / f"server-{j}.json").read_text())
+        assert result["wrong_servers"] == [6]
+        log = [json.loads(line) for line in (run.out / "logs" / f"server-{j}.log").open()]
+        again = [e for e in log if e["event"] == "gains_again"]
+        assert [e["named"] for e in again] == [[6]]

@@ -1,0 +1,137 @@
+"""Checked re-sharing: a combiner that re-shares a wrong value is located and named, and
+the largest shift the check lets through stays within the accuracy budget.
+
+A combiner of a degree reduction (or of the final exact re-sharing of the gain) that
+re-shares ``h + delta`` instead of its share ``h`` would move the product for everyone,
+consistently: no agent could see it. The attacker here does exactly that, in every
+re-sharing of a whole gain computation: once far past the tolerance (it must be named, and
+the computation done again without it is exact), and once at 0.9 of the largest shift the
+check accepts, from the combiner whose shift moves the product most, with the same sign in
+every re-sharing (the strongest undetected lie found). The recursion runs in float64, so
+the check cannot be tighter than its rounding: that lie moves the controls by ~1e-5 m/s^2,
+ten times the accuracy budget (unchecked, a lie had no bound at all). Closing that gap needs
+the recursion's shares exact too.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Generator, Iterator, Mapping
+from contextlib import contextmanager
+from typing import Any
+
+import numpy as np
+import pytest
+
+import protocol.arithmetic as arithmetic
+import protocol.control as control
+from protocol.arithmetic import RESHARE_TOLERANCE, Context, combiners_of, share_magnitude
+from protocol.control import Formation, plan_matrix, stack_inputs
+from protocol.decoding import relations
+from protocol.errors import LocalError
+from protocol.exact import DoubleDouble, exact_zero_weights
+from protocol.simulation import EncryptedLQR, Settings
+
+PAPER = Formation(agents=6, dt_s=0.1, horizon=10, position_weight=10.0, effort_weight=0.1)
+BUDGET = 1e-6
+#: What the strongest undetected re-sharing lie moves a control by (m/s^2): 1.04e-5 found.
+RESHARE_BOUND = 3e-5
+
+
+def largest_hidden_shift(ctx: Context, combiners: tuple[int, ...], degree: int, liar: int) -> float:
+    """The largest ``delta`` (in units of the value's scale) that ``liar`` can add to its
+    value while every relation over the combiners stays within the tolerance."""
+    magnitude = share_magnitude(ctx, combiners, degree, 1.0)
+    rel = relations(ctx.scheme.points, combiners, degree)
+    column = np.abs(rel.hi[:, combiners.index(liar)])
+    room = RESHARE_TOLERANCE * (np.abs(rel.hi) @ magnitude)
+    return float(np.min(room[column > 0] / column[column > 0]))
+
+
+def strongest_liar(ctx: Context, combiners: tuple[int, ...], degree: int) -> int:
+    """The combiner whose largest hidden shift moves the recombined value most."""
+    weights = exact_zero_weights(ctx.scheme.points, combiners, degree)[0]
+    moves = [
+        abs(weights[k]) * largest_hidden_shift(ctx, combiners, degree, c)
+        for k, c in enumerate(combiners)
+    ]
+    return combiners[int(np.argmax(moves))]
+
+
+@contextmanager
+def lying_combiner(liar: int, factor: float) -> Iterator[list[int]]:
+    """Make ``liar`` re-share ``h + factor * (largest hidden shift) * scale`` in every
+    re-sharing (the same sign everywhere: the most coherent lie). Yields the count."""
+    honest = arithmetic.reshare_exact
+    lies: list[int] = []
+
+    def reshare(
+        ctx: Context,
+        shares: Mapping[str, DoubleDouble],
+        scales: Mapping[str, float],
+        *,
+        degree: int,
+    ) -> Generator[Any, Any, dict[str, DoubleDouble]]:
+        if ctx.party == liar:
+            combiners = tuple(sorted(combiners_of(ctx, degree)))
+            if liar in combiners and len(combiners) >= degree + 2:
+                shift = factor * largest_hidden_shift(ctx, combiners, degree, liar)
+                shares = {
+                    name: (hi + shift * scales[name], lo) for name, (hi, lo) in shares.items()
+                }
+                lies.append(1)
+        return (yield from honest(ctx, shares, scales, degree=degree))
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(arithmetic, "reshare_exact", reshare)
+        patch.setattr(control, "reshare_exact", reshare)
+        yield lies
+
+
+def controls_error(lqr: EncryptedLQR, seed: int) -> float:
+    """Largest deviation of the decoded plans from the plaintext ones over a few states."""
+    gen = np.random.default_rng(seed)
+    plain = plan_matrix(lqr.model, PAPER.horizon, PAPER.plan_steps)
+    centre = np.tile([3.0, 1.0, 0.5, -0.2], PAPER.agents)
+    worst = 0.0
+    for _ in range(3):
+        refs = centre[None, :] + gen.normal(0.0, 1.0, (PAPER.horizon + PAPER.plan_steps, 24))
+        x = refs[0] + gen.normal(0.0, 1.0, 24)
+        got = lqr.step(x, refs)
+        shift = control.origin(refs[0])
+        want = plain @ stack_inputs(x - shift, refs - shift[None, :])
+        worst = max(worst, float(np.max(np.abs(got - want))))
+    return worst
+
+
+@pytest.mark.parametrize("mult", ["reshare", "beaver"])
+def test_a_combiner_shifting_its_value_past_the_tolerance_is_named_then_left_out(
+    mult: str,
+) -> None:
+    lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult=mult), seed=3)
+    lqr.pregenerate_triples()
+    with lying_combiner(5, 100.0) as lies, pytest.raises(LocalError, match=r"\[5\] re-shared"):
+        lqr.compute_gains()
+    assert lies
+    honest = [c for c in lqr.contexts if c.party != 5]
+    assert all(c.flagged == {5} and 5 not in c.available() for c in honest)
+    # every honest server now computes without it (what it still sends counts for nothing)
+    lqr.bus.down = frozenset({5})
+    lqr.steps += 1  # a fresh program
+    lqr.pregenerate_triples()
+    lqr.compute_gains()
+    assert controls_error(lqr, 1) < BUDGET
+
+
+def test_the_largest_shift_the_check_lets_through_stays_within_the_measured_bound() -> None:
+    lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult="reshare"), seed=4)
+    ctx = lqr.contexts[0]
+    liar = strongest_liar(ctx, tuple(sorted(combiners_of(ctx, 2 * ctx.t))), 2 * ctx.t)
+    with lying_combiner(liar, 0.9) as lies:
+        try:
+            lqr.compute_gains()
+        except LocalError:  # honest rounding pushed a relation past: caught and named
+            assert all(c.flagged == {liar} for c in lqr.contexts if c.party != liar)
+            return
+    assert len(lies) > 100  # every re-sharing of the recursion lied
+    assert all(not c.flagged for c in lqr.contexts)
+    assert controls_error(lqr, 2) < RESHARE_BOUND
