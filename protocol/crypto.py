@@ -58,6 +58,7 @@ _HKDF_SALT: Final = b"swarmshare/v1"
 _KEY_LABEL: Final = "swarmshare/v1 pairwise key"
 _MASK_LABEL: Final = "swarmshare/v1 pairwise mask seed"
 _SIGNATURE_CONTEXT: Final = b"swarmshare/v1 broadcast signature\x00"
+_TOKEN_CONTEXT: Final = b"swarmshare/v1 liveliness token\x00"
 _NODE_NAME_MAX: Final = 256
 # Key files are small and local, but still parsed with bounded containers.
 _MAX_KEY_FILE_BYTES: Final = 16 * 1024 * 1024
@@ -607,6 +608,26 @@ def verify(pub: PublicKeys, header: bytes, blob: bytes) -> bytes:
     except (InvalidSignature, ValueError):
         raise AuthenticationError(f"broadcast from {pub.node}: bad signature") from None
     return payload
+
+
+def sign_token(keys: NodeKeys, key_expr: str) -> str:
+    """This node's Ed25519 signature of a liveliness token's key expression, as lowercase
+    hex (128 characters, valid in a key expression): the token's last chunk."""
+    return keys.ed25519.sign(_TOKEN_CONTEXT + key_expr.encode()).hex()
+
+
+def token_signed(pub: PublicKeys, key_expr: str, signature: str) -> bool:
+    """Whether ``signature`` (:func:`sign_token`'s hex) is ``pub``'s for ``key_expr``."""
+    if len(signature) != 2 * SIGNATURE_BYTES:
+        return False
+    try:
+        raw = bytes.fromhex(signature)
+        Ed25519PublicKey.from_public_bytes(pub.ed25519).verify(
+            raw, _TOKEN_CONTEXT + key_expr.encode()
+        )
+    except (InvalidSignature, ValueError):
+        return False
+    return True
 
 
 # --- replay protection --------------------------------------------------------------------------

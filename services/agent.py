@@ -33,7 +33,7 @@ from protocol.separation import PairShares, Separation, quorum
 from protocol.sharing import share
 from protocol.wire import Payload, expect_array
 from services.config import Config
-from services.node import Node, parse_ready, ready_key
+from services.node import Node
 from services.pilot import Answer, Decision, Pilot, record
 from services.topics import agent_name, server_name, server_party
 from services.vehicles import SimVehicle, Vehicle, make_vehicle, sim_vehicle
@@ -96,10 +96,10 @@ class Agent:
         node, topics = self.node, self.node.topics
         node.install_signal_handlers()
         node.transport.subscribe(topics.all("out"), self.on_output)
-        node.transport.watch_liveliness(f"{topics.prefix}/live/*", self.on_liveliness)
+        node.transport.watch_liveliness(f"{topics.prefix}/live/**", self.on_liveliness)
         node.transport.watch_liveliness(f"{topics.prefix}/ready/**", self.on_ready)
         node.transport.watch_liveliness(f"{topics.prefix}/start/**", self.on_start)
-        node.transport.declare_token(topics.live(node.name))
+        node.transport.declare_token(node.token("live"))
         node.transport.declare(topics.inputs(node.name), block=False)
         node.transport.declare(topics.status(node.name), block=False)
         try:
@@ -116,14 +116,16 @@ class Agent:
             node.close()
 
     def on_liveliness(self, key: str, alive: bool) -> None:
-        party = server_party(key.rsplit("/", 1)[-1], self.cfg.protocol.servers)
+        """Track which servers are up (signed tokens only)."""
+        parsed = self.node.read_token("live", key)
+        party = None if parsed is None else server_party(parsed[0], self.cfg.protocol.servers)
         if party is not None:
             (self.live_servers.add if alive else self.live_servers.discard)(party)
 
     def on_ready(self, key: str, alive: bool) -> None:
-        """A node's ready token; names outside the topology are ignored (tokens are not
-        authenticated, so an outsider must not grow this table)."""
-        parsed = parse_ready(key)
+        """A node's ready token: signed by a roster member (anyone on the router can declare
+        a token), and of this mission's topology."""
+        parsed = self.node.read_token("ready", key)
         if parsed is None or not alive:
             return
         n, agents = self.cfg.protocol.servers, self.cfg.mission.agents
@@ -133,8 +135,8 @@ class Agent:
             self.ready[parsed[0]] = parsed[1]
 
     def on_start(self, key: str, alive: bool) -> None:
-        """Another agent's start token: the mission runs, its step 0 was at t0."""
-        parsed = parse_ready(key)  # the same <node>/<milliseconds> layout
+        """Another agent's signed start token: the mission runs, its step 0 was at t0."""
+        parsed = self.node.read_token("start", key)
         agents = {agent_name(i) for i in range(self.cfg.mission.agents)}
         if parsed is not None and alive and parsed[0] in agents - {self.node.name}:
             self.mission_t0 = parsed[1] / 1e3
@@ -185,9 +187,7 @@ class Agent:
                 quorum_since = now
             waited = quorum_since is not None and now - quorum_since >= STARTUP_GRACE_S
             if not announced and probed and (len(ready_servers) == n or waited):
-                self.node.transport.declare_token(
-                    ready_key(self.node.topics, self.node.name, int(time.time() * 1e3))
-                )
+                self.node.transport.declare_token(self.node.token("ready"))
                 announced = True
             await asyncio.sleep(0.05)
         t0 = max(self.ready[a] for a in agents) / 1e3 + START_LEAD_S
@@ -196,9 +196,7 @@ class Agent:
     def started(self, t0: float, *, servers_ready: int) -> float:
         """Announce the mission's start time ``t0`` (for agents that restart later)."""
         self.node.mark_setup_done()
-        self.node.transport.declare_token(
-            f"{self.node.topics.prefix}/start/{self.node.name}/{round(t0 * 1e3)}"
-        )
+        self.node.transport.declare_token(self.node.token("start", round(t0 * 1e3)))
         self.node.log("start", t0=t0, servers_ready=servers_ready, rejoining=self.rejoining)
         return t0
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 
 import msgpack
 
-from protocol.crypto import Channel, NodeKeys, ReplayWindow, Roster
+from protocol.crypto import Channel, NodeKeys, ReplayWindow, Roster, sign_token, token_signed
 from protocol.errors import (
     AuthenticationError,
     RemoteError,
@@ -39,7 +39,7 @@ from protocol.wire import (
     encode_payload,
     envelope_headers,
 )
-from services.topics import node_of, party_of
+from services.topics import decimal, node_of, party_of
 
 MAX_RECIPIENTS = 256
 
@@ -145,6 +145,29 @@ class Endpoint:
             env.seq, lambda: self._channel(sender).open(header, blob, seq=env.seq)
         )
         return Received(env, decode_payload(plaintext))
+
+    def token(self, prefix: str, kind: str, ms: int) -> str:
+        """This node's signed liveliness token ``<prefix>/<kind>/<node>/<ms>/<signature>``:
+        ``kind`` says what it announces (``live``, ``ready``, ``start``), ``ms`` when (Unix
+        milliseconds)."""
+        key = f"{prefix}/{kind}/{self.keys.node}/{ms}"
+        return f"{key}/{sign_token(self.keys, key)}"
+
+    def read_token(self, prefix: str, kind: str, key: str) -> tuple[str, int] | None:
+        """``(node, ms)`` of a token of this ``kind`` signed by a roster member, or ``None``
+        (counted in :attr:`rejected` as ``fake_token``): a token anybody on the router can
+        declare, so one that does not verify never changes what a node does."""
+        parts = key.split("/")
+        head = prefix.split("/")
+        if len(parts) == len(head) + 4 and parts[: len(head)] == head and parts[len(head)] == kind:
+            node, ms, signature = parts[-3:]
+            when = decimal(ms)
+            pub = self.roster.get(node)
+            signed = "/".join(parts[:-1])
+            if when is not None and pub is not None and token_signed(pub, signed, signature):
+                return node, when
+        self.rejected["fake_token"] += 1
+        return None
 
 
 def _pick(body: bytes, party: int) -> bytes | None:

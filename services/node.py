@@ -20,8 +20,12 @@ from protocol.faults import FaultInjector, node_rng
 from services.config import Config
 from services.keys import check_roster, load_node_keys, load_roster
 from services.messaging import Endpoint, Received
-from services.topics import Topics, decimal
+from services.topics import Topics
 from services.transport import Transport
+
+#: How far ahead of this node's clock a token may be dated (a start time is announced a few
+#: seconds ahead; clocks of a deployment agree to well within this).
+TOKEN_AHEAD_S = 120.0
 
 
 class Log:
@@ -74,6 +78,22 @@ class Node:
         """Decode and authenticate a sample; bad ones are counted (never raised)."""
         return self.endpoint.open(data)
 
+    def token(self, kind: str, ms: int | None = None) -> str:
+        """This node's signed token of ``kind`` (``live``, ``ready``, ``start``) at ``ms``
+        (Unix milliseconds, default now), to declare."""
+        when = int(time.time() * 1e3) if ms is None else ms
+        return self.endpoint.token(self.topics.prefix, kind, when)
+
+    def read_token(self, kind: str, key: str) -> tuple[str, int] | None:
+        """``(node, ms)`` of a genuine token of ``kind``, or ``None``: unsigned, signed by
+        nobody in the roster, or dated more than :data:`TOKEN_AHEAD_S` ahead of this
+        node's clock (counted: ``rejected_fake_token``, ``rejected_future_token``)."""
+        got = self.endpoint.read_token(self.topics.prefix, kind, key)
+        if got is not None and got[1] > (time.time() + TOKEN_AHEAD_S) * 1e3:
+            self.endpoint.rejected["future_token"] += 1
+            return None
+        return got
+
     def send(self, key: str, data: bytes) -> None:
         """Publish a sealed batch."""
         self.transport.put(key, data)
@@ -110,17 +130,3 @@ class Node:
     def close(self) -> None:
         """Close the Zenoh session."""
         self.transport.close()
-
-
-def ready_key(topics: Topics, node: str, ready_ms: int) -> str:
-    """Liveliness key announcing that ``node`` finished its setup at ``ready_ms``."""
-    return f"{topics.prefix}/ready/{node}/{ready_ms}"
-
-
-def parse_ready(key: str) -> tuple[str, int] | None:
-    """``(node, ready_ms)`` from a ready key, or ``None`` if it is not one."""
-    parts = key.split("/")
-    ready_ms = decimal(parts[-1])
-    if len(parts) < 2 or ready_ms is None:
-        return None
-    return parts[-2], ready_ms

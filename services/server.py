@@ -57,7 +57,7 @@ from protocol.simulation import Settings, gain_triple_shapes, zero_mask_scale
 from protocol.wire import Payload, expect_array, expect_meta
 from services.config import Config, formation_of
 from services.mission import fallback_of, plan_of, public_gain, separation_of, timeline_of
-from services.node import Node, parse_ready, ready_key
+from services.node import Node
 from services.rejoin import TAGS as RECOVERY_TAGS
 from services.rejoin import Recovery, RecoveryFailed, RejoinError, mask_block
 from services.topics import AGENT_BASE, agent_name, node_of, server_name, server_party
@@ -228,7 +228,7 @@ class Server:
         node.install_signal_handlers()
         node.transport.subscribe(topics.all("in"), self.on_agent_sample)
         node.transport.subscribe(topics.all("round"), self.on_round_sample)
-        node.transport.watch_liveliness(f"{topics.prefix}/live/*", self.on_liveliness)
+        node.transport.watch_liveliness(f"{topics.prefix}/live/**", self.on_liveliness)
         node.transport.watch_liveliness(f"{topics.prefix}/ready/**", self.on_ready)
         node.transport.declare(topics.outputs(node.name), block=False)
         node.transport.declare(topics.rounds(node.name), block=True)
@@ -239,7 +239,7 @@ class Server:
             self.serving = True
             node.mark_setup_done()
             self.setup_rounds = self.rounds
-            node.transport.declare_token(ready_key(topics, node.name, int(time.time() * 1e3)))
+            node.transport.declare_token(node.token("ready"))
             node.log("ready", privacy=self.cfg.protocol.privacy)
             await node.stopping.wait()
         finally:
@@ -297,7 +297,7 @@ class Server:
     def declare_live(self) -> None:
         """Announce this server as up (once)."""
         if not self.live_declared:
-            self.node.transport.declare_token(self.node.topics.live(self.node.name))
+            self.node.transport.declare_token(self.node.token("live"))
             self.live_declared = True
 
     def others_ready(self) -> bool:
@@ -387,8 +387,8 @@ class Server:
         return sorted((self.ready_servers & self.live_servers) - {self.j})
 
     def on_ready(self, key: str, alive: bool) -> None:
-        """Track which other servers announced themselves ready."""
-        parsed = parse_ready(key)
+        """Track which other servers announced themselves ready (signed tokens only)."""
+        parsed = self.node.read_token("ready", key)
         party = None if parsed is None else server_party(parsed[0], self.n)
         if party is None or party == self.j:
             return
@@ -441,8 +441,10 @@ class Server:
         return self.j in faults.byzantine and where in faults.byzantine_in
 
     def on_liveliness(self, key: str, alive: bool) -> None:
-        """Track which servers are up; rounds stop waiting for the dead."""
-        party = server_party(key.rsplit("/", 1)[-1], self.n)
+        """Track which servers are up (signed tokens only); rounds stop waiting for the
+        dead."""
+        parsed = self.node.read_token("live", key)
+        party = None if parsed is None else server_party(parsed[0], self.n)
         if party is None:
             return
         node = server_name(party)

@@ -88,10 +88,6 @@ class Topics:
         """Server -> agents: control shares."""
         return f"{self.prefix}/out/{server}"
 
-    def live(self, node: str) -> str:
-        """Liveliness token of a node."""
-        return f"{self.prefix}/live/{node}"
-
     def status(self, node: str) -> str:
         """Public progress (step number and latency only; no secrets)."""
         return f"{self.prefix}/status/{node}"

@@ -540,12 +540,12 @@ def test_a_node_with_a_mission_certificate_publishes_subscribes_and_is_seen_aliv
         try:
             server.subscribe(TOPICS.all("in"), lambda k, d: received.put_nowait((k, d)))
             server.watch_liveliness(TOPICS.all("live"), lambda k, a: alive.put_nowait((k, a)))
-            agent.declare_token(TOPICS.live("agent-0"))
+            agent.declare_token(f"{TOPICS.prefix}/live/agent-0")
             key = TOPICS.inputs("agent-0")
             got = await published_until_received(agent, key, received, DELIVERY_TIMEOUT_S)
             assert got == (key, b"share")
             token = await asyncio.wait_for(alive.get(), DELIVERY_TIMEOUT_S)
-            assert token == (TOPICS.live("agent-0"), True)
+            assert token == (f"{TOPICS.prefix}/live/agent-0", True)
         finally:
             agent.close()
             server.close()

@@ -43,7 +43,6 @@ from services.agent import parse_output
 from services.config import load_config
 from services.messaging import Endpoint, Received
 from services.mission import separation_of
-from services.node import parse_ready
 from services.pilot import Answer, Pilot
 from services.server import parse_input, parse_model, parse_round
 from services.topics import agent_name, node_of, party_of, server_name, server_party
@@ -390,15 +389,50 @@ def test_fuzz_node_names(name: str) -> None:
         assert str(error)
     else:
         assert node_of(number) == name
-    parsed = parse_ready(f"swarmshare/paper/ready/server-1/{name}")
-    last = name.rsplit("/", 1)[-1]
-    assert parsed is None or (parsed[1] == int(last) and str(parsed[1]) == last)
+    reader = endpoint("agent-0")
+    prefix = f"swarmshare/{MISSION}"
+    assert reader.read_token(prefix, "ready", f"{prefix}/ready/server-1/{name}") is None
+    genuine = endpoint("server-1").token(prefix, "ready", 1_000)
+    assert reader.read_token(prefix, "ready", genuine) == ("server-1", 1_000)
+    # the signature covers kind, node and time: no chunk can be swapped
+    for forged in (
+        genuine.replace("/ready/", "/start/"),
+        genuine.replace("/1000/", "/1001/"),
+        genuine.replace("server-1", "server-2"),
+        genuine.replace("/ready/server-1/", f"/ready/{name}/"),
+    ):
+        kind = forged.split("/")[2]
+        assert forged == genuine or reader.read_token(prefix, kind, forged) is None
+
+
+def test_tokens_are_read_only_when_signed_by_their_node() -> None:
+    """Anyone on the router can declare a token: unsigned, signed by another node, or
+    re-kinded ones are refused and counted."""
+    prefix = f"swarmshare/{MISSION}"
+    reader = endpoint("agent-0")
+    genuine = endpoint("server-3").token(prefix, "live", 42)
+    assert reader.read_token(prefix, "live", genuine) == ("server-3", 42)
+    signature = genuine.rsplit("/", 1)[1]
+    other = endpoint("server-2").token(prefix, "live", 42).rsplit("/", 1)[1]
+    refused = [
+        f"{prefix}/live/server-3/42",  # unsigned (the old layout)
+        f"{prefix}/live/server-3/42/{other}",  # another node's signature
+        f"{prefix}/live/server-3/42/{signature[:-2]}",  # truncated
+        f"{prefix}/live/server-3/42/{'0' * 128}",
+        f"{prefix}/live/outsider-0/42/{signature}",
+        genuine + "/extra",
+    ]
+    assert all(reader.read_token(prefix, "live", key) is None for key in refused)
+    assert reader.read_token(prefix, "ready", genuine) is None  # a live token is no ready one
+    assert reader.rejected["fake_token"] == len(refused) + 1
 
 
 def test_unicode_digits_are_not_node_indices() -> None:
     """'²'.isdigit() is True but int('²') raises: these used to crash the liveliness handler."""
     for name in ("server-²", "server-٣", "server-" + "1" * 5000, "server-03", "server-+3"):
         assert server_party(name, 13) is None
-        assert parse_ready(f"swarmshare/paper/ready/server-1/{name[7:]}") is None
+        prefix = f"swarmshare/{MISSION}"
+        key = f"{prefix}/ready/server-1/{name[7:]}/{'0' * 128}"
+        assert endpoint("agent-0").read_token(prefix, "ready", key) is None
         with pytest.raises(ValueError, match="not a node name"):
             party_of(name)

@@ -1,4 +1,4 @@
-"""An outsider without keys joins the router (``--listen``) and attacks a mission (SPEC §6, §12).
+"""An outsider without keys joins the router (``--listen``) and attacks a mission.
 
 It captures traffic on ``swarmshare/**``, then at a bounded rate replays captured samples,
 publishes mutations of them (bit flips, truncations, a re-signed header) and random bytes on
@@ -21,7 +21,14 @@ from typing import Any
 import msgpack
 import pytest
 
-from tests.system.helpers import Eavesdropper, free_port, launch, read_json, wait_until
+from tests.system.helpers import (
+    Eavesdropper,
+    free_port,
+    launch,
+    log_events,
+    read_json,
+    wait_until,
+)
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
 
@@ -146,3 +153,48 @@ def test_outsider_replaying_and_forging_at_1000_per_second(tmp_path: Path) -> No
     assert m["secure_steps"] >= 0.9 * m["steps"] * m["agents"], m["deadline_misses"]
     for j in range(13):
         assert read_json(out / "nodes" / f"server-{j}.json") is not None  # nobody crashed
+
+
+def test_outsider_declaring_fake_tokens_for_every_node_changes_nothing(tmp_path: Path) -> None:
+    """Before the nodes start, a keyless client declares ``ready``, ``live`` and ``start``
+    tokens for every node, dated in the past, now and 31 years ahead, in the old unsigned
+    layout and with made-up signatures: 13 "ready" servers used to send every server into a
+    rejoin with no helper, and a far-future start time every agent into waiting for 2058.
+    Signed tokens only count: the mission starts and flies as if nobody were there."""
+    out = tmp_path / "run"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    run = launch(
+        out, "--privacy", "model", "--mult", "reshare", "--speed", "max", "--duration", "3",
+        "--listen", endpoint, "--set", "mission.failure_window_s=[]",
+    )  # fmt: skip
+    attacker = Eavesdropper(endpoint)
+    gen = random.Random(3)
+    now_ms = int(time.time() * 1e3)
+    prefix = "swarmshare/paper"
+    nodes = [f"server-{j}" for j in range(13)] + [f"agent-{i}" for i in range(6)]
+    keys = []
+    for node in nodes:
+        for kind in ("ready", "live", "start"):
+            for ms in (now_ms - 10**6, now_ms, now_ms + 10**12):
+                keys.append(f"{prefix}/{kind}/{node}/{ms}")
+                keys.append(f"{prefix}/{kind}/{node}/{ms}/{gen.randbytes(64).hex()}")
+        keys.append(f"{prefix}/live/{node}")
+    tokens = [attacker.session.liveliness().declare_token(key) for key in keys]
+    try:
+        assert run.wait() == 0, run.stderr_tail()
+    finally:
+        for token in tokens:
+            token.undeclare()
+        attacker.close()
+        run.stop()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["secure_steps"] == m["steps"] * m["agents"]
+    assert m["control_nmse"] <= 1e-12
+    assert m["collisions"] == 0
+    # every node saw the fakes (each watches some kinds) and refused them all
+    assert m["faults"].get("rejected_fake_token", 0) >= len(keys)
+    for name in nodes:
+        events = {e["event"] for e in log_events(out / "logs" / f"{name}.log")}
+        assert not events & {"rejoining", "late_start"}, (name, events)
+        result = read_json(out / "nodes" / f"{name}.json")
+        assert result is not None and result["faults"].get("rejected_fake_token", 0) > 0
