@@ -321,6 +321,11 @@ class Agent:
         except RemoteError:
             self.node.counters["invalid_output"] += 1
             return
+        if env.step > self.step + self.cfg.control.plan_steps + 1:
+            # no honest server answers a step this agent has not shared yet: holding such
+            # outputs would let a server grow this table without bound
+            self.node.counters["future_output"] += 1
+            return
         if env.step < self.step:
             self.node.counters["late_output"] += 1  # the step is flown already
             if env.step <= self.step - self.cfg.control.plan_steps:

@@ -104,6 +104,7 @@ class Node:
         return {
             **{f"rejected_{k}": v for k, v in self.endpoint.rejected.items()},
             **dict(self.counters),
+            **({"dropped_backlog": self.transport.dropped} if self.transport.dropped else {}),
             **{f"injected_{k}": v for k, v in injected.items()},
         }
 

@@ -26,6 +26,10 @@ import zenoh
 from protocol.faults import FaultInjector
 from services.config import NetworkConfig
 
+#: Bytes of received samples one subscription may hold for the loop (a setup round's
+#: messages from 13 servers are ~40 MB at most).
+BACKLOG_BYTES = 256 * 1024 * 1024
+
 Handler = Callable[[str, bytes], None]
 LivenessHandler = Callable[[str, bool], None]
 
@@ -97,8 +101,10 @@ class Transport:
         *,
         faults: FaultInjector | None = None,
         epoch_unix_s: float | None = None,
+        backlog_bytes: int = BACKLOG_BYTES,
     ) -> None:
         self._loop = loop
+        self._backlog_bytes = backlog_bytes
         self._session = zenoh.open(zenoh_config(net))
         self._publishers: dict[str, Any] = {}
         self._keep: list[Any] = []  # subscribers and tokens live as long as the transport
@@ -107,6 +113,7 @@ class Transport:
         self._closed = False
         self.bytes_sent = 0
         self.messages_sent = 0
+        self.dropped = 0  # samples refused because their subscription's backlog was full
 
     def fault_time_s(self) -> float:
         """Seconds on the fault clock."""
@@ -140,11 +147,29 @@ class Transport:
         self.messages_sent += 1
 
     def subscribe(self, key_expr: str, handler: Handler) -> None:
-        """Call ``handler(key, payload)`` on the loop for every sample matching ``key_expr``."""
+        """Call ``handler(key, payload)`` on the loop for every sample matching ``key_expr``.
+
+        Samples waiting for the loop are bounded (``backlog_bytes`` per subscription):
+        past it they are dropped and counted in :attr:`dropped`, so a flood (anyone on the
+        router may publish) cannot grow this process's memory faster than it reads.
+        """
         deliver = handler if self.faults is None else self._faulty(handler, self.faults)
+        backlog = [0]
+        lock = threading.Lock()
+
+        def release(key: str, data: bytes) -> None:
+            with lock:
+                backlog[0] -= len(data)
+            deliver(key, data)
 
         def on_sample(sample: Any) -> None:
-            self._hand_over(deliver, str(sample.key_expr), sample.payload.to_bytes())
+            data = sample.payload.to_bytes()
+            with lock:
+                if backlog[0] + len(data) > self._backlog_bytes:
+                    self.dropped += 1
+                    return
+                backlog[0] += len(data)
+            self._hand_over(release, str(sample.key_expr), data)
 
         self._keep.append(self._session.declare_subscriber(key_expr, on_sample))
 

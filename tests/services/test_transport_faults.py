@@ -203,3 +203,40 @@ def test_the_matcher_agrees_with_zenoh() -> None:
         assert key_matches(pattern, key) is expr.includes(zenoh.KeyExpr(key)), (pattern, key)
         checked += 1
     assert checked > 1000
+
+
+def test_a_flood_while_the_loop_is_busy_is_bounded_and_counted() -> None:
+    """Anyone on the router may publish: 40 samples of 1 MiB arrive while the receiver's
+    loop is blocked. What waits for the loop stays within the subscription's 8 MiB backlog;
+    the rest is dropped and counted, and the loop gets the samples that fit once it runs."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = Router(router_config([endpoint]))
+
+    async def go() -> None:
+        sender = transport(endpoint)
+        net = NetworkConfig(mode="client", connect=(endpoint,))
+        receiver = Transport(net, asyncio.get_running_loop(), backlog_bytes=8 * 2**20)
+        inbox = Inbox()
+        receiver.subscribe("swarmshare/test/**", inbox)
+        try:
+            await link_up(sender, inbox)
+            blob = bytes(2**20)
+            for _ in range(40):  # round keys block rather than drop under congestion
+                sender.put(FAULTED, blob)
+            time.sleep(3.0)  # the loop is busy: nothing is handed over meanwhile
+            sender.put(PROBE, b"after")
+            await inbox.until(
+                lambda: b"after" in inbox.on(PROBE) or receiver.dropped > 0, "the flood"
+            )
+            await asyncio.sleep(0.5)
+            delivered = len(inbox.on(FAULTED))
+            assert receiver.dropped > 0
+            assert delivered <= 8 and delivered + receiver.dropped >= 40 - 1
+        finally:
+            sender.close()
+            receiver.close()
+
+    try:
+        asyncio.run(go())
+    finally:
+        router.close()
