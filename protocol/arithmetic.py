@@ -39,7 +39,7 @@ from protocol.exact import (
 )
 from protocol.rng import GaussianSource
 from protocol.rounds import Exchange, Received
-from protocol.sharing import Scheme, robust_reconstruct, share
+from protocol.sharing import Scheme, reconstruct, share
 
 FloatArray = NDArray[np.float64]
 
@@ -141,24 +141,32 @@ def open_values(
 ) -> Generator[Exchange, Received, dict[str, FloatArray]]:
     """Reveal shared values to every server, correcting wrong shares (one round).
 
-    Each server broadcasts its shares; the value is decoded robustly from all that arrived,
-    which is at least one share more than the degree needs, so that a wrong one is always
-    seen (a single server, as in the dry run that counts triples, has nothing to spare).
-    Servers named wrong are excluded and added to ``ctx.flagged``.
+    Each server broadcasts its shares; the value is decoded from all that arrived, which is
+    at least one share more than the degree needs, checked at :data:`ROUNDED` (the shares
+    carry float64 rounding) with wrong ones corrected and named (``ctx.flagged``). A single
+    server, as in the dry run that counts triples, has nothing to check with.
+
+    Raises
+    ------
+    SchemeError
+        If the openings cannot be decoded (too many wrong shares).
     """
     deg = ctx.t if degree is None else degree
     received = yield Exchange(broadcast(ctx, shares), quorum=min(deg + 2, ctx.scheme.n))
     parties = tuple(sorted(received))
     opened = {}
     for name in shares:
-        decoded = robust_reconstruct(
-            np.stack([np.asarray(received[p][name]) for p in parties]),
-            ctx.scheme,
-            parties,
-            degree=deg,
-        )
+        values = np.stack([np.asarray(received[p][name], dtype=np.float64) for p in parties])
+        flat = values.reshape(len(parties), -1)
+        if len(parties) == ctx.scheme.n == deg + 1:
+            opened[name] = reconstruct(values, ctx.scheme, parties, degree=deg)
+            continue
+        try:
+            decoded = decode(flat, None, ctx.scheme, parties, degree=deg, bound=ROUNDED)
+        except ReconstructionError as error:
+            raise SchemeError(f"the opening of {name!r} cannot be decoded: {error}") from error
         ctx.flagged.update(decoded.wrong)
-        opened[name] = decoded.value
+        opened[name] = decoded.value.reshape(values.shape[1:])
     return opened
 
 

@@ -23,10 +23,11 @@ from rich.console import Console
 
 from protocol.arithmetic import Context, Noise, generate_triples, inverse_spd, multiply
 from protocol.control import Formation, lqr_control
+from protocol.decoding import ROUNDED, decode
 from protocol.errors import SwarmshareError
 from protocol.rng import ChaChaGaussian, SeededGaussian
 from protocol.rounds import Exchange, Machine, Received
-from protocol.sharing import Scheme, default_points, reconstruct, robust_reconstruct, share
+from protocol.sharing import Scheme, default_points, reconstruct, share
 from protocol.simulation import Bus, EncryptedLQR, Settings
 from services.config import NetworkConfig, load_config
 from services.transport import sample_cost
@@ -59,11 +60,11 @@ def _sharing(scheme: Scheme) -> dict[str, Any]:
     return {
         "share_24_chacha": _timed(lambda: share(secret, scheme, rng, sigma=1000.0), repeat=200),
         "reconstruct_24": _timed(lambda: reconstruct(shares, scheme, parties), repeat=200),
-        "robust_reconstruct_24_clean": _timed(
-            lambda: robust_reconstruct(shares, scheme, parties), repeat=200
+        "decode_24_clean": _timed(
+            lambda: decode(shares, None, scheme, parties, degree=T, bound=ROUNDED), repeat=200
         ),
-        "robust_reconstruct_24_4_wrong": _timed(
-            lambda: robust_reconstruct(wrong, scheme, parties), repeat=20
+        "decode_24_4_wrong": _timed(
+            lambda: decode(wrong, None, scheme, parties, degree=T, bound=ROUNDED), repeat=3
         ),
     }
 

@@ -9,9 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from protocol.decoding import ROUNDED, decode
 from protocol.errors import ReconstructionError, SchemeError
 from protocol.rng import SeededGaussian
-from protocol.sharing import Scheme, default_points, reconstruct, robust_reconstruct, share
+from protocol.sharing import Scheme, default_points, reconstruct, share
 
 RTOL = 1e-9
 
@@ -102,7 +103,9 @@ def test_threshold_out_of_range_is_rejected() -> None:
     kind=st.sampled_from(["random", "scaled", "offset"]),
 )
 @settings(max_examples=60, deadline=None)
-def test_robust_corrects_and_names_up_to_e_wrong_senders(seed: int, wrong: int, kind: str) -> None:
+def test_float_shares_decode_correcting_and_naming_up_to_e_wrong_senders(
+    seed: int, wrong: int, kind: str
+) -> None:
     scheme = Scheme(default_points(13), 4)  # e = (13 - 4 - 1) // 2 = 4
     gen = np.random.default_rng(seed)
     secret = gen.normal(0.0, 10.0, (3, 2))
@@ -110,12 +113,14 @@ def test_robust_corrects_and_names_up_to_e_wrong_senders(seed: int, wrong: int, 
     bad = sorted(gen.choice(13, size=wrong, replace=False).tolist())
     for j in bad:
         shares[j] = _corrupt(shares[j], kind, gen)
-    decoded = robust_reconstruct(shares, scheme, tuple(range(13)))
+    decoded = decode(
+        shares.reshape(13, -1), None, scheme, tuple(range(13)), degree=4, bound=ROUNDED
+    )
     assert decoded.wrong == tuple(bad)
-    np.testing.assert_allclose(decoded.value, secret, atol=1e-7)
+    np.testing.assert_allclose(decoded.value.reshape(secret.shape), secret, atol=1e-7)
 
 
-def test_robust_with_missing_shares_uses_what_arrived() -> None:
+def test_decoding_with_missing_shares_uses_what_arrived() -> None:
     scheme = Scheme(default_points(13), 4)
     secret = np.arange(6.0)
     shares = share(secret, scheme, SeededGaussian(3), sigma=1000.0)
@@ -123,7 +128,7 @@ def test_robust_with_missing_shares_uses_what_arrived() -> None:
     received = shares[list(parties)].copy()
     received[1] += 50.0  # party 2
     received[6] -= 0.3  # party 9
-    decoded = robust_reconstruct(received, scheme, parties)
+    decoded = decode(received, None, scheme, parties, degree=4, bound=ROUNDED)
     assert decoded.wrong == (2, 9)
     np.testing.assert_allclose(decoded.value, secret, atol=1e-7)
 
@@ -138,7 +143,7 @@ def test_more_than_e_wrong_is_an_error_never_a_silent_value(seed: int, wrong: in
     for j in gen.choice(13, size=wrong, replace=False):
         shares[j] = _corrupt(shares[j], "random", gen)
     with pytest.raises(ReconstructionError, match="inconsistent"):
-        robust_reconstruct(shares, scheme, tuple(range(13)))
+        decode(shares, None, scheme, tuple(range(13)), degree=4, bound=ROUNDED)
 
 
 def _corrupt(share_j: np.ndarray, kind: str, gen: np.random.Generator) -> np.ndarray:
