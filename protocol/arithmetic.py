@@ -290,9 +290,6 @@ def deal_zero(
 #: hide below it is a shift of a product by up to ~6e-8 of its scale (degree 2t, 13
 #: servers) and ~1e-10 for the final degree-t re-sharing.
 RESHARE_TOLERANCE = 2.0**-44
-#: Combiners a re-sharing check can locate among the combiners (each costs two more of
-#: them and two more relations everybody broadcasts).
-LOCATED = 2
 
 
 @dataclass(frozen=True)
@@ -331,7 +328,7 @@ def share_magnitude(
 
 def combiners_of(ctx: Context, degree: int) -> frozenset[int]:
     """Who re-shares degree-``degree`` shares (see :func:`reshare_exact`)."""
-    wanted = min(len(ctx.available()), degree + 1 + 2 * LOCATED)
+    wanted = min(len(ctx.available()), degree + 1 + max(ctx.t, 1))
     return ctx.canonical(max(degree + 1, wanted))
 
 
@@ -344,8 +341,9 @@ def reshare_exact(
 ) -> Generator[Exchange, Received, dict[str, DoubleDouble]]:
     """Degree-``degree`` shares re-shared as degree-t shares, double-doubles (one round).
 
-    The ``degree + 1 + 2`` :data:`LOCATED` lowest-numbered available servers (or all of
-    them, if fewer) are the combiners: each re-shares its share with a fresh degree-t
+    The ``degree + 1 + t`` lowest-numbered available servers (or all of them, if fewer) are
+    the combiners (t relations: with fewer than there are liars, the liars could choose
+    their shifts so that the relations cancel): each re-shares its share with a fresh degree-t
     polynomial (a double-double, so nothing is rounded), and every server recombines the
     sub-shares with the exact least-squares weights at zero. The new shares lie on one
     degree-t polynomial to ~eps^2 of their size, however far from one the old shares were

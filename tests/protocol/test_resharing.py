@@ -135,3 +135,20 @@ def test_the_largest_shift_the_check_lets_through_stays_within_the_measured_boun
     assert len(lies) > 100  # every re-sharing of the recursion lied
     assert all(not c.flagged for c in lqr.contexts)
     assert controls_error(lqr, 2) < RESHARE_BOUND
+
+
+def test_two_lying_combiners_are_both_named() -> None:
+    """t relations per re-sharing (d + 1 + t combiners) locate up to t / 2 liars at once."""
+    lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult="reshare"), seed=6)
+    with (
+        lying_combiner(2, 100.0),
+        lying_combiner(7, 100.0),
+        pytest.raises(LocalError, match=r"\[2, 7\] re-shared"),
+    ):
+        lqr.compute_gains()
+    honest = [c for c in lqr.contexts if c.party not in (2, 7)]
+    assert all(c.flagged == {2, 7} for c in honest)
+    lqr.bus.down = frozenset({2, 7})
+    lqr.steps += 1
+    lqr.compute_gains()
+    assert controls_error(lqr, 3) < BUDGET
