@@ -1,4 +1,4 @@
-# swarmshare on one Docker host (SPEC §11): a Zenoh router, 13 servers and 6 agents, each its
+# swarmshare on one Docker host: a Zenoh router, 13 servers and 6 agents, each its
 # own container, talking only through the router. deploy/README.md explains it all.
 #
 #   docker compose up                   agents fly the built-in vehicles (profile "sim", the
@@ -36,7 +36,7 @@ x-node: &node
     retries: 3
     start_period: 30s
 
-# A crashed server restarts and rejoins (SPEC §6); a server exits only when told to.
+# A crashed server restarts and rejoins; a server exits only when told to.
 x-server: &server
   <<: *node
   restart: on-failure

@@ -4,7 +4,7 @@ Every function here runs inside one server: it holds that server's shares, does 
 linear algebra, and yields an :class:`~protocol.rounds.Exchange` whenever it needs the others.
 All servers run the same code, so the rounds line up by program counter.
 
-Multiplication of shared matrices, both protocols of SPEC §5:
+Multiplication of shared matrices, both protocols:
 
 * ``beaver``: a triple ``([A], [B], [C = AB])`` is consumed; ``D = X - A`` and ``E = Y - B``
   are opened in one round and ``[XY] = DE + D[B] + [A]E + [C]`` is local. The openings are

@@ -4,9 +4,9 @@ The joint system stacks N agents' 2-D double integrators, state ``x_i = (px, py,
 and input ``u_i = (ax, ay)``. The stage cost ``1/2 ||x - x_ref||_Q^2 + 1/2 ||u||_R^2`` couples
 the agents through the shape term ``w_s sum_(i,j) ||(p_i - p_j) - (r_i - r_j)||^2`` over
 neighbour pairs, which equals ``w_s e_p^T (L kron I_2) e_p`` for the tracking error e and the
-neighbour graph's Laplacian L (SPEC §4). Terminal weight ``P_f``.
+neighbour graph's Laplacian L. Terminal weight ``P_f``.
 
-Backward recursion (the paper's §3, with SPEC §14's corrections), for k = Np-1 .. 0::
+Backward recursion (the paper's §3, corrected), for k = Np-1 .. 0::
 
     M_k = R + B^T P_{k+1} B
     K_k = M_k^{-1} B^T P_{k+1} A
@@ -39,7 +39,7 @@ INPUT = 2  # ax, ay
 
 @dataclass(frozen=True)
 class Formation:
-    """Public description of the formation-control problem (SPEC §3).
+    """Public description of the formation-control problem.
 
     Attributes
     ----------

@@ -1,4 +1,4 @@
-"""Node keys, pairwise AEAD channels, broadcast signatures and replay windows (SPEC §6).
+"""Node keys, pairwise AEAD channels, broadcast signatures and replay windows.
 
 Every node (``"server-3"``, ``"agent-1"``) holds an X25519 key for confidentiality and an
 Ed25519 key for broadcast signatures; the public halves of all nodes form the :class:`Roster`

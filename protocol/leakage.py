@@ -1,4 +1,4 @@
-"""Leakage accounting for real-number sharing (SPEC §5).
+"""Leakage accounting for real-number sharing.
 
 Over the reals, t shares are not independent of the secret: a coalition T of t servers holds
 ``y = s 1 + V_T a`` with ``a ~ N(0, sigma^2 I)``, so its best estimate of s has noise variance
@@ -127,7 +127,7 @@ BEARING_LOG_RANGE = float(np.log(100.0))
 
 def alert_opening_bits(mask_log_std: float, openings: int = 1) -> float:
     """What an agent learns about one pair's distance from ``openings`` alert openings
-    ``rho (s - R^2)`` of (nearly) the same distance, beyond the sign (SPEC §7).
+    ``rho (s - R^2)`` of (nearly) the same distance, beyond the sign.
 
     ``ln|m| = ln rho + ln|s - R^2|`` with ``ln rho ~ N(0, L^2)``: a Gaussian channel with
     noise variance ``L^2`` per opening on a secret of prior variance ``range^2 / 12``
@@ -159,7 +159,7 @@ def mission_ledger(
     """What t colluding servers learn in a mission, secret by secret.
 
     - ``position`` / ``velocity``: one fresh state scalar, shared once per step (priors 100 m^2
-      and 4 m^2/s^2, SPEC §5); the state never enters a multiplication round.
+      and 4 m^2/s^2); the state never enters a multiplication round.
     - ``position_if_constant``: the worst case of the same position shared at every step
       (hovering): ``steps`` observations of one scalar accumulate.
     - ``model_entry`` (``model`` privacy): an entry of A, B, Q, R, P_f, shared once with noise

@@ -4,7 +4,7 @@ agents' local fallback controller (pure; everything here is known to every node)
 The centre c(t) follows a path from A to B with a trapezoidal speed profile (accelerate,
 cruise, brake) and then holds at B. Agent i's slot is the angle
 ``theta_i = theta0 + 2 pi i / N`` on a circle of radius R, so ``p_i_ref(t) = c(t) + R (cos,
-sin)(theta_i)`` and ``v_i_ref(t) = c'(t)`` (SPEC §3, §4).
+sin)(theta_i)`` and ``v_i_ref(t) = c'(t)``.
 """
 
 from __future__ import annotations

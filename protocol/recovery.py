@@ -1,4 +1,4 @@
-"""A restarted server gets its shares back from the others (SPEC §6: crash and rejoin).
+"""A restarted server gets its shares back from the others.
 
 A server that restarts has lost its shares of long-lived secrets (its share of the gain
 matrix, its shares of the current zero masks). Any set H of helpers that hold shares of a

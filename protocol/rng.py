@@ -1,6 +1,6 @@
 """Sources of Gaussian randomness for sharing polynomials and masks.
 
-Randomness that protects secrets comes from a CSPRNG (SPEC §5): :class:`ChaChaGaussian` turns a
+Randomness that protects secrets comes from a CSPRNG: :class:`ChaChaGaussian` turns a
 ChaCha20 keystream, keyed from OS entropy by the caller, into normal deviates. Tests inject
 :class:`SeededGaussian`, a seeded numpy generator, so every protocol run is reproducible. Both
 satisfy :class:`GaussianSource`, which is all the protocol code ever asks for.

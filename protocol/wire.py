@@ -1,6 +1,6 @@
 """Versioned msgpack codec for swarmshare messages, with strict validation.
 
-Two message kinds travel between nodes (SPEC §6):
+Two message kinds travel between nodes:
 
 - :class:`Envelope`, the routed outer message. Its header (every field but the body, see
   :func:`envelope_header`) is public and is the associated data of the AEAD or the signed

@@ -229,7 +229,7 @@ def dumps(result: dict[str, Any]) -> str:
     return json.dumps(result, indent=2, sort_keys=True)
 
 
-# -- missions with real processes (issue 7's figures) ---------------------------------------
+# -- missions with real processes -----------------------------------------------------------
 
 PAPER = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 #: Privacy / Riccati / multiplication combinations timed by :func:`latency`.

@@ -1,4 +1,4 @@
-"""The ``swarmshare`` command: one entry point, a subcommand per job (SPEC §10).
+"""The ``swarmshare`` command: one entry point, a subcommand per job.
 
 Only :func:`main` reads argv or the environment. A problem with the user's input (a bad
 flag, config value or file) is one clear line on stderr and exit code 2.

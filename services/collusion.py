@@ -1,5 +1,5 @@
 """``swarmshare bench collusion``: t colluding servers pool the input shares they received in a
-real run and estimate the agents' states; measured leakage next to the analytic bound (SPEC §5).
+real run and estimate the agents' states; measured leakage next to the analytic bound.
 
 Each setting flies a short mission with real processes (:func:`services.launcher.run`, speed
 "max") in which the worst coalition of t servers (:func:`protocol.leakage.worst_coalition`)
@@ -8,7 +8,7 @@ coalition's best linear unbiased estimate (:mod:`protocol.coalition`) of every s
 is compared with the agents' true states in ``nodes/agent-I.steps.jsonl``:
 
 - its measured noise variance against the analytic ``sigma^2 / gain``, and the information
-  that implies, ``1/2 log2(1 + tau^2 / v)`` at the SPEC's priors (positions 100 m²,
+  that implies, ``1/2 log2(1 + tau^2 / v)`` at the leakage budget's priors (positions 100 m²,
   velocities 4 m²/s²), against :func:`protocol.leakage.share_bits`;
 - the RMSE of the state estimate from the shares alone, from the public reference alone
   (agents share ``x - origin``, the origin being their public reference position, zero
@@ -50,7 +50,7 @@ DURATION_S: Final = 10.0
 PAPER: Final = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 #: Where ``swarmshare bench collusion`` leaves its run folders (one per setting).
 RUNS_DIR: Final = Path("runs") / "collusion"
-#: Priors of the SPEC's leakage budget (§5): variance per position / velocity scalar.
+#: Priors of the leakage budget: variance per position / velocity scalar.
 PRIORS: Final[Mapping[str, float]] = {"position": 100.0, "velocity": 4.0}
 #: Allowed deviation of a measured noise variance, in standard errors. The estimate's errors
 #: are zero-mean Gaussian (linear in the Gaussian coefficients), so with K of them
@@ -156,7 +156,7 @@ def summary(
     bound_var:
         The analytic noise variance of the worst coalition of t (the leakage bound's).
     prior:
-        Prior variance tau^2 of the secret in the SPEC's leakage budget, for the bits figure.
+        Prior variance tau^2 of the secret in the leakage budget, for the bits figure.
     """
     count = int(errors.size)
     measured = float(np.mean(errors**2))

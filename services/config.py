@@ -1,8 +1,8 @@
-"""Configuration: one TOML file into a tree of typed, frozen dataclasses (SPEC §10).
+"""Configuration: one TOML file into a tree of typed, frozen dataclasses.
 
 The file has one table per section (``[mission]``, ``[control]``, ``[protocol]``, ``[timing]``,
 ``[network]``, ``[files]``) whose keys are the field names of the matching dataclass. Every key
-is optional and defaults to the paper scenario (SPEC §3). Unknown keys, wrong types and values
+is optional and defaults to the paper scenario. Unknown keys, wrong types and values
 out of range raise :class:`~protocol.errors.ConfigError` naming the dotted key
 (``mission.agents``) and what is allowed.
 
@@ -104,7 +104,7 @@ PAPER_OBSTACLES: Final = (Obstacle((8.0, 5.0), 3.0), Obstacle((18.0, 7.0), 3.0))
 
 @dataclass(frozen=True)
 class MissionConfig:
-    """The scenario (SPEC §3).
+    """The scenario.
 
     Attributes
     ----------
@@ -175,7 +175,7 @@ class MissionConfig:
 
 @dataclass(frozen=True)
 class ControlConfig:
-    """Controller weights and the safety filter's limits (SPEC §3, §7); all > 0.
+    """Controller weights and the safety filter's limits; all > 0.
 
     Attributes
     ----------
@@ -188,7 +188,7 @@ class ControlConfig:
     min_separation_m:
         Minimum pairwise distance ``d_min``.
     separation:
-        Run the private separation test on shares (SPEC §7) and obey its bearings.
+        Run the private separation test on shares and obey its bearings.
     alert_radius_m:
         A pair is alerted when its predicted distance is below this, > ``min_separation_m``.
     lookahead_s:
@@ -236,7 +236,7 @@ class ControlConfig:
 
 @dataclass(frozen=True)
 class ProtocolConfig:
-    """Secret sharing and the secure protocol (SPEC §5).
+    """Secret sharing and the secure protocol.
 
     Attributes
     ----------
@@ -262,7 +262,7 @@ class ProtocolConfig:
     prediction_steps:
         Steps of reference trajectory published ahead, 0..600.
     separation_mask_log_std:
-        Std of the log of the separation test's secret positive masks, 0..10 (SPEC §7).
+        Std of the log of the separation test's secret positive masks, 0..10.
     """
 
     servers: int = 13
@@ -379,7 +379,7 @@ class FilesConfig:
 
 @dataclass(frozen=True)
 class FaultsConfig:
-    """Injected faults, for tests and measurements (``[faults]``, SPEC §12).
+    """Injected faults, for tests and measurements (``[faults]``).
 
     Attributes
     ----------
@@ -419,7 +419,7 @@ class FaultsConfig:
 
 @dataclass(frozen=True)
 class VehicleConfig:
-    """What the agents fly (``[vehicle]``, SPEC §8).
+    """What the agents fly (``[vehicle]``).
 
     Attributes
     ----------

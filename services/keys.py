@@ -1,4 +1,4 @@
-"""Node key provisioning (the ``swarmshare keygen`` backend) and loading keys back (SPEC §6).
+"""Node key provisioning (the ``swarmshare keygen`` backend) and loading keys back.
 
 :func:`keygen` fills one directory (created with mode 0700):
 

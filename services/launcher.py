@@ -87,7 +87,7 @@ class Children:
     def fatal(self) -> dict[str, int]:
         """Failed children the mission cannot go on without: agents and the router.
 
-        Servers may die: the others carry on while a quorum remains (SPEC §6).
+        Servers may die: the others carry on while a quorum remains.
         """
         return {n: c for n, c in self.failed().items() if not n.startswith("server-")}
 

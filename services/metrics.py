@@ -308,7 +308,7 @@ def processes(nodes: dict[str, dict[str, Any]], steps: int) -> dict[str, dict[st
 
 
 def disclosures(cfg: Config, steps: list[list[dict[str, Any]]]) -> dict[str, Any]:
-    """What the separation test told each agent on purpose (SPEC §7), and what its masked
+    """What the separation test told each agent on purpose, and what its masked
     openings leak to that agent about its partners' distances.
 
     Per agent: ``alert_openings`` (masked values ``rho (s - R^2)`` it opened: one per partner

@@ -1,6 +1,6 @@
 """``swarmshare bench mpyc``: the same encrypted finite-horizon LQR in MPyC and in swarmshare.
 
-The problem (issue 7): one agent's 2-D double integrator (4 states, 2 inputs, Ts = 0.1 s),
+The problem: one agent's 2-D double integrator (4 states, 2 inputs, Ts = 0.1 s),
 horizon 10, secret A, B, Q, R, P_f = Q and x, output u_0 = -K_0 x. The weights are
 :func:`~protocol.control.formation_model`'s for ``Formation(agents=1, shape_weight=0)``
 (Q = diag(10, 10, 0, 0), R = 0.1 I); the oracle is :func:`~protocol.control.lqr_control`

@@ -1,4 +1,4 @@
-"""Share recovery over Zenoh: a restarted server asks, the others answer (SPEC §6).
+"""Share recovery over Zenoh: a restarted server asks, the others answer.
 
 The math is :mod:`protocol.recovery`; this module carries it on the round topics. The
 requester r picks helpers H among the servers that announced themselves ready and sends each

@@ -1,4 +1,4 @@
-"""``swarmshare report``: the plots and ``report.html`` of a run folder (SPEC §9).
+"""``swarmshare report``: the plots and ``report.html`` of a run folder.
 
 Everything is rebuilt from what a run leaves behind: ``run.toml`` (the resolved config),
 ``run.json``, ``metrics.json``, ``trajectories.csv`` and the agents' per-step records
@@ -604,7 +604,7 @@ METRIC_INFO: dict[str, tuple[str, str]] = {
     "rounds_per_step": ("server-to-server rounds per step (mission, setup excluded)", ""),
     "bytes_per_step": ("bytes sent by all nodes per step (setup excluded)", "B"),
     "leakage_bits_per_scalar": ("what the worst t servers learn per secret scalar", "bit"),
-    "disclosures": ("what the separation test reveals on purpose, per agent (SPEC §7)", ""),
+    "disclosures": ("what the separation test reveals on purpose, per agent", ""),
     "faults": ("messages counted and dropped, by kind", ""),
     "servers_flagged": ("servers caught sending wrong shares", ""),
     "steps": ("control steps flown", ""),

@@ -1,9 +1,9 @@
-"""The agent's local safety filter (SPEC §7): the only module that imports osqp.
+"""The agent's local safety filter: the only module that imports osqp.
 
 Each step the agent solves a small QP over the next ``horizon`` accelerations: stay closest to
 the secure control, subject to the per-axis acceleration limit, the speed limit (a polygon
 inscribed in the speed circle) and the public obstacles' keep-out, linearised as half-planes
-facing the agent, over the prediction, and the separation bearings (SPEC §7): towards an
+facing the agent, over the prediction, and the separation bearings: towards an
 alerted partner the agent may not close in (it brakes its approach to a standstill), and it
 sidesteps to its right so two agents meeting head-on pass instead of blocking. It sheds
 approach speed at nearly the full acceleration limit, and where that cannot be met towards

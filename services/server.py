@@ -1,11 +1,11 @@
 """``swarmshare server --id J``: one computing server.
 
 It never sees a plaintext state. Each step it collects the agents' encrypted state shares,
-predicts silent agents in the share domain (SPEC §4: the agents' fallback closed loop is
-public and affine, so it runs on a share), computes every agent's
-output share locally from its share of the gain matrix, and sends each agent its share
-encrypted for that agent alone. Interactive work (the Riccati recursion on shares, Beaver
-triples, zero masks) runs as round programs of :mod:`protocol.rounds` over Zenoh.
+predicts silent agents in the share domain (the agents' fallback closed loop is public and
+affine, so it runs on a share), computes every agent's output share locally from its share
+of the gain matrix, and sends each agent its share encrypted for that agent alone.
+Interactive work (the Riccati recursion on shares, Beaver triples, zero masks) runs as round
+programs of :mod:`protocol.rounds` over Zenoh.
 
 A server that restarts into a running mission rejoins without a restart of the others: it
 gets its shares of the gains and of the current zero masks back from them

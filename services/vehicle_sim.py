@@ -1,4 +1,4 @@
-"""``swarmshare vehicle-sim``: a PX4-compatible MAVLink vehicle for machines without PX4 (SPEC §8).
+"""``swarmshare vehicle-sim``: a PX4-compatible MAVLink vehicle for machines without PX4.
 
 It speaks MAVLink 2 over UDP the way a PX4 SITL instance's offboard link does: instance ``i``
 is system ``1 + i``, component 1 (autopilot), and sends to ``127.0.0.1:14540 + i`` (MAVSDK

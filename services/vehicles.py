@@ -1,4 +1,4 @@
-"""Vehicles an agent can fly (SPEC §8): ``sim``, the built-in one, or ``mavsdk``
+"""Vehicles an agent can fly: ``sim``, the built-in one, or ``mavsdk``
 (:class:`services.px4.MavsdkVehicle`, PX4 or ``swarmshare vehicle-sim`` through MAVSDK).
 
 A vehicle takes an acceleration command for one sampling interval and reports its true

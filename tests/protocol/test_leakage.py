@@ -1,4 +1,5 @@
-"""Leakage accounting agrees with what t shares empirically reveal, and defaults meet §5."""
+"""Leakage accounting agrees with what t shares empirically reveal, and the defaults meet the
+leakage budget."""
 
 from __future__ import annotations
 

@@ -21,7 +21,7 @@ needs_mpyc = pytest.mark.skipif(
 
 #: MPyC's default SecFxp32 keeps 16 fractional bits (resolution 1.5e-5) through the recursion.
 MPYC_NMSE = 1e-5
-#: SPEC §5: reconstruction against plaintext.
+#: Reconstruction against plaintext.
 OUR_NMSE = 1e-12
 
 

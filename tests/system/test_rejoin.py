@@ -1,4 +1,4 @@
-"""Crash and rejoin (issue 5, SPEC §6): a server killed with SIGKILL mid-mission is started
+"""Crash and rejoin: a server killed with SIGKILL mid-mission is started
 again with the same command line and rejoins without a restart of the others; an agent
 killed and started again picks the mission up at the current step.
 
