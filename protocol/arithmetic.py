@@ -21,13 +21,13 @@ matrices, the sums are the triple's A and B, and C = AB is computed by degree re
 from __future__ import annotations
 
 from collections.abc import Generator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.decoding import EXACT, ROUNDED, decode, relation_values, relations
+from protocol.decoding import EXACT, ROUNDED, consistent, decode, relation_values, relations
 from protocol.errors import ReconstructionError, SchemeError
 from protocol.exact import (
     DoubleDouble,
@@ -287,14 +287,20 @@ def deal_zero(
 #: A combiner's re-shared value may be off the others' polynomial by this fraction of the
 #: public magnitude of the shares it re-shares (see :func:`share_magnitude`); honest float64
 #: rounding reaches 2^-49.6 of it (measured over a paper gain computation). What a liar can
-#: hide below it is a shift of a product by up to ~6e-8 of its scale (degree 2t, 13
-#: servers) and ~1e-10 for the final degree-t re-sharing.
+#: still hide below it is measured in the tests (``tests/protocol/test_resharing.py``).
 RESHARE_TOLERANCE = 2.0**-44
+
+
+#: Random combinations of each re-shared value's entries that its check opens.
+CHECK_COMBINATIONS = 4
+#: A combiner is named only if the others hold without it to this fraction of the tolerance
+#: (honest residuals stay below 1/48 of it).
+CLEAR_LIAR = 8.0
 
 
 @dataclass(frozen=True)
 class ReshareCheck:
-    """This server's part of checking one re-sharing, sent with the next round.
+    """This server's part of checking one re-sharing, carried by the next two rounds.
 
     Attributes
     ----------
@@ -306,12 +312,21 @@ class ReshareCheck:
         (float64 is ample: they are compared with :data:`RESHARE_TOLERANCE`).
     magnitudes:
         By name, the public magnitude of each combiner's share, ``(len(combiners),)``.
+    coin:
+        This server's share of the check's coin (the sum of the combiners' parts, dealt
+        with the sub-shares, so no combiner knew it when it re-shared).
+    combined, sizes:
+        Once the coin is open: this server's shares ``(r, c)`` of ``c`` random combinations
+        of the relations' entries, and each combiner's public magnitude in them ``(m, c)``.
     """
 
     combiners: tuple[int, ...]
     degree: int
     syndromes: dict[str, FloatArray]
     magnitudes: dict[str, FloatArray]
+    coin: FloatArray
+    combined: FloatArray | None = None
+    sizes: FloatArray | None = None
 
 
 def share_magnitude(
@@ -351,13 +366,16 @@ def reshare_exact(
 
     A combiner that re-shared a wrong value ``h + delta`` would shift the result for
     everyone, consistently. So with at least ``degree + 2`` combiners every re-sharing is
-    checked: each server forms its shares of the parity relations over the combiners'
-    values (:func:`protocol.decoding.relations`: zero for values on one polynomial) and
-    sends them with its next round (:func:`flush_checks` sends the last ones); the
-    relations are opened, and combiners whose values break them beyond
-    :data:`RESHARE_TOLERANCE` are located, named in ``ctx.flagged`` and the program fails
-    (the caller computes again without them). What the opened relations show is the honest
-    shares' rounding (~1e-15 of their size) and the lies.
+    checked, two rounds behind (:func:`flush_checks` ends a program with them): each server
+    forms its shares of the parity relations over the combiners' values
+    (:func:`protocol.decoding.relations`: zero for values on one polynomial). The combiners
+    deal a coin with their sub-shares; the next round opens it, and the one after opens
+    :data:`CHECK_COMBINATIONS` random combinations (seeded by the coin, so unknown to a
+    combiner when it chose its lie) of each relation's entries, instead of every entry.
+    Combiners whose values break them beyond :data:`RESHARE_TOLERANCE` (of their public
+    share size, combined the same way) are located, named in ``ctx.flagged`` and the program
+    fails (the caller computes again without them). What the opened combinations show is
+    the honest shares' rounding (~1e-15 of their size) and the lies.
 
     Parameters
     ----------
@@ -370,13 +388,15 @@ def reshare_exact(
     Raises
     ------
     SchemeError
-        A check of an earlier re-sharing failed (see :func:`verify_checks`).
+        A check of an earlier re-sharing failed (see :func:`_verify`).
     """
     n = ctx.scheme.n
     combiners = combiners_of(ctx, degree)
-    pending, ctx.checks = ctx.checks, []
-    outgoing: dict[int, dict[str, Any]] = {p: _check_arrays(pending) for p in range(n)}
-    if ctx.party in combiners:
+    pending = ctx.checks
+    outgoing: dict[int, dict[str, Any]] = {}
+    if ctx.party in combiners:  # only they are waited for, so only they send
+        outgoing = {p: _check_arrays(pending) for p in range(n)}
+        coin = share(COIN_STD * ctx.rng.normal((1,)), ctx.scheme, ctx.rng, sigma=COIN_STD)
         for name, (h_hi, h_lo) in shares.items():
             hi, lo = share_dd(
                 h_hi.reshape(-1),
@@ -387,116 +407,165 @@ def reshare_exact(
             )
             for p in range(n):
                 outgoing[p][name], outgoing[p][name + ".lo"] = hi[p], lo[p]
+        for p in range(n):
+            outgoing[p]["coinpart"] = coin[p]
     received = yield Exchange(outgoing, quorum=len(combiners), senders=combiners)
-    verify_checks(ctx, pending, received)
+    ctx.checks = _advance(ctx, pending, received)
     parties = tuple(sorted(combiners))
     weights = exact_zero_weights(ctx.scheme.points, parties, degree)
     out = {}
     syndromes = {}
     rel = relations(ctx.scheme.points, parties, degree)
     for name, (h_hi, _) in shares.items():
-        hi = np.stack([np.asarray(received[p][name]) for p in parties])
-        lo = np.stack([np.asarray(received[p][name + ".lo"]) for p in parties])
+        try:
+            hi = np.stack([np.asarray(received[p][name]) for p in parties])
+            lo = np.stack([np.asarray(received[p][name + ".lo"]) for p in parties])
+        except (KeyError, ValueError) as error:
+            raise SchemeError(f"a re-sharing of {name!r} is incomplete: {error!r}") from error
         v_hi, v_lo = combine_dd(weights, hi, lo)
         out[name] = (v_hi.reshape(h_hi.shape), v_lo.reshape(h_hi.shape))
         if rel.hi.shape[0]:
             syndromes[name] = relation_values(hi, lo, rel)
     if syndromes:
+        try:
+            coin_share = np.sum([np.asarray(received[p]["coinpart"]) for p in parties], axis=0)
+        except (KeyError, ValueError) as error:
+            raise SchemeError(f"a re-sharing lacks its coin: {error!r}") from error
         ctx.checks.append(
             ReshareCheck(
                 parties,
                 degree,
                 syndromes,
                 {name: share_magnitude(ctx, parties, degree, scales[name]) for name in syndromes},
+                coin_share,
             )
         )
     return out
 
 
 def flush_checks(ctx: Context) -> Generator[Exchange, Received, None]:
-    """Send and verify the checks of the last re-sharings (one round, none if there are
-    none): a program that re-shares ends with this.
+    """Finish the checks of the last re-sharings (two rounds, none if nothing is pending):
+    a program that re-shares ends with this.
 
     Raises
     ------
     SchemeError
-        See :func:`verify_checks`.
+        See :func:`_verify`.
     """
-    pending, ctx.checks = ctx.checks, []
-    if not pending:
-        return
-    senders = frozenset(pending[-1].combiners)
-    received = yield Exchange(
-        broadcast(ctx, _check_arrays(pending)), quorum=len(senders), senders=senders
-    )
-    verify_checks(ctx, pending, received)
+    while ctx.checks:
+        pending = ctx.checks
+        senders = frozenset(pending[-1].combiners)
+        arrays = _check_arrays(pending) if ctx.party in senders else None
+        received = yield Exchange(
+            {} if arrays is None else broadcast(ctx, arrays), quorum=len(senders), senders=senders
+        )
+        ctx.checks = _advance(ctx, pending, received)
 
 
 def _check_arrays(pending: list[ReshareCheck]) -> dict[str, Any]:
+    """What a round carries for the pending checks: a coin share, or combined relations."""
     arrays: dict[str, Any] = {}
     for k, check in enumerate(pending):
-        for name, values in check.syndromes.items():
-            arrays[f"check{k}.{name}"] = values.ravel()
+        if check.combined is None:
+            arrays[f"coin{k}"] = check.coin
+        else:
+            arrays[f"check{k}"] = check.combined.ravel()
     return arrays
 
 
-def verify_checks(ctx: Context, pending: list[ReshareCheck], received: Received) -> None:
-    """Open the parity relations of earlier re-sharings from everyone's shares of them and
-    locate combiners whose values break them.
+def _opened(ctx: Context, received: Received, name: str) -> FloatArray:
+    """A degree-t value opened from everyone's float64 shares of it, liars named."""
+    parties = tuple(sorted(received))
+    try:
+        values = np.stack([np.asarray(received[p][name], dtype=np.float64) for p in parties])
+        decoded = decode(values, None, ctx.scheme, parties, degree=ctx.t, bound=ROUNDED)
+    except (KeyError, ValueError, ReconstructionError) as error:
+        raise SchemeError(f"the re-sharing checks cannot be opened: {error!r}") from error
+    ctx.flagged.update(decoded.wrong)
+    return decoded.value
+
+
+def _advance(ctx: Context, pending: list[ReshareCheck], received: Received) -> list[ReshareCheck]:
+    """After a round that carried the pending checks' arrays: open the coins and combine,
+    or verify; returns the checks still pending."""
+    left = []
+    for k, check in enumerate(pending):
+        if check.combined is not None:
+            _verify(ctx, check, _opened(ctx, received, f"check{k}"))
+            continue
+        coin = _opened(ctx, received, f"coin{k}")
+        gen = np.random.default_rng(int(abs(round(float(coin[0])))))
+        combined, sizes = [], []
+        for name, values in check.syndromes.items():
+            rho = gen.standard_normal((CHECK_COMBINATIONS, values.shape[1]))
+            combined.append(values @ rho.T)
+            sizes.append(np.outer(check.magnitudes[name], np.linalg.norm(rho, axis=1)))
+        left.append(
+            replace(
+                check,
+                combined=np.concatenate(combined, axis=1),
+                sizes=np.concatenate(sizes, axis=1),
+            )
+        )
+    return left
+
+
+def _verify(ctx: Context, check: ReshareCheck, opened: FloatArray) -> None:
+    """Locate combiners whose values break the opened combinations of the relations.
 
     Raises
     ------
     SchemeError
-        If a combiner re-shared a wrong value (it is added to ``ctx.flagged``), or the
-        relations cannot be opened (a sub-sharing that is no sharing at all, or too many
-        wrong shares of the relations): the re-sharings' results cannot be trusted.
+        If a combiner re-shared a wrong value (it is added to ``ctx.flagged``), or more did
+        than can be located: the re-sharing's result cannot be trusted.
     """
-    t = ctx.t
-    parties = tuple(sorted(received))
-    for k, check in enumerate(pending):
-        combiners, degree = check.combiners, check.degree
-        rel = relations(ctx.scheme.points, combiners, degree)
-        rows = rel.hi.shape[0]
-        values, sizes = [], []
-        for name in check.syndromes:
-            try:
-                hi = np.stack([np.asarray(received[p][f"check{k}.{name}"]) for p in parties])
-                opened = decode(hi, None, ctx.scheme, parties, degree=t, bound=ROUNDED)
-            except (KeyError, ValueError, ReconstructionError) as error:
-                raise SchemeError(f"the re-sharing checks cannot be opened: {error}") from error
-            ctx.flagged.update(opened.wrong)
-            values.append(opened.value.reshape(rows, -1))
-            sizes.append(
-                np.broadcast_to(
-                    check.magnitudes[name][:, None], (len(combiners), values[-1].shape[1])
-                )
-            )
-        syndrome = np.concatenate(values, axis=1)  # (rows, K): relation r's value
-        # values that differ from the combiners' by a degree-``degree`` polynomial: zero on
-        # the base, and on combiner d + 1 + r what makes relation r hold
-        pivots = rel.hi[np.arange(rows), degree + 1 + np.arange(rows)]
-        shifted = np.zeros((len(combiners), syndrome.shape[1]))
-        shifted[degree + 1 :] = syndrome / pivots[:, None]
-        try:
-            located = decode(
-                shifted,
-                None,
-                ctx.scheme,
-                combiners,
-                degree=degree,
-                bound=RESHARE_TOLERANCE,
-                magnitude=np.concatenate(sizes, axis=1),
-            )
-        except ReconstructionError as error:
-            raise SchemeError(
-                f"more combiners among {list(combiners)} re-shared wrong values than can be "
-                f"located: {error}"
-            ) from error
-        if located.wrong:
-            ctx.flagged.update(located.wrong)
-            raise SchemeError(
-                f"servers {list(located.wrong)} re-shared values off the others' polynomial"
-            )
+    combiners, degree = check.combiners, check.degree
+    assert check.sizes is not None
+    rel = relations(ctx.scheme.points, combiners, degree)
+    rows = rel.hi.shape[0]
+    syndrome = opened.reshape(rows, -1)  # (rows, K): relation r's combined values
+    # values that differ from the combiners' by a degree-``degree`` polynomial: zero on the
+    # base, and on combiner d + 1 + r what makes relation r hold
+    pivots = rel.hi[np.arange(rows), degree + 1 + np.arange(rows)]
+    shifted = np.zeros((len(combiners), syndrome.shape[1]))
+    shifted[degree + 1 :] = syndrome / pivots[:, None]
+    try:
+        located = decode(
+            shifted,
+            None,
+            ctx.scheme,
+            combiners,
+            degree=degree,
+            bound=RESHARE_TOLERANCE,
+            magnitude=check.sizes,
+        )
+    except ReconstructionError as error:
+        raise SchemeError(
+            f"more combiners among {list(combiners)} re-shared wrong values than can be "
+            f"located: {error}"
+        ) from error
+    if not located.wrong:
+        return
+    # Name only a clear liar: without it the rest must hold well inside the tolerance. A lie
+    # near the tolerance could otherwise be pinned on an honest combiner whose relations
+    # happen to weigh it less; such a check fails without naming anybody.
+    keep = [k for k, c in enumerate(combiners) if c not in located.wrong]
+    kept = tuple(combiners[k] for k in keep)
+    if not consistent(
+        shifted[keep],
+        None,
+        ctx.scheme,
+        kept,
+        degree,
+        RESHARE_TOLERANCE / CLEAR_LIAR,
+        check.sizes[keep],
+    ):
+        raise SchemeError(
+            f"a re-sharing among {list(combiners)} is off the combiners' polynomial, but no "
+            "combiner can be told apart"
+        )
+    ctx.flagged.update(located.wrong)
+    raise SchemeError(f"servers {list(located.wrong)} re-shared values off the others' polynomial")
 
 
 def reshare_many(
@@ -574,6 +643,7 @@ def generate_triples(
     at least one dealer is outside it.
     """
     t = ctx.t
+    ctx.checks = []  # a failed program's checks are no longer anybody's
     dealers = ctx.dealers()
     unit = 1.0 / np.sqrt(t + 1)
     outgoing: dict[int, dict[str, FloatArray]] = {p: {} for p in range(ctx.scheme.n)}

@@ -495,6 +495,7 @@ def secure_plan_gains(
     products with the state shares lie on one polynomial to ~eps^2: the check is then as
     tight as with a public gain.
     """
+    ctx.checks = []  # a failed program's checks are no longer anybody's
     gain = yield from secure_gains(ctx, protocol, model, horizon, scales)
     plan = yield from secure_plan(ctx, protocol, model, gain, steps, scales)
     exact = yield from reshare_exact(

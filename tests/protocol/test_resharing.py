@@ -5,12 +5,13 @@ A combiner of a degree reduction (or of the final exact re-sharing of the gain) 
 re-shares ``h + delta`` instead of its share ``h`` would move the product for everyone,
 consistently: no agent could see it. The attacker here does exactly that, in every
 re-sharing of a whole gain computation: once far past the tolerance (it must be named, and
-the computation done again without it is exact), and once at 0.9 of the largest shift the
-check accepts, from the combiner whose shift moves the product most, with the same sign in
-every re-sharing (the strongest undetected lie found). The recursion runs in float64, so
-the check cannot be tighter than its rounding: that lie moves the controls by ~1e-5 m/s^2,
-ten times the accuracy budget (unchecked, a lie had no bound at all). Closing that gap needs
-the recursion's shares exact too.
+the computation done again without it is exact), and once as the strongest lie found that
+passes: a quarter of the largest shift each entry's relations would accept, from the
+combiner whose shift moves the product most, the same sign in every re-sharing (half of it
+is caught: the check opens random combinations of the entries, where a coherent lie adds
+up). The recursion runs in float64, so the check cannot be tighter than its rounding: that
+lie moves the controls by ~3e-6 m/s^2, three times the accuracy budget (unchecked, a lie
+had no bound at all). Closing that gap needs the recursion's shares exact too.
 """
 
 from __future__ import annotations
@@ -33,8 +34,8 @@ from protocol.simulation import EncryptedLQR, Settings
 
 PAPER = Formation(agents=6, dt_s=0.1, horizon=10, position_weight=10.0, effort_weight=0.1)
 BUDGET = 1e-6
-#: What the strongest undetected re-sharing lie moves a control by (m/s^2): 1.04e-5 found.
-RESHARE_BOUND = 3e-5
+#: What the strongest undetected re-sharing lie moves a control by (m/s^2): 2.9e-6 found.
+RESHARE_BOUND = 1e-5
 
 
 def largest_hidden_shift(ctx: Context, combiners: tuple[int, ...], degree: int, liar: int) -> float:
@@ -126,11 +127,11 @@ def test_the_largest_shift_the_check_lets_through_stays_within_the_measured_boun
     lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult="reshare"), seed=4)
     ctx = lqr.contexts[0]
     liar = strongest_liar(ctx, tuple(sorted(combiners_of(ctx, 2 * ctx.t))), 2 * ctx.t)
-    with lying_combiner(liar, 0.9) as lies:
+    with lying_combiner(liar, 0.25) as lies:
         try:
             lqr.compute_gains()
-        except LocalError:  # honest rounding pushed a relation past: caught and named
-            assert all(c.flagged == {liar} for c in lqr.contexts if c.party != liar)
+        except LocalError:  # honest rounding pushed it past: caught, and nobody else named
+            assert all(c.flagged <= {liar} for c in lqr.contexts if c.party != liar)
             return
     assert len(lies) > 100  # every re-sharing of the recursion lied
     assert all(not c.flagged for c in lqr.contexts)
