@@ -290,7 +290,12 @@ class Server:
             self.gain_share = await self.setup_gains()
         elif self.cfg.protocol.mult == "beaver":
             self.triple_batches[0] = self.node.loop.create_task(self._make_triples(0, True))
-        await self.ensure_masks(0, setup=True)
+        try:
+            await self.ensure_masks(0, setup=True)
+        except SwarmshareError as error:
+            if self.j not in self.cfg.faults.byzantine:
+                raise
+            self.node.log("byzantine_without_masks", error=str(error))  # it serves anyway
 
     # -- rejoining -----------------------------------------------------------------------
 
@@ -552,7 +557,7 @@ class Server:
         The live view that picks canonical sets is frozen for the whole computation, so a
         liveliness change noticed at slightly different moments cannot split the servers.
         """
-        self.ctx.live = frozenset(self.live_servers) - self.triple_ctx.flagged
+        self.ctx.live = frozenset(self.live_servers) - self.liars()
         model = self.joint_model()
         if self.cfg.protocol.mult == "beaver":
             batch = self.triple_batches.pop(step, None)
@@ -597,11 +602,22 @@ class Server:
             try:
                 return await self.compute_gains(attempt, setup=True)
             except SwarmshareError as error:
+                if self.j in self.cfg.faults.byzantine:
+                    # a Byzantine test server keeps lying: with zero gain shares, tampered
+                    # like any other output, rather than stopping
+                    self.node.log("byzantine_without_gains", error=str(error))
+                    zeros = np.zeros(self.item_shape("gain"))
+                    return zeros, zeros.copy()
                 named = self.liars() - caught
                 if not named or attempt == attempts - 1:
                     raise
                 self.node.log("gains_again", named=sorted(named), error=str(error))
         raise AssertionError("unreachable")
+
+    def byzantine_mask(self) -> DoubleDouble:
+        """What a Byzantine test server adds when it has no zero mask: nothing."""
+        width = INPUT * self.agents * self.formation.plan_steps
+        return np.zeros(width), np.zeros(width)
 
     def liars(self) -> set[int]:
         """Servers this one caught sending a wrong value, in any program."""
@@ -612,7 +628,7 @@ class Server:
         shapes = gain_triple_shapes(self.formation, self.settings.noise, self.scales)
         triples: list[Triple] = []
         for k, chunk in enumerate(_chunks(shapes, TRIPLE_CHUNK_BYTES)):
-            self.triple_ctx.live = frozenset(self.live_servers) - self.ctx.flagged
+            self.triple_ctx.live = frozenset(self.live_servers) - self.liars()
             program = generate_triples(self.triple_ctx, chunk)
             triples.extend(
                 await self.run_program("triples", batch * 1000 + k, program, setup=setup)
@@ -654,7 +670,7 @@ class Server:
         return hi[step % MASK_BLOCK], lo[step % MASK_BLOCK]
 
     async def _deal_masks(self, block: int, setup: bool) -> DoubleDouble:
-        self.mask_ctx.live = frozenset(self.live_servers)
+        self.mask_ctx.live = frozenset(self.live_servers) - self.liars()
         degree = 2 * self.cfg.protocol.threshold
         scale = zero_mask_scale(self.settings, self.scales)
         width = INPUT * self.agents * self.formation.plan_steps
@@ -803,6 +819,8 @@ class Server:
                 # takes seconds anyway: its rounds wait like setup rounds
                 self.gain_share = await self.compute_gains(step, setup=True)
             mask = await self.step_mask(step)
+            if mask is None and self.j in self.cfg.faults.byzantine:
+                mask = self.byzantine_mask()  # a Byzantine test server answers regardless
             if mask is None:  # never an output without its mask
                 self.node.counters["steps_without_mask"] += 1
                 return True
