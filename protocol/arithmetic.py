@@ -181,6 +181,17 @@ COIN_STD = 1e9
 ZERO_TOLERANCE = 2.0**-80
 
 
+def coin_part(ctx: Context) -> FloatArray:
+    """Shares (n, 1) of this dealer's random part of a coin; the dealers' parts sum to it."""
+    return share(COIN_STD * ctx.rng.normal((1,)), ctx.scheme, ctx.rng, sigma=COIN_STD)
+
+
+def coin_generator(coin: FloatArray) -> np.random.Generator:
+    """The public generator an opened coin seeds (rounded, so servers whose openings
+    differ in the last bits agree)."""
+    return np.random.default_rng(int(abs(round(float(coin[0])))))
+
+
 def deal_zero(
     ctx: Context, shape: tuple[int, ...], *, degree: int, scale: float
 ) -> Generator[Exchange, Received, DoubleDouble]:
@@ -223,7 +234,7 @@ def deal_zero(
         k_hi, k_lo = share_dd(
             np.zeros(ZERO_CHECKS), ctx.scheme, ctx.rng, sigma=blind, degree=degree
         )
-        coin = share(COIN_STD * ctx.rng.normal((1,)), ctx.scheme, ctx.rng, sigma=COIN_STD)
+        coin = coin_part(ctx)
         outgoing = {
             p: {
                 "z": z_hi[p].reshape(shape),
@@ -249,9 +260,7 @@ def deal_zero(
             raise SchemeError(f"server {d}'s zero-mask deal lacks {sorted(missing)}")
     coin_share = np.sum([np.asarray(dealt[d]["coin"]) for d in order], axis=0)
     opened = yield from open_values(ctx, {"coin": coin_share})
-    rho = np.random.default_rng(int(abs(round(float(opened["coin"][0]))))).standard_normal(
-        (ZERO_CHECKS, size)
-    )
+    rho = coin_generator(opened["coin"]).standard_normal((ZERO_CHECKS, size))
     checks: dict[str, FloatArray] = {}
     for d in order:
         z_hi, z_lo = (np.asarray(dealt[d][k]).reshape(-1) for k in ("z", "z.lo"))
@@ -396,7 +405,7 @@ def reshare_exact(
     outgoing: dict[int, dict[str, Any]] = {}
     if ctx.party in combiners:  # only they are waited for, so only they send
         outgoing = {p: _check_arrays(pending) for p in range(n)}
-        coin = share(COIN_STD * ctx.rng.normal((1,)), ctx.scheme, ctx.rng, sigma=COIN_STD)
+        coin = coin_part(ctx)
         for name, (h_hi, h_lo) in shares.items():
             hi, lo = share_dd(
                 h_hi.reshape(-1),
@@ -494,7 +503,7 @@ def _advance(ctx: Context, pending: list[ReshareCheck], received: Received) -> l
             _verify(ctx, check, _opened(ctx, received, f"check{k}"))
             continue
         coin = _opened(ctx, received, f"coin{k}")
-        gen = np.random.default_rng(int(abs(round(float(coin[0])))))
+        gen = coin_generator(coin)
         combined, sizes = [], []
         for name, values in check.syndromes.items():
             rho = gen.standard_normal((CHECK_COMBINATIONS, values.shape[1]))

@@ -242,6 +242,12 @@ class PairShares:
     bearing: FloatArray
     bearing_lo: FloatArray
 
+    @classmethod
+    def zeros(cls, agents: int, taus: int) -> PairShares:
+        """Shares of nothing: what a server sends for an agent it has no outputs for."""
+        m, bearing = np.zeros((agents, taus)), np.zeros((agents, 2))
+        return cls(m, m.copy(), bearing, bearing.copy())
+
 
 def server_outputs(
     sep: Separation,
@@ -274,24 +280,22 @@ def server_outputs(
     present = np.zeros(n, dtype=bool)
     present[list(parts)] = True
 
-    # every contribution as [i, j, ...]: partner j's arrays about agent i, zeros if absent
-    def about(name: str) -> DoubleDouble:
+    def stacked(name: str) -> DoubleDouble:  # every agent's array, [j, ...], zeros if absent
         hi, lo = (
             np.stack(
                 [np.asarray(parts[j][k]) if present[j] else np.zeros(shapes[k]) for j in range(n)]
-            ).swapaxes(0, 1)
+            )
             for k in (name, name + "_lo")
         )
         return hi, lo
 
+    def about(name: str) -> DoubleDouble:  # [i, j, ...]: partner j's arrays about agent i
+        hi, lo = stacked(name)
+        return hi.swapaxes(0, 1), lo.swapaxes(0, 1)
+
     def own(name: str) -> DoubleDouble:  # agent i's array, as [i, 1, ...]
-        hi, lo = (
-            np.stack(
-                [np.asarray(parts[i][k]) if present[i] else np.zeros(shapes[k]) for i in range(n)]
-            )[:, None]
-            for k in (name, name + "_lo")
-        )
-        return hi, lo
+        hi, lo = stacked(name)
+        return hi[:, None], lo[:, None]
 
     q_hi, q_lo = sep.predicted_shares(*states, origins, anchor_m)  # (N, T, 2)
     rho_q = about("rho_q")  # (i, j, T, 2)

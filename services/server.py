@@ -293,7 +293,7 @@ class Server:
         try:
             await self.ensure_masks(0, setup=True)
         except SwarmshareError as error:
-            if self.j not in self.cfg.faults.byzantine:
+            if not self.byzantine:
                 raise
             self.node.log("byzantine_without_masks", error=str(error))  # it serves anyway
 
@@ -440,10 +440,14 @@ class Server:
         except SwarmshareError as error:
             return f"masks of block {block} failed: {error}"
 
+    @property
+    def byzantine(self) -> bool:
+        """Whether this server is a Byzantine test server (``faults.byzantine``)."""
+        return self.j in self.cfg.faults.byzantine
+
     def tampering(self, where: str) -> bool:
         """Whether this server is a Byzantine test server tampering with ``where``."""
-        faults = self.cfg.faults
-        return self.j in faults.byzantine and where in faults.byzantine_in
+        return self.byzantine and where in self.cfg.faults.byzantine_in
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         """Track which servers are up (signed tokens only); rounds stop waiting for the
@@ -602,7 +606,7 @@ class Server:
             try:
                 return await self.compute_gains(attempt, setup=True)
             except SwarmshareError as error:
-                if self.j in self.cfg.faults.byzantine:
+                if self.byzantine:
                     # a Byzantine test server keeps lying: with zero gain shares, tampered
                     # like any other output, rather than stopping
                     self.node.log("byzantine_without_gains", error=str(error))
@@ -616,7 +620,7 @@ class Server:
 
     def byzantine_mask(self) -> DoubleDouble:
         """What a Byzantine test server adds when it has no zero mask: nothing."""
-        width = INPUT * self.agents * self.formation.plan_steps
+        _, width = self.item_shape("zero.0")
         return np.zeros(width), np.zeros(width)
 
     def liars(self) -> set[int]:
@@ -673,7 +677,7 @@ class Server:
         self.mask_ctx.live = frozenset(self.live_servers) - self.liars()
         degree = 2 * self.cfg.protocol.threshold
         scale = zero_mask_scale(self.settings, self.scales)
-        width = INPUT * self.agents * self.formation.plan_steps
+        _, width = self.item_shape(f"zero.{block}")
         program = deal_zero(self.mask_ctx, (MASK_BLOCK, width), degree=degree, scale=scale)
         masks: DoubleDouble = await self.run_program(
             "zero", block, program, setup=setup, timeout_s=MASK_ROUND_TIMEOUT_S
@@ -819,7 +823,7 @@ class Server:
                 # takes seconds anyway: its rounds wait like setup rounds
                 self.gain_share = await self.compute_gains(step, setup=True)
             mask = await self.step_mask(step)
-            if mask is None and self.j in self.cfg.faults.byzantine:
+            if mask is None and self.byzantine:
                 mask = self.byzantine_mask()  # a Byzantine test server answers regardless
             if mask is None:  # never an output without its mask
                 self.node.counters["steps_without_mask"] += 1
@@ -984,7 +988,7 @@ def step_outputs(
         pairs = outputs.get(i)
         out["sep_valid"] = valid
         if pairs is None:
-            pairs = PairShares(*(np.zeros((n, k)) for k in (separation.taus,) * 2 + (2,) * 2))
+            pairs = PairShares.zeros(n, separation.taus)
         out["sep_m"], out["sep_m_lo"] = pairs.m, pairs.m_lo
         out["sep_b"], out["sep_b_lo"] = pairs.bearing, pairs.bearing_lo
     return arrays
