@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from collections import defaultdict
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -253,8 +253,9 @@ class Pilot:
         if sep is None:
             return None
         # Which partners the test covers is decided by the most servers: one server's
-        # dissenting ``sep_valid`` can neither switch the test off nor change its scope, and
-        # names that server.
+        # dissenting ``sep_valid`` can neither switch the test off nor change its scope. A
+        # dissenter is left out, not named: an honest server that missed a partner's late
+        # input dissents too.
         by_valid: dict[bytes, list[int]] = defaultdict(list)
         for p, a in answers.items():
             if a.pairs is not None and a.valid is not None:
@@ -265,7 +266,6 @@ class Pilot:
         if len(servers) < quorum(self.scheme):
             return None
         valid = np.frombuffer(agreed, dtype=bool).copy()
-        dissenting = {p for members in by_valid.values() for p in members} - set(servers)
         try:
             reading = read(
                 sep,
@@ -279,8 +279,7 @@ class Pilot:
             return None
         self.alerts[:] = reading.alerts
         self.wrong_servers.update(reading.wrong)
-        self.wrong_servers.update(dissenting)
-        return replace(reading, wrong=tuple(sorted({*reading.wrong, *dissenting})))
+        return reading
 
     def safe(self, x: FloatArray, decision: Decision) -> Filtered:
         """The safety filter's acceleration for the decided control and bearings."""

@@ -186,10 +186,11 @@ def _separation_answers(cfg: Config, step: int, states: np.ndarray) -> dict[int,
     return out
 
 
-def test_one_dissenting_sep_valid_cannot_switch_the_test_off_and_is_named() -> None:
+def test_one_dissenting_sep_valid_cannot_switch_the_test_off_and_is_left_out() -> None:
     """Agent 1 is 0.85 m from agent 0 (alert radius 1.5 m). One server claims agent 1 did
-    not take part (a ``sep_valid`` unlike the others'): the majority's scope stands, the
-    alert is raised, and that server is named."""
+    not take part (a ``sep_valid`` unlike the others'): the majority's scope stands and the
+    alert is raised. That server is left out but not named: an honest server that missed
+    agent 1's input in time says the same."""
     cfg = load_config(PAPER, {"protocol.privacy": "state"})
     states = _states(cfg, STEP)
     states[1, :2] = states[0, :2] + np.array([0.85, 0.0])
@@ -203,7 +204,7 @@ def test_one_dissenting_sep_valid_cannot_switch_the_test_off_and_is_named() -> N
     pilot.inputs(STEP, states[0])
     reading = pilot.read_separation(answers)
     assert reading is not None and bool(reading.alerts[1])
-    assert 5 in reading.wrong and 5 in pilot.wrong_servers
+    assert 5 not in reading.wrong and not pilot.wrong_servers
     # with the dissenter alone the majority still reads the test; with exactly 2t + 1
     # agreeing answers there is no share to spare, and nothing is read
     few = {j: answers[j] for j in range(2 * cfg.protocol.threshold + 1)}
