@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo static check test fuzz bench clean
+.PHONY: demo static check test compose-test fuzz bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,11 +25,17 @@ static: $(STAMP)
 # The everyday loop: static checks and every test that starts no process network, on every
 # core (under 2 minutes on 2 cores).
 check: static
-	$(BIN)/pytest -q -n auto -m "not system"
+	$(BIN)/pytest -q -n auto -m "not system and not compose"
 
 # Everything: `check`, then the system tests one at a time (they time real missions).
 test: check
 	$(BIN)/pytest -q -m system
+
+# The paper mission from docker-compose.yml on a Docker engine (started here if none runs):
+# installs Docker, docker-compose and debootstrap if missing, builds the image, flies, tears down.
+compose-test: $(STAMP)
+	$(BIN)/python -m tests.tools --install docker dockerd docker-compose debootstrap
+	$(BIN)/pytest -q -m compose --timeout 1800 tests/compose
 
 # The malformed-input fuzz suites at full size (over 100 000 cases; `make test` runs them small).
 fuzz: $(STAMP)

@@ -6,6 +6,9 @@
 #   docker compose --profile px4 up     agents fly 6 PX4 SITL containers through MAVSDK
 #   docker compose down -v              stop, and drop the keys and results volumes
 #
+# On an engine without bridge networking add -f deploy/compose.host-network.yml to each
+# command (`make compose-test` flies the mission that way).
+#
 # Keys are written once by the one-shot keygen service into the "keys" volume, which every
 # node mounts read-only; results (nodes/<node>.json, the agents' step logs) land in "results".
 #
@@ -68,13 +71,16 @@ x-agent-px4: &agent-px4
 
 services:
   router:
-    image: eclipse/zenoh:1.10.2
+    # The same Zenoh router that `swarmshare run` hosts, from the same image.
+    image: swarmshare:0.1.0
     init: true
-    command: ["-c", "/etc/zenoh/router.json5"]
+    command: [router, --listen, tcp/0.0.0.0:7447,
+              --zenoh-config, /etc/swarmshare/zenoh/router.json5]
     volumes:
-      - ./deploy/zenoh:/etc/zenoh:ro
-    ports:
-      - "127.0.0.1:7447:7447"   # lets tools on this host join (e.g. to watch the status topic)
+      - ./deploy:/etc/swarmshare:ro
+    depends_on:
+      keygen:
+        condition: service_completed_successfully   # keygen builds the image
     restart: unless-stopped
     healthcheck:
       # Listening (state 0A) on port 7447 (0x1D17).

@@ -1,22 +1,30 @@
-# One image for every swarmshare process (SPEC §11): keygen, router, server, agent, vehicle-sim.
+# One image for every swarmshare process: keygen, router, server, agent, vehicle-sim.
 # Build from the repository root:  docker build -f deploy/Dockerfile -t swarmshare:0.1.0 .
 # Run:                             docker run --rm swarmshare:0.1.0 server --id 3 --config ...
-FROM python:3.11-slim
+#
+# BASE is any Debian-family image with Python >= 3.11 and its venv module: the official Python
+# image by default; `make compose-test` builds from a Debian bookworm root filesystem made with
+# debootstrap (python3, python3-venv), where no registry is reachable.
+ARG BASE=python:3.11-slim
+FROM ${BASE}
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
-    PIP_DISABLE_PIP_VERSION_CHECK=1
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PATH=/opt/swarmshare/bin:$PATH
 
+# The project lives in its own virtual environment, whatever Python packages the base has.
 # Dependencies first, so that a code change does not reinstall numpy, scipy and zenoh.
 WORKDIR /src
 COPY pyproject.toml README.md ./
-RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt \
- && pip install -r /tmp/requirements.txt \
+RUN python3 -m venv /opt/swarmshare \
+ && python3 -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt \
+ && pip install --quiet -r /tmp/requirements.txt \
  && rm /tmp/requirements.txt
 COPY protocol protocol
 COPY services services
-RUN pip install --no-deps . && rm -rf /src
+RUN pip install --quiet --no-deps . && rm -rf /src
 
 # An unprivileged user owns the key and result folders; named volumes mounted there start out
 # with this ownership, and key files must belong to the user who reads them (mode 0600).

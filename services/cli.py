@@ -11,6 +11,7 @@ import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from protocol.errors import ConfigError, LocalError, SwarmshareError
 
@@ -69,27 +70,38 @@ def _overrides(args: argparse.Namespace) -> dict[str, object]:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from services import launcher, report
+    from services import launcher
     from services.config import load_config
 
     cfg = load_config(args.scenario, _overrides(args))
     out = args.out or Path("runs") / cfg.mission.name
     result = launcher.run(cfg, out, listen=args.listen, with_report=not args.no_report)
+    _summary(result, out, with_report=not args.no_report)
+    return 0
+
+
+def _summary(result: dict[str, Any], out: Path, *, with_report: bool) -> None:
+    from services import report
+
     latency = result["step_latency_ms"]
+    logs = f", logs in {out / 'logs'}" if (out / "logs").is_dir() else ""
     print(
         f"done: {result['steps']} steps, control NMSE {result['control_nmse']}, "
         f"latency p50 {latency['p50']} ms p99 {latency['p99']} ms, "
         f"deadline misses {result['deadline_misses']}\n"
-        f"results: {out / 'metrics.json'}, {out / 'trajectories.csv'}, logs in {out / 'logs'}"
+        f"results: {out / 'metrics.json'}, {out / 'trajectories.csv'}{logs}"
     )
-    if not args.no_report:
+    if with_report:
         print(f"report: {out / report.REPORT_NAME}")
-    return 0
 
 
 def _report(args: argparse.Namespace) -> int:
     from services import report
+    from services.config import load_config
 
+    if args.config is not None:
+        result = report.collect(load_config(args.config), args.dir)
+        _summary(result, args.dir, with_report=False)
     print(f"report: {report.build(args.dir)}")
     return 0
 
@@ -159,7 +171,7 @@ def _keygen(args: argparse.Namespace) -> int:
         tls=args.tls,
         router_hosts=args.tls_host,
     )
-    tls = ", and a CA, certificates and TLS keys in tls/" if args.tls else ""
+    tls = ", and a CA, certificates, TLS keys and the router's config in tls/" if args.tls else ""
     print(f"wrote {len(roster)} node keys and roster.bin{tls} to {args.out}")
     return 0
 
@@ -397,7 +409,21 @@ def build_parser() -> argparse.ArgumentParser:
     bench.set_defaults(handler=_bench)
 
     rep = sub.add_parser("report", help="rebuild the plots and report.html of a run folder")
-    rep.add_argument("dir", type=Path, metavar="DIR", help="run folder written by 'swarmshare run'")
+    rep.add_argument(
+        "dir",
+        type=Path,
+        metavar="DIR",
+        help="run folder written by 'swarmshare run', or (with --config) the results "
+        "collected from a deployment's nodes: DIR/nodes/ with every node's files",
+    )
+    rep.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="DIR holds results collected from a deployment flown with this config (any "
+        "node's: they share the scenario); compute metrics.json from them first",
+    )
     rep.set_defaults(handler=_report)
     return parser
 

@@ -10,7 +10,9 @@
   signed, common name = the node's name) and ``<name>.key`` (its ECDSA P-256 private key,
   PKCS #8 PEM, mode 0600). The CA's private key is never written: it signs these certificates
   and is discarded, so nobody can issue another one; adding a node means a new keygen, as it
-  does for the node keys.
+  does for the node keys. With them, ``tls/router-mtls.json5``: the router's Zenoh config for
+  this topology (:func:`router_mtls_config`): mutual TLS, and an access-control list that lets
+  each certificate speak only as its own node.
 
 In a deployment each node gets only its own ``.key`` file and the roster (and, for TLS,
 ``tls/ca.pem`` and its own ``tls/<node>.pem`` and ``tls/<node>.key``; the router
@@ -24,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import datetime
 import ipaddress
+import json
 import os
 import re
 import stat
@@ -51,6 +54,11 @@ ROUTER: Final = "router"
 #: Names every TLS certificate answers to besides its own: a node or router on this machine.
 LOCAL_HOSTS: Final = ("localhost", "127.0.0.1")
 TLS_VALID_DAYS: Final = 365
+#: The router's Zenoh config that keygen writes into ``tls/`` (deploy/zenoh has the paper's).
+ROUTER_CONFIG_FILE: Final = "router-mtls.json5"
+#: Where the deployment guide installs a node's (and the router's) ``tls/`` folder.
+INSTALLED_TLS_DIR: Final = "/var/lib/swarmshare/keys/tls"
+ROUTER_PORT: Final = 7447
 
 _KEYS_DIR: Final = "files.keys_dir"
 _NODE: Final = re.compile(r"[A-Za-z0-9_-]{1,64}")
@@ -137,6 +145,35 @@ def tls_paths(keys_dir: Path, name: str) -> TlsConfig:
     return TlsConfig(root_ca=keys_dir / TLS_DIR / CA_FILE, cert=cert, key=key)
 
 
+def check_certificate(tls: TlsConfig | None, node: str) -> None:
+    """A node presents its own TLS certificate: its common name is the node's name.
+
+    The router's access-control list knows a node by that name, so a node started with
+    another's certificate would speak to the network as that other node.
+
+    Raises
+    ------
+    ConfigError
+        Keyed ``network.tls.cert`` if the file cannot be read as a PEM certificate, or names
+        another node.
+    """
+    if tls is None or tls.cert is None:
+        return
+    try:
+        cert = x509.load_pem_x509_certificate(tls.cert.read_bytes())
+    except (OSError, ValueError) as error:
+        raise ConfigError(
+            "network.tls.cert", f"{tls.cert}: not a readable PEM certificate ({error})"
+        ) from None
+    names = [a.value for a in cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)]
+    if names != [node]:
+        raise ConfigError(
+            "network.tls.cert",
+            f"{tls.cert} is the certificate of {', '.join(map(str, names)) or 'no one'}, "
+            f"not of {node}",
+        )
+
+
 def _tls_files(keys_dir: Path, name: str) -> tuple[Path, Path]:
     key = key_path(keys_dir / TLS_DIR, name)
     return key.with_suffix(CERT_SUFFIX), key
@@ -200,10 +237,117 @@ def keygen(
         _write_atomic(key_path(keys_dir, k.node), k.to_private_bytes(), mode=0o600)
     if tls:
         _write_tls(keys_dir, {ROUTER: hosts, **{n: (n, *LOCAL_HOSTS) for n in nodes}})
+        config = router_mtls_config(servers, agents).encode()
+        _write_atomic(keys_dir / TLS_DIR / ROUTER_CONFIG_FILE, config, mode=0o644)
     roster = Roster(k.public() for k in keys)
     _write_atomic(roster_path(keys_dir), roster.to_bytes(), mode=0o644)
     _sync_dir(keys_dir)
     return roster
+
+
+def router_mtls_config(servers: int, agents: int, *, tls_dir: str = INSTALLED_TLS_DIR) -> str:
+    """The router's Zenoh config (JSON5) for a topology: mutual TLS and a per-node ACL.
+
+    - Only TLS links, and only from clients whose certificate chains to the mission's CA in
+      ``tls_dir``: a client without one, or with one from another CA, fails the handshake.
+    - Every mission node (by its certificate's common name) may subscribe to, query and
+      receive anything under ``swarmshare/**``, but put samples and declare liveliness tokens
+      only on its own keys, ``swarmshare/<mission>/<kind>/<node>[/...]``: a certificate
+      cannot speak as another node, whatever keys its holder has. Everything else, and every
+      other certificate (the router's own, say), is denied.
+
+    Raises
+    ------
+    ConfigError
+        If a count is out of range.
+    """
+    nodes = node_names(servers, agents)
+    listen = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
+    rules: list[dict[str, object]] = [
+        {
+            "id": "listen",
+            "permission": "allow",
+            "flows": ["ingress", "egress"],
+            "messages": listen,
+            "key_exprs": ["swarmshare/**"],
+        },
+        {
+            "id": "receive",
+            "permission": "allow",
+            "flows": ["egress"],
+            "messages": ["put", "liveliness_token"],
+            "key_exprs": ["swarmshare/**"],
+        },
+    ]
+    subjects: list[dict[str, object]] = [{"id": "nodes", "cert_common_names": list(nodes)}]
+    policies: list[dict[str, object]] = [{"rules": ["listen", "receive"], "subjects": ["nodes"]}]
+    for node in nodes:
+        rules.append(
+            {
+                "id": f"speak as {node}",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": ["put", "liveliness_token"],
+                "key_exprs": [f"swarmshare/*/*/{node}/**"],
+            }
+        )
+        subjects.append({"id": node, "cert_common_names": [node]})
+        policies.append({"rules": [f"speak as {node}"], "subjects": [node]})
+    config = {
+        "mode": "router",
+        "listen": {"endpoints": [f"tls/0.0.0.0:{ROUTER_PORT}"]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {
+            "link": {
+                "protocols": ["tls"],
+                "tls": {
+                    "root_ca_certificate": f"{tls_dir}/{CA_FILE}",
+                    "listen_certificate": f"{tls_dir}/{ROUTER}{CERT_SUFFIX}",
+                    "listen_private_key": f"{tls_dir}/{ROUTER}{KEY_SUFFIX}",
+                    "enable_mtls": True,
+                    # drop a link when the peer's certificate expires
+                    "close_link_on_expiration": True,
+                },
+            }
+        },
+        "access_control": {
+            "enabled": True,
+            "default_permission": "deny",
+            "rules": rules,
+            "subjects": subjects,
+            "policies": policies,
+        },
+    }
+    listen_at = f"tls/0.0.0.0:{ROUTER_PORT}"
+    header = (
+        f"// Zenoh router of a swarmshare mission ({servers} servers, {agents} agents), written\n"
+        "// by `swarmshare keygen --tls`: mutual TLS with the mission's CA, and an access-control\n"
+        "// list that lets each node's certificate subscribe to the mission's keys but speak only\n"
+        "// on its own, swarmshare/<mission>/<kind>/<node>. The TLS files are read from\n"
+        f"// {tls_dir}/ (keygen's tls/ folder, installed as the deployment guide says).\n"
+        "//\n"
+        f"//   swarmshare router --listen {listen_at} --zenoh-config {ROUTER_CONFIG_FILE}\n"
+        f"//   zenohd -c {ROUTER_CONFIG_FILE}\n"
+    )
+    return header + _json_text(config, 0) + "\n"
+
+
+def _json_text(value: object, indent: int, start: int | None = None, width: int = 100) -> str:
+    """``value`` as JSON at ``indent``, each object or array on one line where that fits in
+    ``width`` (its first line starts at column ``start``, by default ``indent``)."""
+    flat = json.dumps(value, separators=(", ", ": "))
+    column = indent if start is None else start
+    if column + len(flat) <= width or not isinstance(value, dict | list):
+        return flat
+    inner = " " * (indent + 2)
+    if isinstance(value, dict):
+        items = []
+        for k, v in value.items():
+            head = f"{inner}{json.dumps(k)}: "
+            items.append(head + _json_text(v, indent + 2, len(head), width))
+        return "{\n" + ",\n".join(items) + "\n" + " " * indent + "}"
+    items = [inner + _json_text(v, indent + 2, None, width) for v in value]
+    return "[\n" + ",\n".join(items) + "\n" + " " * indent + "]"
 
 
 def _check_count(key: str, value: int, low: int, high: int) -> None:
@@ -236,7 +380,7 @@ def _written(keys_dir: Path, nodes: tuple[str, ...], *, tls: bool) -> list[Path]
     paths = [*(key_path(keys_dir, node) for node in nodes), roster_path(keys_dir)]
     if tls:
         paths += [p for name in (ROUTER, *nodes) for p in _tls_files(keys_dir, name)]
-        paths.append(keys_dir / TLS_DIR / CA_FILE)
+        paths += [keys_dir / TLS_DIR / CA_FILE, keys_dir / TLS_DIR / ROUTER_CONFIG_FILE]
     return paths
 
 

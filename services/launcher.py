@@ -26,7 +26,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from protocol.errors import ConfigError, SwarmshareError
 from services import metrics, report
-from services.config import Config, check_endpoint, config_to_toml
+from services.config import Config, check_endpoint
 from services.keys import keygen
 from services.mission import start_state
 from services.signals import raise_terminated
@@ -127,22 +127,7 @@ def prepare(cfg: Config, out: Path, listen: str | None) -> tuple[Config, str]:
         # Partition windows count from the launch, the same instant for every child.
         faults=replace(cfg.faults, epoch_unix_s=cfg.faults.epoch_unix_s or time.time()),
     )
-    (out / "run.toml").write_text(config_to_toml(run_cfg))
-    topics = Topics(cfg.mission.name)
-    (out / "run.json").write_text(
-        json.dumps(
-            {
-                "mission": cfg.mission.name,
-                "key_prefix": topics.prefix,
-                "endpoint": endpoint,
-                "servers": cfg.protocol.servers,
-                "agents": cfg.mission.agents,
-                "started_unix_s": time.time(),
-            },
-            indent=2,
-        )
-        + "\n"
-    )
+    metrics.write_run_files(run_cfg, out, endpoint=endpoint, started_unix_s=time.time())
     return run_cfg, endpoint
 
 

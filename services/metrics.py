@@ -23,9 +23,9 @@ from protocol.control import INPUT, stack_inputs
 from protocol.errors import LocalError
 from protocol.leakage import alert_opening_bits, bearing_bits, mission_ledger
 from protocol.separation import BEARING_LOG_STD
-from services.config import Config, formation_of
+from services.config import Config, config_to_toml, formation_of
 from services.mission import fallback_of, plan_of, public_gain
-from services.topics import agent_name, server_name
+from services.topics import Topics, agent_name, server_name
 
 FloatArray = NDArray[np.float64]
 TRAJECTORY_HEADER = ("t_s", "agent", "px_m", "py_m", "vx_m_s", "vy_m_s", "ax_m_s2", "ay_m_s2")
@@ -54,6 +54,21 @@ class RunFolderError(LocalError):
         super().__init__(f"{path}: {reason}")
         self.path = path
         self.reason = reason
+
+
+def write_run_files(cfg: Config, out: Path, *, endpoint: str, started_unix_s: float | None) -> None:
+    """The folder's ``run.toml`` (the config every node flew) and ``run.json`` (what the run
+    was: mission, Zenoh key prefix, router endpoint, team, start time if known)."""
+    (out / "run.toml").write_text(config_to_toml(cfg))
+    info = {
+        "mission": cfg.mission.name,
+        "key_prefix": Topics(cfg.mission.name).prefix,
+        "endpoint": endpoint,
+        "servers": cfg.protocol.servers,
+        "agents": cfg.mission.agents,
+        "started_unix_s": started_unix_s,
+    }
+    (out / "run.json").write_text(json.dumps(info, indent=2) + "\n")
 
 
 def read_json(path: Path) -> dict[str, Any]:

@@ -18,7 +18,7 @@ from typing import Any
 
 from protocol.faults import FaultInjector, node_rng
 from services.config import Config
-from services.keys import check_roster, load_node_keys, load_roster
+from services.keys import check_certificate, check_roster, load_node_keys, load_roster
 from services.messaging import Endpoint, Received
 from services.topics import Topics
 from services.transport import Transport
@@ -46,6 +46,7 @@ class Node:
         self.cfg = cfg
         self.name = name
         self.log = Log(name)
+        check_certificate(cfg.network.tls, name)
         self.topics = Topics(cfg.mission.name)
         keys = load_node_keys(cfg.files.keys_dir, name)
         roster = load_roster(cfg.files.keys_dir)

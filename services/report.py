@@ -128,6 +128,26 @@ def load_run(out: Path) -> Run:
     return Run(out, cfg, info, summary, flight, steps, metrics.efforts(cfg, steps, plain))
 
 
+def collect(cfg: Config, out: Path) -> dict[str, Any]:
+    """Make a run folder of the results collected from a deployment's nodes, flown with
+    ``cfg``: ``out/nodes`` holds every node's ``<node>.json`` and each agent's step log (copied
+    off the machines, or out of docker-compose's results volume). Writes ``run.toml``,
+    ``run.json`` and ``metrics.json``; returns the metrics.
+
+    Raises
+    ------
+    RunFolderError
+        If ``out`` has no ``nodes`` folder, or a file in it is missing or corrupt.
+    """
+    if not (out / "nodes").is_dir():
+        raise RunFolderError(
+            out, "no nodes/ folder: copy every node's results folder (nodes/) here first"
+        )
+    endpoint = ", ".join(cfg.network.connect) or "?"
+    metrics.write_run_files(cfg, out, endpoint=endpoint, started_unix_s=None)
+    return metrics.write(cfg, out)
+
+
 def build(out: Path) -> Path:
     """Write every plot and ``report.html`` for the run in ``out``; returns the report's path.
 

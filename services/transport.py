@@ -23,6 +23,7 @@ from typing import Any
 
 import zenoh
 
+from protocol.errors import SwarmshareError
 from protocol.faults import FaultInjector
 from services.config import NetworkConfig
 
@@ -67,6 +68,11 @@ def router_config(listen: list[str], *, config_file: Path | None = None) -> zeno
     return config
 
 
+class JoinError(SwarmshareError):
+    """This process could not join Zenoh: no router answered at the configured endpoints, or
+    the TLS handshake failed (a certificate the other side does not accept)."""
+
+
 class Router:
     """A Zenoh router hosted in this process (no ``zenohd`` binary exists here)."""
 
@@ -105,7 +111,11 @@ class Transport:
     ) -> None:
         self._loop = loop
         self._backlog_bytes = backlog_bytes
-        self._session = zenoh.open(zenoh_config(net))
+        try:
+            self._session = zenoh.open(zenoh_config(net))
+        except zenoh.ZError as error:
+            where = ", ".join(net.connect) or "(no endpoint)"
+            raise JoinError(f"cannot join Zenoh through {where}: {error}") from None
         self._publishers: dict[str, Any] = {}
         self._keep: list[Any] = []  # subscribers and tokens live as long as the transport
         self.faults = faults if faults is not None and faults.active else None

@@ -9,7 +9,8 @@ What the machine itself cannot provide (a kernel module, a refused namespace) go
 
 ``python -m tests.tools CMD...`` runs a command with every tool of :data:`PACKAGES` hidden from
 ``PATH``, as on a fresh machine: ``python -m tests.tools make test`` is how to check that the
-suite skips (and says why) rather than fails without them.
+suite skips (and says why) rather than fails without them. ``python -m tests.tools --install
+TOOL...`` installs the packages of the missing ones (``make compose-test`` starts with it).
 """
 
 from __future__ import annotations
@@ -30,6 +31,9 @@ PACKAGES = {
     "tc": "iproute2",
     "iptables": "iptables",
     "docker-compose": "docker-compose",
+    "docker": "docker.io",
+    "dockerd": "docker.io",
+    "debootstrap": "debootstrap",
 }
 
 
@@ -78,9 +82,36 @@ def hidden_path(hide: Iterable[str], path: str, shadow: Path) -> str:
     return str(shadow)
 
 
+def install(tools: Iterable[str]) -> int:
+    """Install the Debian packages of whichever of ``tools`` are missing (as root, with
+    apt-get); returns the exit code."""
+    packages = sorted({PACKAGES[tool] for tool in tools if shutil.which(tool) is None})
+    if not packages:
+        return 0
+    if os.geteuid() != 0:
+        print(f"as root: apt-get install {' '.join(packages)}", file=sys.stderr)
+        return 1
+    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
+    apt = ["apt-get", "-qq"]
+    if subprocess.run([*apt, "update"], env=env, check=False).returncode != 0:
+        return 1
+    argv = [*apt, "-y", "--no-install-recommends", "install", *packages]
+    return subprocess.run(argv, env=env, check=False).returncode
+
+
 def main(argv: list[str]) -> int:
+    if argv[:1] == ["--install"]:
+        unknown = [tool for tool in argv[1:] if tool not in PACKAGES]
+        if unknown:
+            print(f"unknown tools {unknown}: known are {sorted(PACKAGES)}", file=sys.stderr)
+            return 2
+        return install(argv[1:])
     if not argv:
-        print("usage: python -m tests.tools CMD [ARG...]", file=sys.stderr)
+        print(
+            "usage: python -m tests.tools CMD [ARG...]  (CMD with the tools hidden)\n"
+            "       python -m tests.tools --install TOOL...  (apt-get their packages)",
+            file=sys.stderr,
+        )
         return 2
     with tempfile.TemporaryDirectory(prefix="ss-fresh-path-") as shadow:
         env = dict(os.environ, PATH=hidden_path(PACKAGES, os.environ["PATH"], Path(shadow)))

@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import datetime
-import importlib.metadata
 import ipaddress
 import re
 import shutil
@@ -25,7 +24,7 @@ from typing import Any
 
 import pytest
 import yaml
-import zenoh  # only for zenoh.ZError, what a refused session raises
+import zenoh  # only for zenoh.Config: router configs read as the router reads them
 from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 from cryptography.x509 import verification
@@ -35,16 +34,19 @@ from services.cli import build_parser, main
 from services.config import Config, NetworkConfig, TlsConfig, load_config, parse_config
 from services.keys import (
     ROUTER,
+    ROUTER_CONFIG_FILE,
+    check_certificate,
     keygen,
     load_node_keys,
     load_roster,
     node_names,
     provisioned,
+    router_mtls_config,
     tls_paths,
 )
 from services.launcher import free_port
 from services.topics import Topics
-from services.transport import Router, Transport, router_config
+from services.transport import JoinError, Router, Transport, router_config
 from tests.tools import require
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -235,24 +237,42 @@ def test_nodes_mount_the_keys_read_only_and_reach_the_router(
 
 
 def _router_listen(spec: dict[str, Any]) -> int:
-    """The router's listening port, read from the JSON5 file its command names."""
-    flag, path = spec["command"]
-    assert flag == "-c"
-    config = zenoh.Config.from_file(str(host_path(spec, path)))
-    (endpoint,) = yaml.safe_load(config.get_json("listen/endpoints"))
-    assert endpoint == f"tcp/0.0.0.0:{ROUTER_PORT}"
+    """The router's listening port: its command's ``--listen``, which the JSON5 file it names
+    says too."""
+    args = build_parser().parse_args(spec["command"])
+    assert args.command == "router"
+    assert args.listen == [f"tcp/0.0.0.0:{ROUTER_PORT}"]
+    config = zenoh.Config.from_file(str(host_path(spec, str(args.zenoh_config))))
+    assert yaml.safe_load(config.get_json("listen/endpoints")) == args.listen
     return ROUTER_PORT
 
 
-def test_router_is_the_official_image_at_the_installed_zenoh_version(
+def test_the_router_is_swarmshare_router_from_the_node_image(
     services: dict[str, dict[str, Any]],
 ) -> None:
+    """One image for everything: the router is the one `swarmshare run` hosts, so compose
+    needs no image from a registry but the base the Dockerfile builds on."""
     spec = services["router"]
-    image, tag = spec["image"].split(":")
-    assert image == "eclipse/zenoh"
-    installed = importlib.metadata.version("eclipse-zenoh")
-    assert tag.split(".")[:2] == installed.split(".")[:2], (tag, installed)
+    assert spec["image"] == services["keygen"]["image"]
+    assert spec["depends_on"]["keygen"] == {"condition": "service_completed_successfully"}
+    assert _router_listen(spec) == ROUTER_PORT
     assert "test" in spec["healthcheck"]
+
+
+def test_the_host_network_override_puts_every_container_but_px4_agents_on_the_host(
+    services: dict[str, dict[str, Any]],
+) -> None:
+    """deploy/compose.host-network.yml (for an engine without bridge networking, as in
+    `make compose-test`) names every service; agent-px4-I stays in px4-I's network."""
+    override = yaml.safe_load((DEPLOY / "compose.host-network.yml").read_text())["services"]
+    for name, spec in services.items():
+        if "network_mode" in spec:
+            assert name not in override and spec["network_mode"].startswith("service:px4-")
+            continue
+        assert override[name]["network_mode"] == "host", name
+        assert override[name]["extra_hosts"] == ["router:127.0.0.1"], name
+    assert override["keygen"]["build"]["network"] == "host"
+    assert set(override) <= set(services)
 
 
 def _compose_commands() -> list[list[str]]:
@@ -367,8 +387,8 @@ def test_keygen_tls_writes_private_keys_0600_and_certificates(mission_keys: Path
     folder = mission_keys / "tls"
     assert mode(folder) == 0o700
     expected = {"ca.pem", *(f"{n}.pem" for n in names), *(f"{n}.key" for n in names)}
-    assert {p.name for p in folder.iterdir()} == expected
-    assert mode(folder / "ca.pem") == 0o644
+    assert {p.name for p in folder.iterdir()} == {*expected, ROUTER_CONFIG_FILE}
+    assert mode(folder / "ca.pem") == mode(folder / ROUTER_CONFIG_FILE) == 0o644
     for name in names:
         paths = tls_paths(mission_keys, name)
         assert paths.cert is not None and paths.key is not None
@@ -486,12 +506,13 @@ def mtls_router(mission_keys: Path, tmp_path_factory: pytest.TempPathFactory) ->
 
 @contextlib.contextmanager
 def running_router(keys: Path, tmp: pytest.TempPathFactory, *, acl: bool) -> Iterator[str]:
-    """A router from deploy/zenoh/router-mtls.json5 using ``keys``, on a free loopback port."""
-    text = MTLS_ROUTER.read_text()
-    assert text.count(INSTALLED_KEYS) == 3
+    """A router from the config keygen wrote into ``keys`` (the shipped one, with the test's
+    paths: see test_the_shipped_router_config_is_the_one_keygen_writes), on a free port."""
+    text = (keys / "tls" / ROUTER_CONFIG_FILE).read_text()
+    assert text.count(INSTALLED_KEYS) == 4  # the header's mention and three files
     text = text.replace(INSTALLED_KEYS, str(keys))
     if not acl:
-        acl_on = "access_control: {\n    enabled: true,"
+        acl_on = '"access_control": {\n    "enabled": true,'
         assert acl_on in text
         text = text.replace(acl_on, acl_on.replace("true", "false"))
     path = tmp.mktemp("router") / "router.json5"
@@ -555,7 +576,7 @@ def test_a_node_with_a_mission_certificate_publishes_subscribes_and_is_seen_aliv
 
 def _refused(endpoint: str, tls: TlsConfig) -> None:
     async def go() -> None:
-        with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        with pytest.raises(JoinError, match=r"cannot join Zenoh through tls/.*Unable to connect"):
             Transport(client(endpoint, tls), asyncio.get_running_loop()).close()
 
     asyncio.run(go())
@@ -598,13 +619,18 @@ async def _deliveries(endpoint: str, keys: Path, publisher_name: str, key: str) 
         server.close()
 
 
-def test_the_acl_names_every_node_of_the_paper_topology_and_only_swarmshare_keys() -> None:
+def test_the_shipped_router_config_is_the_one_keygen_writes(mission_keys: Path) -> None:
+    """deploy/zenoh/router-mtls.json5 is keygen's file for the paper topology, byte for byte;
+    another topology gets its own from keygen."""
+    shipped = MTLS_ROUTER.read_text()
+    assert shipped == router_mtls_config(SERVERS, AGENTS)
+    assert (mission_keys / "tls" / ROUTER_CONFIG_FILE).read_text() == shipped
     config = zenoh.Config.from_file(str(MTLS_ROUTER))
-    (subject,) = yaml.safe_load(config.get_json("access_control/subjects"))
-    assert sorted(subject["cert_common_names"]) == sorted(node_names(SERVERS, AGENTS))
-    (rule,) = yaml.safe_load(config.get_json("access_control/rules"))
-    assert rule["key_exprs"] == ["swarmshare/**"] and rule["permission"] == "allow"
+    subjects = yaml.safe_load(config.get_json("access_control/subjects"))
+    assert sorted(subjects[0]["cert_common_names"]) == sorted(node_names(SERVERS, AGENTS))
     assert yaml.safe_load(config.get_json("access_control/default_permission")) == "deny"
+    other = router_mtls_config(4, 2)
+    assert '"cert_common_names": ["agent-1"]' in other and "server-4" not in other
 
 
 def test_the_acl_denies_keys_outside_swarmshare(mission_keys: Path, mtls_router: str) -> None:
@@ -622,6 +648,62 @@ def test_the_acl_denies_certificates_that_are_not_mission_nodes(
     assert not asyncio.run(_deliveries(mtls_router, mission_keys, ROUTER, TOPICS.inputs("agent-0")))
 
 
+def test_a_certificate_speaks_only_as_its_own_node(mission_keys: Path, mtls_router: str) -> None:
+    # agent-2's holder has a valid mission certificate, but the router knows it as agent-2:
+    # its puts on agent-1's input key and on server-3's output key are dropped.
+    assert asyncio.run(_deliveries(mtls_router, mission_keys, "agent-2", TOPICS.inputs("agent-2")))
+    assert not asyncio.run(
+        _deliveries(mtls_router, mission_keys, "agent-2", TOPICS.inputs("agent-1"))
+    )
+    assert not asyncio.run(
+        _deliveries(mtls_router, mission_keys, "agent-2", TOPICS.outputs("server-3"))
+    )
+    assert asyncio.run(
+        _deliveries(mtls_router, mission_keys, "server-3", TOPICS.outputs("server-3"))
+    )
+
+
+def test_a_certificate_declares_liveliness_tokens_only_as_its_own_node(
+    mission_keys: Path, mtls_router: str
+) -> None:
+    async def seen(holder: str, key: str) -> bool:
+        loop = asyncio.get_running_loop()
+        alive: asyncio.Queue[tuple[str, bool]] = asyncio.Queue()
+        watcher = Transport(client(mtls_router, tls_paths(mission_keys, "server-0")), loop)
+        speaker = Transport(client(mtls_router, tls_paths(mission_keys, holder)), loop)
+        try:
+            watcher.watch_liveliness(
+                f"{TOPICS.prefix}/ready/**", lambda k, a: alive.put_nowait((k, a))
+            )
+            speaker.declare_token(key)
+            try:
+                got = await asyncio.wait_for(alive.get(), NEGATIVE_WAIT_S * 2)
+            except TimeoutError:
+                return False
+            return got == (key, True)
+        finally:
+            speaker.close()
+            watcher.close()
+
+    assert asyncio.run(seen("server-5", f"{TOPICS.prefix}/ready/server-5/1/ab"))
+    assert not asyncio.run(seen("agent-2", f"{TOPICS.prefix}/ready/server-5/1/ab"))
+
+
+def test_a_node_refuses_to_start_with_another_nodes_certificate(mission_keys: Path) -> None:
+    check_certificate(tls_paths(mission_keys, "agent-2"), "agent-2")
+    with pytest.raises(
+        ConfigError, match=r"agent-1\.pem is the certificate of agent-1, not of agent-2"
+    ):
+        check_certificate(tls_paths(mission_keys, "agent-1"), "agent-2")
+    ca = tls_paths(mission_keys, "agent-2").root_ca
+    with pytest.raises(ConfigError, match=r"ca\.pem is the certificate of swarmshare CA, not of"):
+        check_certificate(TlsConfig(root_ca=ca, cert=ca, key=ca), "agent-2")
+    garbage = mission_keys.parent / "garbage.pem"
+    garbage.write_text("not a certificate")
+    with pytest.raises(ConfigError, match=r"garbage\.pem: not a readable PEM certificate"):
+        check_certificate(TlsConfig(root_ca=ca, cert=garbage, key=garbage), "agent-2")
+
+
 def test_the_acl_is_what_stops_it(
     mission_keys: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> None:
@@ -630,3 +712,4 @@ def test_the_acl_is_what_stops_it(
     with running_router(mission_keys, tmp_path_factory, acl=False) as endpoint:
         assert asyncio.run(_deliveries(endpoint, mission_keys, "agent-0", "elsewhere/x"))
         assert asyncio.run(_deliveries(endpoint, mission_keys, ROUTER, TOPICS.inputs("agent-0")))
+        assert asyncio.run(_deliveries(endpoint, mission_keys, "agent-2", TOPICS.inputs("agent-1")))

@@ -370,3 +370,41 @@ def test_cli_rejects_what_is_not_a_run_folder(
         "a-file": "not a folder",
     }
     assert capsys.readouterr().err.strip() == f"swarmshare report: {target}: {reasons[what]}"
+
+
+def test_cli_evaluates_results_collected_from_a_deployment(
+    run: Synthetic, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Only ``nodes/`` from the machines (or compose's results volume) and a node's config:
+    ``report --config`` computes the same metrics the launcher did, then the report."""
+    out = tmp_path / "collected"
+    shutil.copytree(run.out / "nodes", out / "nodes")
+    config = tmp_path / "node.toml"
+    config.write_text((run.out / "run.toml").read_text())
+    assert main(["report", str(out), "--config", str(config)]) == 0
+    printed = capsys.readouterr().out
+    assert f"results: {out / 'metrics.json'}" in printed and "logs in" not in printed
+    assert printed.strip().endswith(f"report: {out / report.REPORT_NAME}")
+    assert json.loads((out / "metrics.json").read_text()) == run.metrics
+    info = json.loads((out / "run.json").read_text())
+    assert info["mission"] == run.cfg.mission.name and info["started_unix_s"] is None
+    assert (out / report.REPORT_NAME).is_file()
+
+
+def test_cli_says_what_a_collected_folder_lacks(
+    run: Synthetic, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = tmp_path / "node.toml"
+    config.write_text((run.out / "run.toml").read_text())
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["report", str(empty), "--config", str(config)]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"swarmshare report: {empty}: no nodes/ folder: copy every node's results folder "
+        "(nodes/) here first"
+    )
+    partial = tmp_path / "partial"
+    shutil.copytree(run.out / "nodes", partial / "nodes")
+    (partial / "nodes" / "agent-2.steps.jsonl").unlink()
+    assert main(["report", str(partial), "--config", str(config)]) == 2
+    assert "agent-2.steps.jsonl: missing" in capsys.readouterr().err

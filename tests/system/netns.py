@@ -14,7 +14,14 @@ import re
 import secrets
 import signal
 import subprocess
+import sys
+import time
+from collections.abc import Iterator
 from pathlib import Path
+
+import pytest
+
+from tests.tools import require, unavailable
 
 #: How long a process started in a namespace gets to exit after SIGINT.
 STOP_GRACE_S = 10.0
@@ -62,6 +69,20 @@ def netem_unavailable() -> str | None:
     if "qdisc kind is unknown" in error:
         return f"the kernel has no sch_netem (tc: {error})"
     return f"'tc qdisc add ... netem' failed: {error}"
+
+
+@pytest.fixture
+def namespaces() -> Iterator[Namespaces]:
+    """A test's namespaces (skipped, or under CI failed, without ``ip``), closed after it."""
+    require("ip")
+    reason = namespaces_unavailable()
+    if reason is not None:
+        unavailable(f"network namespaces are not available: {reason}", tool=False)
+    ns = Namespaces()
+    try:
+        yield ns
+    finally:
+        ns.close()
 
 
 class Namespaces:
@@ -131,6 +152,33 @@ class Namespaces:
                 stdin=subprocess.DEVNULL,
             )
         self.procs.append(proc)
+        return proc
+
+    def start_router(
+        self,
+        ns: str,
+        listen: list[str],
+        log: Path,
+        *,
+        cwd: Path,
+        zenoh_config: Path | None = None,
+        timeout_s: float = 30.0,
+    ) -> subprocess.Popen[bytes]:
+        """``swarmshare router`` in ``ns`` on the ``listen`` endpoints; returns once it listens."""
+        argv = [sys.executable, "-m", "services.cli", "router"]
+        argv += [arg for endpoint in listen for arg in ("--listen", endpoint)]
+        if zenoh_config is not None:
+            argv += ["--zenoh-config", str(zenoh_config)]
+        proc = self.start(ns, argv, log, cwd=cwd)
+        deadline = time.monotonic() + timeout_s
+        while "router listening" not in log.read_text(errors="replace"):
+            if proc.poll() is not None:
+                raise RuntimeError(f"the router exited ({proc.returncode}):\n{log.read_text()}")
+            if time.monotonic() > deadline:
+                raise RuntimeError(
+                    f"the router did not listen in {timeout_s} s:\n{log.read_text()}"
+                )
+            time.sleep(0.1)
         return proc
 
     def stop(self, procs: list[subprocess.Popen[bytes]]) -> None:

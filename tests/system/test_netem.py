@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -28,9 +28,8 @@ from tests.system.helpers import (
     SCENARIO,
     SERVERS,
     tracebacks,
-    wait_until,
 )
-from tests.system.netns import Namespaces, namespaces_unavailable, netem_unavailable
+from tests.system.netns import Namespaces, netem_unavailable
 from tests.tools import require, unavailable
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
@@ -78,36 +77,11 @@ LOSS_IMPAIRMENT = Impairment(
 IMPAIRMENTS = [pytest.param(i, id=i.name) for i in (NETEM_IMPAIRMENT, LOSS_IMPAIRMENT)]
 
 
-@pytest.fixture
-def namespaces() -> Iterator[Namespaces]:
-    require("ip")
-    reason = namespaces_unavailable()
-    if reason is not None:
-        unavailable(f"network namespaces are not available: {reason}", tool=False)
-    ns = Namespaces()
-    try:
-        yield ns
-    finally:
-        ns.close()
-
-
 def skip_unless_available(impairment: Impairment) -> None:
     require(*impairment.tools)
     reason = impairment.unsupported()
     if reason is not None:
         unavailable(f"{impairment.name} cannot run here: {reason}", tool=False)
-
-
-def start_router(ns: Namespaces, name: str, addrs: list[str], log: Path) -> None:
-    listen = [arg for addr in addrs for arg in ("--listen", f"tcp/{addr}:{PORT}")]
-    proc = ns.start(name, [*PYTHON, "services.cli", "router", *listen], log, cwd=REPO)
-
-    def listening() -> bool:
-        if proc.poll() is not None:
-            raise AssertionError(f"the router exited ({proc.returncode}):\n{log.read_text()}")
-        return "router listening" in log.read_text(errors="replace")
-
-    wait_until(listening, 30.0, "the router to listen")
 
 
 def impair(ns: Namespaces, impairment: Impairment, ends: list[tuple[str, str]]) -> None:
@@ -131,7 +105,7 @@ def test_samples_cross_an_impaired_link_delayed_and_all_recovered(
     (dev_r, addr_r), (dev_c, _) = namespaces.link(router, clients)
     ends = [(router, dev_r), (clients, dev_c)]
     impair(namespaces, impairment, ends)
-    start_router(namespaces, router, [addr_r], tmp_path / "router.log")
+    namespaces.start_router(router, [f"tcp/{addr_r}:{PORT}"], tmp_path / "router.log", cwd=REPO)
 
     count = 200
     log = tmp_path / "probe.log"
@@ -172,7 +146,9 @@ def test_paper_mission_with_impaired_agent_links(
     agent_net = replace(run_cfg.network, connect=(f"tcp/{addr_ra}:{PORT}",))
     agents_toml.write_text(config_to_toml(replace(run_cfg, network=agent_net)))
     logs = out / "logs"
-    start_router(namespaces, router, [addr_rs, addr_ra], logs / "router.log")
+    namespaces.start_router(
+        router, [f"tcp/{a}:{PORT}" for a in (addr_rs, addr_ra)], logs / "router.log", cwd=REPO
+    )
     server_procs = [
         namespaces.start(
             servers,
