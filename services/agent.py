@@ -20,7 +20,7 @@ import json
 import math
 import statistics
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 from typing import IO, Any
 
@@ -34,7 +34,7 @@ from protocol.sharing import share
 from protocol.wire import Payload, expect_array
 from services.config import Config
 from services.node import Node
-from services.pilot import Answer, Decision, Pilot, record
+from services.pilot import STATUSES, Answer, Decision, Pilot, record, status_of
 from services.topics import agent_name, server_name, server_party
 from services.vehicles import SimVehicle, Vehicle, make_vehicle, sim_vehicle
 
@@ -432,13 +432,18 @@ class Agent:
         self.node.send(self.node.topics.inputs(self.node.name), data)
 
     def publish_status(self, step: int, latency_ms: float) -> None:
-        """Public progress: step number and latency (no state)."""
+        """Public progress: step, latency, what flew and how often, servers named (no
+        state: ``swarmshare view`` shows it)."""
+        counts = Counter(status_of(r) for r in self.records)
         status = json.dumps(
             {
                 "node": self.node.name,
                 "step": step,
                 "steps": self.steps,
                 "latency_ms": round(latency_ms, 2),
+                "status": status_of(self.records[-1]),
+                "counts": {name: counts[name] for name in STATUSES},
+                "named": sorted(self.pilot.wrong_servers),
             }
         )
         self.node.transport.put(self.node.topics.status(self.node.name), status.encode())

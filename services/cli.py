@@ -75,35 +75,49 @@ def _run(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.scenario, _overrides(args))
     out = args.out or Path("runs") / cfg.mission.name
-    result = launcher.run(cfg, out, listen=args.listen, with_report=not args.no_report)
+    result = launcher.run(
+        cfg, out, listen=args.listen, with_report=not args.no_report, live_port=args.live
+    )
     _summary(result, out, with_report=not args.no_report)
     return 0
 
 
 def _summary(result: dict[str, Any], out: Path, *, with_report: bool) -> None:
-    from services import report
+    from services import report, view
 
-    latency = result["step_latency_ms"]
+    print(f"done: {result['steps']} steps of {result['agents']} agents.")
+    for line in report.verdict(result):
+        print(f"  {line}")
     logs = f", logs in {out / 'logs'}" if (out / "logs").is_dir() else ""
-    print(
-        f"done: {result['steps']} steps, control NMSE {result['control_nmse']}, "
-        f"latency p50 {latency['p50']} ms p99 {latency['p99']} ms, "
-        f"deadline misses {result['deadline_misses']}\n"
-        f"results: {out / 'metrics.json'}, {out / 'trajectories.csv'}{logs}"
-    )
+    recording = f", {out / view.RECORDING}" if (out / view.RECORDING).is_file() else ""
+    print(f"results: {out / 'metrics.json'}, {out / 'trajectories.csv'}{recording}{logs}")
     if with_report:
         print(f"report: {out / report.REPORT_NAME}")
 
 
 def _report(args: argparse.Namespace) -> int:
-    from services import report
+    from services import report, view
     from services.config import load_config
 
-    if args.config is not None:
+    folder = args.dir
+    if args.dir.suffix == ".mcap":
+        if args.config is not None:
+            raise ConfigError("--config", "a recording holds its config: leave --config out")
+        folder = view.unpack(args.dir, args.dir.with_name(args.dir.stem + "-report"))
+    elif args.config is not None:
         result = report.collect(load_config(args.config), args.dir)
+        view.record(args.dir)
         _summary(result, args.dir, with_report=False)
-    print(f"report: {report.build(args.dir)}")
+    print(f"report: {report.build(folder)}")
     return 0
+
+
+def _view(args: argparse.Namespace) -> int:
+    from services import view
+    from services.config import load_config
+
+    cfg = load_config(args.config)
+    return view.watch(cfg, args.connect, args.port)
 
 
 def _server(args: argparse.Namespace) -> int:
@@ -282,6 +296,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="router endpoint other tools may join, e.g. tcp/127.0.0.1:7447",
     )
     run.add_argument(
+        "--live",
+        type=int,
+        nargs="?",
+        const=8765,
+        default=None,
+        metavar="PORT",
+        help="serve the mission as it flies to Foxglove on ws://127.0.0.1:PORT (default 8765)",
+    )
+    run.add_argument(
         "--no-report",
         action="store_true",
         help="write metrics.json and the recordings but not the plots and report.html "
@@ -413,8 +436,9 @@ def build_parser() -> argparse.ArgumentParser:
         "dir",
         type=Path,
         metavar="DIR",
-        help="run folder written by 'swarmshare run', or (with --config) the results "
-        "collected from a deployment's nodes: DIR/nodes/ with every node's files",
+        help="run folder written by 'swarmshare run'; or its run.mcap alone (the report is "
+        "made in RUN-report/ beside it); or (with --config) the results collected from a "
+        "deployment's nodes: DIR/nodes/ with every node's files",
     )
     rep.add_argument(
         "--config",
@@ -425,6 +449,24 @@ def build_parser() -> argparse.ArgumentParser:
         "node's: they share the scenario); compute metrics.json from them first",
     )
     rep.set_defaults(handler=_report)
+
+    watch = sub.add_parser(
+        "view",
+        help="show a deployed mission live in Foxglove: its public plan and status only",
+    )
+    watch.add_argument(
+        "--config", type=Path, required=True, help="any node's config TOML (the scenario)"
+    )
+    watch.add_argument(
+        "--connect",
+        default=None,
+        metavar="ENDPOINT",
+        help="Zenoh endpoint of the mission's router (default: the config's network.connect)",
+    )
+    watch.add_argument(
+        "--port", type=int, default=8765, help="Foxglove WebSocket port on 127.0.0.1"
+    )
+    watch.set_defaults(handler=_view)
     return parser
 
 

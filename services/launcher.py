@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import asyncio
 import ctypes
-import json
 import shutil
 import signal
 import socket
 import subprocess
 import sys
 import time
+from collections import Counter
 from dataclasses import replace
 from pathlib import Path
 from typing import IO, Any
@@ -25,13 +25,13 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from protocol.errors import ConfigError, SwarmshareError
-from services import metrics, report
+from services import metrics, report, view
 from services.config import Config, check_endpoint
 from services.keys import keygen
 from services.mission import start_state
+from services.pilot import STATUSES, status_of
 from services.signals import raise_terminated
-from services.topics import Topics, agent_name, server_name
-from services.transport import Transport
+from services.topics import agent_name, server_name
 
 #: How long children get to exit after SIGINT before they are killed.
 STOP_GRACE_S = 10.0
@@ -165,57 +165,59 @@ def _wait_for_port(endpoint: str, timeout_s: float = 20.0) -> None:
     raise LaunchError(f"router did not start listening on {endpoint}")
 
 
-async def _watch(cfg: Config, children: Children, console: Console) -> None:
-    """Show progress until every agent has exited; raise if a child failed."""
-    status: dict[str, dict[str, Any]] = {}
-    loop = asyncio.get_running_loop()
-    transport = Transport(cfg.network, loop)
-    topics = Topics(cfg.mission.name)
-
-    def on_status(key: str, data: bytes) -> None:
-        try:
-            record = json.loads(data)
-            status[str(record["node"])] = record
-        except (ValueError, KeyError, TypeError):
-            pass  # the status topic is public; anyone may write garbage to it
-
-    transport.subscribe(topics.all("status"), on_status)
-    total = cfg.mission.steps
+async def _watch(
+    cfg: Config, out: Path, children: Children, console: Console, live: view.Feed | None
+) -> None:
+    """Show progress until every agent has exited (and feed the live view); raise if a
+    child failed. Progress comes from the agents' step logs as they are written."""
+    tail = view.StepTail(out, cfg.mission.agents)
     agents = [agent_name(i) for i in range(cfg.mission.agents)]
-    try:
-        with Progress(
-            TextColumn("{task.description}"),
-            BarColumn(),
-            TextColumn("step {task.completed:.0f}/{task.total:.0f}"),
-            TextColumn("{task.fields[latency]}"),
-            TimeElapsedColumn(),
-            console=console,
-            transient=False,
-        ) as progress:
-            task = progress.add_task("flying", total=total, latency="")
-            reported: set[str] = set()
-            while any(children.procs[a].poll() is None for a in agents):
-                fatal = children.fatal()
-                if fatal:
-                    raise LaunchError(f"child processes failed: {fatal} (see logs/)")
-                for name, code in children.failed().items():
-                    if name not in reported:
-                        progress.console.print(f"{name} exited with {code}; carrying on")
-                        reported.add(name)
-                steps = [int(s["step"]) for s in status.values()]
-                lat = [float(s["latency_ms"]) for s in status.values()]
-                progress.update(
-                    task,
-                    completed=min(steps) if steps else 0,
-                    latency=f"latency {max(lat):.1f} ms" if lat else "starting",
-                )
-                await asyncio.sleep(0.2)
-            progress.update(task, completed=total)
-        fatal = children.fatal()
-        if fatal:
-            raise LaunchError(f"child processes failed: {fatal} (see logs/)")
-    finally:
-        transport.close()
+    counts: Counter[str] = Counter()
+    named: set[int] = set()
+    latency: list[float] = []
+    with Progress(
+        BarColumn(bar_width=16),
+        TextColumn("step {task.completed:.0f}/{task.total:.0f}"),
+        TextColumn("{task.fields[summary]}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+    ) as progress:
+        task = progress.add_task("flying", total=cfg.mission.steps, summary="starting")
+        reported: set[str] = set()
+        while any(children.procs[a].poll() is None for a in agents):
+            fatal = children.fatal()
+            if fatal:
+                raise LaunchError(f"child processes failed: {fatal} (see logs/)")
+            for name, code in children.failed().items():
+                if name not in reported:
+                    progress.console.print(f"{name} exited with {code}; carrying on")
+                    reported.add(name)
+            for step in tail.poll():
+                for rec in step.values():
+                    counts[status_of(rec)] += 1
+                    named.update(int(s) for s in rec.get("wrong", []))
+                    if rec["secure"] is not None:
+                        latency.append(float(rec["latency_ms"]))
+                if live is not None:
+                    live.publish_step(step, time.time_ns())
+                progress.update(task, completed=int(next(iter(step.values()))["step"]) + 1)
+            progress.update(task, summary=_progress_summary(counts, named, latency[-60:]))
+            await asyncio.sleep(0.1)
+        progress.update(task, completed=cfg.mission.steps)
+    fatal = children.fatal()
+    if fatal:
+        raise LaunchError(f"child processes failed: {fatal} (see logs/)")
+
+
+def _progress_summary(counts: Counter[str], named: set[int], latency: list[float]) -> str:
+    """``secure 512 · plan 40 · fallback 8 · p50 41 ms · named: server 3``."""
+    parts = [f"{name} {counts[name]}" for name in STATUSES if counts[name] or name != "offline"]
+    if latency:
+        parts.append(f"p50 {sorted(latency)[len(latency) // 2]:.0f} ms")
+    if named:
+        parts.append("named: " + ", ".join(server_name(j) for j in sorted(named)))
+    return " · ".join(parts)
 
 
 def run(
@@ -225,9 +227,11 @@ def run(
     listen: str | None = None,
     console: Console | None = None,
     with_report: bool = True,
+    live_port: int | None = None,
 ) -> dict[str, Any]:
-    """Fly the mission with real processes, then write metrics (and the report, unless
-    ``with_report`` is false); returns the metrics."""
+    """Fly the mission with real processes, then write metrics, ``run.mcap`` (and the
+    report, unless ``with_report`` is false); returns the metrics. With ``live_port``, a
+    Foxglove WebSocket server on that port of 127.0.0.1 shows the mission as it flies."""
     console = console or Console(stderr=True)
     if listen is not None:
         check_endpoint("--listen", listen)
@@ -237,7 +241,12 @@ def run(
     config_path = str((out / "run.toml").resolve())
     children = Children(out / "logs")
     previous = signal.signal(signal.SIGTERM, raise_terminated)
+    server = None
     try:
+        live = None
+        if live_port is not None:
+            server, live = view.serve(run_cfg, live_port, evaluation=True)
+            console.print(f"live view: connect Foxglove to ws://127.0.0.1:{server.port}")
         if cfg.vehicle.kind == "mavsdk":
             start_vehicles(cfg, children)
         children.start("router", ["router", "--listen", endpoint])
@@ -251,7 +260,7 @@ def run(
             f"{cfg.protocol.servers} servers, {cfg.mission.agents} agents, "
             f"router {endpoint}; logs in {out / 'logs'}"
         )
-        asyncio.run(_watch(run_cfg, children, console))
+        asyncio.run(_watch(run_cfg, out, children, console, live))
         servers = [n for n in children.procs if n.startswith("server-")]
         children.stop(servers)
         children.stop(["router"])
@@ -259,7 +268,10 @@ def run(
         children.stop([n for n in children.procs if n.startswith("agent-")])  # they land first
         children.close()
         signal.signal(signal.SIGTERM, previous)
+        if server is not None:
+            server.stop()
     result = metrics.write(run_cfg, out)
+    view.record(out)
     if with_report:
         report.build(out)
     return result

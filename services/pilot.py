@@ -290,6 +290,18 @@ class Pilot:
         return self.safety.filter(x, decision.u, bearings)
 
 
+#: What an agent flew at a step (:func:`status_of`).
+STATUSES = ("secure", "plan", "fallback", "offline")
+
+
+def status_of(rec: dict[str, Any]) -> str:
+    """What a step record says flew: this step's secure control, a secure plan made for it
+    earlier, the local fallback with the link up (no answer in time), or offline."""
+    if rec["secure"] is not None:
+        return "plan" if rec.get("ahead", 0) else "secure"
+    return "fallback" if rec["link_up"] else "offline"
+
+
 def record(
     step: int,
     t_s: float,

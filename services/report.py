@@ -641,6 +641,63 @@ _OWN_TABLE = ("control_effort",)
 _EFFORT_KINDS = ("encrypted", "plaintext", "flown")
 
 
+def verdict(summary: dict[str, Any]) -> list[str]:
+    """The run in a few sentences, as a person would sum it up: safe or not, how well the
+    formation flew, how much of it was secure, who was named."""
+    agent_steps = int(summary.get("steps", 0)) * int(summary.get("agents", 0))
+    collisions = summary.get("collisions")
+    pair, edge = summary.get("min_pair_distance_m"), summary.get("min_obstacle_clearance_m")
+    closest = ", ".join(
+        f"{what} {value:.2f} m"
+        for what, value in (("closest pair", pair), ("closest obstacle edge", edge))
+        if isinstance(value, int | float)
+    )
+    safe = "No collision" if collisions == 0 else f"{collisions} collision(s)"
+    reached = summary.get("reached_goal")
+    goal = "" if not isinstance(reached, bool) else "; the goal was reached"
+    if reached is False:
+        goal = "; the goal was not reached"
+    out = [f"{safe} ({closest}){goal}." if closest else f"{safe}{goal}."]
+    secure = int(summary.get("secure_steps", 0))
+    plan = int(summary.get("secure_steps_from_plan", 0))
+    misses = int(summary.get("deadline_misses", 0))
+    if agent_steps:
+        share = f"{secure:,} of {agent_steps:,} agent-steps ({100 * secure / agent_steps:.0f} %)"
+        parts = [f"{share} flew a secure control"]
+        if plan:
+            parts.append(f"{plan:,} of them from a plan made a step or more ahead")
+        if misses:
+            parts.append(f"{misses:,} missed their deadline and flew the local fallback")
+        offline = agent_steps - secure - misses
+        if offline > 0:
+            parts.append(f"{offline:,} flew offline (link cut)")
+        out.append("; ".join(parts) + ".")
+    rms, nmse = summary.get("formation_error_rms_m"), summary.get("control_nmse")
+    quality = []
+    if isinstance(rms, int | float):
+        quality.append(f"Formation error RMS {100 * rms:.1f} cm")
+    if isinstance(nmse, int | float):
+        quality.append(f"secure controls equal the plaintext ones to NMSE {nmse:.1e}")
+    latency = summary.get("step_latency_ms") or {}
+    if isinstance(latency.get("p50"), int | float) and isinstance(latency.get("p99"), int | float):
+        quality.append(f"latency p50 {latency['p50']:.0f} ms, p99 {latency['p99']:.0f} ms")
+    if quality:
+        out.append("; ".join(quality) + ".")
+    flagged = summary.get("servers_flagged") or []
+    out.append(
+        "Servers named for wrong shares: " + ", ".join(map(str, flagged)) + "."
+        if flagged
+        else "No server was named for wrong shares."
+    )
+    return out
+
+
+def metric_label(key: str) -> str:
+    """``leakage_bits_per_scalar.position_if_constant`` → ``leakage bits per scalar ›
+    position if constant``."""
+    return " › ".join(part.replace("_", " ") for part in key.split("."))
+
+
 def _unit(top: str, leaf: str) -> str:
     if leaf in _LEAF_UNITS and leaf != top:
         return _LEAF_UNITS[leaf]
@@ -744,6 +801,7 @@ def _config_rows(run: Run) -> list[tuple[str, str]]:
 
 
 _STYLE = """
+p.verdict { font-size: 1.1em; margin: 0.3em 0; }
 body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1250px; color: #222; }
 table { border-collapse: collapse; margin-bottom: 1.5em; }
 td, th { border-bottom: 1px solid #ddd; padding: 0.25em 0.8em; text-align: left;
@@ -775,9 +833,10 @@ def render_html(run: Run, figures: list[tuple[str, str]]) -> str:
     name = run.cfg.mission.name
     metrics_table = _table(
         ["metric", "value", "unit", "meaning"],
-        [[k, v, u, meaning] for k, v, u, meaning in _metric_rows(run.summary)],
+        [[metric_label(k), v, u, meaning] for k, v, u, meaning in _metric_rows(run.summary)],
         numeric={1},
     )
+    summary = "".join(f"<p class='verdict'>{e(line)}</p>" for line in verdict(run.summary))
     effort_table = _table(
         [
             "agent",
@@ -801,19 +860,19 @@ def render_html(run: Run, figures: list[tuple[str, str]]) -> str:
 <title>swarmshare report: {e(name)}</title><style>{_STYLE}</style></head>
 <body>
 <h1>swarmshare mission “{e(name)}”</h1>
-<p>Run folder <code>{e(str(run.out))}</code>; rebuild this page with
-<code>swarmshare report {e(str(run.out))}</code>.</p>
+{summary}
 {config_table}
-<h2>Metrics</h2>
-<p>From <code>metrics.json</code>.</p>
+<h2>Figures</h2>
+{figs}
+<h2>Appendix: every metric</h2>
+<p>From <code>metrics.json</code> in the run folder <code>{e(str(run.out))}</code>; rebuild
+this page with <code>swarmshare report {e(str(run.out))}</code>.</p>
 {metrics_table}
 <h3>Control effort per agent</h3>
 <p>Σ‖u‖²Δt: <em>encrypted</em> over the steps with a secure control, <em>plaintext</em> the
 same controller in plaintext on the same inputs and steps, <em>flown</em> after the safety
 filter over every step (fallback steps in the failure window included).</p>
 {effort_table}
-<h2>Figures</h2>
-{figs}
 <h2>Configuration</h2>
 <details><summary>run.toml (the resolved configuration)</summary><pre>{e(toml_text)}</pre></details>
 </body></html>

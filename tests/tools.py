@@ -34,6 +34,7 @@ PACKAGES = {
     "docker": "docker.io",
     "dockerd": "docker.io",
     "debootstrap": "debootstrap",
+    "chromium": "chromium",
 }
 
 

@@ -9,6 +9,7 @@ local fallback inside the failure window), and computes ``metrics.json`` from th
 
 from __future__ import annotations
 
+import html
 import json
 import shutil
 import struct
@@ -26,6 +27,8 @@ from services.config import Config, load_config
 from services.launcher import prepare
 from services.mission import fallback_of, plan_of, public_gain
 from services.topics import agent_name, server_name
+from tests.browser import open_page
+from tests.tools import require
 
 PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
 AGENTS = 4
@@ -253,7 +256,8 @@ def test_html_shows_every_plot_and_metric(run: Synthetic, built: Path) -> None:
         "recovery_level_m",
         "recovery_time_s",
     ):
-        assert f"<td>{key}</td><td class='num'>{report.format_value(m[key])}</td>" in page, key
+        label = report.metric_label(key)
+        assert f"<td>{label}</td><td class='num'>{report.format_value(m[key])}</td>" in page, key
     assert f"<td class='num'>{report.format_value(m['step_latency_ms']['p99'])}</td>" in page
     for agent, kinds in m["control_effort"].items():
         row = "".join(
@@ -270,8 +274,26 @@ def test_metrics_added_later_are_shown(run: Synthetic) -> None:
     loaded = report.load_run(run.out)
     summary = {**loaded.summary, "disclosures": {"agent-0": {"alerts": 3}}, "gap_m": 0.25}
     page = report.render_html(replace(loaded, summary=summary), [])
-    assert "<td>disclosures.agent-0.alerts</td><td class='num'>3</td><td></td>" in page
-    assert "<td>gap_m</td><td class='num'>0.25</td><td>m</td>" in page
+    assert "<td>disclosures › agent-0 › alerts</td><td class='num'>3</td><td></td>" in page
+    assert "<td>gap m</td><td class='num'>0.25</td><td>m</td>" in page
+
+
+def test_the_page_leads_with_the_verdict_then_the_figures_then_every_metric(
+    run: Synthetic, built: Path
+) -> None:
+    page = built.read_text()
+    lines = report.verdict(run.metrics)
+    m = run.metrics
+    agent_steps = m["steps"] * AGENTS
+    assert lines[0].startswith("No collision (closest pair ")
+    assert f"{m['secure_steps']:,} of {agent_steps:,} agent-steps" in lines[1]
+    assert f"Formation error RMS {100 * m['formation_error_rms_m']:.1f} cm" in lines[2]
+    assert lines[-1] == "No server was named for wrong shares."
+    first = [page.index(f"<p class='verdict'>{html.escape(line)}</p>") for line in lines]
+    assert first == sorted(first)
+    assert first[-1] < page.index("<figure>") < page.index("Appendix: every metric")
+    named = report.verdict({**m, "servers_flagged": [3, 7], "collisions": 2})
+    assert named[0].startswith("2 collision(s)") and named[-1].endswith(": 3, 7.")
 
 
 # -- the command line -------------------------------------------------------------------------
@@ -408,3 +430,22 @@ def test_cli_says_what_a_collected_folder_lacks(
     (partial / "nodes" / "agent-2.steps.jsonl").unlink()
     assert main(["report", str(partial), "--config", str(config)]) == 2
     assert "agent-2.steps.jsonl: missing" in capsys.readouterr().err
+
+
+# -- the report in a real browser ---------------------------------------------------------------
+
+
+def test_the_report_renders_in_a_browser_with_every_figure_and_no_error(
+    run: Synthetic, built: Path
+) -> None:
+    require("chromium")
+    page = open_page(built)
+    assert page.errors == []
+    assert len(page.images) == len(report.FIGURES)
+    for image in page.images:
+        assert image["complete"] and image["naturalWidth"] > 300, image
+    assert page.text.startswith(f"swarmshare mission “{run.cfg.mission.name}”")
+    first = report.verdict(run.metrics)[0]
+    assert page.text.index(first) < page.text.index("Appendix: every metric")
+    assert "formation error rms m" in page.text
+    assert page.screenshot_png.startswith(PNG_SIGNATURE)

@@ -1,0 +1,179 @@
+"""``swarmshare run --live``: a WebSocket client speaking Foxglove's protocol watches a real
+mission fly, and ``swarmshare view`` serves a running mission's public channels only.
+
+The client is what Foxglove does on connect: it opens ``ws://127.0.0.1:PORT`` with the
+Foxglove subprotocol, reads the server's ``advertise``, subscribes to the
+channels and counts the binary message frames (opcode 1, subscription id, log time, payload).
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import subprocess
+import threading
+import time
+from collections import Counter
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from websockets.exceptions import ConnectionClosed, InvalidHandshake
+from websockets.sync.client import ClientConnection, connect
+from websockets.typing import Subprotocol
+
+from tests.system.helpers import AGENTS, REPO, free_port, launch, swarmshare, wait_until
+
+pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
+
+MISSION_S = 6.0
+DT_S = 0.1
+#: The Foxglove SDK's subprotocol, then the older one of the same protocol (Foxglove offers both).
+SUBPROTOCOLS = (Subprotocol("foxglove.sdk.v1"), Subprotocol("foxglove.websocket.v1"))
+MESSAGE_DATA = 1  # the opcode of a binary message frame
+LIVE_TOPICS = ("/mission/scene", "/agents/status", "/log", "/eval/agents", "/eval/steps")
+
+
+class Watcher:
+    """A Foxglove WebSocket client on a thread: subscribes to every advertised channel and
+    records (topic, receive time, payload) of each message frame."""
+
+    def __init__(self, port: int) -> None:
+        self.port = port
+        self.channels: dict[int, dict[str, Any]] = {}
+        self.frames: list[tuple[str, float, bytes]] = []
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _connect(self) -> ClientConnection:
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                return connect(f"ws://127.0.0.1:{self.port}", subprotocols=list(SUBPROTOCOLS))
+            except (OSError, InvalidHandshake):
+                if time.monotonic() > deadline or self._stop.is_set():
+                    raise
+                time.sleep(0.2)
+
+    def _run(self) -> None:
+        try:
+            with self._connect() as ws:
+                assert ws.subprotocol in SUBPROTOCOLS
+                subscriptions: dict[int, str] = {}
+                while not self._stop.is_set():
+                    try:
+                        frame = ws.recv(timeout=0.5)
+                    except TimeoutError:
+                        continue
+                    if isinstance(frame, str):
+                        message = json.loads(frame)
+                        if message.get("op") == "advertise":
+                            new = []
+                            for channel in message["channels"]:
+                                self.channels[channel["id"]] = channel
+                                sub = len(subscriptions) + 1
+                                subscriptions[sub] = channel["topic"]
+                                new.append({"id": sub, "channelId": channel["id"]})
+                            ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                        continue
+                    if frame[0] == MESSAGE_DATA:
+                        sub, _log_time = struct.unpack_from("<IQ", frame, 1)
+                        self.frames.append((subscriptions[sub], time.monotonic(), frame[13:]))
+        except ConnectionClosed:
+            pass
+        except BaseException as error:  # reported by the test
+            self.error = error
+
+    def topics(self) -> set[str]:
+        return {c["topic"] for c in self.channels.values()}
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
+
+
+@pytest.fixture
+def watchers() -> Iterator[list[Watcher]]:
+    made: list[Watcher] = []
+    yield made
+    for w in made:
+        w.close()
+
+
+def test_a_live_client_sees_the_mission_fly_at_10_hz(
+    tmp_path: Path, watchers: list[Watcher]
+) -> None:
+    port = free_port()
+    out = tmp_path / "run"
+    run = launch(
+        out, "--speed", "1", "--privacy", "state", "--set", f"mission.duration_s={MISSION_S}",
+        "--live", str(port),
+    )  # fmt: skip
+    try:
+        watcher = Watcher(port)
+        watchers.append(watcher)
+        assert run.proc.wait(timeout=240) == 0, run.stderr_tail()
+    finally:
+        run.stop()
+    watcher.close()
+    assert watcher.error is None, repr(watcher.error)
+    assert watcher.topics() == set(LIVE_TOPICS)
+    schemas = {c["topic"]: c["schemaName"] for c in watcher.channels.values()}
+    assert schemas["/mission/scene"] == "foxglove.SceneUpdate"
+    assert schemas["/agents/status"] == "swarmshare.AgentStatus"
+    counts = Counter(topic for topic, _, _ in watcher.frames)
+    steps = round(MISSION_S / DT_S)
+    # all steps flown after the client subscribed arrive; it connects during setup
+    assert counts["/mission/scene"] >= 0.9 * steps, counts
+    assert counts["/agents/status"] >= 0.9 * steps * AGENTS, counts
+    scenes = [t for topic, t, _ in watcher.frames if topic == "/mission/scene"]
+    rate = (len(scenes) - 1) / (scenes[-1] - scenes[0])
+    assert rate >= 5.0, f"scene updates at {rate:.1f} Hz"
+    statuses = [json.loads(p) for topic, _, p in watcher.frames if topic == "/agents/status"]
+    assert {s["agent"] for s in statuses} == {f"agent-{i}" for i in range(AGENTS)}
+    assert all(s["status"] in ("secure", "plan", "fallback", "offline") for s in statuses)
+    assert "live view: connect Foxglove to ws://127.0.0.1:" in run.stderr()
+    assert (out / "run.mcap").is_file()
+
+
+def test_view_serves_a_running_missions_public_channels_only(
+    tmp_path: Path, watchers: list[Watcher]
+) -> None:
+    router = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "run"
+    run = launch(
+        out, "--speed", "1", "--privacy", "state", "--set", "mission.duration_s=20",
+        "--listen", router,
+    )  # fmt: skip
+    view = None
+    try:
+        run.wait_for_event("agent-0", "start", timeout=180)
+        port = free_port()
+        view = subprocess.Popen(
+            swarmshare("view", "--config", str(out / "run.toml"), "--connect", router,
+                       "--port", str(port)),
+            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        watcher = Watcher(port)
+        watchers.append(watcher)
+        wait_until(
+            lambda: sum(1 for t, _, _ in watcher.frames if t == "/agents/status") >= 2 * AGENTS,
+            60.0,
+            "public statuses through the view",
+        )
+        time.sleep(2.0)
+        watcher.close()
+    finally:
+        if view is not None:
+            view.terminate()
+            view.wait(timeout=30)
+        run.stop()
+    assert watcher.error is None, repr(watcher.error)
+    assert watcher.topics() == {"/mission/scene", "/agents/status", "/log"}  # no /eval/...
+    counts = Counter(topic for topic, _, _ in watcher.frames)
+    assert counts["/mission/scene"] >= 10, counts  # the plan at 10 Hz
+    statuses = [json.loads(p) for topic, _, p in watcher.frames if topic == "/agents/status"]
+    assert all("x" not in s for s in statuses)
