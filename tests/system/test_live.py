@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from mcap.reader import make_reader
 from websockets.exceptions import ConnectionClosed, InvalidHandshake
 from websockets.sync.client import ClientConnection, connect
 from websockets.typing import Subprotocol
@@ -136,7 +137,17 @@ def test_a_live_client_sees_the_mission_fly_at_10_hz(
     assert {s["agent"] for s in statuses} == {f"agent-{i}" for i in range(AGENTS)}
     assert all(s["status"] in ("secure", "plan", "fallback", "offline") for s in statuses)
     assert "live view: connect Foxglove to ws://127.0.0.1:" in run.stderr()
-    assert (out / "run.mcap").is_file()
+    # and the recording holds every step the agents logged, on each channel
+    with (out / "run.mcap").open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    recorded = {
+        c.topic: summary.statistics.channel_message_counts[c.id] for c in summary.channels.values()
+    }
+    logged = sum(len(p.read_text().splitlines()) for p in (out / "nodes").glob("*.steps.jsonl"))
+    assert logged == steps * AGENTS
+    assert recorded["/agents/status"] == recorded["/eval/steps"] == logged
+    assert recorded["/mission/scene"] == recorded["/eval/agents"] == steps
 
 
 def test_view_serves_a_running_missions_public_channels_only(
