@@ -16,11 +16,13 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/swarmshare run --scenario scenarios/paper.toml --out runs/paper
 
-# Lint, format check and types over protocol/, services/ and tests/.
+# Lint, format check, types over protocol/, services/ and tests/, and the import layers
+# (pyproject.toml's [tool.importlinter]).
 static: $(STAMP)
 	$(BIN)/ruff check protocol services tests
 	$(BIN)/ruff format --check protocol services tests
 	$(BIN)/mypy
+	$(BIN)/lint-imports
 
 # The everyday loop: static checks and every test that starts no process network, on every
 # core (under 2 minutes on 2 cores).
