@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.decoding import EXACT, ROUNDED, consistent, decode, relation_values, relations
+from protocol.decoding import EXACT, ROUNDED, decode, relation_values, relations
 from protocol.errors import ReconstructionError, SchemeError
 from protocol.exact import (
     DoubleDouble,
@@ -302,9 +302,6 @@ RESHARE_TOLERANCE = 2.0**-44
 
 #: Random combinations of each re-shared value's entries that its check opens.
 CHECK_COMBINATIONS = 4
-#: A combiner is named only if the others hold without it to this fraction of the tolerance
-#: (honest residuals stay below 1/48 of it).
-CLEAR_LIAR = 8.0
 
 
 @dataclass(frozen=True)
@@ -553,22 +550,11 @@ def _verify(ctx: Context, check: ReshareCheck, opened: FloatArray) -> None:
             f"more combiners among {list(combiners)} re-shared wrong values than can be "
             f"located: {error}"
         ) from error
-    if not located.wrong:
+    if len(located.used) == len(combiners):
         return
-    # Name only a clear liar: without it the rest must hold well inside the tolerance. A lie
-    # near the tolerance could otherwise be pinned on an honest combiner whose relations
-    # happen to weigh it less; such a check fails without naming anybody.
-    keep = [k for k, c in enumerate(combiners) if c not in located.wrong]
-    kept = tuple(combiners[k] for k in keep)
-    if not consistent(
-        shifted[keep],
-        None,
-        ctx.scheme,
-        kept,
-        degree,
-        RESHARE_TOLERANCE / CLEAR_LIAR,
-        check.sizes[keep],
-    ):
+    if not located.wrong:
+        # Off the polynomial, but so near the tolerance that the decoder names nobody
+        # (CLEAR_LIAR): rather than pin it on an honest combiner, the program fails.
         raise SchemeError(
             f"a re-sharing among {list(combiners)} is off the combiners' polynomial, but no "
             "combiner can be told apart"

@@ -53,6 +53,11 @@ EXACT = 2.0**-72
 #: The same for float64 shares whose computation rounded each once or a few times (honest
 #: residuals ~1e-16 of the scale): the re-sharing checks' own shares.
 ROUNDED = 2.0**-44
+#: A sender is named only if the others then hold well inside the tolerance, to this fraction
+#: of it (honest residuals stay far below: 2^-101 of the scale against 2^-72 at ``EXACT``).
+#: Near the tolerance a corruption could otherwise be pinned on an honest sender whose
+#: relations happen to weigh it less: the first subset that held at the tolerance was taken.
+CLEAR_LIAR = 8.0
 
 
 @dataclass(frozen=True)
@@ -160,6 +165,11 @@ def decode(
     """The secret from double-double shares ``(m, k)`` (or float64 ones, ``lo`` None),
     checked (see :func:`consistent`), with wrong senders named.
 
+    The fewest senders whose shares the others do not hold with are left out. They are named
+    (``wrong``) only if the others then hold within ``bound / CLEAR_LIAR``; otherwise the
+    inconsistency is too close to the tolerance to tell who is off, and the value (which the
+    rest hold to ``bound``) comes with nobody named: ``used`` shows who was left out.
+
     Raises
     ------
     ReconstructionError
@@ -181,7 +191,9 @@ def decode(
             if consistent(hi[keep], low, scheme, kept, degree, bound, known):
                 zeros = np.zeros_like(hi[keep]) if low is None else low
                 value = reconstruct_dd(hi[keep], zeros, scheme, kept, degree=degree)
-                return Decoded(value, tuple(sorted(parties[k] for k in drop)), kept)
+                clear = consistent(hi[keep], low, scheme, kept, degree, bound / CLEAR_LIAR, known)
+                named = tuple(sorted(parties[k] for k in drop)) if clear else ()
+                return Decoded(value, named, kept)
     raise ReconstructionError(
         "shares are inconsistent beyond what can be corrected",
         received=m,

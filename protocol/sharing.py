@@ -150,7 +150,8 @@ class Decoded:
     value:
         The secret, shape of one share.
     wrong:
-        Party ids whose shares were found inconsistent and excluded (sorted).
+        Party ids whose shares were found inconsistent, excluded and named (sorted); empty
+        when excluded shares were too near the tolerance to tell who was off.
     used:
         Party ids whose shares made the value.
     """

@@ -173,3 +173,28 @@ def test_predicted_shares_stay_exactly_consistent() -> None:
     plain_hi, plain_lo = fallback.predict((x, np.zeros(4)), refs, 5)
     got = decode(p_hi, p_lo, scheme, parties, degree=4, bound=EXACT).value
     np.testing.assert_allclose(got, plain_hi + plain_lo, rtol=1e-12, atol=1e-9)
+
+
+@pytest.mark.parametrize("privacy", ["state", "model"])
+def test_a_corruption_near_the_tolerance_is_never_pinned_on_an_honest_sender(
+    privacy: str,
+) -> None:
+    """One liar pushes its share just past what the check accepts, in the LP's worst
+    direction, by 1 to 4 times: the decoder may correct it and name it, or correct it and
+    name nobody (the others then hold only marginally), but it never names another server.
+    Before, the first subset that held at the tolerance was taken, and near the boundary that
+    could be one without an honest server."""
+    lqr, outputs = honest(privacy)
+    degree = lqr.settings.threshold * (1 if privacy == "state" else 2)
+    parties = tuple(range(lqr.settings.servers))
+    hi, lo = _stack(outputs, parties)
+    expected = decode(hi, lo, lqr.scheme, parties, degree=degree, bound=EXACT).value
+    named: set[tuple[int, ...]] = set()
+    for liar in parties:
+        error, _ = best_attack(hi, lo, lqr.scheme.points, parties, (liar,), degree, EXACT, 1.0)
+        for factor in np.linspace(1.0, 4.0, 13):
+            got = decode(hi, lo + factor * error, lqr.scheme, parties, degree=degree, bound=EXACT)
+            assert got.wrong in ((), (liar,)), (liar, factor, got.wrong)
+            assert np.max(np.abs(got.value - expected)) < BUDGET
+            named.add(got.wrong)
+    assert len(named) > 1  # some pushes are named: the check still names clear liars
