@@ -141,10 +141,11 @@ def open_values(
 ) -> Generator[Exchange, Received, dict[str, FloatArray]]:
     """Reveal shared values to every server, correcting wrong shares (one round).
 
-    Each server broadcasts its shares; the value is decoded from all that arrived, which is
-    at least one share more than the degree needs, checked at :data:`ROUNDED` (the shares
-    carry float64 rounding) with wrong ones corrected and named (``ctx.flagged``). A single
-    server, as in the dry run that counts triples, has nothing to check with.
+    Each server broadcasts its shares; the value is decoded from all that arrived (less the
+    servers already caught, while enough are left), which is at least one share more than
+    the degree needs, checked at :data:`ROUNDED` (the shares carry float64 rounding) with
+    wrong ones corrected and named (``ctx.flagged``). A single server, as in the dry run that
+    counts triples, has nothing to check with.
 
     Raises
     ------
@@ -153,9 +154,14 @@ def open_values(
     """
     deg = ctx.t if degree is None else degree
     received = yield Exchange(broadcast(ctx, shares), quorum=min(deg + 2, ctx.scheme.n))
-    parties = tuple(sorted(received))
     opened = {}
     for name in shares:
+        # A server caught once is not heard again (while enough others are left to check
+        # with): each new error meets the full correction budget, at the cost of one check.
+        parties = tuple(sorted(received))
+        trusted = tuple(p for p in parties if p not in ctx.flagged)
+        if len(trusted) >= deg + 2:
+            parties = trusted
         values = np.stack([np.asarray(received[p][name], dtype=np.float64) for p in parties])
         flat = values.reshape(len(parties), -1)
         if len(parties) == ctx.scheme.n == deg + 1:

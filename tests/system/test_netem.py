@@ -140,7 +140,9 @@ def test_paper_mission_with_impaired_agent_links(
     impair(namespaces, impairment, ends)
 
     out = tmp_path / "run"
-    cfg = load_config(SCENARIO, {"mission.duration_s": MISSION_S})
+    # state privacy: what crosses the impaired link is the same kind of traffic, without
+    # the model setup's half minute
+    cfg = load_config(SCENARIO, {"mission.duration_s": MISSION_S, "protocol.privacy": "state"})
     run_cfg, _ = prepare(cfg, out, f"tcp/{addr_rs}:{PORT}")
     agents_toml = out / "agents.toml"
     agent_net = replace(run_cfg.network, connect=(f"tcp/{addr_ra}:{PORT}",))
