@@ -208,3 +208,12 @@ class AuthenticationError(RemoteError):
 
 class ReplayError(RemoteError):
     """A message was seen before, or is too old for the replay window."""
+
+
+class StaleMessage(ReplayError):
+    """A message is dated before its recipient started (less the clock skew allowed): sent
+    in an earlier run, under the same keys, and played back."""
+
+
+class FutureMessage(RemoteError):
+    """A message is dated further ahead of its recipient's clock than the skew allowed."""

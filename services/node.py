@@ -19,13 +19,9 @@ from typing import Any
 from protocol.faults import FaultInjector, node_rng
 from services.config import Config
 from services.keys import check_certificate, check_roster, load_node_keys, load_roster
-from services.messaging import Endpoint, Received
+from services.messaging import CLOCK_SKEW_S, Endpoint, Received
 from services.topics import Topics
 from services.transport import Transport
-
-#: How far ahead of this node's clock a token may be dated (a start time is announced a few
-#: seconds ahead; clocks of a deployment agree to well within this).
-TOKEN_AHEAD_S = 120.0
 
 
 class Log:
@@ -51,7 +47,8 @@ class Node:
         keys = load_node_keys(cfg.files.keys_dir, name)
         roster = load_roster(cfg.files.keys_dir)
         check_roster(roster, cfg.protocol.servers, cfg.mission.agents)
-        self.endpoint = Endpoint(keys, roster, cfg.mission.name)
+        seq_file = cfg.files.out_dir / "state" / f"{name}.seq"
+        self.endpoint = Endpoint(keys, roster, cfg.mission.name, seq_file=seq_file)
         self.counters: Counter[str] = Counter()
         self.stopping = asyncio.Event()
         self.loop = asyncio.get_running_loop()
@@ -87,10 +84,11 @@ class Node:
 
     def read_token(self, kind: str, key: str) -> tuple[str, int] | None:
         """``(node, ms)`` of a genuine token of ``kind``, or ``None``: unsigned, signed by
-        nobody in the roster, or dated more than :data:`TOKEN_AHEAD_S` ahead of this
-        node's clock (counted: ``rejected_fake_token``, ``rejected_future_token``)."""
+        nobody in the roster, or dated more than
+        :data:`~services.messaging.CLOCK_SKEW_S` ahead of this node's clock (counted:
+        ``rejected_fake_token``, ``rejected_future_token``)."""
         got = self.endpoint.read_token(self.topics.prefix, kind, key)
-        if got is not None and got[1] > (time.time() + TOKEN_AHEAD_S) * 1e3:
+        if got is not None and got[1] > (time.time() + CLOCK_SKEW_S) * 1e3:
             self.endpoint.rejected["future_token"] += 1
             return None
         return got

@@ -16,6 +16,7 @@ validation.
 
 from __future__ import annotations
 
+import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -58,6 +59,8 @@ NAMES = [server_name(j) for j in range(4)] + [agent_name(i) for i in range(2)]
 KEYS = {name: NodeKeys.generate(name) for name in NAMES}
 ROSTER = Roster(k.public() for k in KEYS.values())
 ME = "server-1"
+#: The date of hand-made envelopes: now, as a sender would date them.
+NOW_NS = time.time_ns()
 
 
 def endpoint(name: str) -> Endpoint:
@@ -102,6 +105,8 @@ def check_open(receiver: Endpoint, data: bytes) -> Received | None:
         "malformed",
         "forged",
         "replayed",
+        "stale",
+        "future",
         "invalid",
         "unknown_sender",
     }
@@ -132,7 +137,7 @@ def test_fuzz_open_mutated_batches(data: bytes) -> None:
 
 def seal_raw(sender: str, plaintext: bytes, *, seq: int, body: object = None) -> bytes:
     """What Endpoint.seal makes, but with any plaintext (or any batch body) for ME."""
-    base = Envelope("input", MISSION, 3, 0, party_of(sender), BROADCAST, seq, 1, b"")
+    base = Envelope("input", MISSION, 3, 0, party_of(sender), BROADCAST, seq, NOW_NS, b"")
     header = envelope_header(replace(base, recipient=party_of(ME)))
     channel = Channel(KEYS[sender], ROSTER[ME], mission=MISSION)
     if body is None:
@@ -206,7 +211,7 @@ def test_fuzz_open_hostile_batch_bodies(body: object) -> None:
 )
 def test_batch_bodies_that_msgpack_itself_refuses_are_counted(body: bytes) -> None:
     """A list or map as a batch key used to raise TypeError out of Endpoint.open."""
-    env = Envelope("input", MISSION, 3, 0, party_of("agent-0"), BROADCAST, 1, 1, body)
+    env = Envelope("input", MISSION, 3, 0, party_of("agent-0"), BROADCAST, 1, NOW_NS, body)
     receiver = endpoint(ME)
     assert receiver.open(encode_envelope(env)) is None
     assert receiver.rejected == {"malformed": 1}

@@ -6,11 +6,11 @@ an address that exists only there: a router host, four ground computers holding 
 with ``swarmshare keygen --tls --tls-host <every router address>``, then each host gets only its
 nodes' files, packed and unpacked with the guide's tar commands, and the provisioning folder is
 wiped. Every node's config is the example TOML of its role from ``deploy/`` with the guide's
-changes for mutual TLS (a ``tls/`` endpoint, a ``[network.tls]`` table naming its own files, its
-host's folders) and a shorter mission in ``state`` privacy (what crosses the links is the
-same kind of traffic, without the model setup's half minute); the router runs the config keygen wrote, with its
-per-node ACL. The mission flies; then a node whose certificate comes from another CA, and one
-started with another node's certificate, are refused.
+changes for mutual TLS (a ``tls/`` endpoint, a ``[network.tls]`` table naming its own files,
+its host's folders) and a shorter mission in ``state`` privacy (what crosses the links is the
+same kind of traffic, without the model setup's half minute); the router runs the config
+keygen wrote, with its per-node ACL. The mission flies; then a node whose certificate comes
+from another CA, and one started with another node's certificate, are refused.
 """
 
 from __future__ import annotations
@@ -100,7 +100,7 @@ def _node_config(example: str, host: Host, node: str, *, cert_of: str | None = N
     return (
         f"{text}\n[network.tls]\n"
         f'root_ca = "{tls}/ca.pem"\ncert = "{tls}/{cert}.pem"\nkey = "{tls}/{cert}.key"\n'
-        f"\n[mission]\nduration_s = {MISSION_S}\n\n[protocol]\nprivacy = \"state\"\n"
+        f'\n[mission]\nduration_s = {MISSION_S}\n\n[protocol]\nprivacy = "state"\n'
     )
 
 
