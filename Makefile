@@ -25,7 +25,7 @@ static: $(STAMP)
 	$(BIN)/lint-imports
 
 # The everyday loop: static checks and every test that starts no process network, on every
-# core (under 2 minutes on 2 cores).
+# core (about 2½ minutes on 2 cores).
 check: static
 	$(BIN)/pytest -q -n auto -m "not system and not compose"
 
