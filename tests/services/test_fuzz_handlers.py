@@ -59,12 +59,13 @@ NAMES = [server_name(j) for j in range(4)] + [agent_name(i) for i in range(2)]
 KEYS = {name: NodeKeys.generate(name) for name in NAMES}
 ROSTER = Roster(k.public() for k in KEYS.values())
 ME = "server-1"
-#: The date of hand-made envelopes: now, as a sender would date them.
-NOW_NS = time.time_ns()
+#: Every endpoint here reads this one clock reading: samples sealed at import are as fresh
+#: to a receiver made minutes later (the freshness checks have their own tests).
+EPOCH_NS = time.time_ns()
 
 
 def endpoint(name: str) -> Endpoint:
-    return Endpoint(KEYS[name], ROSTER, MISSION)
+    return Endpoint(KEYS[name], ROSTER, MISSION, clock=lambda: EPOCH_NS)
 
 
 def output_arrays() -> dict[str, np.ndarray]:
@@ -137,7 +138,7 @@ def test_fuzz_open_mutated_batches(data: bytes) -> None:
 
 def seal_raw(sender: str, plaintext: bytes, *, seq: int, body: object = None) -> bytes:
     """What Endpoint.seal makes, but with any plaintext (or any batch body) for ME."""
-    base = Envelope("input", MISSION, 3, 0, party_of(sender), BROADCAST, seq, NOW_NS, b"")
+    base = Envelope("input", MISSION, 3, 0, party_of(sender), BROADCAST, seq, EPOCH_NS, b"")
     header = envelope_header(replace(base, recipient=party_of(ME)))
     channel = Channel(KEYS[sender], ROSTER[ME], mission=MISSION)
     if body is None:
@@ -211,7 +212,7 @@ def test_fuzz_open_hostile_batch_bodies(body: object) -> None:
 )
 def test_batch_bodies_that_msgpack_itself_refuses_are_counted(body: bytes) -> None:
     """A list or map as a batch key used to raise TypeError out of Endpoint.open."""
-    env = Envelope("input", MISSION, 3, 0, party_of("agent-0"), BROADCAST, 1, NOW_NS, body)
+    env = Envelope("input", MISSION, 3, 0, party_of("agent-0"), BROADCAST, 1, EPOCH_NS, body)
     receiver = endpoint(ME)
     assert receiver.open(encode_envelope(env)) is None
     assert receiver.rejected == {"malformed": 1}
