@@ -191,8 +191,11 @@ def decode(
             if consistent(hi[keep], low, scheme, kept, degree, bound, known):
                 zeros = np.zeros_like(hi[keep]) if low is None else low
                 value = reconstruct_dd(hi[keep], zeros, scheme, kept, degree=degree)
-                clear = consistent(hi[keep], low, scheme, kept, degree, bound / CLEAR_LIAR, known)
-                named = tuple(sorted(parties[k] for k in drop)) if clear else ()
+                named = tuple(sorted(parties[k] for k in drop))
+                if named and not consistent(
+                    hi[keep], low, scheme, kept, degree, bound / CLEAR_LIAR, known
+                ):
+                    named = ()  # too near the tolerance to tell who is off
                 return Decoded(value, named, kept)
     raise ReconstructionError(
         "shares are inconsistent beyond what can be corrected",
