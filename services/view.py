@@ -172,12 +172,8 @@ class Feed:
         self.plan = plan_of(self.cfg)
         duration = self.cfg.mission.duration_s
         t = [duration * k / (PATH_SAMPLES - 1) for k in range(PATH_SAMPLES)]
-        refs = self.plan.agent_refs(t)
-        centre = refs[:, :, :2].mean(axis=1)
-        self.path = [Point3(x=float(x), y=float(y), z=0.0) for x, y in centre]
-
-    def scene(self, t_s: float) -> SceneUpdate:
-        """The public mission at ``t_s``: obstacles, planned centre path, formation slots."""
+        centre = self.plan.agent_refs(t)[:, :, :2].mean(axis=1)
+        path = [Point3(x=float(x), y=float(y), z=0.0) for x, y in centre]
         grey = Color(r=0.4, g=0.4, b=0.4, a=0.6)
         obstacles = [
             CylinderPrimitive(
@@ -187,25 +183,25 @@ class Feed:
             )
             for o in self.cfg.mission.obstacles
         ]
-        line = LinePrimitive(
-            thickness=0.05, points=self.path, color=Color(r=0.2, g=0.2, b=0.2, a=0.8)
-        )
-        slots = self.plan.agent_refs(t_s)[0]
+        line = LinePrimitive(thickness=0.05, points=path, color=Color(r=0.2, g=0.2, b=0.2, a=0.8))
+        # what never changes is built once, not at every step
+        self.fixed = [
+            SceneEntity(frame_id=FRAME, id="obstacles", cylinders=obstacles),
+            SceneEntity(frame_id=FRAME, id="path", lines=[line]),
+        ]
+
+    def scene(self, t_s: float) -> SceneUpdate:
+        """The public mission at ``t_s``: obstacles, planned centre path, formation slots."""
         rings = [
             SpherePrimitive(
                 pose=_pose(float(p[0]), float(p[1])),
                 size=Vector3(x=0.2, y=0.2, z=0.02),
                 color=Color(r=0.3, g=0.3, b=0.3, a=0.5),
             )
-            for p in slots
+            for p in self.plan.agent_refs(t_s)[0]
         ]
-        return SceneUpdate(
-            entities=[
-                SceneEntity(frame_id=FRAME, id="obstacles", cylinders=obstacles),
-                SceneEntity(frame_id=FRAME, id="path", lines=[line]),
-                SceneEntity(frame_id=FRAME, id="slots", spheres=rings),
-            ]
-        )
+        slots = SceneEntity(frame_id=FRAME, id="slots", spheres=rings)
+        return SceneUpdate(entities=[*self.fixed, slots])
 
     def publish_scene(self, t_s: float, log_time_ns: int) -> None:
         self.channels.scene.log(self.scene(t_s), log_time=log_time_ns)
