@@ -33,6 +33,7 @@ from protocol.exact import (
     DoubleDouble,
     affine_dd,
     combine_dd,
+    dot_dd,
     exact_zero_weights,
     matmul_dd,
     share_dd,
@@ -137,15 +138,19 @@ def broadcast(ctx: Context, arrays: Mapping[str, FloatArray]) -> dict[int, Mappi
 
 
 def open_values(
-    ctx: Context, shares: Mapping[str, FloatArray], *, degree: int | None = None
+    ctx: Context,
+    shares: Mapping[str, FloatArray | DoubleDouble],
+    *,
+    degree: int | None = None,
 ) -> Generator[Exchange, Received, dict[str, FloatArray]]:
     """Reveal shared values to every server, correcting wrong shares (one round).
 
     Each server broadcasts its shares; the value is decoded from all that arrived (less the
     servers already caught, while enough are left), which is at least one share more than
-    the degree needs, checked at :data:`ROUNDED` (the shares carry float64 rounding) with
-    wrong ones corrected and named (``ctx.flagged``). A single server, as in the dry run that
-    counts triples, has nothing to check with.
+    the degree needs, with wrong ones corrected and named (``ctx.flagged``). Float64 shares
+    carry float64 rounding and are checked at :data:`ROUNDED`; double-double shares (hi, lo)
+    are exact and checked at :data:`EXACT`. A single server, as in the dry run that counts
+    triples, has nothing to check with.
 
     Raises
     ------
@@ -153,26 +158,49 @@ def open_values(
         If the openings cannot be decoded (too many wrong shares).
     """
     deg = ctx.t if degree is None else degree
-    received = yield Exchange(broadcast(ctx, shares), quorum=min(deg + 2, ctx.scheme.n))
+    arrays: dict[str, FloatArray] = {}
+    for name, value in shares.items():
+        if isinstance(value, tuple):
+            arrays[name], arrays[name + ".lo"] = value
+        else:
+            arrays[name] = value
+    received = yield Exchange(broadcast(ctx, arrays), quorum=min(deg + 2, ctx.scheme.n))
     opened = {}
-    for name in shares:
+    for name, value in shares.items():
         # A server caught once is not heard again (while enough others are left to check
         # with): each new error meets the full correction budget, at the cost of one check.
         parties = tuple(sorted(received))
         trusted = tuple(p for p in parties if p not in ctx.flagged)
         if len(trusted) >= deg + 2:
             parties = trusted
-        values = np.stack([np.asarray(received[p][name], dtype=np.float64) for p in parties])
-        flat = values.reshape(len(parties), -1)
+        exact = isinstance(value, tuple)
+        try:
+            his = np.stack([np.asarray(received[p][name], dtype=np.float64) for p in parties])
+            los = (
+                np.stack([np.asarray(received[p][name + ".lo"]) for p in parties])
+                if exact
+                else None
+            )
+        except (KeyError, ValueError) as error:
+            raise SchemeError(f"the opening of {name!r} is incomplete: {error!r}") from error
+        shape = his.shape[1:]
+        flat = his.reshape(len(parties), -1)
         if len(parties) == ctx.scheme.n == deg + 1:
-            opened[name] = reconstruct(values, ctx.scheme, parties, degree=deg)
+            opened[name] = reconstruct(his, ctx.scheme, parties, degree=deg)
             continue
         try:
-            decoded = decode(flat, None, ctx.scheme, parties, degree=deg, bound=ROUNDED)
+            decoded = decode(
+                flat,
+                None if los is None else los.reshape(len(parties), -1),
+                ctx.scheme,
+                parties,
+                degree=deg,
+                bound=EXACT if exact else ROUNDED,
+            )
         except ReconstructionError as error:
             raise SchemeError(f"the opening of {name!r} cannot be decoded: {error}") from error
         ctx.flagged.update(decoded.wrong)
-        opened[name] = decoded.value.reshape(values.shape[1:])
+        opened[name] = decoded.value.reshape(shape)
     return opened
 
 
@@ -365,6 +393,7 @@ def reshare_exact(
     scales: Mapping[str, float],
     *,
     degree: int,
+    magnitudes: Mapping[str, float] | None = None,
 ) -> Generator[Exchange, Received, dict[str, DoubleDouble]]:
     """Degree-``degree`` shares re-shared as degree-t shares, double-doubles (one round).
 
@@ -396,6 +425,9 @@ def reshare_exact(
     scales:
         Public magnitude of each value's entries; the sub-sharing noise is
         ``ctx.noise.share_ratio`` times it.
+    magnitudes:
+        Where the shares are larger than ``scales`` says (a product whose factors cancel,
+        as in :func:`masked_solve`), the public magnitude that sizes the check instead.
 
     Raises
     ------
@@ -403,6 +435,7 @@ def reshare_exact(
         A check of an earlier re-sharing failed (see :func:`_verify`).
     """
     n = ctx.scheme.n
+    sizes = scales if magnitudes is None else magnitudes
     combiners = combiners_of(ctx, degree)
     pending = ctx.checks
     outgoing: dict[int, dict[str, Any]] = {}
@@ -448,7 +481,7 @@ def reshare_exact(
                 parties,
                 degree,
                 syndromes,
-                {name: share_magnitude(ctx, parties, degree, scales[name]) for name in syndromes},
+                {name: share_magnitude(ctx, parties, degree, sizes[name]) for name in syndromes},
                 coin_share,
             )
         )
@@ -633,33 +666,47 @@ def mul_beaver(
     return out
 
 
+def deal_random(
+    ctx: Context, shapes: Mapping[str, tuple[int, ...]], dealers: frozenset[int]
+) -> Generator[Exchange, Received, dict[str, FloatArray]]:
+    """Shares of secret random matrices with unit-variance N(0, 1) entries, by name (one round).
+
+    Each of ``dealers`` shares its own N(0, 1 / d) matrices (d dealers, sharing noise
+    ``share_ratio / sqrt(d)``) and every server sums them. A coalition that holds some
+    dealers knows their parts; the rest stays hidden as long as one dealer is outside it.
+    """
+    unit = 1.0 / np.sqrt(len(dealers))
+    outgoing: dict[int, dict[str, FloatArray]] = {p: {} for p in range(ctx.scheme.n)}
+    if ctx.party in dealers:
+        for name, shape in shapes.items():
+            secret = unit * ctx.rng.normal(shape)
+            parts = share(secret, ctx.scheme, ctx.rng, sigma=ctx.noise.share_ratio * unit)
+            for p in range(ctx.scheme.n):
+                outgoing[p][name] = parts[p]
+    received = yield Exchange(outgoing, quorum=len(dealers), senders=dealers)
+    try:
+        return {
+            name: np.sum([np.asarray(received[d][name]) for d in sorted(dealers)], axis=0)
+            for name in shapes
+        }
+    except (KeyError, ValueError) as error:
+        raise SchemeError(f"a random deal is incomplete: {error!r}") from error
+
+
 def generate_triples(
     ctx: Context, shapes: list[tuple[tuple[int, ...], tuple[int, ...]]]
 ) -> Generator[Exchange, Received, list[Triple]]:
     """Make unit-scale triples for the given factor shapes, with no dealer (two rounds).
 
-    Round 1: the t+1 canonical dealers each share random N(0, 1) matrices ``A_j``, ``B_j``
-    (entries scaled by 1/sqrt(t+1) so the sums have unit variance); every server sums them.
-    Round 2: ``C = A @ B`` by degree reduction. No coalition of t servers knows A or B, since
-    at least one dealer is outside it.
+    Round 1: the t+1 canonical dealers deal random A and B (:func:`deal_random`). Round 2:
+    ``C = A @ B`` by degree reduction. No coalition of t servers knows A or B, since at least
+    one dealer is outside it.
     """
-    t = ctx.t
     ctx.checks = []  # a failed program's checks are no longer anybody's
-    dealers = ctx.dealers()
-    unit = 1.0 / np.sqrt(t + 1)
-    outgoing: dict[int, dict[str, FloatArray]] = {p: {} for p in range(ctx.scheme.n)}
-    if ctx.party in dealers:
-        for k, (sa, sb) in enumerate(shapes):
-            for name, shape in ((f"{k}.a", sa), (f"{k}.b", sb)):
-                secret = unit * ctx.rng.normal(shape)
-                parts = share(secret, ctx.scheme, ctx.rng, sigma=ctx.noise.share_ratio * unit)
-                for p in range(ctx.scheme.n):
-                    outgoing[p][name] = parts[p]
-    received = yield Exchange(outgoing, quorum=t + 1, senders=dealers)
-    sums = {
-        name: np.sum([received[d][name] for d in sorted(dealers)], axis=0)
-        for name in received[min(dealers)]
-    }
+    factors: dict[str, tuple[int, ...]] = {}
+    for k, (sa, sb) in enumerate(shapes):
+        factors[f"{k}.a"], factors[f"{k}.b"] = sa, sb
+    sums = yield from deal_random(ctx, factors, ctx.dealers())
     inner = [sa[-1] for sa, _ in shapes]
     c = yield from mul_reshare(
         ctx,
@@ -691,53 +738,99 @@ def multiply(
     raise SchemeError(f"unknown multiplication protocol {protocol!r}; use beaver or reshare")
 
 
-def inverse_spd(
+#: An opened ``S1 M S2`` this ill-conditioned is taken as singular: its float64 inverse is
+#: then off by ~1e-4, which the Newton step squares to ~1e-8, and M is singular to working
+#: precision (its shares' rounding) or the random factors nearly so (a regular M of
+#: condition 1e4 opens at 1e7-1e9 with two random 120 x 120 factors).
+SINGULAR = 1e12
+
+
+def masked_solve(
     ctx: Context,
     protocol: str,
     m: FloatArray,
+    rhs: FloatArray,
     *,
-    bound: float,
-    iterations: int,
+    rows: int,
     matrix_scale: float,
+    rhs_scale: float,
     inverse_scale: float,
-    start: FloatArray | None = None,
 ) -> Generator[Exchange, Received, FloatArray]:
-    """Newton–Raphson inverse of a shared symmetric positive-definite matrix.
+    """Shares of the first ``rows`` rows of ``M^-1 @ rhs`` for a shared invertible M, in eight
+    rounds whatever M's size or condition.
 
-    Iterates ``X <- X (2I - M X)`` (two multiplications per iteration) from ``X0 = I / bound``
-    or from a warm start. With ``bound >= lambda_max(M)`` the cold start converges for any
-    SPD M: ``||I - M X_k|| = (1 - lambda_min / bound) ** (2 ** k)``.
+    1. Two secret random matrices S1, S2 with N(0, 1) entries are dealt (:func:`deal_random`,
+       by 2t + 1 dealers).
+    2-4. ``O = S1 M S2`` is computed and opened; every server inverts it in the clear, and
+       ``X0 = S2 O^-1 S1`` is a share of M^-1 (one product). These three products are
+       degree reductions in double-double whatever ``protocol`` says: O's inverse magnifies
+       any inconsistency between O, S1 and S2 by O's condition.
+    5-7. One Newton–Schulz step on the rows wanted, ``X1 = X0 (2I - M X0)``: ``T = X0[:rows]
+       M``, then ``X1[:rows] = 2 X0[:rows] - T X0``, then times ``rhs``: only the first
+       product is of full size.
+
+    The opening replaces the ~``2 log2(cond M)`` rounds of a Newton iteration from a cold
+    start; over the reals O is not independent of M, but Gaussian factors are rotation
+    invariant, so with both unknown O depends on M only through its singular values (counted
+    by :func:`protocol.leakage.masked_opening_noise_var`). The Newton step squares the error
+    of X0, which the random factors' condition multiplies (cond(O) reaches 1e5-1e7 for
+    M of size 120), so the result is as exact as the products that form it.
 
     Parameters
     ----------
     m:
         This server's share of M, shape (k, k).
-    bound:
-        Public upper bound on M's largest eigenvalue.
-    matrix_scale, inverse_scale:
-        Public magnitudes (RMS of the entries) of M and of its inverse; they set the masks.
-    iterations:
-        Fixed, public number of iterations (choose by measured accuracy; a warm start
-        needs few).
-    start:
-        Share of a warm start X0 (e.g. the previous inverse of a nearby matrix).
+    rhs:
+        This server's share of the right-hand side, shape (k, c).
+    matrix_scale, rhs_scale, inverse_scale:
+        Public magnitudes (RMS of the entries) of M, of ``rhs`` and of M^-1; they set masks
+        and re-sharing noise.
+
+    Raises
+    ------
+    SchemeError
+        If the opened O is singular to working precision (:data:`SINGULAR`: M is, or, with
+        probability near zero, the random factors are), or as the rounds it runs.
     """
-    eye = np.eye(m.shape[0])
-    identity_scale = 1.0 / np.sqrt(m.shape[0])  # RMS of I, which 2I - MX approaches
-    remaining = iterations
-    if start is None:
-        # The first iteration from the public X0 = I / bound is local: X1 = (2I - M/bound)/bound.
-        x = (2.0 * eye - m / bound) / bound
-        remaining -= 1
-    else:
-        x = start
-    for _ in range(remaining):
-        mx = yield from multiply(
-            ctx, protocol, {"mx": (m, x)}, {"mx": (matrix_scale, inverse_scale)}
-        )
-        residual = 2.0 * eye - mx["mx"]
-        nxt = yield from multiply(
-            ctx, protocol, {"x": (x, residual)}, {"x": (inverse_scale, identity_scale)}
-        )
-        x = nxt["x"]
-    return x
+    k = m.shape[0]
+    root = float(np.sqrt(k))
+    dealers = ctx.canonical(min(2 * ctx.t + 1, len(ctx.available())))
+    masks = yield from deal_random(ctx, {"s1": (k, k), "s2": (k, k)}, dealers)
+    s1, s2 = masks["s1"], masks["s2"]
+    # O in double-double whatever the protocol: its inverse is multiplied by the factors'
+    # condition, so O must be consistent with S1, M and S2 to more than float64 shares give
+    ms = yield from reshare_exact(
+        ctx, {"ms": matmul_dd(m, s2)}, {"ms": matrix_scale * root}, degree=2 * ctx.t
+    )
+    o = yield from reshare_exact(
+        ctx, {"o": dot_dd(s1, ms["ms"])}, {"o": matrix_scale * k}, degree=2 * ctx.t
+    )
+    opened = yield from open_values(ctx, o)
+    condition = np.linalg.cond(opened["o"])
+    if not condition < SINGULAR:
+        raise SchemeError(f"the masked matrix is singular (condition {condition:.1e})")
+    inverse = np.linalg.inv(opened["o"])
+    # S2 O^-1 is public times shares, so local. Its factors are as large as O^-1 is (S1^-1
+    # and S2^-1 are in it) and cancel to M^-1: reduced with noise of M^-1's size, its check
+    # sized by the factors'.
+    s2p = s2 @ inverse
+    factor_scale = float(np.sqrt(np.mean(inverse**2))) * root
+    x0 = yield from reshare_exact(
+        ctx,
+        {"x0": matmul_dd(s2p, s1)},
+        {"x0": inverse_scale},
+        degree=2 * ctx.t,
+        magnitudes={"x0": factor_scale * root},
+    )
+    x = x0["x0"][0]
+    near = yield from multiply(
+        ctx, protocol, {"t": (x[:rows], m)}, {"t": (inverse_scale, matrix_scale)}
+    )
+    rows_x = yield from multiply(
+        ctx, protocol, {"tx": (near["t"], x)}, {"tx": (1.0 / root, inverse_scale)}
+    )
+    refined = 2.0 * x[:rows] - rows_x["tx"]
+    out = yield from multiply(
+        ctx, protocol, {"z": (refined, rhs)}, {"z": (inverse_scale, rhs_scale)}
+    )
+    return out["z"]

@@ -17,17 +17,23 @@ Backward recursion (the paper's §3, corrected), for k = Np-1 .. 0::
 Because q is linear in the references, ``u_0 = G @ [x_0; r_1; ...; r_Np]`` with a gain matrix
 G that does not depend on the state: it can be computed once on shares and reused each step
 (``cached``) or recomputed every step (``per-step``).
+
+The recursion is the plaintext oracle (:func:`gain_matrix`). On shares G is computed from the
+same problem written over the stacked inputs (:class:`Condensed`): its only sequential depth
+is the powers of A (by doubling) and one masked solve, ~20 rounds where the recursion needs
+Np stages of Newton inversions (~200).
 """
 
 from __future__ import annotations
 
 from collections.abc import Generator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.arithmetic import Context, flush_checks, inverse_spd, multiply, reshare_exact
+from protocol.arithmetic import Context, flush_checks, masked_solve, multiply, reshare_exact
 from protocol.errors import SchemeError
 from protocol.exact import DoubleDouble, affine_dd
 from protocol.rounds import Exchange, Received
@@ -232,19 +238,14 @@ SCALE_NAMES = (
     "b",
     "q",
     "r",
-    "p",
-    "pb",
-    "pa",
-    "btpb",
-    "btpa",
-    "atpa",
-    "minv",
-    "k",
-    "t",
-    "h",
-    "bk",
-    "chain",
-    "f",
+    "apow",
+    "drive",
+    "gamma",
+    "y",
+    "psi",
+    "hess",
+    "rhs",
+    "hinv",
     "g",
     "plan_phi",
     "plan_l",
@@ -254,182 +255,189 @@ SCALE_NAMES = (
 
 @dataclass(frozen=True)
 class Scales:
-    """Public magnitudes (RMS of the entries) of every quantity in the secure recursion.
+    """Public magnitudes (RMS of the entries) of every quantity in the secure gain computation.
 
     They set the noise of masks and re-sharings, so they are the prior scale against which
     leakage is counted; they are public knowledge about magnitudes, not secrets. Take them
-    from the public nominal mission with :meth:`nominal`. ``m_max`` bounds the largest
-    eigenvalue of every M_k (the Newton scaling) and ``m_min`` the smallest (R's).
+    from the public nominal mission with :meth:`nominal`.
     """
 
     rms: tuple[tuple[str, float], ...]
-    m_max: float
-    m_min: float
 
     def __post_init__(self) -> None:
         names = {name for name, _ in self.rms}
         if names != set(SCALE_NAMES) or any(v <= 0 for _, v in self.rms):
             raise SchemeError(f"scales need a positive value for each of {SCALE_NAMES}")
-        if not 0 < self.m_min < self.m_max:
-            raise SchemeError("scales need 0 < m_min < m_max")
 
     def __getitem__(self, name: str) -> float:
         return dict(self.rms)[name]
 
     @classmethod
-    def nominal(cls, formation: Formation, *, margin: float = 1.5) -> Scales:
-        """Magnitudes seen when the recursion runs on the public nominal ``formation``.
-
-        ``margin`` inflates the eigenvalue bound so that a true model near the nominal one
-        still has ``lambda_max(M_k) <= m_max``.
-        """
+    def nominal(cls, formation: Formation) -> Scales:
+        """Magnitudes seen when the computation runs on the public nominal ``formation``."""
         model = formation_model(formation)
-        seen = _recursion_magnitudes(model, formation.horizon, formation.plan_steps)
-        m_max = margin * seen.pop("m_max")
-        return cls(tuple(sorted(seen.items())), m_max=m_max, m_min=formation.effort_weight)
+        seen = _magnitudes(model, formation.horizon, formation.plan_steps)
+        return cls(tuple(sorted(seen.items())))
 
     def model_sigma(self, name: str, share_ratio: float) -> float:
         """Coefficient std for sharing model matrix ``name`` (a, b, q, r, pf; P_f is Q-sized)."""
         return share_ratio * self["q" if name == "pf" else name]
 
-    def newton_iterations(self, tolerance: float = 1e-15) -> int:
-        """Cold-start Newton iterations for ``||I - M X|| <= tolerance``."""
-        contraction = 1.0 - self.m_min / self.m_max
-        needed = np.log(tolerance) / np.log(contraction)
-        return int(np.ceil(np.log2(needed))) + 1
+
+@dataclass(frozen=True)
+class Condensed:
+    """The finite-horizon problem over the stacked inputs ``U = [u_0; ...; u_{Np-1}]``.
+
+    The predicted states are ``X = [x_1; ...; x_Np] = Phi x_0 + Gamma U`` (``Phi`` stacks
+    ``A^k``, ``Gamma`` the ``A^m B``), the weights ``Qbar = diag(Q, ..., Q, P_f)`` and
+    ``Rbar = diag(R, ...)``. With ``Y = Qbar Gamma`` and ``Psi = Qbar Phi`` the cost is
+    ``U' H U + 2 U' (F x_0 - Y' Rf) + const`` for the references ``Rf = [r_1; ...; r_Np]``,
+    where ``H = Gamma' Y + Rbar`` and ``F = Gamma' Psi``; so ``U* = H^-1 [-F | Y'] [x_0; Rf]``
+    and G is its first block row. The plaintext mirror of :func:`secure_gains`, for the
+    scales and the tests.
+    """
+
+    powers: list[FloatArray]  # A^1 .. A^Np
+    drives: list[FloatArray]  # A^0 B .. A^(Np-1) B
+    gamma: FloatArray
+    y: FloatArray
+    psi: FloatArray
+    hess: FloatArray
+    rhs: FloatArray  # [-F | Y']
+
+    @classmethod
+    def of(cls, model: Model, horizon: int) -> Condensed:
+        a, b = model.a, model.b
+        powers, drives = [a], [b]
+        for _ in range(horizon - 1):
+            powers.append(a @ powers[-1])
+            drives.append(a @ drives[-1])
+        weight = [model.q] * (horizon - 1) + [model.pf]
+        gamma = stack_drives(drives, horizon)
+        y = stack_drives(
+            [model.q @ d for d in drives[:-1]], horizon, last=[model.pf @ d for d in drives]
+        )
+        psi = np.vstack([weight[k] @ powers[k] for k in range(horizon)])
+        hess = gamma.T @ y + np.kron(np.eye(horizon), model.r)
+        rhs = np.hstack([-(gamma.T @ psi), y.T])
+        return cls(powers, drives, gamma, y, psi, hess, rhs)
 
 
-def _recursion_magnitudes(model: Model, horizon: int, steps: int) -> dict[str, float]:
-    """Largest RMS over the stages of each quantity of :func:`secure_gains` and
-    :func:`secure_plan` (of ``steps``), in plaintext."""
-    a, b, q, r, p = model.a, model.b, model.q, model.r, model.pf
-    seen: dict[str, float] = {"a": _rms(a), "b": _rms(b), "q": _rms(q), "r": _rms(r)}
-    m_max = 0.0
-    k_gains: list[FloatArray] = []
-    m_inv0: FloatArray = np.eye(b.shape[1])
+def stack_drives(
+    drives: list[FloatArray], horizon: int, *, last: list[FloatArray] | None = None
+) -> FloatArray:
+    """The block lower-triangular ``(nx Np, nu Np)`` matrix whose block (k, j), k >= j, is
+    ``drives[k - j]`` (``Gamma`` from the ``A^m B``; ``Y = Qbar Gamma`` from the ``Q A^m B``,
+    its last block row from ``last``, the ``P_f A^m B``). Linear: it applies to shares."""
+    nx, nu = (last or drives)[0].shape
+    out = np.zeros((nx * horizon, nu * horizon))
+    for k in range(horizon):
+        source = last if last is not None and k == horizon - 1 else drives
+        for j in range(k + 1):
+            out[k * nx : (k + 1) * nx, j * nu : (j + 1) * nu] = source[k - j]
+    return out
 
-    def note(name: str, value: FloatArray) -> None:
-        seen[name] = max(seen.get(name, 0.0), _rms(value))
 
-    for _ in range(horizon):
-        note("p", p)
-        pb, pa = p @ b, p @ a
-        note("pb", pb)
-        note("pa", pa)
-        btpb, btpa = b.T @ pb, b.T @ pa
-        note("btpb", btpb)
-        note("btpa", btpa)
-        note("atpa", a.T @ pa)
-        m = r + btpb
-        m_max = max(m_max, float(np.linalg.eigvalsh(m).max()))
-        m_inv0 = np.linalg.inv(m).astype(np.float64)
-        note("minv", m_inv0)
-        k_gain = m_inv0 @ btpa
-        note("k", k_gain)
-        note("t", btpa.T @ k_gain)
-        k_gains.insert(0, k_gain)
-        p = q + a.T @ pa - btpa.T @ k_gain
-    h = m_inv0 @ b.T
-    note("h", h)
-    for k in range(1, horizon):
-        note("bk", b @ k_gains[k])
-        h = h @ (a - b @ k_gains[k]).T
-        note("chain", h)
-        note("f", h @ q)
-    note("f", m_inv0 @ b.T @ q)
+def _magnitudes(model: Model, horizon: int, steps: int) -> dict[str, float]:
+    """RMS of each quantity of :func:`secure_gains` and :func:`secure_plan` (of ``steps``),
+    in plaintext; families (the powers of A, ...) by their largest member."""
+    c = Condensed.of(model, horizon)
     gain = gain_matrix(model, horizon)
-    note("g", gain)
-    state = a.shape[0]
-    phi = a + b @ gain[:, :state]
-    note("plan_phi", phi)
-    ell = gain[:, :state]
+    state = model.a.shape[0]
+    seen = {
+        "a": _rms(model.a),
+        "b": _rms(model.b),
+        "q": _rms(model.q),
+        "r": _rms(model.r),
+        "apow": max(_rms(p) for p in c.powers),
+        "drive": max(_rms(d) for d in c.drives),
+        "gamma": _rms(c.gamma),
+        "y": _rms(c.y),
+        "psi": _rms(c.psi),
+        "hess": _rms(c.hess),
+        "rhs": _rms(c.rhs),
+        "hinv": _rms(np.linalg.inv(c.hess)),
+        "g": _rms(gain),
+    }
+    phi = model.a + model.b @ gain[:, :state]
+    seen["plan_phi"] = _rms(phi)
+    ell, ells = gain[:, :state], []
     for _ in range(steps):
-        note("plan_l", ell)
-        note("plan_m", ell @ b)
+        ells.append(ell)
         ell = ell @ phi
-    seen.setdefault("bk", seen["b"])
-    seen.setdefault("chain", seen["h"])
-    seen["m_max"] = m_max
+    seen["plan_l"] = max(_rms(e) for e in ells)
+    seen["plan_m"] = max(_rms(e @ model.b) for e in ells)
     return seen
 
 
-def _rms(x: FloatArray) -> float:
+def _rms(x: NDArray[Any]) -> float:
     return float(np.sqrt(np.mean(np.square(x))))
 
 
 def secure_gains(
     ctx: Context, protocol: str, model: Model, horizon: int, scales: Scales
 ) -> Generator[Exchange, Received, FloatArray]:
-    """This server's share of G (see :func:`gain_matrix`) computed on shared A, B, Q, R, P_f.
+    """This server's share of G (see :func:`gain_matrix`) computed on shared A, B, Q, R, P_f,
+    in the condensed form (:class:`Condensed`): ``ceil(log2 Np) + 7`` rounds.
 
-    ``model`` holds this server's *shares*. Independent products of a stage are batched into
-    one round; the Newton inverse of each M_k runs from a cold start with the public bounds
-    in ``scales``.
+    The powers ``A^k`` and ``A^m B`` come by repeated doubling (each round multiplies the
+    highest power so far by all the lower ones); one round weights them by Q and P_f; one
+    forms H and F; :func:`protocol.arithmetic.masked_solve` gives the first block row of
+    ``H^-1 [-F | Y']``. ``model`` holds this server's *shares*.
     """
-    a, b, q, r = model.a, model.b, model.q, model.r
-    p = model.pf
     s = scales
-    iterations = s.newton_iterations()
-    k_gains: list[FloatArray] = []
-    m_inv0: FloatArray | None = None
-    for stage in range(horizon):
-        r1 = yield from multiply(
+    a, b = model.a, model.b
+    q, pf = 0.5 * (model.q + model.q.T), 0.5 * (model.pf + model.pf.T)
+    nu = b.shape[1]
+    powers, drives = [a], [b]
+    while len(powers) < horizon:
+        top, have = powers[-1], len(powers)
+        pairs = {f"a{k}": (top, powers[k]) for k in range(min(have, horizon - have))}
+        pairs |= {f"d{k}": (top, drives[k]) for k in range(min(have, horizon - have))}
+        got = yield from multiply(
             ctx,
             protocol,
-            {"pb": (p, b), "pa": (p, a)},
-            {"pb": (s["p"], s["b"]), "pa": (s["p"], s["a"])},
+            pairs,
+            {name: (s["apow"], s["apow"] if name[0] == "a" else s["drive"]) for name in pairs},
         )
-        r2 = yield from multiply(
-            ctx,
-            protocol,
-            {"btpb": (b.T, r1["pb"]), "btpa": (b.T, r1["pa"]), "atpa": (a.T, r1["pa"])},
-            {"btpb": (s["b"], s["pb"]), "btpa": (s["b"], s["pa"]), "atpa": (s["a"], s["pa"])},
-        )
-        m = r + r2["btpb"]
-        m = 0.5 * (m + m.T)
-        inv = yield from inverse_spd(
-            ctx,
-            protocol,
-            m,
-            bound=s.m_max,
-            iterations=iterations,
-            matrix_scale=s["btpb"] + s["r"],
-            inverse_scale=s["minv"],
-        )
-        r3 = yield from multiply(
-            ctx, protocol, {"k": (inv, r2["btpa"])}, {"k": (s["minv"], s["btpa"])}
-        )
-        k_gain = r3["k"]
-        r4 = yield from multiply(
-            ctx, protocol, {"t": (r2["btpa"].T, k_gain)}, {"t": (s["btpa"], s["k"])}
-        )
-        p = q + r2["atpa"] - r4["t"]
-        p = 0.5 * (p + p.T)
-        k_gains.insert(0, k_gain)
-        if stage == horizon - 1:
-            m_inv0 = inv
-    if m_inv0 is None:
-        raise SchemeError("horizon must be at least 1")
-    first = yield from multiply(
+        powers += [got[f"a{k}"] for k in range(min(have, horizon - have))]
+        drives += [got[f"d{k}"] for k in range(min(have, horizon - have))]
+    weighted = {f"qd{m}": (q, drives[m]) for m in range(horizon - 1)}
+    weighted |= {f"pd{m}": (pf, drives[m]) for m in range(horizon)}
+    weighted |= {f"qa{k}": (q, powers[k]) for k in range(horizon - 1)}
+    weighted["pa"] = (pf, powers[-1])
+    got = yield from multiply(
         ctx,
         protocol,
-        {"h": (m_inv0, b.T), **{f"bk{k}": (b, k_gains[k]) for k in range(1, horizon)}},
-        {"h": (s["minv"], s["b"]), **{f"bk{k}": (s["b"], s["k"]) for k in range(1, horizon)}},
+        weighted,
+        {name: (s["q"], s["drive"] if name[1] == "d" else s["apow"]) for name in weighted},
     )
-    chain = [first["h"]]
-    for k in range(1, horizon):
-        closed_t = (a - first[f"bk{k}"]).T
-        nxt = yield from multiply(
-            ctx, protocol, {"h": (chain[-1], closed_t)}, {"h": (s["chain"], s["a"])}
+    qdrives = [got[f"qd{m}"] for m in range(horizon - 1)]
+    pdrives = [got[f"pd{m}"] for m in range(horizon)]
+    gamma = stack_drives(drives, horizon)
+    y = stack_drives(qdrives, horizon, last=pdrives)
+    psi = np.vstack([got[f"qa{k}"] for k in range(horizon - 1)] + [got["pa"]])
+    got = yield from multiply(
+        ctx,
+        protocol,
+        {"h": (gamma.T, y), "f": (gamma.T, psi)},
+        {"h": (s["gamma"], s["y"]), "f": (s["gamma"], s["psi"])},
+    )
+    hess = got["h"] + np.kron(np.eye(horizon), model.r)
+    hess = 0.5 * (hess + hess.T)
+    rhs = np.hstack([-got["f"], y.T])
+    return (
+        yield from masked_solve(
+            ctx,
+            protocol,
+            hess,
+            rhs,
+            rows=nu,
+            matrix_scale=s["hess"],
+            rhs_scale=s["rhs"],
+            inverse_scale=s["hinv"],
         )
-        chain.append(nxt["h"])
-    weights = {
-        str(k): (chain[k - 1], model.pf if k == horizon else q) for k in range(1, horizon + 1)
-    }
-    feeds = yield from multiply(
-        ctx, protocol, weights, {name: (s["chain"], s["q"]) for name in weights}
     )
-    return np.hstack([-k_gains[0], *(feeds[str(k)] for k in range(1, horizon + 1))])
 
 
 def secure_plan(

@@ -42,7 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.errors import ReconstructionError
-from protocol.exact import reconstruct_dd, sum_rows, two_prod
+from protocol.exact import dot_dd, reconstruct_dd
 from protocol.sharing import Decoded, Scheme
 
 FloatArray = NDArray[np.float64]
@@ -105,11 +105,8 @@ def relations(points: tuple[float, ...], parties: tuple[int, ...], degree: int) 
 
 def relation_values(hi: FloatArray, lo: FloatArray, rel: Relations) -> FloatArray:
     """Each relation's value ``sum_j c_j (hi_j + lo_j)`` on double-double shares ``(m, k)``,
-    ``(r, k)``, correctly rounded but for ~``(4m u)^2`` of its terms."""
-    c_hi, c_lo = rel.hi[:, :, None], rel.lo[:, :, None]  # (r, m, 1)
-    p, e = two_prod(c_hi, hi[None])  # (r, m, k)
-    terms = np.concatenate([p, e, c_hi * lo[None], c_lo * hi[None]], axis=1)
-    value, _ = sum_rows(np.swapaxes(terms, 1, 2))
+    ``(r, k)``, to ~2^-90 of its terms (:func:`protocol.exact.dot_dd`)."""
+    value, _ = dot_dd((rel.hi, rel.lo), (hi, lo))
     return value
 
 

@@ -109,18 +109,17 @@ def share_dd(
 
     The same polynomial as :func:`protocol.sharing.share` (Gaussian coefficients of std
     ``sigma``, a scalar or one per entry, degree ``degree``, by default the threshold),
-    evaluated without rounding loss: ``hi + lo`` is each share to ~1e-32.
+    evaluated in double-double (:func:`dot_dd`): ``hi + lo`` is each share to ~2^-90 of its
+    terms.
     """
     t = scheme.threshold if degree is None else degree
     coeffs = rng.normal((t, secret.shape[0])) * sigma  # (t, k)
-    pow_hi, pow_lo = _powers_dd(scheme.points, t)  # (n, t)
-    p, e = two_prod(pow_hi[:, :, None], coeffs[None, :, :])  # (n, t, k)
-    tail = pow_lo[:, :, None] * coeffs[None, :, :]
-    n, k = scheme.n, secret.shape[0]
-    low = np.zeros(k) if secret_lo is None else secret_lo
-    constant = np.broadcast_to(np.stack([secret, low]), (n, 2, k))
-    terms = np.concatenate([constant, p, e, tail], axis=1)  # (n, 3t + 2, k)
-    return sum_rows(np.swapaxes(terms, 1, 2))
+    terms_hi, terms_lo = dot_dd(_powers_dd(scheme.points, t), coeffs)  # (n, k)
+    low = terms_lo if secret_lo is None else terms_lo + secret_lo[None, :]
+    hi, err = two_sum(np.broadcast_to(secret, terms_hi.shape), terms_hi)
+    lo = err + low
+    total = hi + lo
+    return total, lo - (total - hi)
 
 
 @lru_cache(maxsize=64)
@@ -134,11 +133,65 @@ def _powers_dd(points: tuple[float, ...], degree: int) -> tuple[FloatArray, Floa
     return hi, lo
 
 
+#: Slices of each factor in :func:`matmul_dd`, and the slice pairs it keeps (s + t below it).
+SLICES = 4
+
+
 def matmul_dd(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """``x @ y`` (2-D) as a double-double: exact products, compensated sums."""
-    p, e = two_prod(x[:, :, None], y[None, :, :])  # (a, b, c)
-    terms = np.concatenate([p, e], axis=1)  # (a, 2b, c)
-    return sum_rows(np.swapaxes(terms, 1, 2))
+    """``x @ y`` (2-D) as a double-double, to ~2^-85 of ``k max|x| max|y|`` per entry.
+
+    Ozaki's error-free splitting: each row of x and each column of y is cut into slices of
+    ``beta`` bits below the row's (column's) largest power of two, with ``2 beta + log2 k
+    <= 53``, so every slice product is computed exactly by BLAS whatever the order of its
+    sums; the slice products whose pair is significant are summed in double-double. Ten
+    BLAS products instead of k two-products per entry.
+    """
+    k = x.shape[1]
+    if x.size == 0 or y.size == 0:
+        return np.zeros((x.shape[0], y.shape[1])), np.zeros((x.shape[0], y.shape[1]))
+    beta = (53 - max(1, math.ceil(math.log2(max(k, 2))))) // 2
+    xs = _slices(x, beta, axis=1)
+    ys = _slices(y, beta, axis=0)
+    hi = np.zeros((x.shape[0], y.shape[1]))
+    lo = np.zeros_like(hi)
+    for order in range(SLICES):
+        for s in range(order + 1):
+            hi, err = two_sum(hi, xs[s] @ ys[order - s])
+            lo = lo + err
+    total = hi + lo
+    return total, lo - (total - hi)
+
+
+def dot_dd(w: FloatArray | DoubleDouble, v: FloatArray | DoubleDouble) -> DoubleDouble:
+    """``w @ v`` (2-D) for float64 or double-double factors, as a double-double: the leading
+    product by :func:`matmul_dd`, the products with low parts (~eps of it) in float64."""
+    w_hi, w_lo = w if isinstance(w, tuple) else (w, None)
+    v_hi, v_lo = v if isinstance(v, tuple) else (v, None)
+    hi, lo = matmul_dd(w_hi, v_hi)
+    if v_lo is not None:
+        lo = lo + w_hi @ v_lo
+    if w_lo is not None:
+        lo = lo + w_lo @ v_hi
+    total = hi + lo
+    return total, lo - (total - hi)
+
+
+def _slices(x: FloatArray, beta: int, *, axis: int) -> list[FloatArray]:
+    """:data:`SLICES` arrays summing to x but for ~2^(-beta SLICES) of each line's largest
+    entry (lines along ``axis``); slice s holds multiples of ``2^(e + 1 - beta (s + 1))``
+    below ``2^(e - beta s)`` in magnitude, where ``2^e`` bounds the line (Rump's
+    ExtractVector: adding and subtracting ``1.5 * 2^(e + 53 - beta (s + 1))`` rounds away
+    the lower bits, exactly)."""
+    top = np.max(np.abs(x), axis=axis, keepdims=True)
+    exponent = np.ceil(np.log2(np.where(top > 0, top, 1.0)))
+    rest = np.array(x, dtype=np.float64)
+    out = []
+    for s in range(SLICES):
+        sigma = 1.5 * np.exp2(exponent + 53 - beta * (s + 1))
+        head = (rest + sigma) - sigma
+        rest = rest - head
+        out.append(head)
+    return out
 
 
 def affine_dd(
@@ -165,12 +218,10 @@ def combine_dd(
     weights: tuple[FloatArray, FloatArray], hi: FloatArray, lo: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
     """``sum_k w_k (hi_k + lo_k)`` over the first axis as a double-double (weights hi + lo)."""
-    w_hi, w_lo = weights
     shape = hi.shape[1:]
-    flat_hi, flat_lo = hi.reshape(hi.shape[0], -1), lo.reshape(lo.shape[0], -1)
-    p, e = two_prod(w_hi[:, None], flat_hi)
-    terms = np.concatenate([p, e, w_hi[:, None] * flat_lo, w_lo[:, None] * flat_hi], axis=0)
-    out_hi, out_lo = sum_rows(terms.T)
+    flat = (hi.reshape(hi.shape[0], -1), lo.reshape(lo.shape[0], -1))
+    w_hi, w_lo = weights
+    out_hi, out_lo = dot_dd((w_hi[None, :], w_lo[None, :]), flat)
     return out_hi.reshape(shape), out_lo.reshape(shape)
 
 

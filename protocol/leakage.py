@@ -77,6 +77,26 @@ def opening_noise_var(scheme: Scheme, mask_var: float) -> float:
     return mask_var / (scheme.threshold + 1)
 
 
+def masked_opening_noise_var(scheme: Scheme, dealers: int) -> float:
+    """Noise variance, relative to an entry's prior variance, of what an opened ``S1 M S2``
+    (:func:`protocol.arithmetic.masked_solve`) says about an entry of M, for the worst
+    coalition.
+
+    Each S is the sum of ``dealers`` parts; a coalition holding t of the dealers knows
+    ``K`` (variance t / d per entry) and not ``U`` (variance (d - t) / d). It sees
+    ``K1 M K2`` (a known linear image of M) plus ``K1 M U2 + U1 M K2 + U1 M U2``, whose
+    variance relative to it is ``2 rho + rho^2`` with ``rho = (d - t) / t``. Counting that
+    as a Gaussian channel on each entry of M is an approximation (the noise multiplies M,
+    and K1's and K2's condition spreads it unevenly), stated as such in the README. With no
+    dealer in the coalition the opened matrix depends on M only through its singular values.
+    """
+    t = scheme.threshold
+    if t == 0:
+        return float("inf")
+    rho = (dealers - t) / t
+    return 2.0 * rho + rho**2
+
+
 def sigma_for(scheme: Scheme, prior_var: float, budget_bits: float) -> float:
     """Smallest coefficient std with ``share_bits(scheme, sigma, prior_var) <= budget_bits``."""
     if budget_bits <= 0:
@@ -164,9 +184,13 @@ def mission_ledger(
       (hovering): ``steps`` observations of one scalar accumulate.
     - ``model_entry`` (``model`` privacy): an entry of A, B, Q, R, P_f, shared once with noise
       ``model_share_ratio`` times its public scale (prior: that scale).
-    - ``riccati_intermediate`` (Beaver): an intermediate of the recursion, opened as X - A with
-      a mask of ``mask_ratio`` times its scale, once per gain computation; recomputing the same
-      gains every step (``per-step``) re-opens the same values under fresh masks.
+    - ``riccati_intermediate`` (Beaver): an intermediate of the gain computation, opened as
+      X - A with a mask of ``mask_ratio`` times its scale, once per gain computation;
+      recomputing the same gains every step (``per-step``) re-opens the same values under
+      fresh masks.
+    - ``hessian_entry`` (``model`` privacy): an entry of the condensed problem's H, opened
+      once per gain computation as ``S1 H S2`` with factors dealt by 2t + 1 servers
+      (:func:`masked_opening_noise_var`).
     - ``separation_share``: a separation contribution scalar (e.g. ``||q_i||^2``), shared once
       per step at the state's noise ratio; the servers never open anything of the test.
     """
@@ -184,6 +208,11 @@ def mission_ledger(
     if model_share_ratio is not None:
         ledger.declare("model_entry", 1.0)
         ledger.observe("model_entry", share_noise_var(scheme, model_share_ratio))
+    if model_share_ratio is not None and gain_computations > 0:
+        dealers = min(2 * scheme.threshold + 1, scheme.n)
+        ledger.declare("hessian_entry", 1.0)
+        for _ in range(gain_computations):
+            ledger.observe("hessian_entry", masked_opening_noise_var(scheme, dealers))
     if mask_ratio is not None and gain_computations > 0:
         ledger.declare("riccati_intermediate", 1.0)
         for _ in range(gain_computations):

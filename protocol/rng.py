@@ -64,7 +64,7 @@ class ChaChaGaussian:
         """``count`` uniforms in (0, 1]: 53 random bits each, never exactly zero."""
         raw = self._stream.update(bytes(8 * count))
         bits = np.frombuffer(raw, dtype="<u8") >> np.uint64(11)
-        return (bits.astype(np.float64) + 1.0) / _TWO_POW_53
+        return np.asarray((bits.astype(np.float64) + 1.0) / _TWO_POW_53, dtype=np.float64)
 
     def normal(self, shape: tuple[int, ...]) -> NDArray[np.float64]:
         """Standard normal samples of ``shape`` (Box–Muller on keystream uniforms)."""

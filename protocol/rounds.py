@@ -97,12 +97,13 @@ class Phase(Enum):
 
 @dataclass(frozen=True)
 class Finished:
-    """A program returned on server ``party``."""
+    """A program returned on server ``party`` after ``rounds`` rounds."""
 
     party: int
     tag: str
     step: int
     result: Any
+    rounds: int
 
 
 @dataclass(frozen=True)
@@ -341,7 +342,7 @@ class Machine:
                 exchange = next(program) if inbox is None else program.send(inbox)
             except StopIteration as stop:
                 self._close(key)
-                out.events.append(Finished(self.party, tag, step, stop.value))
+                out.events.append(Finished(self.party, tag, step, stop.value, round_no))
                 return out
             except Exception as error:  # a program's own error aborts only that program
                 self._close(key, failed=True)

@@ -118,7 +118,7 @@ class Separation:
         """(..., T, 2) positions ``p + tau v - anchor`` of state(s) ``x`` (..., 4)."""
         tau = np.asarray(self.lookahead_s)[:, None]
         x = np.asarray(x, dtype=np.float64)
-        return x[..., None, :2] + tau * x[..., None, 2:] - anchor_m
+        return np.asarray(x[..., None, :2] + tau * x[..., None, 2:] - anchor_m, dtype=np.float64)
 
     def predicted_shares(
         self, hi: FloatArray, lo: FloatArray, origins: FloatArray, anchor_m: FloatArray

@@ -53,6 +53,7 @@ class Stats:
     messages: int = 0
     bytes: int = 0
     requests: int = 0  # retransmission requests delivered
+    rounds: dict[int, int] = field(default_factory=dict)  # of each server's last program
     anomalies: list[Any] = field(default_factory=list)
 
 
@@ -134,6 +135,7 @@ class Bus:
         for event in out.events:
             if isinstance(event, Finished):
                 results[event.party] = event.result
+                self.stats.rounds[event.party] = event.rounds
             elif isinstance(event, Failed):
                 self._failed.append(event)
             else:

@@ -2,8 +2,8 @@
 
 ``core`` times the protocol core on 13 in-memory servers (no network): sharing, plain and
 robust reconstruction, one multiplication of each protocol at the sizes the controller uses,
-a Newton inverse, and a whole encrypted LQR step in every mode, each next to its error against
-plaintext.
+the masked solve at the gain computation's size, and a whole encrypted LQR step in every mode,
+each next to its error against plaintext.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from rich.console import Console
 
-from protocol.arithmetic import Context, Noise, generate_triples, inverse_spd, multiply
+from protocol.arithmetic import Context, Noise, generate_triples, masked_solve, multiply
 from protocol.control import Formation, lqr_control
 from protocol.decoding import ROUNDED, decode
 from protocol.errors import SwarmshareError
@@ -114,34 +114,35 @@ def _mul(
     return out["z"]
 
 
-def _inverse(scheme: Scheme, protocol: str) -> dict[str, Any]:
+def _solve(scheme: Scheme, protocol: str, size: int = 120) -> dict[str, Any]:
+    """One :func:`~protocol.arithmetic.masked_solve` of the gain computation's size (the
+    condensed 6-agent Hessian is 120 x 120, condition ~30), 12 rows of 264 columns."""
     gen = np.random.default_rng(4)
-    root = gen.normal(0, 1, (4, 4))
-    m = root @ root.T / 4 + 0.5 * np.eye(4)
-    bound = float(np.linalg.eigvalsh(m).max()) * 1.5
-    iterations = int(np.ceil(np.log2(np.log(1e-15) / np.log(1 - 0.5 / bound)))) + 1
+    root = gen.normal(0, 1, (size, size))
+    m = root @ root.T / size + 0.5 * np.eye(size)
+    rhs = gen.normal(0, 1, (size, 264))
     ms = share(m, scheme, SeededGaussian(5), sigma=1.0)
-    rms = float(np.sqrt(np.mean(m**2)))
-    inv_rms = float(np.sqrt(np.mean(np.linalg.inv(m) ** 2)))
+    rs = share(rhs, scheme, SeededGaussian(6), sigma=10.0)
+    scales = {
+        "matrix_scale": float(np.sqrt(np.mean(m**2))),
+        "rhs_scale": 1.0,
+        "inverse_scale": float(np.sqrt(np.mean(np.linalg.inv(m) ** 2))),
+    }
     holder: dict[str, Any] = {}
 
     def once() -> None:
-        got, _ = _in_memory(
+        got, bus = _in_memory(
             scheme,
-            lambda ctx: inverse_spd(
-                ctx,
-                protocol,
-                ms[ctx.party],
-                bound=bound,
-                iterations=iterations,
-                matrix_scale=rms,
-                inverse_scale=inv_rms,
+            lambda ctx: masked_solve(
+                ctx, protocol, ms[ctx.party], rs[ctx.party], rows=12, **scales
             ),
         )
-        holder["inv"] = reconstruct(np.stack([got[j] for j in range(N)]), scheme, tuple(range(N)))
+        holder["x"] = reconstruct(np.stack([got[j] for j in range(N)]), scheme, tuple(range(N)))
+        holder["rounds"] = max(bus.stats.rounds.values())
 
-    timing = _timed(once, repeat=5)
-    return {**timing, "iterations": iterations, "nmse": nmse(holder["inv"], np.linalg.inv(m))}
+    timing = _timed(once, repeat=3)
+    want = np.linalg.solve(m, rhs)[:12]
+    return {**timing, "rounds": holder["rounds"], "nmse": nmse(holder["x"], want)}
 
 
 def _lqr_step(settings: Settings) -> dict[str, Any]:
@@ -188,7 +189,7 @@ def core() -> dict[str, Any]:
             for protocol in ("beaver", "reshare")
             for a, b in (((12, 24), (24, 1)), ((4, 4), (4, 4)))
         },
-        "inverse_4x4": {p: _inverse(scheme, p) for p in ("beaver", "reshare")},
+        "masked_solve_120": {p: _solve(scheme, p) for p in ("beaver", "reshare")},
         "zenoh_sample": sample_cost(NetworkConfig(mode="client"), free_port()),
         "lqr_step": {
             f"{s.privacy}_{s.riccati}_{s.mult}": _lqr_step(s)

@@ -8,14 +8,14 @@ with zero references.
 
 - MPyC (:mod:`services.mpyc_lqr`): one OS process per party, TCP on 127.0.0.1, secure
   fixed-point arrays (``SecFxp``, l bits with l/2 fractional, MPyC's default l = 32), random
-  sharings by communication (``--no-prss``, see :func:`mpyc_side`), M_k^{-1} by the same
-  Newton iteration, bound and iteration count as ours. Party 0 inputs the data and receives
-  u_0.
+  sharings by communication (``--no-prss``, see :func:`mpyc_side`), the Riccati recursion
+  with each M_k^{-1} by a cold-start Newton iteration (:func:`newton_schedule`). Party 0
+  inputs the data and receives u_0.
 - swarmshare: :class:`~protocol.simulation.EncryptedLQR` with ``privacy="model"``,
   ``riccati="per-step"``: the owner shares the model, the servers run
-  :func:`~protocol.control.secure_gains` (which also computes the reference feed-forward
-  blocks of G, ~7 % more rounds than K alone) and the output, on the in-memory bus of one
-  process (no network, no encryption, no serialisation).
+  :func:`~protocol.control.secure_gains` (the condensed problem and one masked solve; it
+  also computes the reference feed-forward blocks of G) and the output, on the in-memory
+  bus of one process (no network, no encryption, no serialisation).
 
 Both sides use the same number of parties and the same threshold t (at most 4, the paper's).
 Times are wall clock on a shared machine, so the CPU seconds (summed over all parties) are
@@ -51,8 +51,9 @@ from protocol.control import (
 )
 from protocol.errors import ConfigError, LocalError
 from protocol.rng import SeededGaussian
+from protocol.rounds import Machine
 from protocol.sharing import Scheme
-from protocol.simulation import EncryptedLQR, Settings
+from protocol.simulation import Bus, EncryptedLQR, Settings
 from services.bench import nmse
 from services.launcher import LaunchError, free_port
 
@@ -184,15 +185,14 @@ def mpyc_side(
     of pseudorandom secret sharing, whose cost per random grows as C(m - 1, t): with 13
     parties and t = 4, one Riccati stage took 145 s with PRSS and 6 s without (this machine).
     """
-    scales = Scales.nominal(formation)
-    iterations = scales.newton_iterations()
+    bound, iterations = newton_schedule(formation)
     ports: set[int] = set()
     while len(ports) < parties:
         ports.add(free_port())
     flags = [arg for port in sorted(ports) for arg in ("-P", f"127.0.0.1:{port}")]
     flags += ["-T", str(threshold), "--no-log", *([] if prss else ["--no-prss"])]
     flags += ["--states", str(x0.size), "--inputs", str(model.r.shape[0])]
-    flags += ["--horizon", str(formation.horizon), "--bound", repr(scales.m_max)]
+    flags += ["--horizon", str(formation.horizon), "--bound", repr(bound)]
     flags += ["--iterations", str(iterations), "--bits", str(bits)]
     with tempfile.TemporaryDirectory(prefix="swarmshare-mpyc-") as tmp:
         secrets = Path(tmp) / "secrets.json"
@@ -217,7 +217,7 @@ def mpyc_side(
         "fraction_bits": bits // 2,
         "prss": prss,
         "newton_iterations": iterations,
-        "newton_bound": scales.m_max,
+        "newton_bound": bound,
         "compute_s": owner["compute_s"],
         "cpu_s": sum(r["cpu_s"] for r in reports),
         "wall_s": wall_s,
@@ -307,21 +307,32 @@ def our_side(
     }
 
 
+def newton_schedule(formation: Formation, *, margin: float = 1.5) -> tuple[float, int]:
+    """The public bound on every Riccati stage's ``M_k = R + B' P B`` (its largest eigenvalue
+    on the nominal model, times ``margin``) and the cold-start Newton iterations that reach
+    ``||I - M X|| <= 1e-15`` from ``X0 = I / bound``: what the MPyC side's recursion needs."""
+    model = formation_model(formation)
+    p, largest = model.pf, 0.0
+    for _ in range(formation.horizon):
+        m = model.r + model.b.T @ p @ model.b
+        largest = max(largest, float(np.linalg.eigvalsh(m).max()))
+        gain = np.linalg.solve(m, model.b.T @ p @ model.a)
+        p = model.q + model.a.T @ p @ model.a - model.a.T @ p @ model.b @ gain
+    bound = margin * largest
+    contraction = 1.0 - formation.effort_weight / bound
+    return bound, int(np.ceil(np.log2(np.log(1e-15) / np.log(contraction)))) + 1
+
+
 def online_rounds(formation: Formation) -> int:
     """Sequential rounds of one gain computation and output: the rounds of
     :func:`~protocol.control.secure_gains` (the same for both protocols once the triples
     exist), counted on a single plaintext server, plus the output's zero-mask round."""
     solo = Context(0, Scheme((1.0,), 0), SeededGaussian(0), Noise())
     model = formation_model(formation)
-    program = secure_gains(solo, "reshare", model, formation.horizon, Scales.nominal(formation))
-    rounds = 0
-    try:
-        exchange = next(program)
-        while True:
-            rounds += 1
-            exchange = program.send({0: exchange.outgoing[0]})
-    except StopIteration:
-        return rounds + 1
+    bus = Bus([Machine(0, 1)])
+    scales = Scales.nominal(formation)
+    bus.run("dry", 0, lambda _: secure_gains(solo, "reshare", model, formation.horizon, scales))
+    return bus.stats.rounds[0] + 1
 
 
 def render(result: dict[str, Any]) -> str:

@@ -309,9 +309,9 @@ class VehicleEmulator:
             if sp.kind == "accel":
                 return xy
             if sp.kind == "velocity":
-                return (xy - v) / VELOCITY_TAU_S
-            return HOLD_KP * (xy - p) - HOLD_KD * v
-        return HOLD_KP * (self.hold_m - p) - HOLD_KD * v
+                return np.asarray((xy - v) / VELOCITY_TAU_S, dtype=np.float64)
+            return np.asarray(HOLD_KP * (xy - p) - HOLD_KD * v, dtype=np.float64)
+        return np.asarray(HOLD_KP * (self.hold_m - p) - HOLD_KD * v, dtype=np.float64)
 
     def vertical(self, dt_s: float) -> None:
         """Altitude: climb, descend, hold, or follow the offboard setpoint's down axis."""

@@ -1,4 +1,4 @@
-"""Secure multiplication (both protocols) and the Newton inverse against plaintext."""
+"""Secure multiplication (both protocols) and the masked solve against plaintext."""
 
 from __future__ import annotations
 
@@ -8,7 +8,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from protocol.arithmetic import Context, Noise, deal_zero, generate_triples, inverse_spd, multiply
+from protocol.arithmetic import (
+    Context,
+    Noise,
+    deal_zero,
+    generate_triples,
+    masked_solve,
+    multiply,
+)
 from protocol.decoding import EXACT, decode
 from protocol.errors import LocalError
 from protocol.faults import biased_zero_deal
@@ -89,33 +96,66 @@ def test_beaver_survives_a_lost_server_and_lost_messages() -> None:
     assert nmse(z, x @ y) <= NMSE_MAX
 
 
-@pytest.mark.parametrize("protocol", ["beaver", "reshare"])
-@pytest.mark.parametrize("size", [4, 12])
-def test_newton_inverse_of_spd_matrix(protocol: str, size: int) -> None:
-    gen = np.random.default_rng(size)
-    root = gen.normal(0, 1, (size, size))
-    m = root @ root.T / size + 0.5 * np.eye(size)
-    bound = float(np.linalg.eigvalsh(m).max()) * 1.5
-    iterations = int(np.ceil(np.log2(np.log(1e-15) / np.log(1 - 0.5 / bound)))) + 1
-    ms = share(m, SCHEME, SeededGaussian(1), sigma=1.0)
-    contexts, bus = setup(faults=Faults(reorder=True, seed=2))
+def _masked_solve(
+    protocol: str, m: np.ndarray, rhs: np.ndarray, rows: int, *, seed: int = 1
+) -> tuple[np.ndarray, int]:
+    """Rows of M^-1 rhs computed on shares of M and rhs; and the rounds it took."""
+    ms = share(m, SCHEME, SeededGaussian(seed), sigma=10.0 * float(np.sqrt(np.mean(m**2))))
+    rs = share(rhs, SCHEME, SeededGaussian(seed + 1), sigma=10.0 * float(np.sqrt(np.mean(rhs**2))))
+    contexts, bus = setup(seed=seed, faults=Faults(reorder=True, seed=seed))
+    if protocol == "beaver":  # the three products after the opening
+        k, c = rhs.shape
+        shapes: list[tuple[tuple[int, ...], tuple[int, ...]]] = [
+            ((rows, k), (k, k)),
+            ((rows, k), (k, k)),
+            ((rows, k), (k, c)),
+        ]
+        made = bus.run("triples", 0, lambda j: generate_triples(contexts[j], shapes))
+        for j, triples in made.items():
+            contexts[j].triples.extend(triples)
 
     def program(j: int) -> Generator[Exchange, Received, np.ndarray]:
         return (
-            yield from inverse_spd(
+            yield from masked_solve(
                 contexts[j],
                 protocol,
                 ms[j],
-                bound=bound,
-                iterations=iterations,
+                rs[j],
+                rows=rows,
                 matrix_scale=float(np.sqrt(np.mean(m**2))),
+                rhs_scale=float(np.sqrt(np.mean(rhs**2))),
                 inverse_scale=float(np.sqrt(np.mean(np.linalg.inv(m) ** 2))),
             )
         )
 
-    got = bus.run("inv", 0, program)
-    inv = reconstruct(np.stack([got[j] for j in range(N)]), SCHEME, tuple(range(N)))
-    assert nmse(inv, np.linalg.inv(m)) <= NMSE_MAX
+    got = bus.run("solve", 0, program)
+    value = reconstruct(np.stack([got[j] for j in range(N)]), SCHEME, tuple(range(N)))
+    assert len(set(bus.stats.rounds.values())) == 1
+    return value, bus.stats.rounds[0]
+
+
+@pytest.mark.parametrize("protocol", ["beaver", "reshare"])
+@pytest.mark.parametrize(("size", "condition"), [(4, 10.0), (12, 1e4), (60, 1e3)])
+def test_masked_solve_is_exact_in_eight_rounds(protocol: str, size: int, condition: float) -> None:
+    """Any size and condition: eight rounds (a cold-start Newton inverse of condition 1e4
+    takes ~30), and the error is what M's shares carry (~1e-12 of M, times its condition),
+    not the random factors' condition, which the opened matrix's inverse multiplies."""
+    gen = np.random.default_rng(size)
+    basis, _ = np.linalg.qr(gen.normal(0, 1, (size, size)))
+    m = basis @ np.diag(np.geomspace(1.0, condition, size)) @ basis.T
+    m += 0.1 * gen.normal(0, 1, (size, size))  # not symmetric: any invertible M
+    rhs = gen.normal(0, 1, (size, 5))
+    rows = max(1, size // 4)
+    got, rounds = _masked_solve(protocol, m, rhs, rows)
+    assert rounds == 8
+    assert nmse(got, np.linalg.solve(m, rhs)[:rows]) <= 1e-20 + (condition * 3e-12) ** 2
+
+
+def test_masked_solve_refuses_a_singular_matrix() -> None:
+    gen = np.random.default_rng(3)
+    root = gen.normal(0, 1, (6, 5))
+    with pytest.raises(LocalError, match="singular"):
+        _masked_solve("reshare", root @ root.T, gen.normal(0, 1, (6, 2)), 2)
 
 
 # -- zero masks: a dealer that shares something other than zero ---------------------------

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from protocol.control import (
+    Condensed,
     Formation,
     Model,
     agent_dynamics,
@@ -16,6 +17,7 @@ from protocol.control import (
     stack_inputs,
 )
 from protocol.errors import ReconstructionError
+from protocol.exact import reconstruct_dd
 from protocol.simulation import EncryptedLQR, Faults, Settings
 
 PAPER = Formation(agents=6, dt_s=0.1, horizon=10, position_weight=10.0, effort_weight=0.1)
@@ -60,6 +62,36 @@ def test_gain_matrix_reproduces_the_recursion() -> None:
         np.testing.assert_allclose(
             g @ stack_inputs(x0, refs), lqr_control(model, x0, refs), rtol=1e-10, atol=1e-10
         )
+
+
+def test_the_condensed_problem_has_the_recursions_gain() -> None:
+    for horizon in (1, 2, 3, 10):
+        formation = Formation(agents=6, horizon=horizon)
+        model = formation_model(formation)
+        c = Condensed.of(model, horizon)
+        first_rows = np.linalg.solve(c.hess, c.rhs)[: 2 * formation.agents]
+        np.testing.assert_allclose(first_rows, gain_matrix(model, horizon), atol=1e-12)
+
+
+@pytest.mark.parametrize("mult", ["beaver", "reshare"])
+def test_the_gains_take_tens_of_rounds_and_are_exact(mult: str) -> None:
+    """The paper problem (6 agents, horizon 10, plans of 4 steps): 22 rounds with its
+    checks, where the recursion with Newton inversions took 199; the plan gain as exact as
+    the products that form it."""
+    formation = Formation(agents=6, plan_steps=4)
+    lqr = EncryptedLQR(formation, Settings(privacy="model", mult=mult), seed=2)
+    lqr.pregenerate_triples()
+    lqr.compute_gains()
+    assert set(lqr.bus.stats.rounds.values()) == {22}
+    assert lqr._gain_shares is not None
+    parties = tuple(sorted(lqr._gain_shares))
+    hi = np.stack([lqr._gain_shares[j][0] for j in parties])
+    lo = np.stack([lqr._gain_shares[j][1] for j in parties])
+    got = reconstruct_dd(
+        hi.reshape(len(parties), -1), lo.reshape(len(parties), -1), lqr.scheme, parties, degree=4
+    )
+    want = plan_matrix(lqr.model, formation.horizon, formation.plan_steps)
+    assert np.mean((got.reshape(want.shape) - want) ** 2) / np.mean(want**2) <= 1e-18
 
 
 def test_shape_term_couples_agents() -> None:

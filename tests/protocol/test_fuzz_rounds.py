@@ -132,7 +132,8 @@ def test_fuzz_hostile_round_messages(seed: int, count: int) -> None:
         for sender in range(1, N):
             out.extend(machine.receive(legit(step, rnd, sender), now=now))
     done = [e for e in out.events if isinstance(e, Finished) and e.step == step]
-    assert done == [Finished(0, "sum", step, float(sum(p + r for r in range(2) for p in range(N))))]
+    total = float(sum(p + r for r in range(2) for p in range(N)))
+    assert done == [Finished(0, "sum", step, total, 2)]
 
 
 def test_early_messages_beyond_the_bound_are_dropped_and_reported() -> None:

@@ -11,6 +11,7 @@ import pytest
 from protocol.leakage import (
     Ledger,
     bits,
+    masked_opening_noise_var,
     mission_ledger,
     opening_noise_var,
     share_bits,
@@ -97,3 +98,15 @@ def test_default_mission_leaks_at_most_a_hundredth_of_a_bit_per_state_scalar() -
 def test_opening_noise_counts_one_hidden_dealer() -> None:
     scheme = Scheme(default_points(13), 4)
     assert opening_noise_var(scheme, 5.0) == pytest.approx(1.0)
+
+
+def test_a_masked_opening_hides_more_the_more_dealers_the_coalition_misses() -> None:
+    scheme = Scheme(default_points(13), 4)
+    # t of t + 1 dealers known: the hidden part is a quarter of the known one
+    assert masked_opening_noise_var(scheme, 5) == pytest.approx(2 * 0.25 + 0.25**2)
+    # the 2t + 1 dealers the masked solve uses: 0.16 bit per entry of H per opening
+    ledger = mission_ledger(
+        scheme, state_sigma=1000.0, steps=1, model_share_ratio=10.0, gain_computations=1
+    )
+    assert ledger.report()["hessian_entry"]["bits"] == pytest.approx(0.159, abs=1e-3)
+    assert masked_opening_noise_var(scheme, 13) > masked_opening_noise_var(scheme, 9)

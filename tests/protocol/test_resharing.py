@@ -9,9 +9,10 @@ the computation done again without it is exact), and once as the strongest lie f
 passes: a quarter of the largest shift each entry's relations would accept, from the
 combiner whose shift moves the product most, the same sign in every re-sharing (half of it
 is caught: the check opens random combinations of the entries, where a coherent lie adds
-up). The recursion runs in float64, so the check cannot be tighter than its rounding: that
-lie moves the controls by ~3e-6 m/s^2, three times the accuracy budget (unchecked, a lie
-had no bound at all). Closing that gap needs the recursion's shares exact too.
+up). Most products of the gain computation have float64 shares, so the check cannot be
+tighter than their rounding: that lie moves the controls by ~2e-6 m/s^2, twice the accuracy
+budget (unchecked, a lie had no bound at all). Closing that gap needs every product's shares
+exact too.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from protocol.simulation import EncryptedLQR, Settings
 
 PAPER = Formation(agents=6, dt_s=0.1, horizon=10, position_weight=10.0, effort_weight=0.1)
 BUDGET = 1e-6
-#: What the strongest undetected re-sharing lie moves a control by (m/s^2): 2.9e-6 found.
+#: What the strongest undetected re-sharing lie moves a control by (m/s^2): 2.2e-6 found.
 RESHARE_BOUND = 1e-5
 
 
@@ -71,16 +72,16 @@ def lying_combiner(liar: int, factor: float) -> Iterator[list[int]]:
         scales: Mapping[str, float],
         *,
         degree: int,
+        magnitudes: Mapping[str, float] | None = None,
     ) -> Generator[Any, Any, dict[str, DoubleDouble]]:
         if ctx.party == liar:
             combiners = tuple(sorted(combiners_of(ctx, degree)))
             if liar in combiners and len(combiners) >= degree + 2:
                 shift = factor * largest_hidden_shift(ctx, combiners, degree, liar)
-                shares = {
-                    name: (hi + shift * scales[name], lo) for name, (hi, lo) in shares.items()
-                }
+                sizes = scales if magnitudes is None else magnitudes
+                shares = {name: (hi + shift * sizes[name], lo) for name, (hi, lo) in shares.items()}
                 lies.append(1)
-        return (yield from honest(ctx, shares, scales, degree=degree))
+        return (yield from honest(ctx, shares, scales, degree=degree, magnitudes=magnitudes))
 
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(arithmetic, "reshare_exact", reshare)
@@ -133,7 +134,7 @@ def test_the_largest_shift_the_check_lets_through_stays_within_the_measured_boun
         except LocalError:  # honest rounding pushed it past: caught, and nobody else named
             assert all(c.flagged <= {liar} for c in lqr.contexts if c.party != liar)
             return
-    assert len(lies) > 100  # every re-sharing of the recursion lied
+    assert len(lies) >= 12  # every re-sharing of the computation lied
     assert all(not c.flagged for c in lqr.contexts)
     assert controls_error(lqr, 2) < RESHARE_BOUND
 

@@ -104,7 +104,7 @@ def test_round_completes_at_deadline_with_quorum() -> None:
     m.receive(RoundMessage("q", 0, 0, 2, 0, {"v": np.array([1.0])}), now=0.02)
     assert m.poll(now=0.03).events == []
     done = m.poll(now=0.06).events
-    assert done == [Finished(0, "q", 0, 3)]
+    assert done == [Finished(0, "q", 0, 3, 1)]
 
 
 def test_round_fails_with_quorum_lost_naming_the_missing() -> None:
@@ -132,7 +132,7 @@ def test_liveliness_lets_a_round_complete_without_the_dead() -> None:
     for s in (1, 2):
         m.receive(RoundMessage("q", 0, 0, s, 0, {"v": np.array([1.0])}), now=0.0)
     events = m.set_live({0, 1, 2}).events
-    assert events == [Finished(0, "q", 0, (0, 1, 2))]
+    assert events == [Finished(0, "q", 0, (0, 1, 2), 1)]
 
 
 def test_dropped_messages_cost_nothing_while_quorum_holds() -> None:

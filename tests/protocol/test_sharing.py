@@ -148,7 +148,7 @@ def test_more_than_e_wrong_is_an_error_never_a_silent_value(seed: int, wrong: in
 
 def _corrupt(share_j: np.ndarray, kind: str, gen: np.random.Generator) -> np.ndarray:
     if kind == "random":
-        return gen.normal(0.0, 1e4, share_j.shape)
+        return np.asarray(gen.normal(0.0, 1e4, share_j.shape))
     if kind == "scaled":
-        return share_j * 1.01
-    return share_j + 0.05  # a small, consistent-looking offset on every element
+        return np.asarray(share_j * 1.01)
+    return np.asarray(share_j + 0.05)  # a small, consistent-looking offset on every element

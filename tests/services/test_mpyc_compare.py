@@ -85,9 +85,11 @@ def test_a_party_that_overruns_is_reported_and_killed() -> None:
     assert _our_children() == []
 
 
-def test_rounds_grow_by_one_stage_per_horizon_step() -> None:
-    rounds = [mpyc_compare.online_rounds(mpyc_compare.problem(h)[0]) for h in (2, 3, 4)]
-    assert rounds[2] - rounds[1] == rounds[1] - rounds[0] > 0
+def test_rounds_grow_by_one_each_time_the_horizon_doubles() -> None:
+    """The powers of A come by doubling; everything else is a fixed number of rounds."""
+    rounds = {h: mpyc_compare.online_rounds(mpyc_compare.problem(h)[0]) for h in (2, 4, 8, 16)}
+    assert [rounds[4] - rounds[2], rounds[8] - rounds[4], rounds[16] - rounds[8]] == [1, 1, 1]
+    assert mpyc_compare.online_rounds(mpyc_compare.problem(10)[0]) == rounds[16]
 
 
 def test_without_mpyc_the_cli_says_how_to_install_it(

@@ -29,7 +29,8 @@ def _states(cfg: Config, step: int) -> np.ndarray:
     """Every agent's state at ``step``: its reference slot, a little off, moving."""
     pilots = [Pilot(cfg, i, SeededGaussian(i)) for i in range(cfg.mission.agents)]
     gen = np.random.default_rng(step)
-    return np.stack([p.timeline.at(step)[p.i] for p in pilots]) + gen.normal(0.0, 0.2, (6, 4))
+    states = np.stack([p.timeline.at(step)[p.i] for p in pilots])
+    return np.asarray(states + gen.normal(0.0, 0.2, (6, 4)))
 
 
 def _answers(cfg: Config, step: int, basis: list[int] | None = None) -> dict[int, Answer]:
