@@ -167,7 +167,7 @@ class _Running:
     round: int
     exchange: Exchange
     deadline: float
-    asked: float  # when the missing senders were last asked to send again (or it opened)
+    asked: float  # when the missing senders were last asked again, or it last heard (or opened)
     asks: int = 0  # how often they were asked (each wait doubles, up to MAX_BACKOFF times)
     received: dict[int, Arrays] = field(default_factory=dict)
     phase: Phase = Phase.WAITING
@@ -262,6 +262,7 @@ class Machine:
         key = (msg.tag, msg.step)
         run = self._running.get(key)
         if run is not None and msg.round == run.round and run.phase is Phase.WAITING:
+            run.asked = max(run.asked, now)  # data is flowing: asking again would only repeat it
             return self._store(run.received, msg) or self._try_complete(key, now=now)
         if key in self._finished or (run is not None and msg.round < run.round):
             return Output(events=[self._anomaly("stale", msg)])
@@ -282,9 +283,11 @@ class Machine:
 
     def poll(self, *, now: float) -> Output:
         """Complete or fail rounds whose deadline has passed; ask the live senders a waiting
-        round still misses to send again, ``resend_after_s`` after it opened and then at
-        doubling intervals up to ``2**MAX_BACKOFF`` times that (a peer that has not started
-        yet is not asked at the full rate for long)."""
+        round still misses to send again once it has heard nothing for ``resend_after_s``
+        (since it opened or its last message), then at doubling intervals up to
+        ``2**MAX_BACKOFF`` times that (a peer that has not started yet is not asked at the full
+        rate for long, and a round whose large messages are still arriving is not asked to
+        send them twice)."""
         out = Output()
         for key, run in list(self._running.items()):
             if run.phase is not Phase.WAITING:
