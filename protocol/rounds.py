@@ -143,6 +143,10 @@ _ENTRY_BYTES = 256
 MAX_SENT_BYTES = 64 * 1024 * 1024
 #: A round's retransmission requests go out at doubling intervals, at most this many doublings.
 MAX_BACKOFF = 2
+#: Bytes per second a round's messages are assumed to arrive at, at the least: a round that
+#: moves a lot waits longer before asking (37 ms per MB was measured on a loaded 2-core host
+#: with 19 processes), so its large messages, still on their way, are not sent twice.
+ARRIVAL_BYTES_PER_S = 25e6
 
 
 @dataclass
@@ -168,6 +172,7 @@ class _Running:
     exchange: Exchange
     deadline: float
     asked: float  # when the missing senders were last asked again, or it last heard (or opened)
+    patience: float  # silence before asking: resend_after_s plus the round's transfer time
     asks: int = 0  # how often they were asked (each wait doubles, up to MAX_BACKOFF times)
     received: dict[int, Arrays] = field(default_factory=dict)
     phase: Phase = Phase.WAITING
@@ -284,7 +289,10 @@ class Machine:
     def poll(self, *, now: float) -> Output:
         """Complete or fail rounds whose deadline has passed; ask the live senders a waiting
         round still misses to send again once it has heard nothing for ``resend_after_s``
-        (since it opened or its last message), then at doubling intervals up to
+        plus the time the round's messages take at :data:`ARRIVAL_BYTES_PER_S` (n times
+        what this machine sends in it: every sender sends alike, through the same links),
+        since it opened or its last message, then
+        at doubling intervals up to
         ``2**MAX_BACKOFF`` times that (a peer that has not started yet is not asked at the full
         rate for long, and a round whose large messages are still arriving is not asked to
         send them twice)."""
@@ -294,7 +302,7 @@ class Machine:
                 continue
             if now >= run.deadline:
                 out.extend(self._try_complete(key, now=now))
-            elif now - run.asked >= self.resend_after_s * 2 ** min(run.asks, MAX_BACKOFF):
+            elif now - run.asked >= run.patience * 2 ** min(run.asks, MAX_BACKOFF):
                 run.asked, run.asks = now, run.asks + 1
                 wanted = run.exchange.senders if run.exchange.senders is not None else self.live
                 missing = (wanted & self.live) - run.received.keys() - {self.party}
@@ -351,7 +359,10 @@ class Machine:
                 self._close(key, failed=True)
                 out.events.append(Failed(self.party, tag, step, error))
                 return out
-            run = _Running(program, round_no, exchange, now + self._timeouts[key], asked=now)
+            # every sender sends about what this one does, through the same links
+            moved = sum(_size(a) for r, a in exchange.outgoing.items() if r != self.party)
+            patience = self.resend_after_s + moved * self.n / ARRIVAL_BYTES_PER_S
+            run = _Running(program, round_no, exchange, now + self._timeouts[key], now, patience)
             self._running[key] = run
             sent: dict[int, Arrays] = {}
             for recipient, arrays in exchange.outgoing.items():

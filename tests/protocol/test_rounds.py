@@ -178,6 +178,24 @@ def test_without_requests_a_lost_message_loses_the_round() -> None:
     assert failures == 10
 
 
+def test_a_large_round_waits_for_its_messages_before_asking_for_them_again() -> None:
+    """Five parties each sending 0.2 MB to each peer move 4 MB, 0.16 s at the assumed
+    arrival rate: asking sooner would only have the peers send theirs twice. Every message
+    that arrives restarts the wait."""
+    big = np.zeros(25_000)  # 0.2 MB
+
+    def program(party: int) -> Generator[Exchange, Received, int]:
+        got = yield Exchange({p: {"v": big} for p in range(N)}, quorum=N)
+        return len(got)
+
+    m = Machine(0, N, round_timeout_s=10.0, resend_after_s=0.1)
+    m.start("big", 0, program(0), now=0.0)
+    assert m.poll(now=0.2).requests == []
+    m.receive(RoundMessage("big", 0, 0, 1, 0, {"v": big}), now=0.25)
+    assert m.poll(now=0.45).requests == []  # 0.2 s since the last message
+    assert sorted(r.recipient for r in m.poll(now=0.52).requests) == [2, 3, 4]
+
+
 def test_a_request_is_answered_with_the_same_contribution_only_for_its_recipient() -> None:
     m = Machine(1, N, round_timeout_s=10.0, resend_after_s=0.1)
     first = m.start("t", 0, sum_rounds(1), now=0.0).messages
@@ -186,8 +204,9 @@ def test_a_request_is_answered_with_the_same_contribution_only_for_its_recipient
     assert again == [to_zero]
     assert m.resend(Request("t", 0, 5, sender=0, recipient=1)).messages == []  # not reached
     assert m.resend(Request("t", 0, 0, sender=0, recipient=2)).messages == []  # not for m
-    # a waiting round asks the senders it misses, at doubling intervals
-    wait = m.resend_after_s
+    # a waiting round asks the senders it misses, at doubling intervals (its few bytes add
+    # microseconds to the wait)
+    wait = m.resend_after_s + 0.001
     asked = m.poll(now=wait).requests
     assert sorted(r.recipient for r in asked) == [0, 2, 3, 4]
     assert m.poll(now=wait * 2.5).requests == []
