@@ -324,9 +324,9 @@ def per_step(steps: int = 3) -> dict[str, Any]:
 
 
 def _team(agents: int) -> dict[str, object]:
-    """A formation of ``agents`` with neighbours ~2 m apart and no obstacles in the way."""
-    radius = max(2.0, agents / np.pi)
-    return {"mission.agents": agents, "mission.formation_radius_m": radius, "mission.obstacles": []}
+    """A formation of ``agents`` (its radius from the team: neighbours 2 m apart) and no
+    obstacles in the way."""
+    return {"mission.agents": agents, "mission.obstacles": []}
 
 
 def scaling(

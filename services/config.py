@@ -64,6 +64,10 @@ SETPOINTS: Final = ("accel", "velocity")
 CONNECTION_SCHEMES: Final = ("udpin", "udpout", "tcpin", "tcpout", "serial", "serial_flowcontrol")
 
 _MISSION_NAME: Final = re.compile(r"[a-z0-9_-]{1,40}")
+#: ``mission.formation_radius_m = "auto"``: the smallest radius, and how far beyond the
+#: separation floor (see :func:`neighbour_floor`) neighbours then sit apart.
+AUTO_RADIUS_MIN_M: Final = 2.0
+AUTO_RADIUS_MARGIN_M: Final = 0.5
 _ENDPOINT: Final = re.compile(
     r"(?P<proto>[A-Za-z0-9]+)/(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9._-]+):(?P<port>[0-9]{1,5})"
 )
@@ -119,7 +123,10 @@ class MissionConfig:
     horizon:
         Prediction horizon Np in steps, 1..50.
     formation_radius_m:
-        Radius R of the formation circle, > 0.
+        Radius R of the formation circle, > 0, with neighbours at least the separation floor
+        apart (:func:`neighbour_floor`); ``"auto"`` in a file (the default) is the smallest
+        radius (in whole centimetres) that puts them :data:`AUTO_RADIUS_MARGIN_M` beyond it, at
+        least :data:`AUTO_RADIUS_MIN_M`.
     theta0_rad:
         Angle of agent 0's slot on the circle.
     start_m, goal_m:
@@ -575,8 +582,8 @@ def parse_config(
     """
     raw = _apply_overrides(data, overrides or {})
     _reject_unknown("", raw, SECTIONS)
-    mission = _mission(_section(raw, "mission"))
     control = _control(_section(raw, "control"))
+    mission = _mission(_section(raw, "mission"), control)
     _check_cruise(mission, control)
     protocol = _protocol(_section(raw, "protocol"))
     _check_separation(control, protocol)
@@ -697,15 +704,17 @@ def _section(raw: Mapping[str, object], name: str) -> _Table:
     return _Table(name, raw.get(name, {}), _names(_SECTION_TYPES[name]), _default_data()[name])
 
 
-def _mission(t: _Table) -> MissionConfig:
+def _mission(t: _Table, control: ControlConfig) -> MissionConfig:
     agents = t.integer("agents", 1, MAX_AGENTS)
+    groups = t.integer("groups", 1, min(2, agents), hint=f" (mission.agents = {agents})")
+    radius = _formation_radius(t, agents // groups, control, t.positive("cruise_speed_m_s"))
     return MissionConfig(
         name=_mission_name(t),
         agents=agents,
         dt_s=t.number("dt_s", 0.01, 1.0),
         duration_s=t.positive("duration_s", 3600.0),
         horizon=t.integer("horizon", 1, 50),
-        formation_radius_m=t.positive("formation_radius_m"),
+        formation_radius_m=radius,
         theta0_rad=t.number("theta0_rad"),
         start_m=t.pair("start_m"),
         goal_m=t.pair("goal_m"),
@@ -717,15 +726,45 @@ def _mission(t: _Table) -> MissionConfig:
         ),
         seed=t.integer("seed", 0, 2**63 - 1),
         start_jitter_m=t.number("start_jitter_m", 0.0),
-        groups=t.integer("groups", 1, min(2, agents), hint=f" (mission.agents = {agents})"),
+        groups=groups,
         swap_slots=t.flag("swap_slots"),
-        path_margin_m=_path_margin(t),
+        path_margin_m=t.number("path_margin_m", -radius, 100.0),
     )
 
 
-def _path_margin(t: _Table) -> float:
+def neighbour_floor(control: ControlConfig, cruise_m_s: float) -> tuple[float, str]:
+    """How far apart neighbouring slots must be, and what sets it: the alert radius with the
+    separation test on (closer neighbours would alert each other all mission long and tear
+    the formation apart); without it, the minimum separation plus the braking distance at
+    cruise speed."""
+    if control.separation:
+        return control.alert_radius_m, "control.alert_radius_m"
+    braking = cruise_m_s**2 / (2 * control.accel_limit_m_s2)
+    return (
+        control.min_separation_m + braking,
+        "control.min_separation_m plus the braking distance at cruise speed",
+    )
+
+
+def _formation_radius(
+    t: _Table, per_group: int, control: ControlConfig, cruise_m_s: float
+) -> float:
+    floor, why = neighbour_floor(control, cruise_m_s)
+    chord = 2 * math.sin(math.pi / per_group) if per_group > 1 else None  # per metre of radius
+    if t.get("formation_radius_m") == "auto":
+        if chord is None:
+            return AUTO_RADIUS_MIN_M
+        centimetres = math.ceil(100 * (floor + AUTO_RADIUS_MARGIN_M) / chord - 1e-9)
+        return max(AUTO_RADIUS_MIN_M, centimetres / 100)
     radius = t.positive("formation_radius_m")
-    return t.number("path_margin_m", -radius, 100.0)
+    if chord is not None and radius * chord < floor - 1e-9:
+        raise ConfigError(
+            t.key("formation_radius_m"),
+            f"{radius!r} puts neighbouring slots of a {per_group}-agent formation "
+            f"{radius * chord:.2f} m apart, inside {why} ({floor:g} m): use at least "
+            f'{floor / chord:.2f} m, or "auto"',
+        )
+    return radius
 
 
 def _mission_name(t: _Table) -> str:
@@ -1372,7 +1411,9 @@ def _plain_value(key: str, value: object) -> object:
 
 @cache
 def _default_data() -> dict[str, dict[str, object]]:
-    return _plain(Config())
+    data = _plain(Config())
+    data["mission"]["formation_radius_m"] = "auto"
+    return data
 
 
 def _render_table(name: str, table: Mapping[str, object]) -> list[str]:

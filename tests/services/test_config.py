@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import replace
 from pathlib import Path
@@ -52,6 +53,27 @@ def test_empty_document_is_the_paper_scenario() -> None:
     assert cfg.mission.obstacles == (Obstacle((8.0, 5.0), 3.0), Obstacle((18.0, 7.0), 3.0))
     assert cfg.mission.failure_window_s == (10.0, 15.0)
     assert cfg.mission.steps == 400
+
+
+@pytest.mark.parametrize(
+    ("agents", "groups", "radius"),
+    [(2, 1, 2.0), (6, 1, 2.0), (9, 1, 2.93), (12, 1, 3.87), (24, 2, 3.87), (50, 1, 15.93)],
+)
+def test_the_automatic_radius_puts_neighbours_half_a_metre_beyond_the_alert_radius(
+    agents: int, groups: int, radius: float
+) -> None:
+    cfg = parse({"mission": {"agents": agents, "groups": groups}})
+    assert cfg.mission.formation_radius_m == radius
+    per_group = agents // groups
+    gap = 2 * radius * math.sin(math.pi / per_group)
+    assert gap >= cfg.control.alert_radius_m + 0.5 or radius == 2.0
+    # what a node reads back (run.toml holds the resolved radius) is the same mission
+    assert parse(tomllib.loads(config_to_toml(cfg))).mission == cfg.mission
+
+
+def test_every_shipped_scenario_is_accepted() -> None:
+    for path in sorted(PAPER.parent.glob("**/*.toml")):
+        load_config(path)
 
 
 def test_paper_toml_equals_the_defaults() -> None:
@@ -219,6 +241,36 @@ BAD: list[tuple[str, dict[str, Any], str, str]] = [
     ("duration-long", {"mission": {"duration_s": 3601}}, "mission.duration_s", "3600"),
     ("horizon-51", {"mission": {"horizon": 51}}, "mission.horizon", "[1, 50]"),
     ("radius-0", {"mission": {"formation_radius_m": 0}}, "mission.formation_radius_m", "> 0.0"),
+    (
+        "radius-word",
+        {"mission": {"formation_radius_m": "big"}},
+        "mission.formation_radius_m",
+        "number",
+    ),
+    (
+        "radius-neighbours-alerted",
+        {"mission": {"formation_radius_m": 0.3}},
+        "mission.formation_radius_m",
+        '0.30 m apart, inside control.alert_radius_m (1.5 m): use at least 1.50 m, or "auto"',
+    ),
+    (
+        "radius-nine-agents",
+        {"mission": {"agents": 9, "formation_radius_m": 2.0}},
+        "mission.formation_radius_m",
+        "9-agent formation 1.37 m apart, inside control.alert_radius_m (1.5 m): use at least 2.19",
+    ),
+    (
+        "radius-two-groups",
+        {"mission": {"agents": 8, "groups": 2, "formation_radius_m": 1.0}},
+        "mission.formation_radius_m",
+        "4-agent formation 1.41 m apart",
+    ),
+    (
+        "radius-no-separation",
+        {"mission": {"formation_radius_m": 0.9}, "control": {"separation": False}},
+        "mission.formation_radius_m",
+        "control.min_separation_m plus the braking distance at cruise speed (1.05 m)",
+    ),
     ("cruise-0", {"mission": {"cruise_speed_m_s": 0.0}}, "mission.cruise_speed_m_s", "> 0.0"),
     (
         "cruise-over-limit",
