@@ -11,11 +11,13 @@ with zero references.
   sharings by communication (``--no-prss``, see :func:`mpyc_side`), the Riccati recursion
   with each M_k^{-1} by a cold-start Newton iteration (:func:`newton_schedule`). Party 0
   inputs the data and receives u_0.
-- swarmshare: :class:`~protocol.simulation.EncryptedLQR` with ``privacy="model"``,
-  ``riccati="per-step"``: the owner shares the model, the servers run
+- swarmshare, twice: as real processes over Zenoh (:func:`zenoh_side`: the runtime's
+  servers, an agent and a router, one per-step mission step), the like-for-like side; and
+  :class:`~protocol.simulation.EncryptedLQR` with ``privacy="model"``,
+  ``riccati="per-step"`` on the in-memory bus of one process (no network, no encryption,
+  no serialisation), which shows what the transport costs. Both run
   :func:`~protocol.control.secure_gains` (the condensed problem and one masked solve; it
-  also computes the reference feed-forward blocks of G) and the output, on the in-memory
-  bus of one process (no network, no encryption, no serialisation).
+  also computes the reference feed-forward blocks of G) and the output.
 
 Both sides use the same number of parties and the same threshold t (at most 4, the paper's).
 Times are wall clock on a shared machine, so the CPU seconds (summed over all parties) are
@@ -38,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rich.console import Console
 
 from protocol.arithmetic import Context, Noise
 from protocol.control import (
@@ -54,7 +57,8 @@ from protocol.rng import SeededGaussian
 from protocol.rounds import Machine
 from protocol.sharing import Scheme
 from protocol.simulation import Bus, EncryptedLQR, Settings
-from services.bench import nmse
+from services.bench import PAPER, nmse
+from services.config import load_config
 from services.launcher import LaunchError, free_port
 
 #: The state the agent shares: 1 m east, 0.5 m south of its reference, slowly drifting.
@@ -133,10 +137,13 @@ def run(
     )
     theirs["nmse"] = nmse(np.array(theirs["u0"]), want)
     ours: dict[str, Any] = {}
+    zenoh: dict[str, Any] = {}
     for mult in ("beaver", "reshare"):
         say(f"swarmshare {mult}: {parties} in-memory servers, t = {t} ...")
         ours[mult] = our_side(formation, x0, parties=parties, threshold=t, mult=mult)
         ours[mult]["nmse"] = nmse(np.array(ours[mult]["u0"]), want)
+        say(f"swarmshare {mult}: {parties} server processes over Zenoh, t = {t} ...")
+        zenoh[mult] = zenoh_side(horizon, parties=parties, threshold=t, mult=mult)
     return {
         "problem": {
             "states": x0.size,
@@ -158,12 +165,11 @@ def run(
         },
         "mpyc": theirs,
         "ours": ours,
-        "ratio_mpyc_over_ours": {
-            mult: {
-                "time": theirs["compute_s"] / r["total_s"],
-                "cpu": theirs["cpu_s"] / r["cpu_s"],
-            }
-            for mult, r in ours.items()
+        "ours_zenoh": zenoh,
+        # like with like only: both sides as one process per party over sockets
+        "ratio_mpyc_over_ours_zenoh": {
+            mult: {"time": theirs["compute_s"] / r["gains_s"], "cpu": theirs["cpu_s"] / r["cpu_s"]}
+            for mult, r in zenoh.items()
         },
     }
 
@@ -307,6 +313,64 @@ def our_side(
     }
 
 
+def zenoh_side(horizon: int, *, parties: int, threshold: int, mult: str) -> dict[str, Any]:
+    """The same gain computation and output through the real runtime: ``parties`` server
+    processes, one agent and a router over Zenoh, sealed messages, one per-step mission step
+    at speed "max" (the agent's state is its own, so NMSE is against the plaintext control
+    of that state). The time is the servers' gain computation from their logs; CPU is the
+    servers' whole processes, start-up included."""
+    from services import launcher  # real processes: imported only when asked for
+
+    overrides: dict[str, object] = {
+        "mission.agents": 1,
+        "mission.horizon": horizon,
+        "mission.duration_s": 0.1,
+        "mission.failure_window_s": [],
+        "mission.obstacles": [],
+        "control.separation": False,
+        "control.plan_steps": 1,
+        "protocol.servers": parties,
+        "protocol.threshold": threshold,
+        "protocol.privacy": "model",
+        "protocol.riccati": "per-step",
+        "protocol.mult": mult,
+        "timing.speed": "max",
+        "timing.max_wait_s": 600.0,
+    }
+    cfg = load_config(PAPER, overrides)
+    with tempfile.TemporaryDirectory(prefix="swarmshare-mpyc-ours-") as tmp:
+        out = Path(tmp) / "run"
+        metrics = launcher.run(
+            cfg, out, console=Console(stderr=True, quiet=True), with_report=False
+        )
+        seconds = [
+            float(event["seconds"])
+            for path in sorted((out / "logs").glob("server-*.log"))
+            for event in _events(path)
+            if event.get("event") == "gains"
+        ]
+    servers = metrics["processes"]["server"]
+    return {
+        "transport": f"Zenoh through a router, {parties} server processes and one agent, sealed",
+        "gains_s": float(np.median(seconds)),
+        "cpu_s": servers["cpu_s_mean"] * servers["count"],
+        "bytes": metrics["bytes_per_step"],
+        "rounds": metrics["rounds_per_step"],
+        "nmse": metrics["control_nmse"],
+    }
+
+
+def _events(path: Path) -> list[dict[str, Any]]:
+    events = []
+    for line in path.read_text(errors="replace").splitlines():
+        if line.startswith("{"):
+            try:
+                events.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return events
+
+
 def newton_schedule(formation: Formation, *, margin: float = 1.5) -> tuple[float, int]:
     """The public bound on every Riccati stage's ``M_k = R + B' P B`` (its largest eigenvalue
     on the nominal model, times ``margin``) and the cold-start Newton iterations that reach
@@ -336,37 +400,37 @@ def online_rounds(formation: Formation) -> int:
 
 
 def render(result: dict[str, Any]) -> str:
-    """The side-by-side table of :func:`run`'s result."""
-    m, ours = result["mpyc"], result["ours"]
-    ratio = result["ratio_mpyc_over_ours"]
+    """The side-by-side table of :func:`run`'s result; ratios only between like and like
+    (one process per party over sockets on both sides)."""
+    m, ours, zenoh = result["mpyc"], result["ours"], result["ours_zenoh"]
+    ratio = result["ratio_mpyc_over_ours_zenoh"]
     load = result["machine"]
     mpyc_label = f"MPyC {m['version']} SecFxp{m['bits']}, TCP" + ("" if m["prss"] else ", no PRSS")
-    head = ("time s", "CPU s", "messages", "NMSE", "MPyC/ours time", "CPU")
+    head = ("time s", "CPU s", "MB", "NMSE", "MPyC/ours time", "CPU")
     lines = [
         f"encrypted finite-horizon LQR, 4 states, horizon {result['problem']['horizon']}, "
         f"{result['parties']} parties, t = {result['threshold']} "
         f"(load {load['load_avg_1m_before']:.1f} -> {load['load_avg_1m_after']:.1f} "
         f"on {load['cpus']} CPUs)",
-        f"{'':34s}{head[0]:>9s}{head[1]:>9s}{head[2]:>10s}{head[3]:>10s}{head[4]:>16s}"
-        f"{head[5]:>7s}",
-        f"{mpyc_label:34s}{m['compute_s']:9.2f}{m['cpu_s']:9.2f}{m['messages']:10d}"
+        f"{'':38s}{head[0]:>9s}{head[1]:>9s}{head[2]:>9s}{head[3]:>10s}{head[4]:>16s}{head[5]:>7s}",
+        f"{mpyc_label:38s}{m['compute_s']:9.2f}{m['cpu_s']:9.2f}{m['bytes'] / 1e6:9.1f}"
         f"{m['nmse']:10.1e}",
     ]
-    for mult, r in ours.items():
-        label = f"swarmshare {mult}, in-memory"
+    for mult, r in zenoh.items():
+        label = f"swarmshare {mult}, Zenoh processes"
         lines.append(
-            f"{label:34s}{r['total_s']:9.2f}{r['cpu_s']:9.2f}"
-            f"{r['triple_messages'] + r['online_messages']:10d}{r['nmse']:10.1e}"
-            f"{ratio[mult]['time']:15.1f}x{ratio[mult]['cpu']:6.1f}x"
+            f"{label:38s}{r['gains_s']:9.2f}{r['cpu_s']:9.2f}{r['bytes'] / 1e6:9.1f}"
+            f"{r['nmse']:10.1e}{ratio[mult]['time']:15.1f}x{ratio[mult]['cpu']:6.1f}x"
         )
-        if r["triples"]:
-            lines.append(
-                f"{'  of which triple generation':34s}{r['triples_s']:9.2f}"
-                f"{r['triples_cpu_s']:9.2f}{r['triple_messages']:10d}"
-            )
+    for mult, r in ours.items():
+        label = f"swarmshare {mult}, in memory"
+        lines.append(
+            f"{label:38s}{r['total_s']:9.2f}{r['cpu_s']:9.2f}{r['bytes'] / 1e6:9.1f}"
+            f"{r['nmse']:10.1e}"
+        )
     lines.append(
-        f"MPyC wall incl. process start {m['wall_s']:.1f} s; sequential rounds: ours "
-        f"{ours['reshare']['online_rounds']}, MPyC messages per party per peer "
-        f"{m['messages_per_party_per_peer']:.0f}"
+        f"MPyC wall incl. process start {m['wall_s']:.1f} s (CPU of ours over Zenoh includes "
+        f"process start-up); sequential rounds: ours {ours['reshare']['online_rounds']}, MPyC "
+        f"messages per party per peer {m['messages_per_party_per_peer']:.0f}"
     )
     return "\n".join(lines)
