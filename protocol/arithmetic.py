@@ -113,7 +113,7 @@ class Context:
         """The first stored triple with these factor shapes, made on the spot if none is.
 
         Every server runs the same program against the same store, so they all run out at
-        the same point and generate the missing triple together (two extra rounds).
+        the same point and generate the missing triple together (four extra rounds).
         """
         self.consumed.append((shape_a, shape_b))
         for k, triple in enumerate(self.triples):
@@ -164,11 +164,15 @@ def open_values(
             arrays[name], arrays[name + ".lo"] = value
         else:
             arrays[name] = value
-    received = yield Exchange(broadcast(ctx, arrays), quorum=min(deg + 2, ctx.scheme.n))
+    heard = ctx.available()  # a server caught lying is not waited for (nor heard) again
+    received = yield Exchange(
+        broadcast(ctx, arrays), quorum=min(deg + 2, len(heard)), senders=heard
+    )
     opened = {}
     for name, value in shares.items():
-        # A server caught once is not heard again (while enough others are left to check
-        # with): each new error meets the full correction budget, at the cost of one check.
+        # A server caught in an earlier name of this opening is not heard for the later ones
+        # (while enough others are left to check with): each new error meets the full
+        # correction budget.
         parties = tuple(sorted(received))
         trusted = tuple(p for p in parties if p not in ctx.flagged)
         if len(trusted) >= deg + 2:
@@ -300,7 +304,8 @@ def deal_zero(
         z_hi, z_lo = (np.asarray(dealt[d][k]).reshape(-1) for k in ("z", "z.lo"))
         v_hi, v_lo = affine_dd(rho, z_hi, z_lo, np.asarray(dealt[d]["k"]), dealt[d]["k.lo"])
         checks[f"{d}"], checks[f"{d}.lo"] = v_hi, v_lo
-    answers = yield Exchange(broadcast(ctx, checks), quorum=degree + 2)
+    heard = ctx.available()
+    answers = yield Exchange(broadcast(ctx, checks), quorum=degree + 2, senders=heard)
     parties = tuple(sorted(answers))
     honest = []
     for d in order:
@@ -669,38 +674,106 @@ def mul_beaver(
 def deal_random(
     ctx: Context, shapes: Mapping[str, tuple[int, ...]], dealers: frozenset[int]
 ) -> Generator[Exchange, Received, dict[str, FloatArray]]:
-    """Shares of secret random matrices with unit-variance N(0, 1) entries, by name (one round).
+    """Shares of secret random matrices with unit-variance N(0, 1) entries, by name, summed
+    over the dealers whose sharings check out (three rounds).
 
-    Each of ``dealers`` shares its own N(0, 1 / d) matrices (d dealers, sharing noise
-    ``share_ratio / sqrt(d)``) and every server sums them. A coalition that holds some
-    dealers knows their parts; the rest stays hidden as long as one dealer is outside it.
+    1. Each of ``dealers`` shares its own N(0, 1 / d) matrices (d dealers, sharing noise
+       ``share_ratio / sqrt(d)``), a blinding sharing of :data:`ZERO_CHECKS` random values
+       :data:`CHECK_BLIND` times larger, and a part of a coin.
+    2. The coin is opened; unknown to any dealer when it dealt, it seeds a public matrix rho.
+    3. Every server opens ``rho S_d + K_d`` for each dealer d, decoded with redundancy. A
+       dealer's sharing that is not one degree-t polynomial shows as wrong openings; so does
+       a server that lies about its opening. Which of the two cannot be told for one dealer,
+       but a liar lies about honest dealers too: a server wrong in the checks of t + 1 or
+       more dealers (one of them honest) is named, and a dealer whose check still shows
+       anything wrong, or cannot be decoded, is left out (not named). At least t + 1 of
+       2t + 1 dealers are honest, so what is summed is still random to any coalition of t.
+
+    A coalition that holds some kept dealers knows their parts; the rest stays hidden as long
+    as one kept dealer is outside it.
+
+    Raises
+    ------
+    SchemeError
+        If a deal is incomplete, the coin cannot be opened, or no dealer's sharing checked
+        out.
     """
-    unit = 1.0 / np.sqrt(len(dealers))
-    outgoing: dict[int, dict[str, FloatArray]] = {p: {} for p in range(ctx.scheme.n)}
+    order = sorted(dealers)
+    unit = 1.0 / np.sqrt(len(order))
+    n = ctx.scheme.n
+    size = sum(int(np.prod(shape)) for shape in shapes.values())
+    outgoing: dict[int, dict[str, FloatArray]] = {p: {} for p in range(n)}
     if ctx.party in dealers:
-        for name, shape in shapes.items():
-            secret = unit * ctx.rng.normal(shape)
-            parts = share(secret, ctx.scheme, ctx.rng, sigma=ctx.noise.share_ratio * unit)
-            for p in range(ctx.scheme.n):
-                outgoing[p][name] = parts[p]
-    received = yield Exchange(outgoing, quorum=len(dealers), senders=dealers)
-    try:
-        return {
-            name: np.sum([np.asarray(received[d][name]) for d in sorted(dealers)], axis=0)
-            for name in shapes
+        blind = CHECK_BLIND * ctx.noise.share_ratio * unit * np.sqrt(size)
+        parts = {
+            name: share(
+                unit * ctx.rng.normal(shape),
+                ctx.scheme,
+                ctx.rng,
+                sigma=ctx.noise.share_ratio * unit,
+            )
+            for name, shape in shapes.items()
         }
+        parts["k"] = share(blind * ctx.rng.normal((ZERO_CHECKS,)), ctx.scheme, ctx.rng, sigma=blind)
+        parts["coin"] = coin_part(ctx)
+        for p in range(n):
+            outgoing[p] = {name: part[p] for name, part in parts.items()}
+    dealt = yield Exchange(outgoing, quorum=len(order), senders=dealers)
+    try:
+        mine = {
+            d: {
+                name: np.asarray(dealt[d][name], dtype=np.float64)
+                for name in (*shapes, "k", "coin")
+            }
+            for d in order
+        }
+        for d in order:
+            for name, shape in shapes.items():
+                mine[d][name] = mine[d][name].reshape(shape)
     except (KeyError, ValueError) as error:
         raise SchemeError(f"a random deal is incomplete: {error!r}") from error
+    opened = yield from open_values(ctx, {"coin": np.sum([mine[d]["coin"] for d in order], axis=0)})
+    rho = coin_generator(opened["coin"]).standard_normal((ZERO_CHECKS, size))
+    checks = {
+        str(d): rho @ np.concatenate([mine[d][name].reshape(-1) for name in shapes]) + mine[d]["k"]
+        for d in order
+    }
+    heard = ctx.available()
+    answers = yield Exchange(
+        broadcast(ctx, checks), quorum=min(ctx.t + 2, len(heard)), senders=heard
+    )
+    parties = tuple(sorted(answers))
+    wrong: dict[int, set[int] | None] = {}
+    for d in order:
+        if len(parties) <= ctx.t + 1:  # nothing to check with (a single server's dry run)
+            wrong[d] = set()
+            continue
+        try:
+            values = np.stack([np.asarray(answers[p][str(d)], dtype=np.float64) for p in parties])
+            wrong[d] = set(
+                decode(values, None, ctx.scheme, parties, degree=ctx.t, bound=ROUNDED).wrong
+            )
+        except (KeyError, ValueError, ReconstructionError):
+            wrong[d] = None
+    liars = {
+        p for p in parties if sum(1 for w in wrong.values() if w is not None and p in w) > ctx.t
+    }
+    ctx.flagged.update(liars)
+    kept = [d for d in order if (w := wrong[d]) is not None and not w - liars]
+    if not kept:
+        raise SchemeError(f"no dealer's random sharing checked out (dealers {order})")
+    rescale = np.sqrt(len(order) / len(kept))  # public: unit variance with fewer dealers
+    return {name: rescale * np.sum([mine[d][name] for d in kept], axis=0) for name in shapes}
 
 
 def generate_triples(
     ctx: Context, shapes: list[tuple[tuple[int, ...], tuple[int, ...]]]
 ) -> Generator[Exchange, Received, list[Triple]]:
-    """Make unit-scale triples for the given factor shapes, with no dealer (two rounds).
+    """Make unit-scale triples for the given factor shapes, with no dealer (four rounds).
 
-    Round 1: the t+1 canonical dealers deal random A and B (:func:`deal_random`). Round 2:
-    ``C = A @ B`` by degree reduction. No coalition of t servers knows A or B, since at least
-    one dealer is outside it.
+    Rounds 1-3: the t+1 canonical dealers deal random A and B, checked (:func:`deal_random`).
+    Round 4: ``C = A @ B`` by degree reduction. No coalition of t servers knows A or B, since
+    at least one dealer is outside it.
     """
     ctx.checks = []  # a failed program's checks are no longer anybody's
     factors: dict[str, tuple[int, ...]] = {}
@@ -756,16 +829,17 @@ def masked_solve(
     rhs_scale: float,
     inverse_scale: float,
 ) -> Generator[Exchange, Received, FloatArray]:
-    """Shares of the first ``rows`` rows of ``M^-1 @ rhs`` for a shared invertible M, in eight
+    """Shares of the first ``rows`` rows of ``M^-1 @ rhs`` for a shared invertible M, in ten
     rounds whatever M's size or condition.
 
-    1. Two secret random matrices S1, S2 with N(0, 1) entries are dealt (:func:`deal_random`,
-       by 2t + 1 dealers).
-    2-4. ``O = S1 M S2`` is computed and opened; every server inverts it in the clear, and
-       ``X0 = S2 O^-1 S1`` is a share of M^-1 (one product). These three products are
-       degree reductions in double-double whatever ``protocol`` says: O's inverse magnifies
-       any inconsistency between O, S1 and S2 by O's condition.
-    5-7. One Newton–Schulz step on the rows wanted, ``X1 = X0 (2I - M X0)``: ``T = X0[:rows]
+    1-3. Two secret random matrices S1, S2 with N(0, 1) entries are dealt and checked
+       (:func:`deal_random`, by 2t + 1 dealers).
+    4-6. ``O = S1 M S2`` is computed (two products) and opened; every server inverts it in
+       the clear.
+    7. ``X0 = S2 O^-1 S1`` (one product): a share of M^-1. These three products are degree
+       reductions in double-double whatever ``protocol`` says: O's inverse magnifies any
+       inconsistency between O, S1 and S2 by O's condition.
+    8-10. One Newton–Schulz step on the rows wanted, ``X1 = X0 (2I - M X0)``: ``T = X0[:rows]
        M``, then ``X1[:rows] = 2 X0[:rows] - T X0``, then times ``rhs``: only the first
        product is of full size.
 

@@ -495,7 +495,7 @@ def secure_plan_gains(
     """:func:`secure_gains` then :func:`secure_plan`: this server's share of the plan gain,
     made exactly consistent.
 
-    The recursion runs in float64, so its shares are off their polynomial by its rounding
+    The computation runs mostly in float64, so its shares are off their polynomial by its rounding
     (~1e-15 of their size). An output share is such a share times a state share a hundred
     thousand times the state, so that rounding would be the agents' check tolerance, and a
     Byzantine server could hide an offset of up to ~6e-3 m/s^2 in it. One more round

@@ -60,17 +60,20 @@ class Stats:
 class Bus:
     """Deliver messages among ``machines``; ``down`` servers neither send nor receive."""
 
+    #: Simulated time one delivery takes, unless given.
+    LATENCY_S = 1e-4
+
     def __init__(
         self,
         machines: list[Machine],
         *,
         faults: Faults | None = None,
-        latency_s: float = 1e-4,
+        latency_s: float | None = None,
         down: frozenset[int] = frozenset(),
     ) -> None:
         self.machines = machines
         self.faults = faults or Faults()
-        self.latency_s = latency_s
+        self.latency_s = self.LATENCY_S if latency_s is None else latency_s
         self.down = down
         self.now = 0.0
         self.stats = Stats()
@@ -198,7 +201,10 @@ class EncryptedLQR:
             Context(j, self.scheme, SeededGaussian(seed * 1000 + 17 + j), settings.noise)
             for j in range(n)
         ]
-        self.bus = Bus([Machine(j, n) for j in range(n)], faults=faults)
+        # the bus delivers one message per latency_s, so an all-to-all round of n servers
+        # takes n^2 of them: the deadline grows with it (25 servers: 62 ms of simulated time)
+        timeout = max(0.05, 4 * n * n * Bus.LATENCY_S)
+        self.bus = Bus([Machine(j, n, round_timeout_s=timeout) for j in range(n)], faults=faults)
         self.public_gain = (
             plan_matrix(self.model, formation.horizon, formation.plan_steps)
             if settings.privacy == "state"
@@ -238,7 +244,7 @@ class EncryptedLQR:
         return len(shapes)
 
     def compute_gains(self) -> None:
-        """Run the Riccati recursion on shares (``model`` privacy)."""
+        """Compute the gains on shares (``model`` privacy)."""
         if self._model_shares is None:
             return
         shares = self._model_shares

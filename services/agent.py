@@ -41,7 +41,7 @@ from services.vehicles import SimVehicle, Vehicle, make_vehicle, sim_vehicle
 FloatArray = NDArray[np.float64]
 
 #: How long an agent waits for every node to come up before giving up: the servers' setup
-#: in ``model`` privacy (triples, the Riccati recursion and the plan on shares) takes
+#: in ``model`` privacy (triples, the gains and the plan on shares) takes
 #: 10-15 s with 13 servers on 2 cores, but over two minutes with 25.
 STARTUP_TIMEOUT_S = 600.0
 #: Lead time between "everyone ready" and the first step, so all agents start together.

@@ -306,8 +306,8 @@ def latency(seconds: float = 20.0) -> dict[str, Any]:
 
 
 def per_step(steps: int = 3) -> dict[str, Any]:
-    """The whole Riccati recursion on shares every step (paper-faithful), at speed "max",
-    where agents wait up to 10 minutes for each step's answer (the recursion takes tens of
+    """The whole gain computation on shares every step (paper-faithful), at speed "max",
+    where agents wait up to 10 minutes for each step's answer (it takes tens of
     seconds over Zenoh; the default 2 s wait would time every step out)."""
     return {
         mult: mission(

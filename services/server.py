@@ -4,7 +4,7 @@ It never sees a plaintext state. Each step it collects the agents' encrypted sta
 predicts silent agents in the share domain (the agents' fallback closed loop is public and
 affine, so it runs on a share), computes every agent's output share locally from its share
 of the gain matrix, and sends each agent its share encrypted for that agent alone.
-Interactive work (the Riccati recursion on shares, Beaver triples, zero masks) runs as round
+Interactive work (the gain computation on shares, Beaver triples, zero masks) runs as round
 programs of :mod:`protocol.rounds` over Zenoh.
 
 A server that restarts into a running mission rejoins without a restart of the others: it
@@ -555,7 +555,7 @@ class Server:
             self.emit(self.machine.poll(now=time.monotonic()))
 
     async def compute_gains(self, step: int, *, setup: bool = False) -> DoubleDouble:
-        """The Riccati recursion and the plan on shares; returns this server's share of the
+        """The gain and plan computation on shares; returns this server's share of the
         plan gain (G when ``control.plan_steps`` is 1).
 
         The live view that picks canonical sets is frozen for the whole computation, so a
@@ -819,8 +819,8 @@ class Server:
         mask = None
         if self.cfg.protocol.privacy == "model":
             if self.cfg.protocol.riccati == "per-step":
-                # servers reach a step up to an input deadline apart, and the recursion
-                # takes seconds anyway: its rounds wait like setup rounds
+                # servers reach a step up to an input deadline apart, and the gains
+                # take seconds anyway: its rounds wait like setup rounds
                 self.gain_share = await self.compute_gains(step, setup=True)
             mask = await self.step_mask(step)
             if mask is None and self.byzantine:

@@ -9,14 +9,16 @@ import numpy as np
 import pytest
 
 from protocol.arithmetic import (
+    ZERO_CHECKS,
     Context,
     Noise,
+    deal_random,
     deal_zero,
     generate_triples,
     masked_solve,
     multiply,
 )
-from protocol.decoding import EXACT, decode
+from protocol.decoding import EXACT, ROUNDED, decode
 from protocol.errors import LocalError
 from protocol.faults import biased_zero_deal
 from protocol.rng import SeededGaussian
@@ -136,8 +138,8 @@ def _masked_solve(
 
 @pytest.mark.parametrize("protocol", ["beaver", "reshare"])
 @pytest.mark.parametrize(("size", "condition"), [(4, 10.0), (12, 1e4), (60, 1e3)])
-def test_masked_solve_is_exact_in_eight_rounds(protocol: str, size: int, condition: float) -> None:
-    """Any size and condition: eight rounds (a cold-start Newton inverse of condition 1e4
+def test_masked_solve_is_exact_in_ten_rounds(protocol: str, size: int, condition: float) -> None:
+    """Any size and condition: ten rounds (a cold-start Newton inverse of condition 1e4
     takes ~30), and the error is what M's shares carry (~1e-12 of M, times its condition),
     not the random factors' condition, which the opened matrix's inverse multiplies."""
     gen = np.random.default_rng(size)
@@ -147,7 +149,7 @@ def test_masked_solve_is_exact_in_eight_rounds(protocol: str, size: int, conditi
     rhs = gen.normal(0, 1, (size, 5))
     rows = max(1, size // 4)
     got, rounds = _masked_solve(protocol, m, rhs, rows)
-    assert rounds == 8
+    assert rounds == 10
     assert nmse(got, np.linalg.solve(m, rhs)[:rows]) <= 1e-20 + (condition * 3e-12) ** 2
 
 
@@ -175,6 +177,70 @@ def _dealing(program: Deal, change: Callable[[dict[str, Any]], dict[str, Any]]) 
             received = yield program.send(received)
     except StopIteration as done:
         return done.value
+
+
+def _random_deal(
+    change: dict[int, Callable[[int, dict[str, Any]], dict[str, Any]]], *, lie_in_checks: int = -1
+) -> tuple[list[Context], dict[int, dict[str, np.ndarray]]]:
+    """A checked random deal by the 2t + 1 canonical dealers of 13 servers; ``change[d]``
+    alters what dealer d deals to each server (given the recipient), and server
+    ``lie_in_checks`` reports noise in every check opening."""
+    contexts = [Context(j, SCHEME, SeededGaussian(90 + j), Noise()) for j in range(N)]
+    bus = Bus([Machine(j, N) for j in range(N)])
+    dealers = frozenset(range(2 * T + 1))
+
+    def program(j: int) -> Deal:
+        inner = deal_random(contexts[j], {"s": (6, 6)}, dealers)
+        first = next(inner)
+        outgoing = first.outgoing
+        if j in change:
+            outgoing = {p: change[j](p, dict(a)) for p, a in outgoing.items()}
+        received = yield Exchange(outgoing, first.quorum, first.senders)
+        try:
+            while True:
+                exchange = inner.send(received)
+                if j == lie_in_checks and "coin" not in next(iter(exchange.outgoing.values())):
+                    noise = np.random.default_rng(j).normal(0, 1e3, ZERO_CHECKS)
+                    exchange = Exchange(
+                        {p: {k: noise for k in a} for p, a in exchange.outgoing.items()},
+                        exchange.quorum,
+                        exchange.senders,
+                    )
+                received = yield exchange
+        except StopIteration as done:
+            return done.value
+
+    return contexts, bus.run("deal", 0, program)
+
+
+def _consistent(dealt: dict[int, dict[str, np.ndarray]]) -> np.ndarray:
+    parties = tuple(range(N))
+    values = np.stack([dealt[j]["s"].reshape(-1) for j in parties])
+    decoded = decode(values, None, SCHEME, parties, degree=T, bound=ROUNDED)
+    assert decoded.wrong == ()  # one degree-t sharing on every server
+    return decoded.value
+
+
+def test_a_dealer_whose_random_sharing_is_off_its_polynomial_is_left_out_unnamed() -> None:
+    """Dealer 3 shifts the shares it deals to servers 5 and 8 (as if they lied about them:
+    which, one check cannot tell): it is left out, nobody is named, and the rest is still
+    one sharing of a unit random matrix."""
+
+    def shifted(p: int, arrays: dict[str, Any]) -> dict[str, Any]:
+        if p in (5, 8):
+            arrays["s"] = arrays["s"] + 0.3
+        return arrays
+
+    contexts, dealt = _random_deal({3: shifted})
+    assert all(not ctx.flagged for ctx in contexts)
+    value = _consistent(dealt)
+    assert 0.3 < np.std(value) < 3.0
+
+
+def test_a_server_lying_in_every_check_is_named_and_the_deal_kept() -> None:
+    contexts, dealt = _random_deal({}, lie_in_checks=6)
+    assert all(ctx.flagged == {6} for ctx in contexts if ctx.party != 6)
+    _consistent(dealt)
 
 
 @pytest.mark.parametrize("bias", [1.5, 1e-6])

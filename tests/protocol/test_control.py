@@ -75,14 +75,14 @@ def test_the_condensed_problem_has_the_recursions_gain() -> None:
 
 @pytest.mark.parametrize("mult", ["beaver", "reshare"])
 def test_the_gains_take_tens_of_rounds_and_are_exact(mult: str) -> None:
-    """The paper problem (6 agents, horizon 10, plans of 4 steps): 22 rounds with its
+    """The paper problem (6 agents, horizon 10, plans of 4 steps): 24 rounds with its
     checks, where the recursion with Newton inversions took 199; the plan gain as exact as
     the products that form it."""
     formation = Formation(agents=6, plan_steps=4)
     lqr = EncryptedLQR(formation, Settings(privacy="model", mult=mult), seed=2)
     lqr.pregenerate_triples()
     lqr.compute_gains()
-    assert set(lqr.bus.stats.rounds.values()) == {22}
+    assert set(lqr.bus.stats.rounds.values()) == {24}
     assert lqr._gain_shares is not None
     parties = tuple(sorted(lqr._gain_shares))
     hi = np.stack([lqr._gain_shares[j][0] for j in parties])
