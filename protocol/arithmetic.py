@@ -722,14 +722,11 @@ def deal_random(
     try:
         mine = {
             d: {
-                name: np.asarray(dealt[d][name], dtype=np.float64)
-                for name in (*shapes, "k", "coin")
+                name: np.asarray(dealt[d][name], dtype=np.float64).reshape(shape)
+                for name, shape in {**shapes, "k": (ZERO_CHECKS,), "coin": (1,)}.items()
             }
             for d in order
         }
-        for d in order:
-            for name, shape in shapes.items():
-                mine[d][name] = mine[d][name].reshape(shape)
     except (KeyError, ValueError) as error:
         raise SchemeError(f"a random deal is incomplete: {error!r}") from error
     opened = yield from open_values(ctx, {"coin": np.sum([mine[d]["coin"] for d in order], axis=0)})

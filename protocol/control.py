@@ -378,7 +378,7 @@ def secure_gains(
     ctx: Context, protocol: str, model: Model, horizon: int, scales: Scales
 ) -> Generator[Exchange, Received, FloatArray]:
     """This server's share of G (see :func:`gain_matrix`) computed on shared A, B, Q, R, P_f,
-    in the condensed form (:class:`Condensed`): ``ceil(log2 Np) + 7`` rounds.
+    in the condensed form (:class:`Condensed`): ``ceil(log2 Np) + 12`` rounds.
 
     The powers ``A^k`` and ``A^m B`` come by repeated doubling (each round multiplies the
     highest power so far by all the lower ones); one round weights them by Q and P_f; one
@@ -391,17 +391,17 @@ def secure_gains(
     nu = b.shape[1]
     powers, drives = [a], [b]
     while len(powers) < horizon:
-        top, have = powers[-1], len(powers)
-        pairs = {f"a{k}": (top, powers[k]) for k in range(min(have, horizon - have))}
-        pairs |= {f"d{k}": (top, drives[k]) for k in range(min(have, horizon - have))}
+        top, new = powers[-1], range(min(len(powers), horizon - len(powers)))
+        pairs = {f"a{k}": (top, powers[k]) for k in new}
+        pairs |= {f"d{k}": (top, drives[k]) for k in new}
         got = yield from multiply(
             ctx,
             protocol,
             pairs,
             {name: (s["apow"], s["apow"] if name[0] == "a" else s["drive"]) for name in pairs},
         )
-        powers += [got[f"a{k}"] for k in range(min(have, horizon - have))]
-        drives += [got[f"d{k}"] for k in range(min(have, horizon - have))]
+        powers += [got[f"a{k}"] for k in new]
+        drives += [got[f"d{k}"] for k in new]
     weighted = {f"qd{m}": (q, drives[m]) for m in range(horizon - 1)}
     weighted |= {f"pd{m}": (pf, drives[m]) for m in range(horizon)}
     weighted |= {f"qa{k}": (q, powers[k]) for k in range(horizon - 1)}

@@ -291,11 +291,10 @@ class Machine:
         round still misses to send again once it has heard nothing for ``resend_after_s``
         plus the time the round's messages take at :data:`ARRIVAL_BYTES_PER_S` (n times
         what this machine sends in it: every sender sends alike, through the same links),
-        since it opened or its last message, then
-        at doubling intervals up to
-        ``2**MAX_BACKOFF`` times that (a peer that has not started yet is not asked at the full
-        rate for long, and a round whose large messages are still arriving is not asked to
-        send them twice)."""
+        since it opened or its last message, then at doubling intervals up to
+        ``2**MAX_BACKOFF`` times that (a peer that has not started yet is not asked at the
+        full rate for long, and a round whose large messages are still arriving is not asked
+        to send them twice)."""
         out = Output()
         for key, run in list(self._running.items()):
             if run.phase is not Phase.WAITING:
