@@ -523,12 +523,19 @@ def _check_arrays(pending: list[ReshareCheck]) -> dict[str, Any]:
     return arrays
 
 
-def _opened(ctx: Context, received: Received, name: str) -> FloatArray:
-    """A degree-t value opened from everyone's float64 shares of it, liars named."""
+def _opened(
+    ctx: Context, received: Received, name: str, magnitude: FloatArray | None = None
+) -> FloatArray:
+    """A degree-t value opened from everyone's float64 shares of it, liars named; checked
+    to :data:`ROUNDED` of the shares' size, or of a public ``magnitude`` of the value's
+    terms (one per entry)."""
     parties = tuple(sorted(received))
     try:
         values = np.stack([np.asarray(received[p][name], dtype=np.float64) for p in parties])
-        decoded = decode(values, None, ctx.scheme, parties, degree=ctx.t, bound=ROUNDED)
+        known = None if magnitude is None else np.tile(magnitude.ravel(), (len(parties), 1))
+        decoded = decode(
+            values, None, ctx.scheme, parties, degree=ctx.t, bound=ROUNDED, magnitude=known
+        )
     except (KeyError, ValueError, ReconstructionError) as error:
         raise SchemeError(f"the re-sharing checks cannot be opened: {error!r}") from error
     ctx.flagged.update(decoded.wrong)
@@ -541,14 +548,22 @@ def _advance(ctx: Context, pending: list[ReshareCheck], received: Received) -> l
     left = []
     for k, check in enumerate(pending):
         if check.combined is not None:
-            _verify(ctx, check, _opened(ctx, received, f"check{k}"))
+            # Each share of a relation's value is a sum of the combiners' sub-shares, which
+            # cancel when the values lie on one polynomial: its rounding is a fraction of
+            # those terms' size, not of its own (which may be far smaller).
+            assert check.sizes is not None
+            rel = relations(ctx.scheme.points, check.combiners, check.degree)
+            terms = np.abs(rel.hi) @ check.sizes
+            _verify(ctx, check, _opened(ctx, received, f"check{k}", terms))
             continue
         coin = _opened(ctx, received, f"coin{k}")
         gen = coin_generator(coin)
         combined, sizes = [], []
         for name, values in check.syndromes.items():
             rho = gen.standard_normal((CHECK_COMBINATIONS, values.shape[1]))
-            combined.append(values @ rho.T)
+            # error-free: a float64 sum over a large matrix's entries would round by more
+            # than the check's tolerance (k = 480^2 entries: ~eps sqrt(k) of the sum)
+            combined.append(matmul_dd(values, rho.T)[0])
             sizes.append(np.outer(check.magnitudes[name], np.linalg.norm(rho, axis=1)))
         left.append(
             replace(

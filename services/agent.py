@@ -393,7 +393,7 @@ class Agent:
             else:
                 decision = self.pilot.offline(step, state)
             latency_ms = (time.monotonic() - sent) * 1e3
-            filtered = self.pilot.safe(state, decision)
+            filtered = self.pilot.safe(step, state, decision)
             u = filtered.accel_m_s2
             self.keep(record(step, t_s, state, u, decision, latency_ms, up, filtered.status))
             state = await self.vehicle.fly(u, dt)

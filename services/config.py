@@ -204,6 +204,9 @@ class ControlConfig:
         D, 1..10: each answer carries the next D inputs of the plan from its step's state, so
         that an answer up to D - 1 steps late still gives a secure control (delays of up to
         (D - 1) Ts end to end cost no step).
+    wind_compensation:
+        Each agent estimates the acceleration it feels beyond its own command (wind) from its
+        last two states and flies against it; local, nothing is sent.
     """
 
     position_weight: float = 10.0
@@ -216,6 +219,7 @@ class ControlConfig:
     alert_radius_m: float = 1.5
     lookahead_s: tuple[float, ...] = (0.0, 0.5, 1.0)
     plan_steps: int = 4
+    wind_compensation: bool = True
 
     def formation(self, mission: MissionConfig) -> Formation:
         """The public formation-control problem of this mission.
@@ -815,6 +819,7 @@ def _control(t: _Table) -> ControlConfig:
         alert_radius_m=_alert_radius(t),
         lookahead_s=_lookahead(t),
         plan_steps=t.integer("plan_steps", 1, 10),
+        wind_compensation=t.flag("wind_compensation"),
     )
 
 

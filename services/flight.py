@@ -68,7 +68,7 @@ def fly(cfg: Config, *, seed: int = 0) -> list[list[dict[str, Any]]]:
         for i, (pilot, vehicle) in enumerate(zip(pilots, vehicles, strict=True)):
             x = states[i]
             decision = pilot.decide(step, x, {step: answers[i]}) if up else pilot.offline(step, x)
-            filtered = pilot.safe(x, decision)
+            filtered = pilot.safe(step, x, decision)
             records[i].append(
                 record(step, t_s, x, filtered.accel_m_s2, decision, 0.0, up, filtered.status)
             )

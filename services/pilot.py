@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from collections import defaultdict
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -70,6 +70,40 @@ class Decision:
         return self.reading is None and self.bearings is not None
 
 
+@dataclass
+class Wind:
+    """The agent's estimate of the acceleration it feels beyond its command (wind, a
+    mis-trimmed vehicle), from its own states only: nothing about it is sent.
+
+    After each step the velocity's change less the command's is what the air added over that
+    interval; the next interval is assumed to bring the same (gusts change over seconds, the
+    interval is 0.1 s). Steps that ended on the speed limit say nothing (the vehicle scaled
+    its velocity back), nor do gaps; the estimate is bounded by half the acceleration limit, so
+    compensating never takes more than half the vehicle's authority.
+    """
+
+    dt_s: float
+    accel_limit_m_s2: float
+    speed_limit_m_s: float
+    estimate: FloatArray = field(default_factory=lambda: np.zeros(INPUT))
+    last: tuple[int, FloatArray, FloatArray] | None = None  # step, state, command
+
+    def update(self, step: int, x: FloatArray) -> FloatArray:
+        """The estimate for ``step``, whose state ``x`` the vehicle just reported."""
+        if self.last is not None and self.last[0] == step - 1:
+            _, before, command = self.last
+            limited = np.linalg.norm(x[2:]) >= self.speed_limit_m_s * (1.0 - 1e-6)
+            if not limited:
+                felt = (x[2:] - before[2:]) / self.dt_s - command
+                bound = 0.5 * self.accel_limit_m_s2
+                self.estimate = np.clip(felt, -bound, bound)
+        return self.estimate
+
+    def flown(self, step: int, x: FloatArray, command: FloatArray) -> None:
+        """Note the command flown from ``x`` at ``step``."""
+        self.last = (step, np.array(x, dtype=np.float64), np.array(command, dtype=np.float64))
+
+
 class Pilot:
     """Agent ``index``'s sharing, decoding and safety decisions."""
 
@@ -90,6 +124,12 @@ class Pilot:
         self.wrong_servers: set[int] = set()
         self.last_bearings = np.zeros((cfg.mission.agents, 2))  # last read, held when unread
         self.sent: dict[int, FloatArray] = {}  # the states shared, for the plans' corrections
+        control = cfg.control
+        self.wind = (
+            Wind(cfg.mission.dt_s, control.accel_limit_m_s2, control.speed_limit_m_s)
+            if control.wind_compensation
+            else None
+        )
 
     def initial_state(self) -> FloatArray:
         """Where this agent starts (:func:`services.mission.start_state`)."""
@@ -281,13 +321,18 @@ class Pilot:
         self.wrong_servers.update(reading.wrong)
         return reading
 
-    def safe(self, x: FloatArray, decision: Decision) -> Filtered:
-        """The safety filter's acceleration for the decided control and bearings."""
+    def safe(self, step: int, x: FloatArray, decision: Decision) -> Filtered:
+        """The command to fly at ``step``: the safety filter's acceleration for the decided
+        control and bearings, less the wind felt (with :attr:`wind` on)."""
         bearings = None
         if decision.bearings is not None:
             rows = decision.bearings
             bearings = rows[np.linalg.norm(rows, axis=1) > 0]
-        return self.safety.filter(x, decision.u, bearings)
+        if self.wind is None:
+            return self.safety.filter(x, decision.u, bearings)
+        filtered = self.safety.filter(x, decision.u, bearings, self.wind.update(step, x))
+        self.wind.flown(step, x, filtered.accel_m_s2)
+        return filtered
 
 
 #: What an agent flew at a step (:func:`status_of`).

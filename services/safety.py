@@ -11,6 +11,10 @@ partners on several sides at once, at gentler rates (:data:`SHED`). Each agent k
 warm-started solver per number of bearings (sparsity fixed; only vectors and matrix values
 change). If the QP is still infeasible or the solver fails, the filter brakes as hard as the
 limits allow.
+
+Given an estimate of the disturbance the agent feels (wind, :class:`services.pilot.Wind`), the
+QP is over the accelerations the agent will really have, command plus disturbance, with the
+command inside the limits; the command flown is the solution less the disturbance.
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ REPEL_M_S2 = 0.5
 SHED = (0.9, 0.6, 0.3)
 #: Spare distance (m) in the speed-dependent separation radius (:meth:`SafetyFilter.alert_radius`).
 RADIUS_MARGIN_M = 0.2
+_CALM = np.zeros(2)
 
 
 @dataclass(frozen=True)
@@ -137,16 +142,22 @@ class SafetyFilter:
         return self._solvers[bearings]
 
     def _constraint_rows(
-        self, state: FloatArray, bearings: FloatArray, shed: float = SHED[0]
+        self,
+        state: FloatArray,
+        bearings: FloatArray,
+        shed: float = SHED[0],
+        disturbance: FloatArray = _CALM,
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Dense A, l, u for the current state and bearings (fixed row layout), shedding
-        approach speed at ``shed`` times the acceleration limit."""
+        approach speed at ``shed`` times the acceleration limit; the variables are the
+        accelerations had, so the command's box is shifted by ``disturbance``."""
         n, pos, vel = 2 * self.h, state[:2], state[2:]
         ahead = np.arange(1, self.h + 1) * self.dt  # time of each predicted step
         speed_face = self.limits.speed_m_s * np.cos(np.pi / _FACES)
         blocks = [np.eye(n), self._speed_rows]  # v_{k+1} = v + vel_map_k a
-        lower = [np.full(n, -self.limits.accel_m_s2), np.full(_FACES * self.h, -_INF)]
-        upper = [np.full(n, self.limits.accel_m_s2), np.tile(speed_face - _POLYGON @ vel, self.h)]
+        shift = np.tile(disturbance, self.h)
+        lower = [shift - self.limits.accel_m_s2, np.full(_FACES * self.h, -_INF)]
+        upper = [shift + self.limits.accel_m_s2, np.tile(speed_face - _POLYGON @ vel, self.h)]
         for centre, radius in self._nearest(pos):
             c = np.asarray(centre, dtype=np.float64)
             away = pos - c
@@ -178,8 +189,10 @@ class SafetyFilter:
         state: FloatArray,
         desired_m_s2: FloatArray,
         bearings: FloatArray | None = None,
+        disturbance: FloatArray = _CALM,
     ) -> Filtered:
-        """Closest safe first acceleration to ``desired_m_s2`` (2,) from ``state`` (4,).
+        """The command to fly: the closest safe acceleration to ``desired_m_s2`` (2,) from
+        ``state`` (4,), less the ``disturbance`` (2,) the vehicle adds to its command.
 
         ``bearings`` (K, 2) are unit directions towards alerted partners; beyond
         :data:`MAX_BEARINGS` the ones the agent approaches fastest are kept.
@@ -187,7 +200,9 @@ class SafetyFilter:
         units = np.zeros((0, 2)) if bearings is None else np.asarray(bearings, dtype=np.float64)
         if len(units) > MAX_BEARINGS:
             units = units[np.argsort(-(units @ state[2:]))[:MAX_BEARINGS]]
-        a_mat, lower, upper = self._constraint_rows(state, units)
+        d = np.asarray(disturbance, dtype=np.float64)
+        limit = self.limits.accel_m_s2
+        a_mat, lower, upper = self._constraint_rows(state, units, disturbance=d)
         # sidestep to the right of each alerted partner, and lean away from it (a soft push
         # that opposite partners cancel, so it never makes the QP infeasible; it holds the
         # pair apart against disturbances the hard no-closing rows cannot see)
@@ -199,14 +214,14 @@ class SafetyFilter:
         q = -2.0 * self._weights * target
         # The QP's unconstrained optimum repeats the target at every step; when that already
         # meets every constraint it is the answer, and no solve is needed.
-        if len(units) == 0 and np.all(np.abs(desired_m_s2) <= self.limits.accel_m_s2):
+        if len(units) == 0 and np.all(np.abs(desired_m_s2 - d) <= limit):
             values = a_mat @ target
             if np.all(values >= lower - 1e-9) and np.all(values <= upper + 1e-9):
-                return Filtered(np.asarray(desired_m_s2, dtype=np.float64), "secure")
+                return Filtered(np.asarray(desired_m_s2 - d, dtype=np.float64), "secure")
         solver, rows, cols = self._solver_for(len(units))
         for shed in SHED if len(units) else SHED[:1]:
             if shed != SHED[0]:
-                a_mat, lower, upper = self._constraint_rows(state, units, shed)
+                a_mat, lower, upper = self._constraint_rows(state, units, shed, d)
             solver.update(q=q, l=lower, u=upper, Ax=a_mat[rows, cols])
             result = solver.solve(raise_error=False)
             solved = result.x is not None and (
@@ -221,14 +236,10 @@ class SafetyFilter:
             if solved:
                 break
         else:
-            return Filtered(self.brake(state), "braking")
-        accel = np.clip(
-            np.asarray(result.x[:2], dtype=np.float64),
-            -self.limits.accel_m_s2,
-            self.limits.accel_m_s2,
-        )
-        changed = len(units) > 0 or not np.allclose(accel, desired_m_s2, atol=1e-4)
-        return Filtered(accel, "adjusted" if changed else "secure")
+            return Filtered(self.brake(state, d), "braking")
+        had = np.asarray(result.x[:2], dtype=np.float64)
+        changed = len(units) > 0 or not np.allclose(had, desired_m_s2, atol=1e-4)
+        return Filtered(np.clip(had - d, -limit, limit), "adjusted" if changed else "secure")
 
     def alert_radius(self, state: FloatArray, radius_m: float, min_separation_m: float) -> float:
         """The separation radius this agent asks its partners to test it against: at least
@@ -239,9 +250,11 @@ class SafetyFilter:
         stop = speed**2 / (2.0 * SHED[0] * self.limits.accel_m_s2) + 2.0 * self.dt * speed
         return max(radius_m, min_separation_m + stop + RADIUS_MARGIN_M)
 
-    def brake(self, state: FloatArray) -> FloatArray:
-        """Strongest deceleration within the limits (the infeasible-QP fallback)."""
-        return np.clip(-state[2:] / self.dt, -self.limits.accel_m_s2, self.limits.accel_m_s2)
+    def brake(self, state: FloatArray, disturbance: FloatArray = _CALM) -> FloatArray:
+        """The command of the strongest deceleration within the limits (the infeasible-QP
+        fallback), against the ``disturbance`` too."""
+        limit = self.limits.accel_m_s2
+        return np.clip(-state[2:] / self.dt - disturbance, -limit, limit)
 
 
 def safety_of(cfg: Config) -> SafetyFilter:

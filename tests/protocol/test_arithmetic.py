@@ -14,6 +14,7 @@ from protocol.arithmetic import (
     Noise,
     deal_random,
     deal_zero,
+    flush_checks,
     generate_triples,
     masked_solve,
     multiply,
@@ -57,6 +58,29 @@ def test_product_matches_plaintext(protocol: str, shapes: tuple[tuple[int, ...],
     got = bus.run("mul", 0, program)
     z = reconstruct(np.stack([got[j] for j in range(N)]), SCHEME, tuple(range(N)))
     assert nmse(z, x @ y) <= NMSE_MAX
+
+
+def test_a_re_sharing_of_a_large_matrix_passes_its_own_checks() -> None:
+    """The re-sharing check combines every entry of the product (here 480^2, the gain
+    computation's H for 24 agents): the combination must not round by more than the check
+    tolerates (a float64 sum over them did, and every 24-agent gain computation failed)."""
+    scheme = Scheme(default_points(5), 1)
+    gen = np.random.default_rng(5)
+    x, y = gen.normal(0, 1, (480, 480)), gen.normal(0, 1, (480, 480))
+    xs = share(x, scheme, SeededGaussian(6), sigma=1.0)
+    ys = share(y, scheme, SeededGaussian(7), sigma=1.0)
+    contexts = [Context(j, scheme, SeededGaussian(j), Noise()) for j in range(5)]
+    bus = Bus([Machine(j, 5) for j in range(5)])
+
+    def program(j: int) -> Generator[Exchange, Received, np.ndarray]:
+        out = yield from multiply(contexts[j], "reshare", {"z": (xs[j], ys[j])}, {"z": (1, 1)})
+        yield from flush_checks(contexts[j])
+        return out["z"]
+
+    got = bus.run("mul", 0, program)
+    z = reconstruct(np.stack([got[j] for j in range(5)]), scheme, tuple(range(5)))
+    assert nmse(z, x @ y) <= NMSE_MAX
+    assert not any(ctx.flagged for ctx in contexts)
 
 
 def test_triples_are_valid_products() -> None:

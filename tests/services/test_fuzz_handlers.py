@@ -365,7 +365,7 @@ def test_fuzz_agent_flies_only_finite_bounded_commands(
     x = pilot.initial_state()
     with np.errstate(all="ignore"):
         decision = pilot.decide(3, x, answers)
-        filtered = pilot.safe(x, decision)
+        filtered = pilot.safe(3, x, decision)
     assert np.all(np.isfinite(decision.u)), decision
     assert decision.u.shape == (2,) and 0 <= decision.ahead < CFG.control.plan_steps
     limit = CFG.control.accel_limit_m_s2

@@ -13,7 +13,7 @@ from protocol.wire import Payload
 from services.agent import parse_output
 from services.config import Config, load_config
 from services.mission import public_gain
-from services.pilot import Answer, Pilot
+from services.pilot import Answer, Decision, Pilot
 from services.server import Frame, parse_input, step_outputs
 
 PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
@@ -210,3 +210,49 @@ def test_one_dissenting_sep_valid_cannot_switch_the_test_off_and_is_left_out() -
     # agreeing answers there is no share to spare, and nothing is read
     few = {j: answers[j] for j in range(2 * cfg.protocol.threshold + 1)}
     assert Pilot(cfg, 0, SeededGaussian(8)).read_separation(few) is None
+
+
+def _windy(pilot: Pilot, steps: int, wind: np.ndarray, desired: np.ndarray) -> list[np.ndarray]:
+    """Fly ``pilot`` for ``steps`` on a built-in vehicle in a constant ``wind``, always
+    wanting ``desired``; the accelerations the vehicle really had."""
+    x = np.array([0.0, -20.0, 0.0, 0.0])  # far from the obstacles
+    had = []
+    for step in range(steps):
+        decision = Decision(desired, desired, None, (), 0)
+        command = pilot.safe(step, x, decision).accel_m_s2
+        assert np.all(np.abs(command) <= pilot.cfg.control.accel_limit_m_s2 + 1e-12)
+        a = np.clip(command, -2.0, 2.0) + wind
+        x = np.concatenate([x[:2] + x[2:] * 0.1 + 0.5 * a * 0.01, x[2:] + a * 0.1])
+        had.append(a)
+    return had
+
+
+def test_the_wind_felt_is_flown_against_from_the_second_step(cfg: Config) -> None:
+    wind, desired = np.array([0.3, -0.2]), np.array([0.1, 0.05])
+    had = _windy(Pilot(cfg, 0, SeededGaussian(1)), 5, wind, desired)
+    np.testing.assert_allclose(had[0], desired + wind)  # nothing felt yet
+    for a in had[1:]:
+        np.testing.assert_allclose(a, desired, atol=1e-12)
+
+
+def test_without_wind_compensation_the_wind_is_had(cfg: Config) -> None:
+    off = load_config(PAPER, {"protocol.privacy": "state", "control.wind_compensation": False})
+    wind, desired = np.array([0.3, -0.2]), np.array([0.1, 0.05])
+    for a in _windy(Pilot(off, 0, SeededGaussian(1)), 4, wind, desired):
+        np.testing.assert_allclose(a, desired + wind)
+
+
+def test_the_compensation_never_takes_more_than_half_the_authority(cfg: Config) -> None:
+    """A storm (or a vehicle that does not do what it is told) beyond half the limit is
+    compensated only up to half of it; the command stays within the limits."""
+    had = _windy(Pilot(cfg, 0, SeededGaussian(1)), 4, np.array([1.8, 0.0]), np.zeros(2))
+    np.testing.assert_allclose(had[-1], [1.8 - 1.0, 0.0], atol=1e-12)
+
+
+def test_a_gap_in_the_steps_forgets_nothing_but_learns_nothing(cfg: Config) -> None:
+    pilot = Pilot(cfg, 0, SeededGaussian(1))
+    x = np.array([0.0, -20.0, 0.0, 0.0])
+    still = Decision(np.zeros(2), None, None, (), 0)
+    pilot.safe(3, x, still)
+    moved = np.array([0.0, -20.0, 0.5, 0.0])  # 5 m/s^2 over 0.1 s, were it one step
+    assert np.all(pilot.safe(9, moved, still).accel_m_s2 == 0.0)

@@ -84,3 +84,29 @@ def test_an_agent_alerted_at_its_radius_stops_short_of_d_min(speed: float) -> No
         x = _fly(x, f.filter(x, np.array([2.0, 0.0]), bearings).accel_m_s2)
         closest = min(closest, float(np.linalg.norm(x[:2] - partner)))
     assert closest > d_min
+
+
+@pytest.mark.parametrize("wind", [(0.6, 0.0), (0.5, -0.5), (-0.4, 0.3)])
+def test_in_a_known_wind_the_command_keeps_limits_and_keep_out(wind: tuple[float, float]) -> None:
+    """Given the wind, the filter plans the accelerations really had (command plus wind):
+    flying at the obstacle with the wind behind it, it never enters, and every command is
+    within the limits."""
+    w = np.array(wind)
+    f = SafetyFilter(Limits(2.0, 3.0, (OBSTACLE,)), 0.1)
+    x = np.array([0.0, 5.0, 2.5, 0.0])
+    clearance = []
+    for _ in range(80):
+        out = f.filter(x, np.array([2.0, 0.0]), disturbance=w)
+        assert np.all(np.abs(out.accel_m_s2) <= 2.0 + 1e-9)
+        x = _fly(x, out.accel_m_s2 + w)
+        clearance.append(np.linalg.norm(x[:2] - np.array(OBSTACLE[0])) - OBSTACLE[1])
+    assert min(clearance) >= 0.0
+
+
+def test_a_safe_command_in_a_wind_is_the_desired_one_less_the_wind() -> None:
+    f = SafetyFilter(Limits(2.0, 3.0, (OBSTACLE,)), 0.1)
+    out = f.filter(
+        np.array([0.0, 0.0, 1.0, 0.0]), np.array([0.5, 0.2]), disturbance=np.array([0.3, -0.1])
+    )
+    assert out.status == "secure"
+    np.testing.assert_allclose(out.accel_m_s2, [0.2, 0.3], atol=1e-4)
