@@ -262,6 +262,13 @@ class EncryptedLQR:
             ),
         )
 
+    @property
+    def gain_shares(self) -> dict[int, DoubleDouble]:
+        """Every server's share of the plan gain (``model`` privacy, once computed)."""
+        if self._gain_shares is None:
+            raise SchemeError("gains have not been computed")
+        return self._gain_shares
+
     def step(self, x0: np.ndarray, refs: np.ndarray) -> np.ndarray:
         """One control step: agents share ``x0``, servers answer, agents reconstruct u_0
         (with ``plan_steps`` D > 1, the plan ``[u_0; ...; u_{D-1}]``, see

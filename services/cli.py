@@ -191,7 +191,7 @@ def _keygen(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from services import bench, collusion, mpyc_compare, stress
+    from services import bench, collusion, mpyc_compare, stress, teams
 
     if args.target == "collusion":
         scenario = _one_scenario(args.scenario, collusion.PAPER)
@@ -207,8 +207,17 @@ def _bench(args: argparse.Namespace) -> int:
         for path in paths:
             if not path.is_file():
                 raise ConfigError("--scenario", f"no such file: {path}")
-        result = stress.run(paths, args.seeds, progress=lambda line: print(line, file=sys.stderr))
+        seeds = 20 if args.seeds is None else args.seeds
+        result = stress.run(paths, seeds, progress=lambda line: print(line, file=sys.stderr))
         render = stress.render
+    elif args.target == "teams":
+        result = teams.run(
+            args.agents or teams.AGENTS,
+            args.servers or teams.SERVERS,
+            seeds=3 if args.seeds is None else args.seeds,
+            progress=lambda line: print(line, file=sys.stderr),
+        )
+        render = teams.render
     elif args.target == "mpyc":
         result = mpyc_compare.run(
             parties=args.parties, progress=lambda line: print(line, file=sys.stderr)
@@ -229,6 +238,8 @@ def _bench(args: argparse.Namespace) -> int:
     print(text if args.json else render(result))
     if args.target == "stress":
         stress.check(result)
+    if args.target == "teams":
+        teams.check(result)
     if args.target == "faults":
         bench.check_faults(result)
     if args.target == "collusion":
@@ -393,6 +404,7 @@ def build_parser() -> argparse.ArgumentParser:
             "scaling",
             "all",
             "stress",
+            "teams",
             "faults",
             "collusion",
             "mpyc",
@@ -400,12 +412,30 @@ def build_parser() -> argparse.ArgumentParser:
         help="core: protocol primitives in memory; latency: real-time step latency of the "
         "paper mission per mode; per-step: the Riccati on shares every step; scaling: agents "
         "6-50 and servers 5-25; all: those four (and the scaling plot next to --out); "
-        "stress: stress scenarios over seeds; faults: the README's fault matrix; "
+        "stress: stress scenarios over seeds; teams: every team size on every server count, "
+        "both privacy modes, in process; faults: the README's fault matrix; "
         "collusion: t colluding servers estimate the states from a real run's shares; "
         "mpyc: the same encrypted LQR in MPyC beside ours (needs the mpyc extra)",
     )
     bench.add_argument(
-        "--seeds", type=_positive_int, default=20, help="stress: seeds per scenario (default 20)"
+        "--seeds",
+        type=_positive_int,
+        default=None,
+        help="stress: seeds per scenario (default 20); teams: per team (default 3)",
+    )
+    bench.add_argument(
+        "--agents",
+        type=_positive_int,
+        action="append",
+        default=None,
+        help="teams: a team size (repeatable; default 2 3 4 5 7 9 12 16 24)",
+    )
+    bench.add_argument(
+        "--servers",
+        type=_positive_int,
+        action="append",
+        default=None,
+        help="teams: a server count (repeatable; default 5 7 13 25)",
     )
     bench.add_argument(
         "--scenario",

@@ -750,16 +750,23 @@ def neighbour_floor(control: ControlConfig, cruise_m_s: float) -> tuple[float, s
     )
 
 
+def auto_radius_m(per_group: int, control: ControlConfig, cruise_m_s: float) -> float:
+    """``formation_radius_m = "auto"`` for formations of ``per_group`` agents."""
+    if per_group <= 1:
+        return AUTO_RADIUS_MIN_M
+    floor, _ = neighbour_floor(control, cruise_m_s)
+    chord = 2 * math.sin(math.pi / per_group)  # per metre of radius
+    centimetres = math.ceil(100 * (floor + AUTO_RADIUS_MARGIN_M) / chord - 1e-9)
+    return max(AUTO_RADIUS_MIN_M, centimetres / 100)
+
+
 def _formation_radius(
     t: _Table, per_group: int, control: ControlConfig, cruise_m_s: float
 ) -> float:
+    if t.get("formation_radius_m") == "auto":
+        return auto_radius_m(per_group, control, cruise_m_s)
     floor, why = neighbour_floor(control, cruise_m_s)
     chord = 2 * math.sin(math.pi / per_group) if per_group > 1 else None  # per metre of radius
-    if t.get("formation_radius_m") == "auto":
-        if chord is None:
-            return AUTO_RADIUS_MIN_M
-        centimetres = math.ceil(100 * (floor + AUTO_RADIUS_MARGIN_M) / chord - 1e-9)
-        return max(AUTO_RADIUS_MIN_M, centimetres / 100)
     radius = t.positive("formation_radius_m")
     if chord is not None and radius * chord < floor - 1e-9:
         raise ConfigError(

@@ -4,41 +4,91 @@ Every step, each agent's :class:`services.pilot.Pilot` shares its state and sepa
 contribution, every server's :func:`services.server.step_outputs` computes its output shares
 from exactly what it would receive, and each pilot decodes, filters and flies on a built-in
 vehicle: the same code as the runtime, minus Zenoh, encryption and clocks. It runs a mission
-in seconds, so the stress scenarios can be flown over many seeds (``swarmshare bench
-stress``).
+in seconds, so the stress scenarios and the team sweep can be flown over many seeds
+(``swarmshare bench stress``, ``swarmshare bench teams``).
 
-The servers use ``state`` privacy's arithmetic (public gains, degree-t outputs): ``model``
-privacy computes the same controls (NMSE ~1e-13 in the runtime), and the safety outcome
-depends only on them. Randomness is seeded, so a flight is reproducible.
+In ``model`` privacy the servers' gain shares come from the gain computation on shares
+(:func:`model_gains`, the servers' own program on an in-memory bus) and every step's outputs
+are masked with a fresh degree-2t zero sharing of the size the servers' dealt masks have, so
+the agents decode degree-2t outputs as in the runtime. ``state`` privacy uses the public
+gain. Randomness is seeded, so a flight is reproducible.
 """
 
 from __future__ import annotations
 
 import json
+import tempfile
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
+from protocol.control import INPUT, Scales
+from protocol.errors import ConfigError
+from protocol.exact import DoubleDouble, share_dd
 from protocol.rng import SeededGaussian
 from protocol.separation import PairShares
+from protocol.sharing import Scheme
+from protocol.simulation import EncryptedLQR, Settings, zero_mask_scale
 from services import metrics
-from services.config import Config
+from services.config import Config, formation_of
 from services.mission import public_gain
 from services.pilot import Answer, Pilot, record
 from services.server import Frame, step_outputs
 from services.topics import agent_name
 from services.vehicles import sim_vehicle
 
+FloatArray = NDArray[np.float64]
 
-def fly(cfg: Config, *, seed: int = 0) -> list[list[dict[str, Any]]]:
-    """Fly ``cfg``'s mission; returns every agent's step records (as in ``steps.jsonl``)."""
-    cfg = replace(cfg, protocol=replace(cfg.protocol, privacy="state"))
+
+def settings_of(cfg: Config) -> Settings:
+    """The in-memory protocol settings of ``cfg``."""
+    p = cfg.protocol
+    return Settings(
+        privacy=p.privacy,
+        mult=p.mult,
+        servers=p.servers,
+        threshold=p.threshold,
+        state_sigma=p.state_sigma,
+        noise=p.noise(),
+    )
+
+
+def model_gains(cfg: Config, *, seed: int = 0) -> dict[int, DoubleDouble]:
+    """Every server's share of the plan gain, computed on shares of the secret model
+    (``model`` privacy: the servers' triples, if any, then their gain program)."""
+    lqr = EncryptedLQR(formation_of(cfg), settings_of(cfg), seed=seed)
+    if lqr.scheme.points != cfg.protocol.scheme().points:
+        raise ConfigError("protocol.points", "the in-process flight uses the default points")
+    lqr.pregenerate_triples()
+    lqr.compute_gains()
+    return lqr.gain_shares
+
+
+def fly(
+    cfg: Config, *, seed: int = 0, gains: dict[int, DoubleDouble] | None = None
+) -> list[list[dict[str, Any]]]:
+    """Fly ``cfg``'s mission; returns every agent's step records (as in ``steps.jsonl``).
+
+    ``gains``: in ``model`` privacy, the servers' gain shares (:func:`model_gains`, computed
+    here if not given; they do not depend on the seed).
+    """
+    if cfg.protocol.riccati != "cached":
+        cfg = replace(cfg, protocol=replace(cfg.protocol, riccati="cached"))
     n_agents, dt = cfg.mission.agents, cfg.mission.dt_s
+    model = cfg.protocol.privacy == "model"
     pilots = [Pilot(cfg, i, SeededGaussian(seed * 1000 + i)) for i in range(n_agents)]
     vehicles = [sim_vehicle(cfg, p.i, p.initial_state()) for p in pilots]
-    gain = public_gain(cfg)
+    if model and gains is None:
+        gains = model_gains(cfg, seed=seed)
+    shared: dict[int, FloatArray | DoubleDouble] = (
+        dict(gains)
+        if model and gains is not None
+        else dict.fromkeys(range(cfg.protocol.servers), public_gain(cfg))
+    )
+    masks = _Masks(cfg, seed) if model else None
     states = [v.state.copy() for v in vehicles]
     records: list[list[dict[str, Any]]] = [[] for _ in pilots]
     for step in range(cfg.mission.steps):
@@ -49,14 +99,15 @@ def fly(cfg: Config, *, seed: int = 0) -> list[list[dict[str, Any]]]:
             sent = [p.inputs(step, x) for p, x in zip(pilots, states, strict=True)]
             basis = [step] * n_agents
             frame = Frame.at(pilots[0].timeline, pilots[0].formation, step)
+            mask = None if masks is None else masks.next()
             for j in range(cfg.protocol.servers):
                 arrays = step_outputs(
                     cfg,
                     frame,
-                    gain,
+                    shared[j],
                     [(s[j]["x"], s[j]["x_lo"]) for s in sent],
                     basis,
-                    mask=None,
+                    mask=None if mask is None else (mask[0][j], mask[1][j]),
                     separation=pilots[0].separation,
                     contributions={
                         i: {k[4:]: v for k, v in s[j].items() if k.startswith("sep_")}
@@ -76,6 +127,24 @@ def fly(cfg: Config, *, seed: int = 0) -> list[list[dict[str, Any]]]:
     return records
 
 
+class _Masks:
+    """Each step's degree-2t zero sharing of the outputs, as large as the servers' dealt
+    ones: the sum of t + 1 dealers' sharings of :func:`protocol.simulation.zero_mask_scale`."""
+
+    def __init__(self, cfg: Config, seed: int) -> None:
+        p = cfg.protocol
+        self.scheme = Scheme(p.scheme().points, 2 * p.threshold)
+        formation = formation_of(cfg)
+        self.size = INPUT * cfg.mission.agents * formation.plan_steps
+        dealers = p.threshold + 1
+        scale = zero_mask_scale(settings_of(cfg), Scales.nominal(formation))
+        self.scale = scale * float(np.sqrt(dealers))
+        self.rng = SeededGaussian(seed * 1000 + 999)
+
+    def next(self) -> tuple[np.ndarray, np.ndarray]:
+        return share_dd(np.zeros(self.size), self.scheme, self.rng, sigma=self.scale)
+
+
 def _answer(arrays: dict[str, Any]) -> Answer:
     pairs = valid = None
     if "sep_m" in arrays:
@@ -84,6 +153,12 @@ def _answer(arrays: dict[str, Any]) -> Answer:
     return Answer(
         (arrays["u"], arrays["u_lo"]), tuple(int(b) for b in arrays["basis"]), pairs, valid
     )
+
+
+def flight_metrics(cfg: Config, records: list[list[dict[str, Any]]]) -> dict[str, Any]:
+    """:func:`write_run`'s metrics, the files written to a temporary folder."""
+    with tempfile.TemporaryDirectory() as tmp:
+        return write_run(cfg, Path(tmp), records)
 
 
 def write_run(cfg: Config, out: Path, records: list[list[dict[str, Any]]]) -> dict[str, Any]:

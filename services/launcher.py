@@ -28,7 +28,7 @@ from protocol.errors import ConfigError, SwarmshareError
 from services import metrics, report, view
 from services.config import Config, check_endpoint
 from services.keys import keygen
-from services.mission import start_state
+from services.mission import check_fits, start_state
 from services.pilot import STATUSES, status_of
 from services.signals import raise_terminated
 from services.topics import agent_name, server_name
@@ -236,6 +236,7 @@ def run(
     if listen is not None:
         check_endpoint("--listen", listen)
     check_vehicles(cfg)
+    check_fits(cfg)
     out.mkdir(parents=True, exist_ok=True)
     run_cfg, endpoint = prepare(cfg, out, listen)
     config_path = str((out / "run.toml").resolve())

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 from numpy.typing import NDArray
 
 from protocol.control import formation_model, plan_matrix
+from protocol.errors import ConfigError
 from protocol.mission import Circle, Fallback, Plan, Squeeze, Timeline, plan_path
 from protocol.separation import POSITION_SCALE_M, Separation
-from services.config import Config, formation_of
+from services.config import Config, auto_radius_m, formation_of
 
 #: How far inside the free space the formation circle keeps (the squeeze's margin).
 SQUEEZE_MARGIN_M = 0.5
@@ -110,3 +113,74 @@ def start_state(cfg: Config, index: int, plan: Plan | None = None) -> NDArray[np
         size = float(np.linalg.norm(offset))
         start = start + (offset * min(1.0, cap / size) if size > 0 else offset)
     return np.concatenate([start, np.zeros(2)])
+
+
+def obstacle_incursion(cfg: Config) -> tuple[float, int, int, float] | None:
+    """Where the deepest slot reference of the mission lies inside an obstacle, as
+    (depth m, agent, obstacle, t s), or None if every reference stays outside all of them."""
+    plan = plan_of(cfg)
+    t_s = np.arange(cfg.mission.steps + 1) * cfg.mission.dt_s
+    positions = plan.agent_refs(t_s)[:, :, :2]  # (T, N, 2)
+    worst = None
+    for k, o in enumerate(cfg.mission.obstacles):
+        depth = o.radius_m - np.linalg.norm(positions - np.asarray(o.center_m), axis=2)
+        step, agent = np.unravel_index(int(np.argmax(depth)), depth.shape)
+        if depth[step, agent] > 0 and (worst is None or depth[step, agent] > worst[0]):
+            worst = (float(depth[step, agent]), int(agent), k, float(t_s[step]))
+    return worst
+
+
+def check_fits(cfg: Config) -> None:
+    """Refuse a mission whose formation cannot pass its obstacles: some agent's slot
+    reference (start, goal or anywhere between, after the path planning and the squeeze
+    through gaps) lies inside an obstacle, so flying it would mean an incursion or a
+    formation torn apart by construction.
+
+    Raises
+    ------
+    ConfigError
+        Naming the team size (or the explicit radius), where the slot enters which obstacle,
+        and the largest team (or radius) that fits this map.
+    """
+    found = obstacle_incursion(cfg)
+    if found is None:
+        return
+    depth, agent, k, t_s = found
+    m = cfg.mission
+    centre = m.obstacles[k].center_m
+    problem = (
+        f"a formation of radius {m.formation_radius_m:g} m cannot pass the obstacles: agent "
+        f"{agent}'s slot enters obstacle {k} at ({centre[0]:g}, {centre[1]:g}) by {depth:.2f} m "
+        f"at t = {t_s:.1f} s"
+    )
+    auto = _with_agents(cfg, m.agents)
+    if m.formation_radius_m != auto.mission.formation_radius_m and not obstacle_incursion(auto):
+        low, high = auto.mission.formation_radius_m, m.formation_radius_m  # fits, does not
+        while high - low > 0.005:
+            mid = (low + high) / 2
+            trial = replace(cfg, mission=replace(m, formation_radius_m=mid))
+            low, high = (mid, high) if obstacle_incursion(trial) is None else (low, mid)
+        raise ConfigError(
+            "mission.formation_radius_m",
+            f"{problem}; at most {int(100 * low) / 100:.2f} m fits this map",
+        )
+    fits = [
+        n
+        for n in range(m.agents - m.groups, 0, -m.groups)
+        if obstacle_incursion(_with_agents(cfg, n)) is None
+    ][:1]
+    advice = f"at most {fits[0]} agents fit this map" if fits else "no team fits this map"
+    raise ConfigError(
+        "mission.agents", f"{m.agents} agents: {problem}; {advice} (or move the obstacles)"
+    )
+
+
+def _auto_radius(cfg: Config, agents: int) -> float:
+    per_group = agents // cfg.mission.groups
+    return auto_radius_m(per_group, cfg.control, cfg.mission.cruise_speed_m_s)
+
+
+def _with_agents(cfg: Config, agents: int) -> Config:
+    """``cfg`` with another team size and its automatic radius."""
+    radius = _auto_radius(cfg, agents)
+    return replace(cfg, mission=replace(cfg.mission, agents=agents, formation_radius_m=radius))

@@ -8,7 +8,6 @@ the result lists every flight and the benchmark exits 1 if any failed.
 
 from __future__ import annotations
 
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -36,9 +35,7 @@ def fly_one(path: Path, seed: int) -> dict[str, Any]:
     cfg = load_config(path, {"mission.seed": seed})
     started = time.perf_counter()
     records = flight.fly(cfg, seed=seed)
-    with tempfile.TemporaryDirectory() as tmp:
-        result = flight.write_run(cfg, Path(tmp), records)
-    summary = flight.summary(result)
+    summary = flight.summary(flight.flight_metrics(cfg, records))
     d_min = cfg.control.min_separation_m
     clearance = summary["min_obstacle_clearance_m"]
     summary["safe"] = (

@@ -94,6 +94,23 @@ def test_the_gains_take_tens_of_rounds_and_are_exact(mult: str) -> None:
     assert np.mean((got.reshape(want.shape) - want) ** 2) / np.mean(want**2) <= 1e-18
 
 
+def test_a_large_team_gets_exact_gains_from_a_small_committee() -> None:
+    """24 agents (H is 480 x 480) on 5 servers: the re-sharing checks combine 480^2 entries
+    and must round less than they tolerate (a float64 sum over them failed every 24-agent
+    computation); nobody is named."""
+    formation = Formation(agents=24, plan_steps=4)
+    lqr = EncryptedLQR(formation, Settings(privacy="model", mult="reshare", servers=5, threshold=1))
+    lqr.compute_gains()
+    assert lqr._gain_shares is not None
+    assert not any(ctx.flagged for ctx in lqr.contexts)
+    parties = tuple(sorted(lqr._gain_shares))
+    hi = np.stack([lqr._gain_shares[j][0].ravel() for j in parties])
+    lo = np.stack([lqr._gain_shares[j][1].ravel() for j in parties])
+    got = reconstruct_dd(hi, lo, lqr.scheme, parties, degree=1)
+    want = plan_matrix(lqr.model, formation.horizon, formation.plan_steps)
+    assert np.mean((got.reshape(want.shape) - want) ** 2) / np.mean(want**2) <= 1e-18
+
+
 def test_shape_term_couples_agents() -> None:
     model = formation_model(PAPER)
     x0, refs = _states(2, 1)[0]

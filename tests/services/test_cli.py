@@ -57,6 +57,18 @@ def test_a_bad_faults_file_exits_2_naming_the_key(
     assert not out.exists()  # rejected before anything was launched
 
 
+def test_a_team_that_cannot_pass_the_obstacles_exits_2_before_launching(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    scenario = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
+    out = tmp_path / "run"
+    assert main(["run", "--scenario", str(scenario), "--out", str(out), "--agents", "24"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("swarmshare run: mission.agents: 24 agents: a formation of radius")
+    assert line.endswith("at most 18 agents fit this map (or move the obstacles)")
+    assert not out.exists()
+
+
 def test_fault_matrix_rows_fail_on_each_regression() -> None:
     from services.bench import failed_rows
 

@@ -1,0 +1,44 @@
+"""A team that cannot pass the map's obstacles is refused before anything flies."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from protocol.errors import ConfigError
+from services.config import load_config
+from services.mission import check_fits, obstacle_incursion
+from services.stress import scenarios
+
+PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
+
+
+@pytest.mark.parametrize("path", [PAPER, *scenarios()], ids=lambda p: p.stem)
+def test_every_shipped_scenario_fits_its_map(path: Path) -> None:
+    check_fits(load_config(path))
+
+
+@pytest.mark.parametrize("agents", range(1, 19))
+def test_up_to_eighteen_agents_pass_the_paper_obstacles(agents: int) -> None:
+    check_fits(load_config(PAPER, {"mission.agents": agents}))
+
+
+def test_a_team_too_large_for_the_map_is_refused_with_the_largest_that_fits() -> None:
+    cfg = load_config(PAPER, {"mission.agents": 24})
+    depth, _, obstacle, _ = obstacle_incursion(cfg) or (0.0, 0, 0, 0.0)
+    assert depth > 1.0 and obstacle == 1  # slots 2 m inside the second obstacle
+    with pytest.raises(ConfigError) as caught:
+        check_fits(cfg)
+    assert caught.value.key == "mission.agents"
+    assert "24 agents: a formation of radius 7.67 m cannot pass the obstacles" in str(caught.value)
+    assert str(caught.value).endswith("at most 18 agents fit this map (or move the obstacles)")
+
+
+def test_an_explicit_radius_too_wide_for_the_map_is_refused_with_the_widest_that_fits() -> None:
+    cfg = load_config(PAPER, {"mission.agents": 16, "mission.formation_radius_m": 7.0})
+    with pytest.raises(ConfigError) as caught:
+        check_fits(cfg)
+    assert caught.value.key == "mission.formation_radius_m"
+    assert str(caught.value).endswith("at most 5.93 m fits this map")
+    check_fits(load_config(PAPER, {"mission.agents": 16, "mission.formation_radius_m": 5.93}))
