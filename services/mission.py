@@ -11,7 +11,7 @@ from protocol.control import formation_model, plan_matrix
 from protocol.errors import ConfigError
 from protocol.mission import Circle, Fallback, Plan, Squeeze, Timeline, plan_path
 from protocol.separation import POSITION_SCALE_M, Separation
-from services.config import Config, auto_radius_m, formation_of
+from services.config import Config, auto_radius_m, formation_of, neighbour_floor
 
 #: How far inside the free space the formation circle keeps (the squeeze's margin).
 SQUEEZE_MARGIN_M = 0.5
@@ -131,10 +131,10 @@ def obstacle_incursion(cfg: Config) -> tuple[float, int, int, float] | None:
 
 
 def check_fits(cfg: Config) -> None:
-    """Refuse a mission whose formation cannot pass its obstacles: some agent's slot
-    reference (start, goal or anywhere between, after the path planning and the squeeze
-    through gaps) lies inside an obstacle, so flying it would mean an incursion or a
-    formation torn apart by construction.
+    """Refuse a mission that collides by construction: some agent's slot reference (start,
+    goal or anywhere between, after the path planning and the squeeze through gaps) lies
+    inside an obstacle, or, without the separation test to keep them apart, two agents'
+    references come closer than the separation floor (swapped slots cross in the middle).
 
     Raises
     ------
@@ -142,6 +142,7 @@ def check_fits(cfg: Config) -> None:
         Naming the team size (or the explicit radius), where the slot enters which obstacle,
         and the largest team (or radius) that fits this map.
     """
+    _check_crossings(cfg)
     found = obstacle_incursion(cfg)
     if found is None:
         return
@@ -173,6 +174,25 @@ def check_fits(cfg: Config) -> None:
     raise ConfigError(
         "mission.agents", f"{m.agents} agents: {problem}; {advice} (or move the obstacles)"
     )
+
+
+def _check_crossings(cfg: Config) -> None:
+    if cfg.control.separation:
+        return  # crossing references are what the separation test resolves
+    floor, why = neighbour_floor(cfg.control, cfg.mission.cruise_speed_m_s)
+    plan = plan_of(cfg)
+    t_s = np.arange(cfg.mission.steps + 1) * cfg.mission.dt_s
+    positions = plan.agent_refs(t_s)[:, :, :2]  # (T, N, 2)
+    gaps = np.linalg.norm(positions[:, :, None] - positions[:, None], axis=3)
+    gaps[:, np.arange(cfg.mission.agents), np.arange(cfg.mission.agents)] = np.inf
+    step, a, b = np.unravel_index(int(np.argmin(gaps)), gaps.shape)
+    if gaps[step, a, b] < floor - 1e-9:
+        raise ConfigError(
+            "control.separation",
+            f"false, but agents {min(a, b)} and {max(a, b)}'s references come "
+            f"{gaps[step, a, b]:.2f} m apart at t = {t_s[step]:.1f} s, inside {why} "
+            f"({floor:.2f} m): turn the separation test on",
+        )
 
 
 def _auto_radius(cfg: Config, agents: int) -> float:

@@ -42,3 +42,20 @@ def test_an_explicit_radius_too_wide_for_the_map_is_refused_with_the_widest_that
     assert caught.value.key == "mission.formation_radius_m"
     assert str(caught.value).endswith("at most 5.93 m fits this map")
     check_fits(load_config(PAPER, {"mission.agents": 16, "mission.formation_radius_m": 5.93}))
+
+
+def test_swapped_slots_without_the_separation_test_are_refused() -> None:
+    """Swapping slots sends every agent through the middle at once: with the separation
+    test that is what it resolves (``bench stress``); without it, a collision by design."""
+    swap = next(p for p in scenarios() if p.stem == "swap")
+    check_fits(load_config(swap))
+    with pytest.raises(ConfigError) as caught:
+        check_fits(load_config(swap, {"control.separation": False}))
+    assert caught.value.key == "control.separation"
+    assert "references come 0.00 m apart" in str(caught.value)
+    assert str(caught.value).endswith("(1.05 m): turn the separation test on")
+
+
+def test_two_groups_in_their_lanes_need_no_separation_test_to_pass() -> None:
+    crossing = next(p for p in scenarios() if p.stem == "crossing")
+    check_fits(load_config(crossing, {"control.separation": False}))
