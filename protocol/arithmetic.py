@@ -37,6 +37,7 @@ from protocol.exact import (
     exact_zero_weights,
     matmul_dd,
     share_dd,
+    two_sum,
 )
 from protocol.rng import GaussianSource
 from protocol.rounds import Exchange, Received
@@ -142,6 +143,7 @@ def open_values(
     shares: Mapping[str, FloatArray | DoubleDouble],
     *,
     degree: int | None = None,
+    scales: Mapping[str, float] | None = None,
 ) -> Generator[Exchange, Received, dict[str, FloatArray]]:
     """Reveal shared values to every server, correcting wrong shares (one round).
 
@@ -151,6 +153,11 @@ def open_values(
     carry float64 rounding and are checked at :data:`ROUNDED`; double-double shares (hi, lo)
     are exact and checked at :data:`EXACT`. A single server, as in the dry run that counts
     triples, has nothing to check with.
+
+    ``scales``: by name, the public magnitude of the terms a float64 share was computed
+    from, when it may be far smaller than they are (``X - A``: a difference of two shares
+    of similar size rounds by eps of theirs, not of its own). The check is then relative to
+    the larger of a share and :func:`share_magnitude` of that scale.
 
     Raises
     ------
@@ -192,6 +199,10 @@ def open_values(
         if len(parties) == ctx.scheme.n == deg + 1:
             opened[name] = reconstruct(his, ctx.scheme, parties, degree=deg)
             continue
+        known = None
+        if scales is not None and name in scales and not exact:
+            public = share_magnitude(ctx, parties, deg, scales[name])
+            known = np.maximum(np.abs(flat), public[:, None])
         try:
             decoded = decode(
                 flat,
@@ -200,6 +211,7 @@ def open_values(
                 parties,
                 degree=deg,
                 bound=EXACT if exact else ROUNDED,
+                magnitude=known,
             )
         except ReconstructionError as error:
             raise SchemeError(f"the opening of {name!r} cannot be decoded: {error}") from error
@@ -333,10 +345,16 @@ def deal_zero(
 
 
 #: A combiner's re-shared value may be off the others' polynomial by this fraction of the
-#: public magnitude of the shares it re-shares (see :func:`share_magnitude`); honest float64
-#: rounding reaches 2^-49.6 of it (measured over a paper gain computation). What a liar can
-#: still hide below it is measured in the tests (``tests/protocol/test_resharing.py``).
-RESHARE_TOLERANCE = 2.0**-44
+#: public magnitude of the shares it re-shares (see :func:`share_magnitude`). The products
+#: re-shared are formed error-free from float64 shares (and Beaver's products from
+#: error-free terms), so an honest share carries one rounding of its own size: honest
+#: relations reach 2^-51.4 of the magnitude (measured over gain computations of 2-24
+#: agents on 5-13 servers, both protocols). What a liar can still hide below it is measured
+#: in the tests (``tests/protocol/test_resharing.py``).
+RESHARE_TOLERANCE = 2.0**-48
+#: The same for values summed in float64 from several products (the plan gain's rows), whose
+#: shares carry a few roundings of their terms: honest relations reach 2^-49.6.
+SUMMED_TOLERANCE = 2.0**-44
 
 
 #: Random combinations of each re-shared value's entries that its check opens.
@@ -354,12 +372,14 @@ class ReshareCheck:
     syndromes:
         By name, this server's float64 shares ``(r, k)`` of the
         ``r = len(combiners) - degree - 1`` parity relations over the combiners' values
-        (float64 is ample: they are compared with :data:`RESHARE_TOLERANCE`).
+        (float64 is ample: they are compared with ``tolerance``).
     magnitudes:
         By name, the public magnitude of each combiner's share, ``(len(combiners),)``.
     coin:
         This server's share of the check's coin (the sum of the combiners' parts, dealt
         with the sub-shares, so no combiner knew it when it re-shared).
+    tolerance:
+        How far off the polynomial a value may be, relative to its magnitude.
     combined, sizes:
         Once the coin is open: this server's shares ``(r, c)`` of ``c`` random combinations
         of the relations' entries, and each combiner's public magnitude in them ``(m, c)``.
@@ -370,6 +390,7 @@ class ReshareCheck:
     syndromes: dict[str, FloatArray]
     magnitudes: dict[str, FloatArray]
     coin: FloatArray
+    tolerance: float = RESHARE_TOLERANCE
     combined: FloatArray | None = None
     sizes: FloatArray | None = None
 
@@ -399,6 +420,7 @@ def reshare_exact(
     *,
     degree: int,
     magnitudes: Mapping[str, float] | None = None,
+    tolerance: float = RESHARE_TOLERANCE,
 ) -> Generator[Exchange, Received, dict[str, DoubleDouble]]:
     """Degree-``degree`` shares re-shared as degree-t shares, double-doubles (one round).
 
@@ -418,7 +440,7 @@ def reshare_exact(
     deal a coin with their sub-shares; the next round opens it, and the one after opens
     :data:`CHECK_COMBINATIONS` random combinations (seeded by the coin, so unknown to a
     combiner when it chose its lie) of each relation's entries, instead of every entry.
-    Combiners whose values break them beyond :data:`RESHARE_TOLERANCE` (of their public
+    Combiners whose values break them beyond ``tolerance`` (of their public
     share size, combined the same way) are located, named in ``ctx.flagged`` and the program
     fails (the caller computes again without them). What the opened combinations show is
     the honest shares' rounding (~1e-15 of their size) and the lies.
@@ -433,6 +455,8 @@ def reshare_exact(
     magnitudes:
         Where the shares are larger than ``scales`` says (a product whose factors cancel,
         as in :func:`masked_solve`), the public magnitude that sizes the check instead.
+    tolerance:
+        :data:`RESHARE_TOLERANCE`, or :data:`SUMMED_TOLERANCE` for values summed in float64.
 
     Raises
     ------
@@ -488,6 +512,7 @@ def reshare_exact(
                 syndromes,
                 {name: share_magnitude(ctx, parties, degree, sizes[name]) for name in syndromes},
                 coin_share,
+                tolerance,
             )
         )
     return out
@@ -601,7 +626,7 @@ def _verify(ctx: Context, check: ReshareCheck, opened: FloatArray) -> None:
             ctx.scheme,
             combiners,
             degree=degree,
-            bound=RESHARE_TOLERANCE,
+            bound=check.tolerance,
             magnitude=check.sizes,
         )
     except ReconstructionError as error:
@@ -670,6 +695,7 @@ def mul_beaver(
     """
     used: dict[str, tuple[FloatArray, FloatArray, FloatArray]] = {}
     masked: dict[str, FloatArray] = {}
+    terms: dict[str, float] = {}
     for name, (x, y) in pairs.items():
         triple = yield from ctx.take_triple(x.shape, y.shape)
         alpha = ctx.noise.mask_ratio * scales[name][0]
@@ -678,11 +704,22 @@ def mul_beaver(
         used[name] = (a, b, c)
         masked[name + ".d"] = x - a
         masked[name + ".e"] = y - b
-    opened = yield from open_values(ctx, masked)
+        terms[name + ".d"] = (1.0 + ctx.noise.mask_ratio) * scales[name][0]
+        terms[name + ".e"] = (1.0 + ctx.noise.mask_ratio) * scales[name][1]
+    opened = yield from open_values(ctx, masked, scales=terms)
     out = {}
     for name, (a, b, c) in used.items():
         d, e = opened[name + ".d"], opened[name + ".e"]
-        out[name] = d @ e + d @ b + a @ e + c
+        # The share-dependent products error-free, so every server's share carries one
+        # rounding of its own size: the shares stay on one polynomial to ~eps, which the
+        # checks of later re-sharings can then be held to (float64 products left them off
+        # by ~sqrt(k) eps of their terms). D E is public, the same on every server.
+        terms = [matmul_dd(d, b), matmul_dd(a, e), (c, np.zeros_like(c))]
+        hi, lo = terms[0]
+        for t_hi, t_lo in terms[1:]:
+            hi, err = two_sum(hi, t_hi)
+            lo = lo + err + t_lo
+        out[name] = (hi + (lo + d @ e)).astype(np.float64)
     return out
 
 

@@ -33,7 +33,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.arithmetic import Context, flush_checks, masked_solve, multiply, reshare_exact
+from protocol.arithmetic import (
+    SUMMED_TOLERANCE,
+    Context,
+    flush_checks,
+    masked_solve,
+    multiply,
+    reshare_exact,
+)
 from protocol.errors import SchemeError
 from protocol.exact import DoubleDouble, affine_dd
 from protocol.rounds import Exchange, Received
@@ -507,7 +514,11 @@ def secure_plan_gains(
     gain = yield from secure_gains(ctx, protocol, model, horizon, scales)
     plan = yield from secure_plan(ctx, protocol, model, gain, steps, scales)
     exact = yield from reshare_exact(
-        ctx, {"plan": (plan, np.zeros_like(plan))}, {"plan": scales["g"]}, degree=ctx.t
+        ctx,
+        {"plan": (plan, np.zeros_like(plan))},
+        {"plan": scales["g"]},
+        degree=ctx.t,
+        tolerance=SUMMED_TOLERANCE,
     )
     yield from flush_checks(ctx)
     return exact["plan"]

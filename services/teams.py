@@ -82,7 +82,14 @@ def _cell(n_agents: int, n_servers: int, mode: str, seeds: int) -> dict[str, Any
         cell["refused"] = str(refused)
         return cell
     started = time.perf_counter()
-    gains = flight.model_gains(cfg) if mode == "model" else None
+    try:
+        gains = flight.model_gains(cfg) if mode == "model" else None
+    except SwarmshareError as error:  # a failed gain computation fails every flight
+        flights = [
+            {"seed": seed, "problems": [f"gain computation: {error}"]} for seed in range(seeds)
+        ]
+        cell.update(flights=flights, failed=seeds)
+        return cell
     cell["gains_s"] = round(time.perf_counter() - started, 2)
     flights = [_flight({**overrides, "mission.seed": seed}, seed, gains) for seed in range(seeds)]
     cell["flights"] = flights
@@ -137,6 +144,8 @@ def _line(c: dict[str, Any]) -> str:
     if "refused" in c:
         return f"{head}  refused: {c['refused']}"
     flights = c["flights"]
+    if any("control_nmse" not in f for f in flights):
+        return f"{head}  failed {c['failed']}/{len(flights)}: {flights[0]['problems'][0]}"
     nmse = max((f["control_nmse"] or float("inf")) for f in flights)
     return (
         f"{head}  failed {c['failed']}/{len(flights)}"

@@ -9,10 +9,10 @@ the computation done again without it is exact), and once as the strongest lie f
 passes: a quarter of the largest shift each entry's relations would accept, from the
 combiner whose shift moves the product most, the same sign in every re-sharing (half of it
 is caught: the check opens random combinations of the entries, where a coherent lie adds
-up). Most products of the gain computation have float64 shares, so the check cannot be
-tighter than their rounding: that lie moves the controls by ~2e-6 m/s^2, twice the accuracy
-budget (unchecked, a lie had no bound at all). Closing that gap needs every product's shares
-exact too.
+up). The check is as tight as the honest shares' rounding allows (one rounding of their own
+size: every product is formed error-free), and that lie moves the controls by ~1e-7 m/s^2
+(reshare) and ~1e-8 (beaver), inside the 1e-6 budget; with the check at 2^-44 it moved them
+by 2e-6 and 1e-5.
 """
 
 from __future__ import annotations
@@ -35,17 +35,21 @@ from protocol.simulation import EncryptedLQR, Settings
 
 PAPER = Formation(agents=6, dt_s=0.1, horizon=10, position_weight=10.0, effort_weight=0.1)
 BUDGET = 1e-6
-#: What the strongest undetected re-sharing lie moves a control by (m/s^2): 2.2e-6 found.
-RESHARE_BOUND = 1e-5
 
 
-def largest_hidden_shift(ctx: Context, combiners: tuple[int, ...], degree: int, liar: int) -> float:
+def largest_hidden_shift(
+    ctx: Context,
+    combiners: tuple[int, ...],
+    degree: int,
+    liar: int,
+    tolerance: float = RESHARE_TOLERANCE,
+) -> float:
     """The largest ``delta`` (in units of the value's scale) that ``liar`` can add to its
     value while every relation over the combiners stays within the tolerance."""
     magnitude = share_magnitude(ctx, combiners, degree, 1.0)
     rel = relations(ctx.scheme.points, combiners, degree)
     column = np.abs(rel.hi[:, combiners.index(liar)])
-    room = RESHARE_TOLERANCE * (np.abs(rel.hi) @ magnitude)
+    room = tolerance * (np.abs(rel.hi) @ magnitude)
     return float(np.min(room[column > 0] / column[column > 0]))
 
 
@@ -60,9 +64,10 @@ def strongest_liar(ctx: Context, combiners: tuple[int, ...], degree: int) -> int
 
 
 @contextmanager
-def lying_combiner(liar: int, factor: float) -> Iterator[list[int]]:
+def lying_combiner(liar: int, factor: float, only: str | None = None) -> Iterator[list[int]]:
     """Make ``liar`` re-share ``h + factor * (largest hidden shift) * scale`` in every
-    re-sharing (the same sign everywhere: the most coherent lie). Yields the count."""
+    re-sharing (the same sign everywhere: the most coherent lie), or only in those of the
+    value named ``only``. Yields the count."""
     honest = arithmetic.reshare_exact
     lies: list[int] = []
 
@@ -73,15 +78,21 @@ def lying_combiner(liar: int, factor: float) -> Iterator[list[int]]:
         *,
         degree: int,
         magnitudes: Mapping[str, float] | None = None,
+        tolerance: float = RESHARE_TOLERANCE,
     ) -> Generator[Any, Any, dict[str, DoubleDouble]]:
-        if ctx.party == liar:
+        if ctx.party == liar and (only is None or only in shares):
             combiners = tuple(sorted(combiners_of(ctx, degree)))
             if liar in combiners and len(combiners) >= degree + 2:
-                shift = factor * largest_hidden_shift(ctx, combiners, degree, liar)
+                room = largest_hidden_shift(ctx, combiners, degree, liar, tolerance)
+                shift = factor * room
                 sizes = scales if magnitudes is None else magnitudes
                 shares = {name: (hi + shift * sizes[name], lo) for name, (hi, lo) in shares.items()}
                 lies.append(1)
-        return (yield from honest(ctx, shares, scales, degree=degree, magnitudes=magnitudes))
+        return (
+            yield from honest(
+                ctx, shares, scales, degree=degree, magnitudes=magnitudes, tolerance=tolerance
+            )
+        )
 
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(arithmetic, "reshare_exact", reshare)
@@ -124,19 +135,33 @@ def test_a_combiner_shifting_its_value_past_the_tolerance_is_named_then_left_out
     assert controls_error(lqr, 1) < BUDGET
 
 
-def test_the_largest_shift_the_check_lets_through_stays_within_the_measured_bound() -> None:
-    lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult="reshare"), seed=4)
+@pytest.mark.parametrize("mult", ["reshare", "beaver"])
+def test_the_largest_shift_the_check_lets_through_moves_no_control_by_the_budget(
+    mult: str,
+) -> None:
+    lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult=mult), seed=4)
+    lqr.pregenerate_triples()
     ctx = lqr.contexts[0]
     liar = strongest_liar(ctx, tuple(sorted(combiners_of(ctx, 2 * ctx.t))), 2 * ctx.t)
     with lying_combiner(liar, 0.25) as lies:
-        try:
-            lqr.compute_gains()
-        except LocalError:  # honest rounding pushed it past: caught, and nobody else named
-            assert all(c.flagged <= {liar} for c in lqr.contexts if c.party != liar)
-            return
-    assert len(lies) >= 12  # every re-sharing of the computation lied
+        lqr.compute_gains()
+    assert len(lies) >= (12 if mult == "reshare" else 3)  # every re-sharing lied
     assert all(not c.flagged for c in lqr.contexts)
-    assert controls_error(lqr, 2) < RESHARE_BOUND
+    assert controls_error(lqr, 2) < BUDGET
+
+
+def test_the_strongest_lie_in_the_inverse_alone_moves_no_control_by_the_budget() -> None:
+    """X0 = S2 O^-1 S1 is re-shared with a check sized by its factors, which cancel: the
+    most room any one re-sharing leaves. The largest lie there that passes (0.75 of the
+    room; 0.85 is caught) moves the controls by ~4e-7 m/s^2, through the Newton step."""
+    lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult="beaver"), seed=4)
+    lqr.pregenerate_triples()
+    ctx = lqr.contexts[0]
+    liar = strongest_liar(ctx, tuple(sorted(combiners_of(ctx, 2 * ctx.t))), 2 * ctx.t)
+    with lying_combiner(liar, 0.75, only="x0") as lies:
+        lqr.compute_gains()
+    assert len(lies) == 1 and all(not c.flagged for c in lqr.contexts)
+    assert controls_error(lqr, 2) < BUDGET
 
 
 def test_two_lying_combiners_are_both_named() -> None:
