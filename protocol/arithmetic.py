@@ -714,9 +714,9 @@ def mul_beaver(
         # rounding of its own size: the shares stay on one polynomial to ~eps, which the
         # checks of later re-sharings can then be held to (float64 products left them off
         # by ~sqrt(k) eps of their terms). D E is public, the same on every server.
-        terms = [matmul_dd(d, b), matmul_dd(a, e), (c, np.zeros_like(c))]
-        hi, lo = terms[0]
-        for t_hi, t_lo in terms[1:]:
+        parts = [matmul_dd(d, b), matmul_dd(a, e), (c, np.zeros_like(c))]
+        hi, lo = parts[0]
+        for t_hi, t_lo in parts[1:]:
             hi, err = two_sum(hi, t_hi)
             lo = lo + err + t_lo
         out[name] = (hi + (lo + d @ e)).astype(np.float64)
