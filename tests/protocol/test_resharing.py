@@ -1,5 +1,6 @@
-"""Checked re-sharing: a combiner that re-shares a wrong value is located and named, and
-the largest shift the check lets through stays within the accuracy budget.
+"""Checked re-sharing and Beaver openings: a combiner that re-shares a wrong value, or a
+server that opens a wrong share, is located and named, and the largest shift the checks let
+through stays within the accuracy budget.
 
 A combiner of a degree reduction (or of the final exact re-sharing of the gain) that
 re-shares ``h + delta`` instead of its share ``h`` would move the product for everyone,
@@ -28,7 +29,7 @@ import protocol.arithmetic as arithmetic
 import protocol.control as control
 from protocol.arithmetic import RESHARE_TOLERANCE, Context, combiners_of, share_magnitude
 from protocol.control import Formation, plan_matrix, stack_inputs
-from protocol.decoding import relations
+from protocol.decoding import ROUNDED, relations
 from protocol.errors import LocalError
 from protocol.exact import DoubleDouble, exact_zero_weights
 from protocol.simulation import EncryptedLQR, Settings
@@ -179,3 +180,54 @@ def test_two_lying_combiners_are_both_named() -> None:
     lqr.steps += 1
     lqr.compute_gains()
     assert controls_error(lqr, 3) < BUDGET
+
+
+@contextmanager
+def lying_opener(liar: int, factor: float) -> Iterator[list[int]]:
+    """Make ``liar`` add ``factor`` times the largest shift the decoder accepts (sized by the
+    public magnitude of the terms, as the check is) to its shares of every Beaver opening
+    (the same sign everywhere). Yields the count."""
+    honest = arithmetic.open_values
+    lies: list[int] = []
+
+    def open_values(
+        ctx: Context,
+        shares: Mapping[str, Any],
+        *,
+        degree: int | None = None,
+        scales: Mapping[str, float] | None = None,
+    ) -> Generator[Any, Any, dict[str, np.ndarray]]:
+        if ctx.party == liar and scales:
+            deg = ctx.t if degree is None else degree
+            parties = tuple(range(ctx.scheme.n))
+            rel = relations(ctx.scheme.points, parties, deg)
+            column = np.abs(rel.hi[:, liar])
+            shifted = dict(shares)
+            for name, scale in scales.items():
+                room = ROUNDED * (np.abs(rel.hi) @ share_magnitude(ctx, parties, deg, scale))
+                reach = room[column > 0] / column[column > 0]
+                shifted[name] = shares[name] + factor * float(np.min(reach))
+            shares = shifted
+            lies.append(1)
+        return (yield from honest(ctx, shares, degree=degree, scales=scales))
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(arithmetic, "open_values", open_values)
+        yield lies
+
+
+@pytest.mark.parametrize(("factor", "named"), [(1.5, False), (3.0, True)])
+def test_a_lie_in_every_beaver_opening_is_named_or_moves_no_control_by_the_budget(
+    factor: float, named: bool
+) -> None:
+    """Openings are decoded at 2^-44 of their terms' size (float64 shares): 1.5 times the
+    room passes (the shares are larger than the public bound) and moves the controls by
+    ~2e-8 m/s^2; 3 times it is named by every honest server, and the gain is still exact."""
+    lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult="beaver"), seed=4)
+    lqr.pregenerate_triples()
+    with lying_opener(10, factor) as lies:
+        lqr.compute_gains()
+    assert len(lies) == 9  # every opening of the computation
+    honest = [c for c in lqr.contexts if c.party != 10]
+    assert all(c.flagged == ({10} if named else set()) for c in honest)
+    assert controls_error(lqr, 2) < BUDGET
