@@ -33,7 +33,7 @@ from protocol.separation import PairShares, Separation, quorum
 from protocol.sharing import share
 from protocol.wire import Payload, expect_array
 from services.config import Config
-from services.node import Node
+from services.node import Node, private_files
 from services.pilot import STATUSES, Answer, Decision, Pilot, record, status_of
 from services.topics import agent_name, server_name, server_party
 from services.vehicles import SimVehicle, Vehicle, make_vehicle, sim_vehicle
@@ -522,6 +522,8 @@ def parse_output(cfg: Config, separation: Separation | None, payload: Payload) -
 
 def main(cfg: Config, index: int) -> int:
     """Entry point of ``swarmshare agent``."""
+
+    private_files()
 
     async def go() -> None:
         await Agent(cfg, index).run()

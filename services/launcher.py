@@ -29,6 +29,7 @@ from services import metrics, report, view
 from services.config import Config, check_endpoint
 from services.keys import keygen
 from services.mission import check_fits, start_state
+from services.node import private_files
 from services.pilot import STATUSES, status_of
 from services.signals import raise_terminated
 from services.topics import agent_name, server_name
@@ -237,6 +238,7 @@ def run(
         check_endpoint("--listen", listen)
     check_vehicles(cfg)
     check_fits(cfg)
+    private_files()  # the children inherit it
     out.mkdir(parents=True, exist_ok=True)
     run_cfg, endpoint = prepare(cfg, out, listen)
     config_path = str((out / "run.toml").resolve())

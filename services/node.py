@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import resource
 import signal
 import sys
@@ -22,6 +23,16 @@ from services.keys import check_certificate, check_roster, load_node_keys, load_
 from services.messaging import CLOCK_SKEW_S, Endpoint, Received
 from services.topics import Topics
 from services.transport import Transport
+
+#: What every file a node (or ``swarmshare run``) creates may grant beyond its owner: nothing.
+#: An agent's step log holds its true trajectory; a server's recorded inputs, its shares.
+PRIVATE_UMASK = 0o077
+
+
+def private_files() -> None:
+    """Make every file and folder this process (and every child it starts) creates private
+    to its user."""
+    os.umask(PRIVATE_UMASK)
 
 
 class Log:

@@ -57,7 +57,7 @@ from protocol.simulation import Settings, gain_triple_shapes, zero_mask_scale
 from protocol.wire import Payload, expect_array, expect_meta
 from services.config import Config, formation_of
 from services.mission import fallback_of, plan_of, public_gain, separation_of, timeline_of
-from services.node import Node
+from services.node import Node, private_files
 from services.rejoin import TAGS as RECOVERY_TAGS
 from services.rejoin import Recovery, RecoveryFailed, RejoinError, mask_block
 from services.topics import AGENT_BASE, agent_name, node_of, server_name, server_party
@@ -1052,6 +1052,8 @@ def _chunks(
 
 def main(cfg: Config, index: int) -> int:
     """Entry point of ``swarmshare server``."""
+
+    private_files()
 
     async def go() -> None:
         await Server(cfg, index).run()

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import os
 import signal
+import stat
 import struct
 import time
 from collections import Counter
@@ -496,3 +497,15 @@ def test_server_without_key_file_exits_2(tmp_path: Path) -> None:
     config = _write(tmp_path / "node.toml", '[files]\nkeys_dir = "keys"\n')
     proc = run_cli("server", "--id", "3", "--config", str(config))
     _assert_usage_error(proc, "server-3")
+
+
+def test_every_file_a_run_writes_is_private(mission: Finished) -> None:
+    """Step logs hold the agents' true trajectories, node files their shares' traces: the
+    launcher and every node create files for their user alone (umask 0077). The roster of
+    public keys is the one file meant for others (keygen writes it 0644 on purpose)."""
+    opened = [
+        f"{path.relative_to(mission.out)} {stat.S_IMODE(path.stat().st_mode):04o}"
+        for path in sorted(mission.out.rglob("*"))
+        if not path.is_symlink() and stat.S_IMODE(path.stat().st_mode) & 0o077
+    ]
+    assert opened == ["keys/roster.bin 0644"]
