@@ -31,10 +31,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
 from protocol.arithmetic import Noise
-from protocol.control import Formation
+from protocol.control import Formation, Scales
 from protocol.errors import ConfigError
 from protocol.faults import Partition, Rule, key_expr_error
 from protocol.sharing import Scheme, default_points
+from protocol.simulation import Settings
 from services.topics import agent_name, server_name
 
 if TYPE_CHECKING:
@@ -296,6 +297,19 @@ class ProtocolConfig:
     def noise(self) -> Noise:
         """The servers' noise levels."""
         return Noise(share_ratio=self.share_ratio, mask_ratio=self.mask_ratio)
+
+    def settings(self, scales: Scales | None = None) -> Settings:
+        """The protocol choices of :mod:`protocol.simulation`'s programs."""
+        return Settings(
+            privacy=self.privacy,
+            riccati=self.riccati,
+            mult=self.mult,
+            servers=self.servers,
+            threshold=self.threshold,
+            state_sigma=self.state_sigma,
+            noise=self.noise(),
+            scales=scales,
+        )
 
 
 @dataclass(frozen=True)

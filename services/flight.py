@@ -31,7 +31,7 @@ from protocol.exact import DoubleDouble, share_dd
 from protocol.rng import SeededGaussian
 from protocol.separation import PairShares
 from protocol.sharing import Scheme
-from protocol.simulation import EncryptedLQR, Settings, zero_mask_scale
+from protocol.simulation import EncryptedLQR, zero_mask_scale
 from services import metrics
 from services.config import Config, formation_of
 from services.mission import public_gain
@@ -43,23 +43,10 @@ from services.vehicles import sim_vehicle
 FloatArray = NDArray[np.float64]
 
 
-def settings_of(cfg: Config) -> Settings:
-    """The in-memory protocol settings of ``cfg``."""
-    p = cfg.protocol
-    return Settings(
-        privacy=p.privacy,
-        mult=p.mult,
-        servers=p.servers,
-        threshold=p.threshold,
-        state_sigma=p.state_sigma,
-        noise=p.noise(),
-    )
-
-
 def model_gains(cfg: Config, *, seed: int = 0) -> dict[int, DoubleDouble]:
     """Every server's share of the plan gain, computed on shares of the secret model
     (``model`` privacy: the servers' triples, if any, then their gain program)."""
-    lqr = EncryptedLQR(formation_of(cfg), settings_of(cfg), seed=seed)
+    lqr = EncryptedLQR(formation_of(cfg), cfg.protocol.settings(), seed=seed)
     if lqr.scheme.points != cfg.protocol.scheme().points:
         raise ConfigError("protocol.points", "the in-process flight uses the default points")
     lqr.pregenerate_triples()
@@ -137,7 +124,7 @@ class _Masks:
         formation = formation_of(cfg)
         self.size = INPUT * cfg.mission.agents * formation.plan_steps
         dealers = p.threshold + 1
-        scale = zero_mask_scale(settings_of(cfg), Scales.nominal(formation))
+        scale = zero_mask_scale(cfg.protocol.settings(), Scales.nominal(formation))
         self.scale = scale * float(np.sqrt(dealers))
         self.rng = SeededGaussian(seed * 1000 + 999)
 

@@ -53,7 +53,7 @@ from protocol.rounds import (
     RoundMessage,
 )
 from protocol.separation import CONTRIBUTION, PairShares, Separation, server_outputs
-from protocol.simulation import Settings, gain_triple_shapes, zero_mask_scale
+from protocol.simulation import gain_triple_shapes, zero_mask_scale
 from protocol.wire import Payload, expect_array, expect_meta
 from services.config import Config, formation_of
 from services.mission import fallback_of, plan_of, public_gain, separation_of, timeline_of
@@ -149,16 +149,7 @@ class Server:
         self.fallback = fallback_of(cfg)
         self.separation = separation_of(cfg)
         self.scales = Scales.nominal(self.formation)
-        self.settings = Settings(
-            privacy=cfg.protocol.privacy,
-            riccati=cfg.protocol.riccati,
-            mult=cfg.protocol.mult,
-            servers=self.n,
-            threshold=cfg.protocol.threshold,
-            state_sigma=cfg.protocol.state_sigma,
-            noise=cfg.protocol.noise(),
-            scales=self.scales,
-        )
+        self.settings = cfg.protocol.settings(self.scales)
         # One context per kind of program: gains, triples and zero-mask deals run
         # concurrently, and each kind's record of liars (which leaves them out of its
         # canonical sets) must change only between its own rounds, alike on every server.
