@@ -7,7 +7,8 @@ from typing import Any
 
 import pytest
 
-from services import teams
+from protocol.errors import SchemeError
+from services import flight, teams
 
 
 def test_a_fast_subset_of_the_sweep_flies_safely_and_exactly() -> None:
@@ -55,3 +56,21 @@ def test_each_kind_of_failure_fails_the_sweep(change: dict[str, Any], problem: s
     with pytest.raises(teams.TeamFailure) as failed:
         teams.check({"cells": [cell]})
     assert str(failed.value) == f"1 failed flights: 9 agents on 7 servers (model) seed 0: {problem}"
+
+
+def test_a_failed_gain_computation_fails_its_flights_and_the_sweep(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    def refuse(cfg: object) -> None:
+        raise SchemeError("the masked matrix is singular (condition 1.0e+13)")
+
+    monkeypatch.setattr(flight, "model_gains", refuse)
+    result = teams.run(agents=(3,), servers=(5,), privacy=("model",), seeds=2)
+    (cell,) = result["cells"]
+    assert cell["failed"] == 2 and result["failed_flights"] == 2
+    assert cell["flights"][0]["problems"] == [
+        "gain computation: the masked matrix is singular (condition 1.0e+13)"
+    ]
+    assert "failed 2/2: gain computation" in teams.render(result)
+    with pytest.raises(teams.TeamFailure, match="3 agents on 5 servers \\(model\\) seed 1"):
+        teams.check(result)
