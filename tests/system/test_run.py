@@ -280,9 +280,11 @@ def test_eavesdropper_sees_no_state(tmp_path: Path) -> None:
         run.stop()
     samples = spy.capture.snapshot()
     kinds = Counter(key.split("/")[2] for key, _ in samples)
-    # Non-trivial: every agent's input at every step, the servers' outputs, and the public
-    # status from step 0 on (so the spy was connected before the first step).
-    assert kinds["in"] >= SHORT_STEPS * AGENTS, kinds
+    # Non-trivial: every agent's input at every step (the first step's may race the spy's
+    # subscription on a busy machine: the agents start a second after the servers are
+    # ready), the servers' outputs, and the public status from step 0 on (published once
+    # step 0 is flown, so the spy was listening during the first step).
+    assert kinds["in"] >= (SHORT_STEPS - 1) * AGENTS, kinds
     assert kinds["out"] >= SHORT_STEPS * SERVERS // 2, kinds
     status = [payload for key, payload in samples if "/status/" in key]
     assert sum(b'"step": 0,' in p for p in status) == AGENTS
