@@ -37,7 +37,7 @@ from protocol.exact import (
     exact_zero_weights,
     matmul_dd,
     share_dd,
-    two_sum,
+    sum_rows,
 )
 from protocol.rng import GaussianSource
 from protocol.rounds import Exchange, Received
@@ -714,12 +714,8 @@ def mul_beaver(
         # rounding of its own size: the shares stay on one polynomial to ~eps, which the
         # checks of later re-sharings can then be held to (float64 products left them off
         # by ~sqrt(k) eps of their terms). D E is public, the same on every server.
-        parts = [matmul_dd(d, b), matmul_dd(a, e), (c, np.zeros_like(c))]
-        hi, lo = parts[0]
-        for t_hi, t_lo in parts[1:]:
-            hi, err = two_sum(hi, t_hi)
-            lo = lo + err + t_lo
-        out[name] = (hi + (lo + d @ e)).astype(np.float64)
+        hi, lo = sum_rows(np.stack([*matmul_dd(d, b), *matmul_dd(a, e), c], axis=-1))
+        out[name] = hi + (lo + d @ e)
     return out
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import tempfile
+from collections.abc import Mapping
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -68,13 +69,11 @@ def fly(
     model = cfg.protocol.privacy == "model"
     pilots = [Pilot(cfg, i, SeededGaussian(seed * 1000 + i)) for i in range(n_agents)]
     vehicles = [sim_vehicle(cfg, p.i, p.initial_state()) for p in pilots]
-    if model and gains is None:
-        gains = model_gains(cfg, seed=seed)
-    shared: dict[int, FloatArray | DoubleDouble] = (
-        dict(gains)
-        if model and gains is not None
-        else dict.fromkeys(range(cfg.protocol.servers), public_gain(cfg))
-    )
+    shared: Mapping[int, FloatArray | DoubleDouble]
+    if not model:
+        shared = dict.fromkeys(range(cfg.protocol.servers), public_gain(cfg))
+    else:
+        shared = model_gains(cfg, seed=seed) if gains is None else gains
     masks = _Masks(cfg, seed) if model else None
     states = [v.state.copy() for v in vehicles]
     records: list[list[dict[str, Any]]] = [[] for _ in pilots]
@@ -124,7 +123,7 @@ class _Masks:
         formation = formation_of(cfg)
         self.size = INPUT * cfg.mission.agents * formation.plan_steps
         dealers = p.threshold + 1
-        scale = zero_mask_scale(cfg.protocol.settings(), Scales.nominal(formation))
+        scale = zero_mask_scale(p.settings(), Scales.nominal(formation))
         self.scale = scale * float(np.sqrt(dealers))
         self.rng = SeededGaussian(seed * 1000 + 999)
 

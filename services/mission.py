@@ -118,9 +118,7 @@ def start_state(cfg: Config, index: int, plan: Plan | None = None) -> NDArray[np
 def obstacle_incursion(cfg: Config) -> tuple[float, int, int, float] | None:
     """Where the deepest slot reference of the mission lies inside an obstacle, as
     (depth m, agent, obstacle, t s), or None if every reference stays outside all of them."""
-    plan = plan_of(cfg)
-    t_s = np.arange(cfg.mission.steps + 1) * cfg.mission.dt_s
-    positions = plan.agent_refs(t_s)[:, :, :2]  # (T, N, 2)
+    t_s, positions = _slot_positions(cfg)
     worst = None
     for k, o in enumerate(cfg.mission.obstacles):
         depth = o.radius_m - np.linalg.norm(positions - np.asarray(o.center_m), axis=2)
@@ -180,9 +178,7 @@ def _check_crossings(cfg: Config) -> None:
     if cfg.control.separation:
         return  # crossing references are what the separation test resolves
     floor, why = neighbour_floor(cfg.control, cfg.mission.cruise_speed_m_s)
-    plan = plan_of(cfg)
-    t_s = np.arange(cfg.mission.steps + 1) * cfg.mission.dt_s
-    positions = plan.agent_refs(t_s)[:, :, :2]  # (T, N, 2)
+    t_s, positions = _slot_positions(cfg)
     gaps = np.linalg.norm(positions[:, :, None] - positions[:, None], axis=3)
     gaps[:, np.arange(cfg.mission.agents), np.arange(cfg.mission.agents)] = np.inf
     step, a, b = np.unravel_index(int(np.argmin(gaps)), gaps.shape)
@@ -195,12 +191,14 @@ def _check_crossings(cfg: Config) -> None:
         )
 
 
-def _auto_radius(cfg: Config, agents: int) -> float:
-    per_group = agents // cfg.mission.groups
-    return auto_radius_m(per_group, cfg.control, cfg.mission.cruise_speed_m_s)
+def _slot_positions(cfg: Config) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Every step's time (T,) and every agent's reference position there (T, N, 2)."""
+    t_s = np.arange(cfg.mission.steps + 1, dtype=np.float64) * cfg.mission.dt_s
+    return t_s, plan_of(cfg).agent_refs(t_s)[:, :, :2]
 
 
 def _with_agents(cfg: Config, agents: int) -> Config:
     """``cfg`` with another team size and its automatic radius."""
-    radius = _auto_radius(cfg, agents)
-    return replace(cfg, mission=replace(cfg.mission, agents=agents, formation_radius_m=radius))
+    m = cfg.mission
+    radius = auto_radius_m(agents // m.groups, cfg.control, m.cruise_speed_m_s)
+    return replace(cfg, mission=replace(m, agents=agents, formation_radius_m=radius))

@@ -83,10 +83,9 @@ def test_the_gains_take_tens_of_rounds_and_are_exact(mult: str) -> None:
     lqr.pregenerate_triples()
     lqr.compute_gains()
     assert set(lqr.bus.stats.rounds.values()) == {24}
-    assert lqr._gain_shares is not None
-    parties = tuple(sorted(lqr._gain_shares))
-    hi = np.stack([lqr._gain_shares[j][0] for j in parties])
-    lo = np.stack([lqr._gain_shares[j][1] for j in parties])
+    parties = tuple(sorted(lqr.gain_shares))
+    hi = np.stack([lqr.gain_shares[j][0] for j in parties])
+    lo = np.stack([lqr.gain_shares[j][1] for j in parties])
     got = reconstruct_dd(
         hi.reshape(len(parties), -1), lo.reshape(len(parties), -1), lqr.scheme, parties, degree=4
     )
@@ -101,11 +100,10 @@ def test_a_large_team_gets_exact_gains_from_a_small_committee() -> None:
     formation = Formation(agents=24, plan_steps=4)
     lqr = EncryptedLQR(formation, Settings(privacy="model", mult="reshare", servers=5, threshold=1))
     lqr.compute_gains()
-    assert lqr._gain_shares is not None
     assert not any(ctx.flagged for ctx in lqr.contexts)
-    parties = tuple(sorted(lqr._gain_shares))
-    hi = np.stack([lqr._gain_shares[j][0].ravel() for j in parties])
-    lo = np.stack([lqr._gain_shares[j][1].ravel() for j in parties])
+    parties = tuple(sorted(lqr.gain_shares))
+    hi = np.stack([lqr.gain_shares[j][0].ravel() for j in parties])
+    lo = np.stack([lqr.gain_shares[j][1].ravel() for j in parties])
     got = reconstruct_dd(hi, lo, lqr.scheme, parties, degree=1)
     want = plan_matrix(lqr.model, formation.horizon, formation.plan_steps)
     assert np.mean((got.reshape(want.shape) - want) ** 2) / np.mean(want**2) <= 1e-18
