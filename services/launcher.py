@@ -186,15 +186,9 @@ async def _watch(
     ) as progress:
         task = progress.add_task("flying", total=cfg.mission.steps, summary="starting")
         reported: set[str] = set()
-        while any(children.procs[a].poll() is None for a in agents):
-            fatal = children.fatal()
-            if fatal:
-                raise LaunchError(f"child processes failed: {fatal} (see logs/)")
-            for name, code in children.failed().items():
-                if name not in reported:
-                    progress.console.print(f"{name} exited with {code}; carrying on")
-                    reported.add(name)
-            for step in tail.poll():
+
+        def show(steps: list[dict[str, dict[str, Any]]]) -> None:
+            for step in steps:
                 for rec in step.values():
                     counts[status_of(rec)] += 1
                     named.update(int(s) for s in rec.get("wrong", []))
@@ -204,7 +198,18 @@ async def _watch(
                     live.publish_step(step, time.time_ns())
                 progress.update(task, completed=int(next(iter(step.values()))["step"]) + 1)
             progress.update(task, summary=_progress_summary(counts, named, latency[-60:]))
+
+        while any(children.procs[a].poll() is None for a in agents):
+            fatal = children.fatal()
+            if fatal:
+                raise LaunchError(f"child processes failed: {fatal} (see logs/)")
+            for name, code in children.failed().items():
+                if name not in reported:
+                    progress.console.print(f"{name} exited with {code}; carrying on")
+                    reported.add(name)
+            show(tail.poll(time.monotonic()))
             await asyncio.sleep(0.1)
+        show(tail.poll(time.monotonic(), final=True))  # what the agents wrote before exiting
         progress.update(task, completed=cfg.mission.steps)
     fatal = children.fatal()
     if fatal:

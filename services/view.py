@@ -366,28 +366,35 @@ def unpack(recording: Path, folder: Path) -> Path:
 class StepTail:
     """New complete lines of the agents' step logs as they are written (the live view)."""
 
+    #: how long a step some agent has not recorded yet is held back for it (a dead agent
+    #: holds no one up for longer; a busy one is seldom this late)
+    HOLD_S = 2.0
+
     def __init__(self, out: Path, agents: int) -> None:
         self.paths = {agent_name(i): out / "nodes" / f"{agent_name(i)}.steps.jsonl"
                       for i in range(agents)}  # fmt: skip
         self.offsets = dict.fromkeys(self.paths, 0)
         self.pending: dict[int, dict[str, dict[str, Any]]] = {}
+        self.first_seen: dict[int, float] = {}
         self.done = -1  # the last step handed on
 
-    def poll(self) -> list[dict[str, dict[str, Any]]]:
-        """Steps every agent has now recorded, in order; a step some agent has not recorded
-        is handed on once another agent is two steps past it (a dead agent holds no one up)."""
-        newest = self.done
+    def poll(self, now: float, *, final: bool = False) -> list[dict[str, dict[str, Any]]]:
+        """Steps every agent has now recorded, in order (``now``: a monotonic clock, s); a
+        step some agent has not recorded is handed on once it has waited :attr:`HOLD_S`,
+        or at once when ``final`` (the agents have exited)."""
         for agent, path in self.paths.items():
             for rec in self._read(agent, path):
                 step = int(rec["step"])
                 if step > self.done:
                     self.pending.setdefault(step, {})[agent] = rec
-                    newest = max(newest, step)
+                    self.first_seen.setdefault(step, now)
         ready = []
         for step in sorted(self.pending):
-            if len(self.pending[step]) < len(self.paths) and newest <= step + 1:
+            whole = len(self.pending[step]) == len(self.paths)
+            if not (whole or final or now - self.first_seen[step] >= self.HOLD_S):
                 break
             ready.append(self.pending.pop(step))
+            del self.first_seen[step]
             self.done = step
         return ready
 

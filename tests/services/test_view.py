@@ -179,32 +179,41 @@ def _rec(step: int) -> dict[str, Any]:
     return {"step": step, "t_s": step / 10, "x": [0, 0, 0, 0], "secure": None, "link_up": True}
 
 
+def _steps(got: list[dict[str, dict[str, Any]]]) -> list[tuple[int, list[str]]]:
+    return [(next(iter(s.values()))["step"], sorted(s)) for s in got]
+
+
 def test_the_step_tail_hands_on_whole_steps_in_order(tmp_path: Path) -> None:
     (tmp_path / "nodes").mkdir()
     paths = [tmp_path / "nodes" / f"{agent_name(i)}.steps.jsonl" for i in range(2)]
     tail = view.StepTail(tmp_path, 2)
-    assert tail.poll() == []  # no file yet
+    hold = view.StepTail.HOLD_S
+    assert tail.poll(0.0) == []  # no file yet
     _append(paths[0], [_rec(0), _rec(1)], partial='{"step": 2, "t_')
     _append(paths[1], [_rec(0)])
-    assert [sorted(s) for s in tail.poll()] == [["agent-0", "agent-1"]]  # step 0 only
+    assert _steps(tail.poll(0.0)) == [(0, ["agent-0", "agent-1"])]  # step 0 only
     _append(paths[0], [], partial='s": 0.2, "x": [0, 0, 0, 0], "secure": null, "link_up": true}\n')
     _append(paths[1], [_rec(1)])
-    got = tail.poll()
-    assert [next(iter(s.values()))["step"] for s in got] == [1]
-    # agent 1 stops (dead): once agent 0 is two steps past one, it is handed on without it
-    _append(paths[0], [_rec(3), _rec(4)])
-    got = tail.poll()
-    assert [(next(iter(s.values()))["step"], sorted(s)) for s in got] == [(2, ["agent-0"])]
-    _append(paths[0], [_rec(5)])
-    got = tail.poll()
-    assert [(next(iter(s.values()))["step"], sorted(s)) for s in got] == [(3, ["agent-0"])]
-    # a rejoining agent rewrites its log from the start: nothing is handed on twice
-    paths[1].write_text("".join(json.dumps(_rec(k)) + "\n" for k in range(6)))
-    got = tail.poll()
-    assert [(next(iter(s.values()))["step"], sorted(s)) for s in got] == [
-        (4, ["agent-0", "agent-1"]),
-        (5, ["agent-0", "agent-1"]),
+    assert _steps(tail.poll(0.1)) == [(1, ["agent-0", "agent-1"])]
+    # agent 1 is busy: however far agent 0 runs ahead, step 2 waits for it ...
+    _append(paths[0], [_rec(3), _rec(4), _rec(5)])
+    assert tail.poll(0.1 + hold / 2) == []
+    _append(paths[1], [_rec(2), _rec(3)])
+    assert _steps(tail.poll(0.1 + hold * 0.9)) == [
+        (2, ["agent-0", "agent-1"]),
+        (3, ["agent-0", "agent-1"]),
     ]
+    # ... but a dead one holds no one up longer than the hold (4, 5 seen at 0.1 + hold / 2)
+    assert tail.poll(0.1 + hold * 1.4) == []
+    assert _steps(tail.poll(0.1 + hold * 1.5)) == [(4, ["agent-0"]), (5, ["agent-0"])]
+    _append(paths[0], [_rec(6)])
+    assert tail.poll(0.1 + hold * 2) == []
+    # a rejoining agent rewrites its log from the start: nothing is handed on twice
+    paths[1].write_text("".join(json.dumps(_rec(k)) + "\n" for k in range(7)))
+    assert _steps(tail.poll(0.1 + hold * 2)) == [(6, ["agent-0", "agent-1"])]
+    # the agents have exited: what they wrote is handed on at once
+    _append(paths[0], [_rec(7)])
+    assert _steps(tail.poll(0.1 + hold * 2, final=True)) == [(7, ["agent-0"])]
 
 
 @pytest.mark.parametrize(
