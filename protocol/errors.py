@@ -111,28 +111,39 @@ class SequenceError(LocalError):
 
 
 class QuorumLost(LocalError):
-    """Too few parties answered a round before its deadline.
+    """Too few parties answered a round: before its deadline, or while too few were up for
+    it to reach its quorum.
 
     Attributes
     ----------
     step, round:
         Where it happened.
     missing:
-        Party ids whose messages never arrived.
+        Party ids the round waited for whose messages never arrived.
+    down:
+        Party ids not up (from liveliness) when it failed.
     needed, received:
         How many contributions were needed and how many arrived.
     """
 
     def __init__(
-        self, *, step: int, round: int, missing: tuple[int, ...], needed: int, received: int
+        self,
+        *,
+        step: int,
+        round: int,
+        missing: tuple[int, ...],
+        needed: int,
+        received: int,
+        down: tuple[int, ...] = (),
     ) -> None:
         super().__init__(
             f"step {step} round {round}: quorum lost, {received} of {needed} needed "
-            f"(missing {list(missing)})"
+            f"(missing {list(missing)}, down {list(down)})"
         )
         self.step = step
         self.round = round
         self.missing = missing
+        self.down = down
         self.needed = needed
         self.received = received
 

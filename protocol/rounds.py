@@ -6,9 +6,11 @@ any number of programs, one per ``(tag, step)``, and is the one place where roun
 phase: it buffers messages by ``(tag, step, round, sender)``, accepts early ones within a
 bounded window, keeps duplicates idempotent, flags conflicting duplicates, drops stale ones,
 and completes a round when every expected sender has answered, or at its deadline once a
-quorum has. Messages can be lost: while a round waits, it asks the live senders still missing
-to send again (a :class:`Request`, at doubling intervals), and every machine keeps what it
-sent in the rounds of its window to answer such requests. It never reads a clock or does
+quorum has; it fails a round at once when too few of its senders are up to reach the
+quorum (a crashed peer is not waited for until the deadline). Messages can be lost: while
+a round waits, it asks the live senders still missing to send again (a :class:`Request`,
+at doubling intervals), and every machine keeps what it sent in the rounds of its window to
+answer such requests. It never reads a clock or does
 I/O: callers pass ``now`` and deliver the returned messages and requests (h11's
 ``Connection``: bytes in, events out).
 
@@ -400,13 +402,12 @@ class Machine:
         """The inbox if the round is complete; else no events (wait) or a failure."""
         wanted = run.exchange.senders if run.exchange.senders is not None else self.live
         have = wanted & run.received.keys()
-        everyone = have == wanted & (self.live | {self.party})
-        if not everyone and not deadline_passed:
-            return []
-        if len(have) >= run.exchange.quorum:
+        up = wanted & (self.live | {self.party})
+        if (have == up or deadline_passed) and len(have) >= run.exchange.quorum:
             return {s: run.received[s] for s in sorted(have)}
-        if not deadline_passed:
-            return []
+        if not deadline_passed and len(up) >= run.exchange.quorum:
+            return []  # wait: the live senders still missing may yet answer
+        # the deadline passed, or too few senders are up for the round ever to complete
         tag, step = key
         error = QuorumLost(
             step=step,
@@ -414,6 +415,7 @@ class Machine:
             missing=tuple(sorted(wanted - have)),
             needed=run.exchange.quorum,
             received=len(have),
+            down=tuple(sorted(set(range(self.n)) - self.live)),
         )
         run.program.close()
         self._close(key, failed=True)

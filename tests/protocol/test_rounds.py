@@ -135,6 +135,23 @@ def test_liveliness_lets_a_round_complete_without_the_dead() -> None:
     assert events == [Finished(0, "q", 0, (0, 1, 2), 1)]
 
 
+def test_a_round_too_few_are_up_for_fails_at_once_naming_the_down() -> None:
+    def program(party: int) -> Generator[Exchange, Received, int]:
+        got = yield Exchange({p: {"v": np.array([1.0])} for p in range(N)}, quorum=4)
+        return len(got)
+
+    m = Machine(0, N, round_timeout_s=60.0)
+    m.start("q", 0, program(0), now=0.0)
+    m.receive(RoundMessage("q", 0, 0, 1, 0, {"v": np.array([1.0])}), now=0.0)
+    assert m.set_live({0, 1, 2, 3}).events == []  # 4 up: party 2 and 3 may yet answer
+    events = m.set_live({0, 1, 2}).events  # 3 up: the quorum of 4 can never be reached
+    assert len(events) == 1 and isinstance(events[0], Failed)
+    error = events[0].error
+    assert isinstance(error, QuorumLost)
+    assert (error.missing, error.down, error.received) == ((2,), (3, 4), 2)
+    assert m.phase("q", 0) is Phase.DONE
+
+
 def test_dropped_messages_cost_nothing_while_quorum_holds() -> None:
     def program(party: int) -> Generator[Exchange, Received, int]:
         got = yield Exchange({p: {"v": np.array([1.0])} for p in range(N)}, quorum=2)
