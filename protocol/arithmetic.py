@@ -36,6 +36,7 @@ from protocol.exact import (
     dot_dd,
     exact_zero_weights,
     matmul_dd,
+    reconstruct_dd,
     share_dd,
     sum_rows,
 )
@@ -260,7 +261,9 @@ def deal_zero(
     3. Every server opens ``rho Z_d + K_d`` for each dealer, in double-double; each must
        decode to zero. K_d hides the combination it opens. A dealer whose check is not zero
        is named (``ctx.flagged``) and left out of the sum; at least one of the t + 1 dealers is
-       honest, so the rest is still a sharing of zero no coalition of t knows.
+       honest, so the rest is still a sharing of zero no coalition of t knows. With only
+       ``degree + 1`` servers up the checks still show that each deal is of zero, but a
+       wrong one cannot be pinned on anybody: the program fails.
 
     Each dealer names the dealer set it picked; a server whose own pick differs (its live view
     disagreed, e.g. around a server's restart) fails the program rather than sum
@@ -317,23 +320,35 @@ def deal_zero(
         v_hi, v_lo = affine_dd(rho, z_hi, z_lo, np.asarray(dealt[d]["k"]), dealt[d]["k.lo"])
         checks[f"{d}"], checks[f"{d}.lo"] = v_hi, v_lo
     heard = ctx.available()
-    answers = yield Exchange(broadcast(ctx, checks), quorum=degree + 2, senders=heard)
+    # With only degree + 1 servers up, the checks are read without redundancy: a check that
+    # is not zero then shows that somebody lied but not who, and the deal fails as a whole.
+    quorum = min(degree + 2, max(len(heard), degree + 1))
+    answers = yield Exchange(broadcast(ctx, checks), quorum=quorum, senders=heard)
     parties = tuple(sorted(answers))
     honest = []
     for d in order:
         try:
             his = np.stack([np.asarray(answers[p][f"{d}"]) for p in parties])
             los = np.stack([np.asarray(answers[p][f"{d}.lo"]) for p in parties])
-            decoded = decode(his, los, ctx.scheme, parties, degree=degree, bound=EXACT)
+            if len(parties) > degree + 1:
+                decoded = decode(his, los, ctx.scheme, parties, degree=degree, bound=EXACT)
+                ctx.flagged.update(decoded.wrong)
+                value = decoded.value
+            else:
+                value = reconstruct_dd(his, los, ctx.scheme, parties, degree=degree)
         except (KeyError, ValueError, ReconstructionError) as error:
             raise SchemeError(
                 f"the zero-mask checks of dealer {d} cannot be read: {error}"
             ) from error
-        ctx.flagged.update(decoded.wrong)
-        if np.all(np.abs(decoded.value) <= ZERO_TOLERANCE * np.abs(his).max()):
+        if np.all(np.abs(value) <= ZERO_TOLERANCE * np.abs(his).max()):
             honest.append(d)
-        else:
+        elif len(parties) > degree + 1:
             ctx.flagged.add(d)
+        else:
+            raise SchemeError(
+                f"the zero-mask check of dealer {d} is not zero, and with {len(parties)} "
+                f"servers (degree {degree}) there is no redundancy to tell who lied"
+            )
     if not honest:
         raise SchemeError(f"no dealer's zero mask passed its check (dealers {order})")
     ones = (np.ones(len(honest)), np.zeros(len(honest)))

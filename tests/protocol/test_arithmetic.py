@@ -21,6 +21,7 @@ from protocol.arithmetic import (
 )
 from protocol.decoding import EXACT, ROUNDED, decode
 from protocol.errors import LocalError
+from protocol.exact import reconstruct_dd
 from protocol.faults import biased_zero_deal
 from protocol.rng import SeededGaussian
 from protocol.rounds import Exchange, Machine, Received
@@ -288,6 +289,40 @@ def test_a_dealer_sharing_a_nonzero_mask_is_named_and_left_out(bias: float) -> N
     lo = np.stack([masks[j][1].reshape(-1) for j in parties])
     value = decode(hi, lo, scheme, parties, degree=2 * t, bound=EXACT).value
     assert np.max(np.abs(value)) < 1e-12
+
+
+@pytest.mark.parametrize("bias", [0.0, 1.5])
+def test_zero_masks_on_only_2t_plus_1_servers_are_checked_without_redundancy(
+    bias: float,
+) -> None:
+    """4 of 13 servers down (t = 4): the 9 left deal masks whose checks have no redundancy.
+    Honest deals are sums of zero; a dealer sharing ``bias`` instead fails the deal (nobody
+    is named: who lied, the dealer or a server reporting its check, cannot be told)."""
+    n, t = 13, 4
+    scheme = Scheme(default_points(n), t)
+    up = frozenset(range(2 * t + 1))
+    contexts = [Context(j, scheme, SeededGaussian(70 + j), Noise()) for j in range(n)]
+    machines = [Machine(j, n) for j in range(n)]
+    for j in up:
+        contexts[j].live = up
+        machines[j].set_live(up)
+    bus = Bus(machines, down=frozenset(range(n)) - up)
+
+    def deal(j: int) -> Deal:
+        program = deal_zero(contexts[j], (64, 8), degree=2 * t, scale=1e5)
+        return _dealing(program, lambda a: biased_zero_deal(a, bias)) if j == 2 else program
+
+    if bias:
+        with pytest.raises(LocalError, match=r"dealer 2 is not zero.*no redundancy"):
+            bus.run("zero", 0, deal)
+        assert all(not ctx.flagged for ctx in contexts)
+        return
+    masks = bus.run("zero", 0, deal)
+    parties = tuple(sorted(up))
+    hi = np.stack([masks[j][0].reshape(-1) for j in parties])
+    lo = np.stack([masks[j][1].reshape(-1) for j in parties])
+    value = reconstruct_dd(hi, lo, scheme, parties, degree=2 * t)
+    assert np.max(np.abs(value)) < 1e-12 and np.std(hi) > 1e5
 
 
 def test_honest_zero_masks_pass_their_checks() -> None:
