@@ -28,12 +28,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.control import INPUT, Scales, agent_dynamics, formation_model
-from protocol.errors import RemoteError, SwarmshareError
+from protocol.errors import RemoteError
 from protocol.separation import PairShares, Separation, quorum
 from protocol.sharing import share
 from protocol.wire import Payload, expect_array
 from services.config import Config
-from services.node import Node, private_files
+from services.node import Node, StartupError, private_files
 from services.pilot import STATUSES, Answer, Decision, Pilot, record, status_of
 from services.topics import agent_name, server_name, server_party
 from services.vehicles import SimVehicle, Vehicle, make_vehicle, sim_vehicle
@@ -48,15 +48,14 @@ STARTUP_TIMEOUT_S = 600.0
 START_LEAD_S = 1.0
 #: How long agents wait for missing servers once a quorum is ready.
 STARTUP_GRACE_S = 15.0
+#: How long a starting agent waits while fewer servers are up than it needs answers from
+#: (they start with it; one that crashed and is restarted at once may still come back).
+SETUP_LOST_S = 20.0
 #: How often model shares are re-sent to servers that are up but not yet ready.
 MODEL_RESEND_S = 1.0
 #: How long a starting agent looks for a running mission (start tokens have history)
 #: before it announces itself ready.
 REJOIN_PROBE_S = 1.0
-
-
-class StartupError(SwarmshareError):
-    """The mission could not start: nodes did not come up or get ready in time."""
 
 
 class Agent:
@@ -151,6 +150,12 @@ class Agent:
         agent that sees another's start time before it announced itself (it looks for
         :data:`REJOIN_PROBE_S` first) has restarted into the running mission and takes that
         start time (:attr:`rejoining`). ``None`` if asked to stop meanwhile.
+
+        Raises
+        ------
+        StartupError
+            If nodes are not ready within :data:`STARTUP_TIMEOUT_S`, or fewer servers than
+            it needs answers from are up for :data:`SETUP_LOST_S`.
         """
         n, cfg = self.cfg.protocol.servers, self.cfg
         needed = self.degree + 1
@@ -159,6 +164,7 @@ class Agent:
         started = time.monotonic()
         deadline = started + STARTUP_TIMEOUT_S
         quorum_since: float | None = None
+        lost_since: float | None = None
         announced = False
         last_model = -1e9
         while not (announced and all(a in self.ready for a in agents)):
@@ -174,6 +180,16 @@ class Agent:
                 missing = [name for name in servers + agents if name not in self.ready]
                 raise StartupError(f"timed out waiting for nodes to be ready: {missing}")
             ready_servers = [name for name in servers if name in self.ready]
+            if len(self.live_servers) >= needed:
+                lost_since = None
+            elif lost_since is None:
+                lost_since = now
+            elif now - lost_since >= SETUP_LOST_S and not announced:
+                down = [server_name(j) for j in range(n) if j not in self.live_servers]
+                raise StartupError(
+                    f"{needed} of {n} servers are needed and {len(self.live_servers)} have "
+                    f"been up for {SETUP_LOST_S:.0f} s: {', '.join(down)} are down"
+                )
             probed = now - started >= REJOIN_PROBE_S  # a restarted agent sends no model
             if (
                 probed

@@ -17,6 +17,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from protocol.errors import SwarmshareError
 from protocol.faults import FaultInjector, node_rng
 from services.config import Config
 from services.keys import check_certificate, check_roster, load_node_keys, load_roster
@@ -27,6 +28,10 @@ from services.transport import Transport
 #: What every file a node (or ``swarmshare run``) creates may grant beyond its owner: nothing.
 #: An agent's step log holds its true trajectory; a server's recorded inputs, its shares.
 PRIVATE_UMASK = 0o077
+
+
+class StartupError(SwarmshareError):
+    """The mission could not start: nodes did not come up or get ready in time."""
 
 
 def private_files() -> None:

@@ -131,6 +131,7 @@ class Recovery:
         degree = max(self._degree(item) for item in wanted)
         size = max(degree, self.scheme.threshold) + 1
         avoid: set[int] = set()
+        reasons: set[str] = set()  # why helpers refused
         for attempt in range(ATTEMPTS):
             helpers = _pick(candidates(), size, avoid)
             if helpers is None:
@@ -150,6 +151,7 @@ class Recovery:
             silent = sorted(set(helpers) - set(pending.answers) - set(pending.refused))
             # A refusal ends the attempt at once: only then are the silent not to blame.
             avoid |= set(pending.refused) if pending.refused else set(silent)
+            reasons |= set(pending.refused.values())
             self.node.log(
                 "recovery_retry",
                 attempt=attempt,
@@ -157,7 +159,8 @@ class Recovery:
                 silent=silent,
                 refused={server_name(k): why for k, why in pending.refused.items()},
             )
-        raise RecoveryFailed(f"no helper set gave {list(wanted)} in {ATTEMPTS} attempts")
+        refused = f" (refused: {'; '.join(sorted(reasons))})" if reasons else ""
+        raise RecoveryFailed(f"no helper set gave {list(wanted)} in {ATTEMPTS} attempts{refused}")
 
     def _degree(self, item: str) -> int:
         degree = self.degrees(item)

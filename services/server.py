@@ -35,7 +35,7 @@ from protocol.control import (
     output_shares,
     secure_plan_gains,
 )
-from protocol.errors import RemoteError, SwarmshareError, WrongType
+from protocol.errors import QuorumLost, RemoteError, SwarmshareError, WrongType
 from protocol.exact import DoubleDouble, shift_dd
 from protocol.faults import biased_zero_deal, shifted_resharing, tamper
 from protocol.mission import Timeline, anchor_of, origins_of
@@ -57,7 +57,7 @@ from protocol.simulation import gain_triple_shapes, zero_mask_scale
 from protocol.wire import Payload, expect_array, expect_meta
 from services.config import Config, formation_of
 from services.mission import fallback_of, plan_of, public_gain, separation_of, timeline_of
-from services.node import Node, private_files
+from services.node import Node, StartupError, private_files
 from services.rejoin import TAGS as RECOVERY_TAGS
 from services.rejoin import Recovery, RecoveryFailed, RejoinError, mask_block
 from services.topics import AGENT_BASE, agent_name, node_of, server_name, server_party
@@ -76,6 +76,12 @@ TRIPLE_CHUNK_COUNT = 30  # two arrays each, within the codec's 64 arrays a messa
 LIVE_VIEW_GRACE_S = 20.0
 #: Round deadline of setup programs (servers finish loading seconds apart).
 SETUP_ROUND_TIMEOUT_S = 60.0
+#: How long a server waiting for the model waits while fewer than 2t + 1 servers are up
+#: (the least the gains can be computed by) before it gives up.
+SETUP_LOST_S = 20.0
+#: How long a server lets the live view settle before it computes the gains again without
+#: the servers that went down during an attempt (crashes are seen a few ms apart).
+LIVE_SETTLE_S = 1.0
 #: How long a round of a zero-mask deal waits for every live server. A block is dealt a
 #: block (6.4 s) before it is used, and its three rounds wait for every server, which on a
 #: busy machine start the deal up to several steps apart (with the step deadline of 0.5 s,
@@ -176,6 +182,10 @@ class Server:
         self.model_ready = asyncio.Event()
         self.public_gain = public_gain(cfg) if cfg.protocol.privacy == "state" else None
         self.gain_share: DoubleDouble | None = None
+        #: The servers the gains were computed by, when too few (2t + 1) for the re-sharings
+        #: to be checked: such gains are never handed on to a restarted server, so outputs
+        #: made from them never gain the redundancy that would let agents fly them.
+        self.unchecked_by: frozenset[int] | None = None
         self.mask_deals: dict[int, asyncio.Future[DoubleDouble]] = {}
         self.failed_mask_blocks: set[int] = set()
         # Rejoining (services.rejoin): blocks before this one were dealt without this server.
@@ -225,17 +235,21 @@ class Server:
         node.transport.declare(topics.rounds(node.name), block=True)
         poller = asyncio.create_task(self.poll_forever())
         worker = asyncio.create_task(self.serve_steps())
+        setup = asyncio.create_task(self.setup())
+        stopped = asyncio.create_task(node.stopping.wait())
         try:
-            await self.setup()
-            self.serving = True
-            node.mark_setup_done()
-            self.setup_rounds = self.rounds
-            node.transport.declare_token(node.token("ready"))
-            node.log("ready", privacy=self.cfg.protocol.privacy)
-            await node.stopping.wait()
+            await asyncio.wait({setup, stopped}, return_when=asyncio.FIRST_COMPLETED)
+            if setup.done():
+                setup.result()  # raises what the setup raised
+                self.serving = True
+                node.mark_setup_done()
+                self.setup_rounds = self.rounds
+                node.transport.declare_token(node.token("ready"))
+                node.log("ready", privacy=self.cfg.protocol.privacy)
+                await stopped
         finally:
-            poller.cancel()
-            worker.cancel()
+            for task in (poller, worker, setup, stopped):
+                task.cancel()
             if self.recorded is not None:
                 write_inputs(self.cfg.files.out_dir / "nodes", node.name, self.recorded)
             node.write_result(
@@ -245,6 +259,9 @@ class Server:
                     "setup_rounds": self.setup_rounds,
                     "wrong_servers": sorted(self.liars()),
                     "rejoined": self.rejoined,
+                    "gains_unchecked_by": None
+                    if self.unchecked_by is None
+                    else sorted(self.unchecked_by),
                 }
             )
             node.log("stopped", steps=self.steps_served)
@@ -256,6 +273,12 @@ class Server:
 
         A server that finds t + 1 other servers already ready when it starts, or while it
         waits for the model, is rejoining: the agents sent the model long ago.
+
+        Raises
+        ------
+        StartupError
+            If fewer than 2t + 1 servers (the fewest the gains can be computed by) are up
+            for :data:`SETUP_LOST_S` while it waits for the model.
         """
         if self.cfg.protocol.privacy == "state":
             self.declare_live()  # no long-lived secret: a restarted server just serves
@@ -264,11 +287,19 @@ class Server:
             await self.rejoin()
             return
         self.declare_live()
+        lost_since: float | None = None
         while not self.model_ready.is_set():
             if self.others_ready():
                 self.node.log("late_start", ready=len(self.ready_servers))
                 await self.rejoin()
                 return
+            now = time.monotonic()
+            if len(self.live_servers) >= self.fewest:
+                lost_since = None
+            elif lost_since is None:
+                lost_since = now
+            elif now - lost_since >= SETUP_LOST_S:
+                raise self.too_few_up(f"for {SETUP_LOST_S:.0f} s")
             await asyncio.sleep(0.05)
         self.node.log("model_received")
         # Canonical dealer and combiner sets come from the live view; start from a full
@@ -284,9 +315,23 @@ class Server:
         try:
             await self.ensure_masks(0, setup=True)
         except SwarmshareError as error:
-            if not self.byzantine:
-                raise
-            self.node.log("byzantine_without_masks", error=str(error))  # it serves anyway
+            # as during the mission: the block's steps go without outputs, the next block is
+            # dealt afresh (a Byzantine test server serves anyway)
+            self.node.log("masks_failed", block=0, error=str(error))
+            self.failed_mask_blocks.add(0)
+
+    @property
+    def fewest(self) -> int:
+        """The fewest servers the gains can be computed by and answers decoded from."""
+        return 2 * self.cfg.protocol.threshold + 1
+
+    def too_few_up(self, how_long: str) -> StartupError:
+        """The error of a setup that fewer than :attr:`fewest` servers are up for."""
+        down = [server_name(j) for j in range(self.n) if j not in self.live_servers]
+        return StartupError(
+            f"{self.fewest} of {self.n} servers are needed and {len(self.live_servers)} "
+            f"have been up {how_long}: {', '.join(down)} are down"
+        )
 
     # -- rejoining -----------------------------------------------------------------------
 
@@ -419,6 +464,11 @@ class Server:
         if item == "gain":
             if self.cfg.protocol.riccati != "cached" or self.gain_share is None:
                 return "no long-lived gain share (riccati is not 'cached')"
+            if self.unchecked_by is not None:
+                return (
+                    f"the gains were computed by only {len(self.unchecked_by)} servers "
+                    f"{sorted(self.unchecked_by)}, without redundancy to check them"
+                )
             return self.gain_share
         block = mask_block(item)
         deal = None if block is None else self.mask_deals.get(block)
@@ -553,6 +603,10 @@ class Server:
         liveliness change noticed at slightly different moments cannot split the servers.
         """
         self.ctx.live = frozenset(self.live_servers) - self.liars()
+        available = self.ctx.available()
+        self.unchecked_by = available if len(available) <= self.fewest else None
+        if self.unchecked_by is not None:
+            self.node.log("gains_unchecked", servers=sorted(available))
         model = self.joint_model()
         if self.cfg.protocol.mult == "beaver":
             batch = self.triple_batches.pop(step, None)
@@ -583,17 +637,23 @@ class Server:
 
     async def setup_gains(self) -> DoubleDouble:
         """The cached gains, computed again without any server caught re-sharing a wrong
-        value (every server catches the same lie, so they all compute again without it); at
-        most t + 1 attempts.
+        value (every server catches the same lie, so they all compute again without it) or
+        without the servers that went down during an attempt (after :data:`LIVE_SETTLE_S`,
+        for every server to see the same ones gone). An attempt needs 2t + 1 servers: at
+        most n - t attempts.
 
         Raises
         ------
         SwarmshareError
-            If an attempt failed without naming anybody new, or the last one failed.
+            If an attempt failed without naming anybody new or losing a server, or the
+            last one failed.
         """
-        attempts = self.cfg.protocol.threshold + 1
+        t = self.cfg.protocol.threshold
+        attempts = self.n - t
         for attempt in range(attempts):
             caught = self.liars()
+            if len(self.live_servers - caught) < self.fewest:
+                raise self.too_few_up("since the last attempt")
             try:
                 return await self.compute_gains(attempt, setup=True)
             except SwarmshareError as error:
@@ -604,9 +664,15 @@ class Server:
                     zeros = np.zeros(self.item_shape("gain"))
                     return zeros, zeros.copy()
                 named = self.liars() - caught
-                if not named or attempt == attempts - 1:
+                down = self.ctx.available() - self.live_servers
+                lost = isinstance(error, QuorumLost) and bool(down)
+                if attempt == attempts - 1 or not (named or lost):
                     raise
-                self.node.log("gains_again", named=sorted(named), error=str(error))
+                self.node.log(
+                    "gains_again", named=sorted(named), down=sorted(down), error=str(error)
+                )
+                if down:
+                    await asyncio.sleep(LIVE_SETTLE_S)
         raise AssertionError("unreachable")
 
     def byzantine_mask(self) -> DoubleDouble:

@@ -417,3 +417,34 @@ def undecodable(out: Path, agents: int = AGENTS) -> dict[str, int]:
             if e.get("event") == "undecodable":
                 reasons[str(e.get("error"))] += 1
     return dict(reasons)
+
+
+def start_node(argv: list[str], log: Path) -> subprocess.Popen[bytes]:
+    """Start a node's command line (a killed node's own, to restart it) from the repository."""
+    with open(log, "wb") as f:
+        return subprocess.Popen(
+            argv, cwd=REPO, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL
+        )
+
+
+def stop_node(proc: subprocess.Popen[bytes] | None) -> int | None:
+    """SIGINT a node we started, as the launcher does; its exit code."""
+    if proc is None:
+        return None
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
+def kill_node(pid: int) -> list[str]:
+    """SIGKILL ``pid`` after reading its command line; wait until it is gone."""
+    argv = cmdline(pid)
+    assert argv is not None, f"process {pid} is gone already"
+    os.kill(pid, signal.SIGKILL)
+    wait_until(lambda: cmdline(pid) != argv, 10, f"process {pid} to die")
+    return argv

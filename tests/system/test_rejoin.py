@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
-import signal
 import socket
 import subprocess
 import time
@@ -24,16 +22,17 @@ import pytest
 from tests.system.helpers import (
     AGENTS,
     DT_S,
-    REPO,
     SCENARIO,
     SERVERS,
     agent_steps,
-    cmdline,
     event,
+    kill_node,
     launch,
     log_events,
     node_pid,
     read_json,
+    start_node,
+    stop_node,
     swarmshare,
     tracebacks,
     wait_until,
@@ -58,37 +57,6 @@ MASK_BLOCK = 64
 SECURE_SHORTFALL_MAX = 0.1
 
 
-def _start(argv: list[str], log: Path) -> subprocess.Popen[bytes]:
-    """Start a node's command line (a killed node's own, to restart it) from the repository."""
-    with open(log, "wb") as f:
-        return subprocess.Popen(
-            argv, cwd=REPO, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL
-        )
-
-
-def _stop(proc: subprocess.Popen[bytes] | None) -> int | None:
-    """SIGINT a node we started, as the launcher does; its exit code."""
-    if proc is None:
-        return None
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode
-
-
-def _kill(pid: int) -> list[str]:
-    """SIGKILL ``pid`` after reading its command line; wait until it is gone."""
-    argv = cmdline(pid)
-    assert argv is not None, f"process {pid} is gone already"
-    os.kill(pid, signal.SIGKILL)
-    wait_until(lambda: cmdline(pid) != argv, 10, f"process {pid} to die")
-    return argv
-
-
 def _fly_and_restart_a_server(out: Path, *flags: str, duration_s: float) -> dict[str, Any]:
     """Launch a wall-clock mission, kill -9 server VICTIM at KILL_AT_S, start it again;
     what happened, for the assertions."""
@@ -99,13 +67,13 @@ def _fly_and_restart_a_server(out: Path, *flags: str, duration_s: float) -> dict
         t0 = float(run.wait_for_event("agent-0", "start", timeout=300)["t0"])
         kill_at = t0 + KILL_AT_S / SPEED
         wait_until(lambda: time.time() > kill_at, 60, "the mission to be under way")
-        argv = _kill(node_pid(out, "server", VICTIM))
+        argv = kill_node(node_pid(out, "server", VICTIM))
         killed_at = time.time()
-        restarted = _start(argv, log)
+        restarted = start_node(argv, log)
         returncode = run.wait()
         stderr = run.stderr_tail()
     finally:
-        code = _stop(restarted)
+        code = stop_node(restarted)
         run.stop()
     events = {e["event"]: e for e in reversed(log_events(log))}  # first of each kind
     return {
@@ -258,27 +226,29 @@ def test_killed_agent_resumes_at_the_current_step(tmp_path: Path) -> None:
     procs: dict[str, subprocess.Popen[bytes]] = {}
     victim = f"agent-{AGENT_VICTIM}"
     try:
-        procs["router"] = _start(swarmshare("router", "--listen", endpoint), logs / "router.log")
+        procs["router"] = start_node(
+            swarmshare("router", "--listen", endpoint), logs / "router.log"
+        )
         host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
         wait_until(lambda: _listening(host, int(port)), 30, "the router to listen")
         for role, count in (("server", servers), ("agent", AGENTS)):
             for k in range(count):
                 name = f"{role}-{k}"
                 argv = swarmshare(role, "--id", str(k), "--config", config)
-                procs[name] = _start(argv, logs / f"{name}.log")
+                procs[name] = start_node(argv, logs / f"{name}.log")
         t0 = float(wait_until(lambda: event(logs / "agent-0.log", "start"), 120, "the start")["t0"])
         kill_at = t0 + KILL_AT_S / SPEED
         wait_until(lambda: time.time() > kill_at, 60, "the mission to be under way")
-        argv = _kill(procs[victim].pid)
+        argv = kill_node(procs[victim].pid)
         killed_step = int((time.time() - t0) * SPEED / DT_S)
-        procs[victim] = _start(argv, logs / f"{victim}.restart.log")
+        procs[victim] = start_node(argv, logs / f"{victim}.restart.log")
         agents = [procs[f"agent-{i}"] for i in range(AGENTS)]
         for proc in agents:
             proc.wait(timeout=duration_s / SPEED + 120)
         codes = {f"agent-{i}": p.returncode for i, p in enumerate(agents)}
     finally:
         for proc in procs.values():
-            _stop(proc)
+            stop_node(proc)
     assert codes == dict.fromkeys(codes, 0), codes
     assert tracebacks(out) == []
     rejoin = event(logs / f"{victim}.restart.log", "rejoin")

@@ -1,0 +1,131 @@
+"""Servers that crash during the setup (model privacy, 13 servers, t = 4: the gains are
+computed on shares before anything flies).
+
+Each server is killed with SIGKILL while the gain computation runs, the hardest moment: its
+rounds are in flight. Up to 3 lost, the others compute the gains again without them and the
+mission flies secure; with 4 lost the 2t + 1 = 9 left finish the setup, but no answer has
+redundancy left to check it, so no agent flies one (and the gains, computed unchecked, are
+never handed to a restarted server); with 5 lost nobody can answer, and every node says so
+and exits within 30 s.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.system.helpers import (
+    AGENTS,
+    event,
+    kill_node,
+    launch,
+    log_events,
+    node_pid,
+    start_node,
+    stop_node,
+    tracebacks,
+    wait_until,
+)
+
+pytestmark = [pytest.mark.system, pytest.mark.timeout(400)]
+
+SERVERS = 13
+#: Into the gain computation (it takes about 10 s here) when the servers are killed.
+INTO_GAINS_S = 2.0
+
+
+def _kill_during_gains(out: Path, killed: int, *flags: str) -> tuple[Any, list[list[str]]]:
+    """Launch a model-privacy mission; SIGKILL the ``killed`` highest servers while the
+    gains are computed; the launch and the killed servers' command lines."""
+    run = launch(
+        out, "--privacy", "model", "--mult", "reshare", "--speed", "max",
+        "--set", "mission.failure_window_s=[]", *flags,
+    )  # fmt: skip
+    run.wait_for_event("server-0", "model_received")
+    time.sleep(INTO_GAINS_S)
+    argvs = [kill_node(node_pid(out, "server", SERVERS - 1 - k)) for k in range(killed)]
+    return run, argvs
+
+
+def _survivors(killed: int) -> list[str]:
+    return [f"server-{j}" for j in range(SERVERS - killed)]
+
+
+def _metrics(out: Path) -> dict[str, Any]:
+    metrics: dict[str, Any] = json.loads((out / "metrics.json").read_text())
+    return metrics
+
+
+def test_three_servers_crashing_in_the_setup_leave_a_secure_mission(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    run, _ = _kill_during_gains(out, 3, "--duration", "3")
+    try:
+        assert run.wait() == 0, run.stderr_tail()
+    finally:
+        run.stop()
+    m = _metrics(out)
+    assert m["secure_steps"] == m["steps"] * AGENTS, m["fallback_reasons"]
+    assert m["control_nmse"] <= 1e-12
+    assert m["collisions"] == 0
+    for name in _survivors(3):
+        again = event(out / "logs" / f"{name}.log", "gains_again")
+        assert again is not None and {10, 11, 12} >= set(again["down"]) != set(), (name, again)
+        assert event(out / "logs" / f"{name}.log", "gains_unchecked") is None
+    assert not tracebacks(out / "logs")
+
+
+def test_four_servers_crashing_leave_2t_plus_1_that_finish_but_fly_nothing_unchecked(
+    tmp_path: Path,
+) -> None:
+    """The 9 left complete the setup; every agent-step flies the local fallback and says
+    why; a killed server started again is refused the unchecked gains and says why."""
+    out = tmp_path / "run"
+    run, argvs = _kill_during_gains(out, 4, "--duration", "20")
+    restarted = None
+    try:
+        wait_until(lambda: (out / "nodes" / "agent-0.steps.jsonl").exists(), 120, "flying")
+        log = out / "logs" / "server-12.again.log"
+        restarted = start_node(argvs[0], log)
+        assert restarted.wait(timeout=120) != 0
+        assert run.wait() == 0, run.stderr_tail()
+    finally:
+        stop_node(restarted)
+        run.stop()
+    m = _metrics(out)
+    steps = m["steps"] * AGENTS
+    assert m["secure_steps"] == 0
+    assert m["fallback_reasons"] == {"no redundancy to check the shares": steps}
+    assert m["collisions"] == 0
+    for name in _survivors(4):
+        unchecked = event(out / "logs" / f"{name}.log", "gains_unchecked")
+        assert unchecked is not None and unchecked["servers"] == list(range(9)), name
+        refusals = [
+            e for e in log_events(out / "logs" / f"{name}.log") if e["event"] == "recovery_refused"
+        ]
+        assert all("without redundancy" in e["reason"] for e in refusals), refusals
+    last = log.read_text().strip().splitlines()[-1]
+    assert last.startswith("swarmshare server: no helper set gave ['gain']"), last
+    assert "computed by only 9 servers" in last and "without redundancy" in last, last
+
+
+def test_five_servers_crashing_stop_every_node_within_30_s(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    run, _ = _kill_during_gains(out, 5, "--duration", "3")
+    killed_at = time.monotonic()
+    try:
+        assert run.wait(timeout=60) != 0
+        took = time.monotonic() - killed_at
+    finally:
+        run.stop()
+    assert took <= 30.0, f"the run took {took:.0f} s to fail"
+    down = ", ".join(f"server-{j}" for j in range(8, 13))
+    for name in [*_survivors(5), *(f"agent-{i}" for i in range(AGENTS))]:
+        last = (out / "logs" / f"{name}.log").read_text().strip().splitlines()[-1]
+        # one line that names what is missing (a server may also have seen another give up)
+        assert last.startswith(f"swarmshare {name.split('-')[0]}: "), (name, last)
+        assert "servers are needed" in last or "quorum lost" in last, (name, last)
+        assert down in last or "down [8, 9, 10, 11, 12]" in last, (name, last)
