@@ -555,8 +555,10 @@ def load_node_keys(keys_dir: Path, node: str) -> NodeKeys:
     ------
     ConfigError
         Keyed ``files.keys_dir`` if there is no key file for the node; keyed by the file's
-        path if it is not a regular file, group or others can access it, it cannot be read,
-        or it is corrupt or holds another node's keys.
+        path if it is not a regular file, group or others can access it, someone other than
+        this user or root owns it, it cannot be read, or it is corrupt or holds another
+        node's keys; keyed by the folder if group or others can write it or someone other
+        than this user or root owns it.
     """
     path = key_path(keys_dir, node)
     data = _read_checked(path, what=f"key file for {node}", private=True)
@@ -583,7 +585,9 @@ def load_roster(keys_dir: Path) -> Roster:
     ------
     ConfigError
         Keyed ``files.keys_dir`` if there is no roster; keyed by the file's path if it is not a
-        regular file, group or others can write it, it cannot be read, or it is corrupt.
+        regular file, group or others can write it, someone other than this user or root
+        owns it, it cannot be read, or it is corrupt; keyed by the folder as for
+        :func:`load_node_keys`.
     """
     path = roster_path(keys_dir)
     data = _read_checked(path, what="roster", private=False)
@@ -623,6 +627,7 @@ def _read_checked(path: Path, *, what: str, private: bool) -> bytes:
     try:
         with path.open("rb") as f:
             _check_mode(path, os.fstat(f.fileno()), private=private)
+            _check_folder(path.parent)
             data = f.read(_MAX_FILE_BYTES + 1)
     except FileNotFoundError:
         raise ConfigError(_KEYS_DIR, f"no {what} at {path}; run 'swarmshare keygen'") from None
@@ -633,9 +638,34 @@ def _read_checked(path: Path, *, what: str, private: bool) -> bytes:
     return data
 
 
+def _check_owner(path: Path, st: os.stat_result, what: str) -> None:
+    """Keys are trusted only from files and folders this user (or root) owns: their owner
+    could replace them."""
+    me = os.geteuid()
+    if st.st_uid not in (me, 0):
+        raise ConfigError(
+            str(path),
+            f"{what} is owned by uid {st.st_uid}, not by this user (uid {me}) or root: its "
+            f"owner could replace the keys; run 'chown {me} {path}'",
+        )
+
+
+def _check_folder(folder: Path) -> None:
+    st = os.stat(folder)
+    _check_owner(folder, st, "the keys folder")
+    mode = stat.S_IMODE(st.st_mode)
+    if mode & 0o022:
+        raise ConfigError(
+            str(folder),
+            f"permissions {mode:04o} are too open: group or others could replace the keys "
+            f"in this folder; run 'chmod go-w {folder}'",
+        )
+
+
 def _check_mode(path: Path, st: os.stat_result, *, private: bool) -> None:
     if not stat.S_ISREG(st.st_mode):
         raise ConfigError(str(path), "not a regular file")
+    _check_owner(path, st, "the file")
     mode = stat.S_IMODE(st.st_mode)
     if private and mode & 0o077:
         raise ConfigError(

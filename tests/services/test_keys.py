@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import stat
 from pathlib import Path
@@ -158,6 +159,35 @@ def test_roster_writable_by_others(keys_dir: Path, bits: int) -> None:
         load_roster(keys_dir)
     assert exc.value.key == str(path)
     assert "too open" in exc.value.reason
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="giving a file away takes root")
+@pytest.mark.parametrize("which", ["key", "roster", "folder"])
+def test_keys_owned_by_another_user_are_refused(keys_dir: Path, which: str) -> None:
+    """Its owner could replace the keys (root runs the suite here: chown works)."""
+    path = {"key": key_path(keys_dir, "server-1"), "roster": roster_path(keys_dir)}.get(
+        which, keys_dir
+    )
+    os.chown(path, 4242, 4242)
+    with pytest.raises(ConfigError) as exc:
+        load_node_keys(keys_dir, "server-1") if which == "key" else load_roster(keys_dir)
+    assert exc.value.key == str(path)
+    assert "owned by uid 4242" in exc.value.reason and "chown" in exc.value.reason
+
+
+@pytest.mark.parametrize("bits", [0o720, 0o702, 0o777])
+def test_a_keys_folder_others_can_write_is_refused(keys_dir: Path, bits: int) -> None:
+    keys_dir.chmod(bits)
+    for load in (lambda: load_node_keys(keys_dir, "agent-0"), lambda: load_roster(keys_dir)):
+        with pytest.raises(ConfigError) as exc:
+            load()
+        assert exc.value.key == str(keys_dir)
+        assert f"permissions {bits:04o} are too open" in exc.value.reason
+
+
+def test_a_keys_folder_others_may_read_is_fine(keys_dir: Path) -> None:
+    keys_dir.chmod(0o755)
+    assert load_roster(keys_dir) and load_node_keys(keys_dir, "agent-0").node == "agent-0"
 
 
 @pytest.mark.parametrize(
