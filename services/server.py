@@ -79,6 +79,10 @@ SETUP_ROUND_TIMEOUT_S = 60.0
 #: How long a server waiting for the model waits while fewer than 2t + 1 servers are up
 #: (the least the gains can be computed by) before it gives up.
 SETUP_LOST_S = 20.0
+#: How many steps ahead of the team (:class:`StepWindow`) an agent's input may be; a server
+#: refuses later ones. Agents step together: real-time lag is a few steps, a restarted
+#: agent resumes at the team's step.
+STEP_WINDOW = 64
 #: How long a server lets the live view settle before it computes the gains again without
 #: the servers that went down during an attempt (crashes are seen a few ms apart).
 LIVE_SETTLE_S = 1.0
@@ -121,6 +125,28 @@ class AgentInputs:
             del self.shares[k]
         for k in [k for k in self.separation if k < step]:
             del self.separation[k]
+
+
+@dataclass
+class StepWindow:
+    """Which agents' input steps a server takes: none more than :data:`STEP_WINDOW` ahead of
+    the team's step, the lower median of the newest step each agent has sent (an agent that
+    runs ahead, or claims a step far ahead, moves it by nothing)."""
+
+    claimed: list[int]  # per agent, the newest step it sent, taken or not
+
+    @classmethod
+    def of(cls, agents: int) -> StepWindow:
+        return cls([-1] * agents)
+
+    @property
+    def team_step(self) -> int:
+        return sorted(self.claimed)[(len(self.claimed) - 1) // 2]
+
+    def admit(self, agent: int, step: int) -> bool:
+        """Note that ``agent`` sent ``step``; whether to take it."""
+        self.claimed[agent] = max(self.claimed[agent], step)
+        return step <= self.team_step + STEP_WINDOW
 
 
 @dataclass(frozen=True)
@@ -173,6 +199,7 @@ class Server:
             resend_after_s=ROUND_RESEND_S,
         )
         self.inputs = {i: AgentInputs() for i in range(self.agents)}
+        self.window = StepWindow.of(self.agents)
         self.predicted: dict[int, Prediction] = {}
         self.pending: dict[int, StepState] = {}
         self.done_step = -1
@@ -754,7 +781,6 @@ class Server:
         try:
             if got.envelope.kind == "input":
                 self.on_input(agent, got.envelope.step, got.payload)
-                self.latest_step = max(self.latest_step, got.envelope.step)
             elif got.envelope.kind == "control":
                 self.on_model(agent, got.payload)
             else:
@@ -764,12 +790,18 @@ class Server:
             self.node.log("invalid_input", sender=node_of(got.envelope.sender), error=str(error))
 
     def on_input(self, agent: int, step: int, payload: Payload) -> None:
-        """Buffer one agent's shares for ``step``; process the step when complete or due."""
+        """Buffer one agent's shares for ``step``; process the step when complete or due.
+        An input more than :data:`STEP_WINDOW` steps ahead of the team is refused (counted
+        ``far_step``): one agent cannot make the server skip the others' steps."""
         x, x_lo, separation = parse_input(self.cfg, self.separation, step, payload)
+        if not self.window.admit(agent, step):
+            self.node.counters["far_step"] += 1
+            return
+        held = self.inputs[agent]
+        self.latest_step = max(self.latest_step, step)
         if self.recorded is not None:
             sep = {f"sep_{k}": v for k, v in (separation or {}).items()}
             self.recorded.setdefault((agent, step), {"x": x, "x_lo": x_lo, **sep})
-        held = self.inputs[agent]
         if step in held.shares:
             self.node.counters["duplicate_input"] += 1
             return
