@@ -331,6 +331,11 @@ class TimingConfig:
         Once an agent holds enough output shares to decode its control and read the
         separation test with one share to spare, how much longer it waits for the rest (a
         slow server costs this, not the whole output wait, every step).
+    silence_s:
+        How long (>= 4) a server counts another as up without hearing from it (servers send
+        each other a sealed heartbeat 4 times in that time): a liveliness token alone does
+        not keep a crashed server in the live view (anyone on a plain-TCP router can copy a genuine
+        token and keep declaring it).
     """
 
     speed: float | None = 1.0
@@ -339,6 +344,7 @@ class TimingConfig:
     round_timeout_s: float = 0.5
     max_wait_s: float = 2.0
     straggler_wait_s: float = 0.01
+    silence_s: float = 20.0
 
 
 @dataclass(frozen=True)
@@ -954,6 +960,7 @@ def _timing(t: _Table, dt_s: float) -> TimingConfig:
         round_timeout_s=t.positive("round_timeout_s"),
         max_wait_s=t.positive("max_wait_s"),
         straggler_wait_s=_wait(t, "straggler_wait_s", dt_s, speed),
+        silence_s=t.number("silence_s", 4.0, None),
     )
 
 

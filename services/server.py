@@ -15,6 +15,7 @@ gets its shares of the gains and of the current zero masks back from them
 from __future__ import annotations
 
 import asyncio
+import math
 import os
 import time
 from collections.abc import Generator, Mapping, Sequence
@@ -79,6 +80,12 @@ SETUP_ROUND_TIMEOUT_S = 60.0
 #: How long a server waiting for the model waits while fewer than 2t + 1 servers are up
 #: (the least the gains can be computed by) before it gives up.
 SETUP_LOST_S = 20.0
+#: How many times within ``timing.silence_s`` a server tells the others it is up (each a
+#: message to every other server: at 1 per second they cost a 13-server real-time mission
+#: a third of its secure steps in two runs here, at 1 per 5 s nothing measurable).
+HEARTBEATS_PER_SILENCE = 4
+#: The tag of that message.
+HEARTBEAT = "heartbeat"
 #: How many steps ahead of the team (:class:`StepWindow`) an agent's input may be; a server
 #: refuses later ones. Agents step together: real-time lag is a few steps, a restarted
 #: agent resumes at the team's step.
@@ -232,7 +239,9 @@ class Server:
             holding=self.holding,
         )
         self.triple_batches: dict[int, asyncio.Task[list[Triple]]] = {}
-        self.live_servers: set[int] = {index}
+        self.live_servers: set[int] = {index}  # token declared and heard from lately
+        self.tokens: set[int] = {index}  # live token declared (signed; anyone may copy one)
+        self.heard: dict[int, float] = {}  # when each server last sent something genuine
         self.rounds = 0
         self.setup_rounds = 0
         # At speed "max" nothing is due at a wall-clock time: agents are paced by their
@@ -261,6 +270,7 @@ class Server:
         node.transport.declare(topics.outputs(node.name), block=False)
         node.transport.declare(topics.rounds(node.name), block=True)
         poller = asyncio.create_task(self.poll_forever())
+        beat = asyncio.create_task(self.heartbeat_forever())
         worker = asyncio.create_task(self.serve_steps())
         setup = asyncio.create_task(self.setup())
         stopped = asyncio.create_task(node.stopping.wait())
@@ -275,7 +285,7 @@ class Server:
                 node.log("ready", privacy=self.cfg.protocol.privacy)
                 await stopped
         finally:
-            for task in (poller, worker, setup, stopped):
+            for task in (poller, beat, worker, setup, stopped):
                 task.cancel()
             if self.recorded is not None:
                 write_inputs(self.cfg.files.out_dir / "nodes", node.name, self.recorded)
@@ -518,19 +528,55 @@ class Server:
         return self.byzantine and where in self.cfg.faults.byzantine_in
 
     def on_liveliness(self, key: str, alive: bool) -> None:
-        """Track which servers are up (signed tokens only); rounds stop waiting for the
-        dead."""
+        """Track which servers declare a live token (signed tokens only)."""
         parsed = self.node.read_token("live", key)
         party = None if parsed is None else server_party(parsed[0], self.n)
-        if party is None:
+        if party is None or party == self.j:
             return
-        node = server_name(party)
-        if alive:
-            self.live_servers.add(party)
-        else:
-            self.live_servers.discard(party)
-        self.emit(self.machine.set_live(self.live_servers))
-        self.node.log("liveliness", server=node, alive=alive, live=len(self.live_servers))
+        (self.tokens.add if alive else self.tokens.discard)(party)
+        self.refresh_live()
+
+    def refresh_live(self, *, prune: bool = False) -> None:
+        """The live view: servers with a live token heard from within ``timing.silence_s``.
+        A token alone counts for nothing: a copy of a genuine one (anyone on a plain-TCP
+        router can declare it) outlives its crashed server. Only with ``prune`` does
+        silence remove a server (the caller's loop is running on time, so what arrived has
+        been read); rounds stop waiting for the dead."""
+        now = time.monotonic()
+        silence = self.cfg.timing.silence_s
+        heard = {j for j in self.tokens if now - self.heard.get(j, -math.inf) <= silence}
+        live = heard | {self.j} if prune else heard | (self.live_servers & self.tokens)
+        if live == self.live_servers:
+            return
+        for j in sorted(self.live_servers - live):
+            if j in self.tokens:
+                self.node.counters["silent_with_token"] += 1
+                self.node.log("silent", server=server_name(j), seconds=silence)
+        changed = sorted(live ^ self.live_servers)
+        self.live_servers = live
+        self.emit(self.machine.set_live(live))
+        self.node.log("liveliness", changed=[server_name(j) for j in changed], live=len(live))
+
+    async def heartbeat_forever(self) -> None:
+        """Tell the other servers this one is up (a sealed, empty round message,
+        :data:`HEARTBEATS_PER_SILENCE` times per ``timing.silence_s``), and, once serving,
+        drop those not heard from. Not during the setup, whose long computations keep loops
+        busy for seconds (a server that drops a slow one alone would compute with other sets
+        than the rest); nor in a pass that comes late (this loop was busy: what arrived
+        meanwhile may not be read yet)."""
+        others = [server_name(k) for k in range(self.n) if k != self.j]
+        payloads = dict.fromkeys(others, Payload(meta={"tag": HEARTBEAT}))
+        topic = self.node.topics.rounds(self.node.name)
+        every = self.cfg.timing.silence_s / HEARTBEATS_PER_SILENCE
+        due = time.monotonic()
+        while True:
+            data = self.node.endpoint.seal("round", step=0, round=0, payloads=payloads)
+            self.node.send(topic, data)
+            due += every
+            await asyncio.sleep(max(0.0, due - time.monotonic()))
+            late = time.monotonic() - due > every / 2
+            self.refresh_live(prune=self.serving and not late)
+            due = max(due, time.monotonic())
 
     # -- round programs over Zenoh -----------------------------------------------------------
 
@@ -541,6 +587,11 @@ class Server:
         env, payload = got.envelope, got.payload
         if env.kind != "round" or env.sender >= AGENT_BASE:
             self.node.counters["unexpected"] += 1
+            return
+        self.heard[env.sender] = time.monotonic()
+        if env.sender not in self.live_servers and env.sender in self.tokens:
+            self.refresh_live()
+        if payload.meta.get("tag") == HEARTBEAT:
             return
         recovering = payload.meta.get("tag")
         if isinstance(recovering, str) and recovering in RECOVERY_TAGS:

@@ -23,9 +23,12 @@ import pytest
 
 from tests.system.helpers import (
     Eavesdropper,
+    agent_steps,
     free_port,
+    kill_node,
     launch,
     log_events,
+    node_pid,
     read_json,
     wait_until,
 )
@@ -198,3 +201,67 @@ def test_outsider_declaring_fake_tokens_for_every_node_changes_nothing(tmp_path:
         assert not events & {"rejoining", "late_start"}, (name, events)
         result = read_json(out / "nodes" / f"{name}.json")
         assert result is not None and result["faults"].get("rejected_fake_token", 0) > 0
+
+
+#: Steps of zero masks per deal (services.server.MASK_BLOCK): block b + 1 is dealt as
+#: block b begins, by the 2t + 1 lowest-numbered live servers.
+MASK_BLOCK = 64
+
+
+def test_a_copied_genuine_token_does_not_keep_a_crashed_server_live(tmp_path: Path) -> None:
+    """The outsider declares a copy of every genuine live token it sees (a signed token is
+    any key anyone on the router may declare again); server-0, a zero-mask dealer, is then
+    killed as the flight starts. Its token lives on, but it is silent: block 2's masks,
+    dealt at step 64, are likely dealt waiting for it and fail; within
+    ``timing.silence_s`` (8 s) the others drop it, and block 3's masks, dealt at step 128,
+    are dealt without it.
+    Holding a dead dealer in the live view would cost every step from block 2 on."""
+    out = tmp_path / "run"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    run = launch(
+        out, "--privacy", "model", "--mult", "reshare", "--speed", "1", "--duration", "30",
+        "--listen", endpoint, "--set", "mission.failure_window_s=[]",
+        "--set", "timing.silence_s=8.0",
+    )  # fmt: skip
+    outsider = Eavesdropper(endpoint)
+    # it watches tokens only: a client taking all traffic, slower than the router sends it,
+    # holds up every blocking publisher (a load of its own, not what this test is about)
+    outsider.subscriber.undeclare()
+    copies: dict[str, Any] = {}
+
+    def copy(sample: Any) -> None:
+        key = str(sample.key_expr)
+        if "/live/server-" in key and key not in copies:
+            copies[key] = outsider.session.liveliness().declare_token(key)
+
+    watcher = outsider.session.liveliness().declare_subscriber(
+        "swarmshare/paper/live/**", copy, history=True
+    )
+    try:
+        t0 = float(run.wait_for_event("agent-0", "start", timeout=300)["t0"])
+        assert any("/server-0/" in key for key in copies), sorted(copies)
+        wait_until(lambda: time.time() > t0, 60, "the flight to start")
+        kill_node(node_pid(out, "server", 0))
+        assert run.wait() == 0, run.stderr_tail()
+    finally:
+        watcher.undeclare()
+        for token in copies.values():
+            token.undeclare()
+        outsider.close()
+        run.stop()
+    for j in range(1, 13):
+        events = log_events(out / "logs" / f"server-{j}.log")
+        assert any(e["event"] == "silent" and e["server"] == "server-0" for e in events), j
+    records = [r for recs in agent_steps(out) for r in recs]
+
+    def secure(low: int, high: int) -> float:
+        chosen = [r for r in records if low <= r["step"] < high]
+        return sum(r["secure"] is not None for r in chosen) / len(chosen)
+
+    # Real time on a loaded 2-core machine misses deadlines in every block alike; with the
+    # dead dealer still in the live view, block 3 on would have no secure step at all.
+    before, after = secure(0, 2 * MASK_BLOCK), secure(3 * MASK_BLOCK, 10**9)
+    assert after >= 0.5 * before, (before, after)
+    m = read_json(out / "metrics.json")
+    assert m is not None and m["collisions"] == 0
+    assert m["faults"].get("silent_with_token", 0) >= 12
