@@ -25,11 +25,12 @@ static: $(STAMP)
 	$(BIN)/lint-imports
 
 # The everyday loop: static checks and every test that starts no process network, on every
-# core (about 2½ minutes on 2 cores).
+# core (about 6 minutes on 2 cores).
 check: static
 	$(BIN)/pytest -q -n auto -m "not system and not compose"
 
-# Everything: `check`, then the system tests one at a time (they time real missions).
+# Everything: `check`, then the system tests one at a time (they time real missions; about
+# 21 minutes more here).
 test: check
 	$(BIN)/pytest -q -m system
 
