@@ -265,3 +265,53 @@ def test_a_copied_genuine_token_does_not_keep_a_crashed_server_live(tmp_path: Pa
     m = read_json(out / "metrics.json")
     assert m is not None and m["collisions"] == 0
     assert m["faults"].get("silent_with_token", 0) >= 12
+
+
+FLOOD_S = 20.0
+FLOOD_BYTES = 4 << 20
+
+
+def test_an_outsider_flooding_4_mib_samples_on_every_key_leaves_memory_bounded(
+    tmp_path: Path,
+) -> None:
+    """For 20 s the outsider puts 4 MiB of random bytes, 20 times a second, round-robin on
+    every input, output and round key of the mission (about 1.5 GB): each node reads what
+    it can and drops the rest past its backlog bound, and nothing else changes."""
+    out = tmp_path / "run"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    run = launch(
+        out, "--privacy", "state", "--speed", "max", "--duration", "20", "--listen", endpoint,
+        "--set", "mission.failure_window_s=[]",
+    )  # fmt: skip
+    outsider = Eavesdropper(endpoint)
+    outsider.subscriber.undeclare()  # it only sends
+    prefix = "swarmshare/paper"
+    keys = [f"{prefix}/in/agent-{i}" for i in range(6)]
+    keys += [f"{prefix}/{kind}/server-{j}" for kind in ("out", "round") for j in range(13)]
+    publishers = [outsider.session.declare_publisher(key) for key in keys]
+    blob = random.Random(7).randbytes(FLOOD_BYTES)
+    sent = 0
+    try:
+        wait_until(lambda: (out / "nodes" / "agent-0.steps.jsonl").exists(), 120, "flying")
+        start = time.monotonic()
+        while time.monotonic() - start < FLOOD_S:
+            publishers[sent % len(publishers)].put(blob)
+            sent += 1
+            time.sleep(0.05)
+        assert run.wait() == 0, run.stderr_tail()
+    finally:
+        for publisher in publishers:
+            publisher.undeclare()
+        outsider.close()
+        run.stop()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["secure_steps"] >= 0.9 * m["steps"] * m["agents"]
+    assert m["collisions"] == 0
+    # the router may drop some under the load; what arrived was turned away
+    assert m["faults"].get("rejected_malformed", 0) >= 0.5 * sent, (sent, m["faults"])
+    for node in [f"server-{j}" for j in range(13)] + [f"agent-{i}" for i in range(6)]:
+        result = read_json(out / "nodes" / f"{node}.json")
+        assert result is not None, node
+        # ~270 MB (servers) and ~420 MB (agents) measured under this flood; a node that
+        # kept what it was sent (0.6-0.9 GB of it) would not stay under 1 GB
+        assert result["max_rss_mb"] < 1024, (node, result["max_rss_mb"])
