@@ -33,7 +33,7 @@ from protocol.separation import PairShares, Separation, quorum
 from protocol.sharing import share
 from protocol.wire import Payload, expect_array
 from services.config import Config
-from services.node import Node, StartupError, private_files
+from services.node import SETUP_LOST_S, Node, StartupError, private_files, too_few_servers
 from services.pilot import STATUSES, Answer, Decision, Pilot, record, status_of
 from services.topics import agent_name, server_name, server_party
 from services.vehicles import SimVehicle, Vehicle, make_vehicle, sim_vehicle
@@ -48,9 +48,6 @@ STARTUP_TIMEOUT_S = 600.0
 START_LEAD_S = 1.0
 #: How long agents wait for missing servers once a quorum is ready.
 STARTUP_GRACE_S = 15.0
-#: How long a starting agent waits while fewer servers are up than it needs answers from
-#: (they start with it; one that crashed and is restarted at once may still come back).
-SETUP_LOST_S = 20.0
 #: How often model shares are re-sent to servers that are up but not yet ready.
 MODEL_RESEND_S = 1.0
 #: How long a starting agent looks for a running mission (start tokens have history)
@@ -185,11 +182,7 @@ class Agent:
             elif lost_since is None:
                 lost_since = now
             elif now - lost_since >= SETUP_LOST_S and not announced:
-                down = [server_name(j) for j in range(n) if j not in self.live_servers]
-                raise StartupError(
-                    f"{needed} of {n} servers are needed and {len(self.live_servers)} have "
-                    f"been up for {SETUP_LOST_S:.0f} s: {', '.join(down)} are down"
-                )
+                raise too_few_servers(needed, n, self.live_servers, f"for {SETUP_LOST_S:.0f} s")
             probed = now - started >= REJOIN_PROBE_S  # a restarted agent sends no model
             if (
                 probed

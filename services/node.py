@@ -22,7 +22,7 @@ from protocol.faults import FaultInjector, node_rng
 from services.config import Config
 from services.keys import check_certificate, check_roster, load_node_keys, load_roster
 from services.messaging import CLOCK_SKEW_S, Endpoint, Received
-from services.topics import Topics
+from services.topics import Topics, server_name
 from services.transport import Transport
 
 #: What every file a node (or ``swarmshare run``) creates may grant beyond its owner: nothing.
@@ -32,6 +32,21 @@ PRIVATE_UMASK = 0o077
 
 class StartupError(SwarmshareError):
     """The mission could not start: nodes did not come up or get ready in time."""
+
+
+#: How long a starting node waits while fewer servers are up than the setup needs (they
+#: start with it; one that crashed and is restarted at once may still come back).
+SETUP_LOST_S = 20.0
+
+
+def too_few_servers(needed: int, n: int, up: set[int], how_long: str) -> StartupError:
+    """``needed of n servers are needed and 8 have been up <how_long>: server-8, ... are
+    down``."""
+    down = [server_name(j) for j in range(n) if j not in up]
+    return StartupError(
+        f"{needed} of {n} servers are needed and {len(up)} have been up {how_long}: "
+        f"{', '.join(down)} are down"
+    )
 
 
 def private_files() -> None:

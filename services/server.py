@@ -58,7 +58,7 @@ from protocol.simulation import gain_triple_shapes, zero_mask_scale
 from protocol.wire import Payload, expect_array, expect_meta
 from services.config import Config, formation_of
 from services.mission import fallback_of, plan_of, public_gain, separation_of, timeline_of
-from services.node import Node, StartupError, private_files
+from services.node import SETUP_LOST_S, Node, StartupError, private_files, too_few_servers
 from services.rejoin import TAGS as RECOVERY_TAGS
 from services.rejoin import Recovery, RecoveryFailed, RejoinError, mask_block
 from services.topics import AGENT_BASE, agent_name, node_of, server_name, server_party
@@ -77,9 +77,6 @@ TRIPLE_CHUNK_COUNT = 30  # two arrays each, within the codec's 64 arrays a messa
 LIVE_VIEW_GRACE_S = 20.0
 #: Round deadline of setup programs (servers finish loading seconds apart).
 SETUP_ROUND_TIMEOUT_S = 60.0
-#: How long a server waiting for the model waits while fewer than 2t + 1 servers are up
-#: (the least the gains can be computed by) before it gives up.
-SETUP_LOST_S = 20.0
 #: How many times within ``timing.silence_s`` a server tells the others it is up (each a
 #: message to every other server: at 1 per second they cost a 13-server real-time mission
 #: a third of its secure steps in two runs here, at 1 per 5 s nothing measurable).
@@ -364,11 +361,7 @@ class Server:
 
     def too_few_up(self, how_long: str) -> StartupError:
         """The error of a setup that fewer than :attr:`fewest` servers are up for."""
-        down = [server_name(j) for j in range(self.n) if j not in self.live_servers]
-        return StartupError(
-            f"{self.fewest} of {self.n} servers are needed and {len(self.live_servers)} "
-            f"have been up {how_long}: {', '.join(down)} are down"
-        )
+        return too_few_servers(self.fewest, self.n, self.live_servers, how_long)
 
     # -- rejoining -----------------------------------------------------------------------
 
