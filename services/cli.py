@@ -76,7 +76,12 @@ def _run(args: argparse.Namespace) -> int:
     cfg = load_config(args.scenario, _overrides(args))
     out = args.out or Path("runs") / cfg.mission.name
     result = launcher.run(
-        cfg, out, listen=args.listen, with_report=not args.no_report, live_port=args.live
+        cfg,
+        out,
+        listen=args.listen,
+        keys_dir=args.keys,
+        with_report=not args.no_report,
+        live_port=args.live,
     )
     _summary(result, out, with_report=not args.no_report)
     return 0
@@ -305,6 +310,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--listen",
         default=None,
         help="router endpoint other tools may join, e.g. tcp/127.0.0.1:7447",
+    )
+    run.add_argument(
+        "--keys",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="fly with the node keys swarmshare keygen wrote to DIR (default: new ones)",
     )
     run.add_argument(
         "--live",

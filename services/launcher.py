@@ -27,7 +27,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from protocol.errors import ConfigError, SwarmshareError
 from services import metrics, report, view
 from services.config import Config, check_endpoint
-from services.keys import keygen
+from services.keys import keygen, provisioned
 from services.mission import check_fits, start_state
 from services.node import private_files
 from services.pilot import STATUSES, status_of
@@ -113,14 +113,19 @@ class Children:
             f.close()
 
 
-def prepare(cfg: Config, out: Path, listen: str | None) -> tuple[Config, str]:
-    """Keys, resolved config and ``run.json`` for a run in ``out``."""
-    for stale in ("nodes", "logs", "keys"):
+def prepare(
+    cfg: Config, out: Path, listen: str | None, keys_dir: Path | None = None
+) -> tuple[Config, str]:
+    """Keys (new ones in ``out/keys``, or those in ``keys_dir``: :func:`check_keys`),
+    resolved config and ``run.json`` for a run in ``out``."""
+    servers, agents = cfg.protocol.servers, cfg.mission.agents
+    for stale in ("nodes", "logs") if keys_dir else ("nodes", "logs", "keys"):
         shutil.rmtree(out / stale, ignore_errors=True)
     (out / "logs").mkdir(parents=True)
     endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
-    keys_dir = out / "keys"
-    keygen(keys_dir, servers=cfg.protocol.servers, agents=cfg.mission.agents)
+    if keys_dir is None:
+        keys_dir = out / "keys"
+        keygen(keys_dir, servers=servers, agents=agents)
     run_cfg = replace(
         cfg,
         network=replace(cfg.network, mode="client", connect=(endpoint,), listen=()),
@@ -130,6 +135,23 @@ def prepare(cfg: Config, out: Path, listen: str | None) -> tuple[Config, str]:
     )
     metrics.write_run_files(run_cfg, out, endpoint=endpoint, started_unix_s=time.time())
     return run_cfg, endpoint
+
+
+def check_keys(cfg: Config, keys_dir: Path) -> None:
+    """``--keys DIR`` holds every file ``swarmshare keygen`` writes for the mission's nodes.
+
+    Raises
+    ------
+    ConfigError
+        Keyed ``--keys``, if not.
+    """
+    servers, agents = cfg.protocol.servers, cfg.mission.agents
+    if not provisioned(keys_dir, servers=servers, agents=agents):
+        raise ConfigError(
+            "--keys",
+            f"{keys_dir} does not hold the keys of {servers} servers and {agents} agents "
+            "(write them with swarmshare keygen)",
+        )
 
 
 def check_vehicles(cfg: Config) -> None:
@@ -231,21 +253,25 @@ def run(
     out: Path,
     *,
     listen: str | None = None,
+    keys_dir: Path | None = None,
     console: Console | None = None,
     with_report: bool = True,
     live_port: int | None = None,
 ) -> dict[str, Any]:
     """Fly the mission with real processes, then write metrics, ``run.mcap`` (and the
     report, unless ``with_report`` is false); returns the metrics. With ``live_port``, a
-    Foxglove WebSocket server on that port of 127.0.0.1 shows the mission as it flies."""
+    Foxglove WebSocket server on that port of 127.0.0.1 shows the mission as it flies; with
+    ``keys_dir``, the nodes use the keys there rather than new ones."""
     console = console or Console(stderr=True)
     if listen is not None:
         check_endpoint("--listen", listen)
     check_vehicles(cfg)
     check_fits(cfg)
+    if keys_dir is not None:
+        check_keys(cfg, keys_dir)
     private_files()  # the children inherit it
     out.mkdir(parents=True, exist_ok=True)
-    run_cfg, endpoint = prepare(cfg, out, listen)
+    run_cfg, endpoint = prepare(cfg, out, listen, keys_dir)
     config_path = str((out / "run.toml").resolve())
     children = Children(out / "logs")
     previous = signal.signal(signal.SIGTERM, raise_terminated)

@@ -57,6 +57,22 @@ def test_a_bad_faults_file_exits_2_naming_the_key(
     assert not out.exists()  # rejected before anything was launched
 
 
+def test_keys_that_are_not_a_missions_exit_2_before_launching(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    scenario = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
+    keys, out = tmp_path / "keys", tmp_path / "run"
+    assert main(["keygen", "--out", str(keys), "--servers", "7", "--agents", "6"]) == 0
+    capsys.readouterr()
+    assert main(["run", "--scenario", str(scenario), "--out", str(out), "--keys", str(keys)]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line == (
+        f"swarmshare run: --keys: {keys} does not hold the keys of 13 servers and 6 agents "
+        "(write them with swarmshare keygen)"
+    )
+    assert not out.exists()
+
+
 def test_a_team_that_cannot_pass_the_obstacles_exits_2_before_launching(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
