@@ -439,8 +439,8 @@ class Channel:
     """Authenticated encryption between this node and one peer, for one mission.
 
     ChaCha20-Poly1305 (RFC 8439) under :func:`pairwise_key`, with the envelope header as
-    associated data: changing any of kind, mission, step, round, sender, recipient, seq or
-    timestamp makes :meth:`open` fail.
+    associated data: changing any of kind, mission, step, round, sender, recipient, their
+    sessions, seq or timestamp makes :meth:`open` fail.
 
     Nonces are never stored or sent; each is derived from the sending direction and the sequence
     number: ``direction byte || 3 zero bytes || seq (64-bit big-endian)``. The direction byte is

@@ -222,9 +222,6 @@ class ReplayError(RemoteError):
 
 
 class StaleMessage(ReplayError):
-    """A message is dated before its recipient started (less the clock skew allowed): sent
-    in an earlier run, under the same keys, and played back."""
-
-
-class FutureMessage(RemoteError):
-    """A message is dated further ahead of its recipient's clock than the skew allowed."""
+    """A message was sealed for a session its recipient is no longer in, or by a session its
+    sender has left: recorded before a restart (in this run or an earlier one, under the same
+    keys) and played back."""

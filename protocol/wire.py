@@ -42,7 +42,7 @@ from protocol.errors import (
     WrongType,
 )
 
-WIRE_VERSION: Final = 1
+WIRE_VERSION: Final = 2
 KINDS: Final = ("input", "round", "output", "control", "hello")
 BROADCAST: Final = -1
 """The ``recipient`` of a message addressed to every node."""
@@ -83,7 +83,9 @@ _HEADER_FIELDS: Final = (
     "step",
     "round",
     "sender",
+    "session",
     "recipient",
+    "recipient_session",
     "seq",
     "timestamp_ns",
 )
@@ -152,8 +154,14 @@ class Envelope:
         Control step and protocol round the message belongs to (>= 0).
     sender:
         Party id of the sender (>= 0).
+    session:
+        The sender's session: a number it picks when it starts, greater than any it used
+        before (>= 0).
     recipient:
         Party id of the recipient, or :data:`BROADCAST` (-1).
+    recipient_session:
+        The recipient's session as the sender knows it (0 in a broadcast envelope: each
+        recipient's is in its own header, :func:`envelope_headers`).
     seq:
         Per-sender strictly increasing sequence number (>= 0): AEAD nonce material and replay key.
     timestamp_ns:
@@ -167,7 +175,9 @@ class Envelope:
     step: int
     round: int
     sender: int
+    session: int
     recipient: int
+    recipient_session: int
     seq: int
     timestamp_ns: int
     body: bytes
@@ -495,7 +505,9 @@ def _envelope_from(values: Mapping[Any, Any], limits: Limits) -> Envelope:
         step=_check_int(values["step"], "step", lo=0),
         round=_check_int(values["round"], "round", lo=0),
         sender=_check_int(values["sender"], "sender", lo=0),
+        session=_check_int(values["session"], "session", lo=0),
         recipient=_check_int(values["recipient"], "recipient", lo=BROADCAST),
+        recipient_session=_check_int(values["recipient_session"], "recipient_session", lo=0),
         seq=_check_int(values["seq"], "seq", lo=0),
         timestamp_ns=_check_int(values["timestamp_ns"], "timestamp_ns", lo=0),
         body=_check_bytes(values["body"], "body"),
@@ -533,33 +545,35 @@ def envelope_header(env: Envelope, *, limits: Limits = DEFAULT_LIMITS) -> bytes:
     Returns
     -------
     bytes
-        A msgpack map ``{"v", "kind", "mission", "step", "round", "sender", "recipient",
-        "seq", "timestamp_ns"}`` in that order.
+        A msgpack map ``{"v", "kind", "mission", "step", "round", "sender", "session",
+        "recipient", "recipient_session", "seq", "timestamp_ns"}`` in that order.
 
     Raises
     ------
     EncodeError
         If a header field is invalid.
     """
-    return envelope_headers(env, (env.recipient,), limits=limits)[0]
+    return envelope_headers(env, ((env.recipient, env.recipient_session),), limits=limits)[0]
 
 
 def envelope_headers(
-    env: Envelope, recipients: Sequence[int], *, limits: Limits = DEFAULT_LIMITS
+    env: Envelope, recipients: Sequence[tuple[int, int]], *, limits: Limits = DEFAULT_LIMITS
 ) -> list[bytes]:
-    """:func:`envelope_header` of ``env`` addressed to each of ``recipients`` in turn (a
-    batch's per-recipient associated data; the other fields are validated once).
+    """:func:`envelope_header` of ``env`` addressed to each ``(recipient, recipient_session)``
+    of ``recipients`` in turn (a batch's per-recipient associated data; the other fields are
+    validated once).
 
     Raises
     ------
     EncodeError
-        If a header field or a recipient is invalid.
+        If a header field, a recipient or its session is invalid.
     """
     header = _header_map(_validated(env, limits))
     out = []
-    for recipient in recipients:
+    for recipient, session in recipients:
         try:
             header["recipient"] = _check_int(recipient, "recipient", lo=BROADCAST)
+            header["recipient_session"] = _check_int(session, "recipient_session", lo=0)
         except WireError as exc:
             raise _as_encode_error(exc) from exc
         out.append(_pack(header, limits))

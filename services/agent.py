@@ -33,6 +33,7 @@ from protocol.separation import PairShares, Separation, quorum
 from protocol.sharing import share
 from protocol.wire import Payload, expect_array
 from services.config import Config
+from services.messaging import Token
 from services.node import SETUP_LOST_S, Node, StartupError, private_files, too_few_servers
 from services.pilot import STATUSES, Answer, Decision, Pilot, record, status_of
 from services.topics import agent_name, server_name, server_party
@@ -73,11 +74,14 @@ class Agent:
         self.outputs: dict[int, dict[int, Answer]] = defaultdict(dict)
         self.step = 0  # the step being flown
         self.arrived = asyncio.Event()
-        self.live_servers: set[int] = set()
-        self.ready: dict[str, int] = {}
+        # Signed tokens by node: acted on only while current (their session confirmed).
+        self.live_tokens: dict[str, Token] = {}
+        self.ready_tokens: dict[str, Token] = {}
+        self.start_tokens: dict[str, Token] = {}
+        self.heard: dict[int, float] = {}  # when each server's last output arrived
+        self.flying_since = math.inf
         self.records: list[dict[str, Any]] = []
         self.model_payloads: dict[str, Payload] | None = None
-        self.mission_t0: float | None = None  # from another agent's start token
         self.rejoining = False
         self.steps_file: IO[str] | None = None
 
@@ -92,6 +96,7 @@ class Agent:
         node, topics = self.node, self.node.topics
         node.install_signal_handlers()
         node.transport.subscribe(topics.all("out"), self.on_output)
+        node.start_greeting()
         node.transport.watch_liveliness(f"{topics.prefix}/live/**", self.on_liveliness)
         node.transport.watch_liveliness(f"{topics.prefix}/ready/**", self.on_ready)
         node.transport.watch_liveliness(f"{topics.prefix}/start/**", self.on_start)
@@ -112,30 +117,72 @@ class Agent:
             node.close()
 
     def on_liveliness(self, key: str, alive: bool) -> None:
-        """Track which servers are up (signed tokens only)."""
-        parsed = self.node.read_token("live", key)
-        party = None if parsed is None else server_party(parsed[0], self.cfg.protocol.servers)
-        if party is not None:
-            (self.live_servers.add if alive else self.live_servers.discard)(party)
+        """A server's live token (it is up)."""
+        self._track(self.live_tokens, self.node.read_token("live", key), alive, servers=True)
 
     def on_ready(self, key: str, alive: bool) -> None:
-        """A node's ready token: signed by a roster member (anyone on the router can declare
-        a token), and of this mission's topology."""
-        parsed = self.node.read_token("ready", key)
-        if parsed is None or not alive:
-            return
-        n, agents = self.cfg.protocol.servers, self.cfg.mission.agents
-        if server_party(parsed[0], n) is not None or parsed[0] in {
-            agent_name(i) for i in range(agents)
-        }:
-            self.ready[parsed[0]] = parsed[1]
+        """A node's ready token (a server finished its setup; an agent waits to start)."""
+        token = self.node.read_token("ready", key)
+        self._track(self.ready_tokens, token, alive, servers=True, agents=True, keep=True)
 
     def on_start(self, key: str, alive: bool) -> None:
-        """Another agent's signed start token: the mission runs, its step 0 was at t0."""
-        parsed = self.node.read_token("start", key)
-        agents = {agent_name(i) for i in range(self.cfg.mission.agents)}
-        if parsed is not None and alive and parsed[0] in agents - {self.node.name}:
-            self.mission_t0 = parsed[1] / 1e3
+        """Another agent's start token: the mission runs, its step 0 was at t0."""
+        token = self.node.read_token("start", key)
+        self._track(self.start_tokens, token, alive, agents=True, keep=True)
+
+    def _track(
+        self,
+        tokens: dict[str, Token],
+        token: Token | None,
+        alive: bool,
+        *,
+        servers: bool = False,
+        agents: bool = False,
+        keep: bool = False,
+    ) -> None:
+        """Keep each node's newest genuine token of one kind, of this mission's servers
+        and/or agents (this one's own too); ``keep`` it after it goes (a ready node stays
+        ready)."""
+        if token is None:
+            return
+        is_server = server_party(token.node, self.cfg.protocol.servers) is not None
+        is_agent = token.node in {agent_name(i) for i in range(self.cfg.mission.agents)}
+        if not ((servers and is_server) or (agents and is_agent)):
+            return
+        held = tokens.get(token.node)
+        if alive and (held is None or held.session <= token.session):
+            tokens[token.node] = token
+        elif not alive and not keep and held == token:
+            del tokens[token.node]
+
+    def _current(self, tokens: dict[str, Token]) -> dict[str, int]:
+        """``node -> ms`` of the tokens whose node is up in the session that declared them
+        (a replayed or copied token of a node that is not is ignored), and this agent's."""
+        me = self.node.endpoint.session
+        return {
+            node: t.ms
+            for node, t in tokens.items()
+            if self.node.current(t) or (node == self.node.name and t.session == me)
+        }
+
+    @property
+    def live_servers(self) -> set[int]:
+        """Servers up now."""
+        n = self.cfg.protocol.servers
+        parties = (server_party(node, n) for node in self._current(self.live_tokens))
+        return {p for p in parties if p is not None}
+
+    @property
+    def ready(self) -> dict[str, int]:
+        """Nodes ready now: ``node -> ms`` of their ready announcement."""
+        return self._current(self.ready_tokens)
+
+    @property
+    def mission_t0(self) -> float | None:
+        """The running mission's start time from another agent's start token, if any."""
+        starts = self._current(self.start_tokens)
+        starts.pop(self.node.name, None)
+        return max(starts.values()) / 1e3 if starts else None
 
     async def join(self) -> float | None:
         """Wait for the servers, hand them the model if needed, agree on the start time.
@@ -339,6 +386,7 @@ class Agent:
             self.node.counters["late_output"] += 1  # the step is flown already
             if env.step <= self.step - self.cfg.control.plan_steps:
                 return  # and too old for its plan to cover the step being flown
+        self.heard[env.sender] = time.monotonic()
         slot = self.outputs[env.step]
         if env.sender in slot:
             self.node.counters["duplicate_output"] += 1
@@ -350,8 +398,16 @@ class Agent:
         """One server's output (validated: shapes, dtypes, finiteness)."""
         return parse_output(self.cfg, self.pilot.separation, payload)
 
+    def answering(self, now: float) -> set[int]:
+        """Live servers, less those that sent no output for ``timing.silence_s`` while this
+        agent flew: a copy of a crashed server's token outlives it, and would have every
+        step wait for it."""
+        silence = self.cfg.timing.silence_s
+        since = self.flying_since
+        return {j for j in self.live_servers if now - self.heard.get(j, since) <= silence}
+
     async def collect(self, step: int, deadline: float) -> None:
-        """Wait for the servers' answers to ``step``: until every live server answered, or
+        """Wait for the servers' answers to ``step``: until every :meth:`answering` one did, or
         (in real time) :attr:`enough` of those not caught lying did
         ``timing.straggler_wait_s`` ago, or the deadline passes."""
         speed = self.cfg.timing.speed
@@ -361,7 +417,7 @@ class Agent:
         while True:
             now = time.monotonic()
             have = self.outputs.get(step, {})
-            if have and len(have) >= max(len(self.live_servers), self.degree + 1):
+            if have and len(have) >= max(len(self.answering(now)), self.degree + 1):
                 return
             trusted = len(have.keys() - self.pilot.wrong_servers)
             if since is None and trusted >= self.enough:
@@ -380,6 +436,7 @@ class Agent:
         cfg, dt = self.cfg, self.cfg.mission.dt_s
         speed = cfg.timing.speed
         wall0 = time.time()
+        self.flying_since = time.monotonic()
         self.open_steps_file()
         for step in range(first, self.steps):
             if self.node.stopping.is_set():

@@ -11,16 +11,26 @@ Every way a received sample can be wrong is a :class:`~protocol.errors.RemoteErr
 :class:`Endpoint` counts it by kind and drops the sample.
 
 Freshness. The pairwise keys are the same in every run of a mission (they come from the
-nodes' static keys), so two things keep one run's ciphertexts out of another:
+nodes' static keys), so two things keep one run's ciphertexts out of another, whatever the
+clocks do:
 
 - *Nonces never repeat.* A sender's sequence numbers (the nonces) start at its clock in
   microseconds, and at least past every number it ever used: the endpoint keeps a high-water
   mark in a file, reserved :data:`SEQ_RESERVE` numbers ahead before any is used, so a clock
   that steps back across a restart (no RTC, an NTP step) cannot make it reuse one.
-- *Old messages are refused.* An envelope dated before its recipient started, less
-  :data:`CLOCK_SKEW_S`, is from an earlier run (``rejected_stale``); one dated further ahead
-  of the recipient's clock than that, from nowhere sensible (``rejected_future``). The date
-  is in the authenticated header.
+- *Sessions.* Each start of a node is a new session, numbered by its first sequence number
+  (so a later start has a greater one). A sender seals each ciphertext for the session it
+  knows its recipient to be in (learned from the recipient's signed tokens and messages), and
+  the recipient opens only those sealed for its current one (others: ``rejected_stale``): a
+  message recorded before the recipient started, in this run or any earlier one, can never be
+  opened again. Messages from a sender's earlier session, once a later one is known, are
+  refused too. Within a session the replay window refuses repeats.
+
+A node *confirms* a peer's session when it opens a message from it sealed for its own current
+one: the peer knew this session, so it is up now, not a recording. Tokens (``live``,
+``ready``, ``start``) are signed but can be copied and replayed by anyone on the router, so a
+node acts on one only once its session is confirmed (:meth:`Endpoint.current`); the nodes
+greet the peers they have not confirmed (:mod:`services.node`).
 """
 
 from __future__ import annotations
@@ -38,7 +48,6 @@ from protocol.crypto import Channel, NodeKeys, ReplayWindow, Roster, sign_token,
 from protocol.errors import (
     AuthenticationError,
     ConfigError,
-    FutureMessage,
     RemoteError,
     ReplayError,
     StaleMessage,
@@ -59,11 +68,21 @@ from protocol.wire import (
 from services.topics import decimal, node_of, party_of
 
 MAX_RECIPIENTS = 256
-#: How far apart the clocks of a mission's nodes may be (a token or an envelope dated further
-#: ahead is refused; an envelope dated this much before its recipient started, too).
+#: How far apart the clocks of a mission's nodes may be (a token dated further ahead is
+#: refused).
 CLOCK_SKEW_S = 120.0
 #: Sequence numbers reserved in the high-water file at a time (one write per this many sent).
 SEQ_RESERVE = 1 << 20
+
+
+@dataclass(frozen=True)
+class Token:
+    """A signed liveliness token: ``node`` announces ``kind`` at ``ms`` (Unix milliseconds)
+    in its session ``session``."""
+
+    node: str
+    ms: int
+    session: int
 
 
 @dataclass(frozen=True)
@@ -116,15 +135,20 @@ class Endpoint:
         self.mission = mission
         self.party = party_of(keys.node)
         self.clock = clock
-        self.started_ns = clock()
         self._channels: dict[str, Channel] = {}
         self._windows: dict[int, ReplayWindow] = {}
         self._seq_file = seq_file
-        self._seq = self.started_ns // 1000
+        self._seq = clock() // 1000
         self._reserved = 0
         if seq_file is not None:
             self._seq = max(self._seq, _read_high_water(seq_file))
             self._reserve()
+        #: This start's session: every sequence number it uses is greater.
+        self.session = self._seq
+        #: Each peer's newest session known (from signed tokens and opened messages).
+        self.sessions: dict[str, int] = {}
+        #: Each peer's session confirmed by a message sealed for this node's session.
+        self.confirmed: dict[str, int] = {}
         self.rejected: Counter[str] = Counter()
 
     def _reserve(self) -> None:
@@ -142,7 +166,9 @@ class Endpoint:
         return channel
 
     def seal(self, kind: str, *, step: int, round: int, payloads: Mapping[str, Payload]) -> bytes:
-        """One envelope carrying a ciphertext of each payload for its recipient node."""
+        """One envelope carrying a ciphertext of each payload for its recipient node, in the
+        session this node knows it to be in; a recipient whose session is not known yet
+        could open nothing, and is left out."""
         self._seq += 1
         if self._seq_file is not None and self._seq >= self._reserved:
             self._reserve()
@@ -152,17 +178,23 @@ class Endpoint:
             step=step,
             round=round,
             sender=self.party,
+            session=self.session,
             recipient=BROADCAST,
+            recipient_session=0,
             seq=self._seq,
             timestamp_ns=self.clock(),
             body=b"",
         )
-        recipients = [party_of(node) for node in payloads]
+        known = {node: p for node, p in payloads.items() if node in self.sessions}
+        recipients = [(party_of(node), self.sessions[node]) for node in known]
         headers = envelope_headers(base, recipients)
         body = {
-            recipient: self._channel(node).seal(header, encode_payload(payload), seq=self._seq)
-            for (node, payload), recipient, header in zip(
-                payloads.items(), recipients, headers, strict=True
+            recipient: [
+                session,
+                self._channel(node).seal(header, encode_payload(payload), seq=self._seq),
+            ]
+            for (node, payload), (recipient, session), header in zip(
+                known.items(), recipients, headers, strict=True
             )
         }
         return encode_envelope(replace(base, body=msgpack.packb(body)))
@@ -191,47 +223,78 @@ class Endpoint:
         sender = node_of(env.sender)
         if sender not in self.roster:
             raise AuthenticationError(f"sender {sender} is not in the roster")
-        skew_ns = int(CLOCK_SKEW_S * 1e9)
-        if env.timestamp_ns < self.started_ns - skew_ns:
-            raise StaleMessage(f"dated {env.timestamp_ns}, before this node started")
-        if env.timestamp_ns > self.clock() + skew_ns:
-            raise FutureMessage(f"dated {env.timestamp_ns}, ahead of this node's clock")
-        blob = _pick(env.body, self.party)
-        if blob is None:
+        entry = _pick(env.body, self.party)
+        if entry is None:
             return None
+        session, blob = entry
+        if session != self.session:
+            raise StaleMessage(f"sealed for session {session}, not this one ({self.session})")
+        known = self.sessions.get(sender, 0)
+        if env.session < known:
+            raise StaleMessage(f"from {sender}'s session {env.session}, before its {known}")
         window = self._windows.setdefault(env.sender, ReplayWindow())
-        header = envelope_headers(env, (self.party,))[0]
+        header = envelope_headers(env, ((self.party, self.session),))[0]
         plaintext = window.accept(
             env.seq, lambda: self._channel(sender).open(header, blob, seq=env.seq)
         )
-        return Received(env, decode_payload(plaintext))
+        received = Received(env, decode_payload(plaintext))
+        self.sessions[sender] = self.confirmed[sender] = env.session
+        return received
+
+    def learn(self, peer: str, session: int) -> bool:
+        """Note that ``peer`` is in ``session`` (it signed a token there); whether that is
+        newer than what was known."""
+        if peer == self.keys.node or session <= self.sessions.get(peer, 0):
+            return False
+        self.sessions[peer] = session
+        return True
+
+    def current(self, token: Token) -> bool:
+        """Whether ``token`` is from its node's newest session, and that session is
+        confirmed: the node is up now and declared it (a copy or a replay of an old one is
+        not)."""
+        newest = self.sessions.get(token.node)
+        return token.session == newest and self.confirmed.get(token.node) == newest
+
+    def unconfirmed(self) -> list[str]:
+        """Peers whose newest known session has not sealed a message for this one."""
+        return [
+            peer for peer, session in self.sessions.items() if self.confirmed.get(peer) != session
+        ]
 
     def token(self, prefix: str, kind: str, ms: int) -> str:
-        """This node's signed liveliness token ``<prefix>/<kind>/<node>/<ms>/<signature>``:
-        ``kind`` says what it announces (``live``, ``ready``, ``start``), ``ms`` when (Unix
-        milliseconds)."""
-        key = f"{prefix}/{kind}/{self.keys.node}/{ms}"
+        """This node's signed liveliness token
+        ``<prefix>/<kind>/<node>/<ms>/<session>/<signature>``: ``kind`` says what it
+        announces (``live``, ``ready``, ``start``), ``ms`` when (Unix milliseconds)."""
+        key = f"{prefix}/{kind}/{self.keys.node}/{ms}/{self.session}"
         return f"{key}/{sign_token(self.keys, key)}"
 
-    def read_token(self, prefix: str, kind: str, key: str) -> tuple[str, int] | None:
-        """``(node, ms)`` of a token of this ``kind`` signed by a roster member, or ``None``
-        (counted in :attr:`rejected` as ``fake_token``): a token anybody on the router can
-        declare, so one that does not verify never changes what a node does."""
+    def read_token(self, prefix: str, kind: str, key: str) -> Token | None:
+        """A token of this ``kind`` signed by a roster member, or ``None`` (counted in
+        :attr:`rejected` as ``fake_token``): a token anybody on the router can declare, so
+        one that does not verify never changes what a node does. Its session is learned
+        (:meth:`learn`); act on it only if :meth:`current`."""
         parts = key.split("/")
         head = prefix.split("/")
-        if len(parts) == len(head) + 4 and parts[: len(head)] == head and parts[len(head)] == kind:
-            node, ms, signature = parts[-3:]
-            when = decimal(ms)
+        if len(parts) == len(head) + 5 and parts[: len(head)] == head and parts[len(head)] == kind:
+            node, ms, session, signature = parts[-4:]
+            when, number = decimal(ms), decimal(session)
             pub = self.roster.get(node)
             signed = "/".join(parts[:-1])
-            if when is not None and pub is not None and token_signed(pub, signed, signature):
-                return node, when
+            if (
+                when is not None
+                and number is not None
+                and pub is not None
+                and token_signed(pub, signed, signature)
+            ):
+                self.learn(node, number)
+                return Token(node, when, number)
         self.rejected["fake_token"] += 1
         return None
 
 
-def _pick(body: bytes, party: int) -> bytes | None:
-    """This party's ciphertext from a batch body."""
+def _pick(body: bytes, party: int) -> tuple[int, bytes] | None:
+    """This party's ``(session, ciphertext)`` from a batch body."""
     try:
         batch = msgpack.unpackb(
             body, max_map_len=MAX_RECIPIENTS, max_bin_len=len(body), strict_map_key=False
@@ -241,10 +304,17 @@ def _pick(body: bytes, party: int) -> bytes | None:
         raise WrongType("body", f"not a batch: {exc}") from None
     if not isinstance(batch, dict):
         raise WrongType("body", "not a batch map")
-    blob = batch.get(party)
-    if blob is not None and not isinstance(blob, bytes):
-        raise WrongType(f"body.{party}", "ciphertext is not bytes")
-    return blob
+    entry = batch.get(party)
+    if entry is None:
+        return None
+    if not (
+        isinstance(entry, list)
+        and len(entry) == 2
+        and type(entry[0]) is int
+        and isinstance(entry[1], bytes)
+    ):
+        raise WrongType(f"body.{party}", "not a [session, ciphertext] pair")
+    return entry[0], entry[1]
 
 
 def _read_high_water(path: Path) -> int:
@@ -281,8 +351,6 @@ def _write_high_water(path: Path, mark: int) -> None:
 def _reason(error: RemoteError) -> str:
     if isinstance(error, StaleMessage):
         return "stale"
-    if isinstance(error, FutureMessage):
-        return "future"
     if isinstance(error, ReplayError):
         return "replayed"
     if isinstance(error, AuthenticationError):

@@ -14,14 +14,16 @@ import signal
 import sys
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from protocol.errors import SwarmshareError
 from protocol.faults import FaultInjector, node_rng
+from protocol.wire import Payload
 from services.config import Config
 from services.keys import check_certificate, check_roster, load_node_keys, load_roster
-from services.messaging import CLOCK_SKEW_S, Endpoint, Received
+from services.messaging import CLOCK_SKEW_S, Endpoint, Received, Token
 from services.topics import Topics, server_name
 from services.transport import Transport
 
@@ -37,6 +39,10 @@ class StartupError(SwarmshareError):
 #: How long a starting node waits while fewer servers are up than the setup needs (they
 #: start with it; one that crashed and is restarted at once may still come back).
 SETUP_LOST_S = 20.0
+
+
+#: How often a node greets the peers whose newest session it has not confirmed.
+GREET_EVERY_S = 1.0
 
 
 def too_few_servers(needed: int, n: int, up: set[int], how_long: str) -> StartupError:
@@ -81,6 +87,9 @@ class Node:
         seq_file = cfg.files.out_dir / "state" / f"{name}.seq"
         self.endpoint = Endpoint(keys, roster, cfg.mission.name, seq_file=seq_file)
         self.counters: Counter[str] = Counter()
+        self._greeter: asyncio.Task[None] | None = None
+        #: Called with the party id of each peer whose greeting arrived.
+        self.greeted: Callable[[int], None] = lambda party: None
         self.stopping = asyncio.Event()
         self.loop = asyncio.get_running_loop()
         faults = FaultInjector(
@@ -113,16 +122,60 @@ class Node:
         when = int(time.time() * 1e3) if ms is None else ms
         return self.endpoint.token(self.topics.prefix, kind, when)
 
-    def read_token(self, kind: str, key: str) -> tuple[str, int] | None:
-        """``(node, ms)`` of a genuine token of ``kind``, or ``None``: unsigned, signed by
-        nobody in the roster, or dated more than
-        :data:`~services.messaging.CLOCK_SKEW_S` ahead of this node's clock (counted:
-        ``rejected_fake_token``, ``rejected_future_token``)."""
+    def read_token(self, kind: str, key: str) -> Token | None:
+        """A genuine token of ``kind``, or ``None``: unsigned, signed by nobody in the
+        roster, or dated more than :data:`~services.messaging.CLOCK_SKEW_S` ahead of this
+        node's clock (counted: ``rejected_fake_token``, ``rejected_future_token``). A token
+        from a session not known before makes this node greet its node at once. Act on it
+        only while :meth:`current`."""
         got = self.endpoint.read_token(self.topics.prefix, kind, key)
-        if got is not None and got[1] > (time.time() + CLOCK_SKEW_S) * 1e3:
+        if got is not None and got.ms > (time.time() + CLOCK_SKEW_S) * 1e3:
             self.endpoint.rejected["future_token"] += 1
             return None
+        if got is not None and got.node != self.name and not self.current(got):
+            self.greet([got.node])
         return got
+
+    def current(self, token: Token) -> bool:
+        """Whether ``token``'s node is up in the session that declared it (see
+        :meth:`Endpoint.current <services.messaging.Endpoint.current>`)."""
+        return self.endpoint.current(token)
+
+    # -- greetings: how nodes confirm each other's sessions ---------------------------------
+
+    def start_greeting(self) -> None:
+        """Answer greetings, and greet unconfirmed peers every :data:`GREET_EVERY_S`.
+
+        A greeting is a sealed ``hello`` for the peer's newest known session; opening it
+        confirms the greeter's session, and a greeting that asks is answered, which confirms
+        the other way. Before any token is declared, so no peer greets this node unheard.
+        """
+        self.transport.subscribe(self.topics.all("hello"), self.on_hello)
+        self._greeter = self.loop.create_task(self._greet_forever())
+
+    async def _greet_forever(self) -> None:
+        while True:
+            await asyncio.sleep(GREET_EVERY_S)
+            self.greet(self.endpoint.unconfirmed())
+
+    def greet(self, peers: list[str], *, ask: bool = True) -> None:
+        """Send ``peers`` a greeting (asking for one back if ``ask``)."""
+        if not peers:
+            return
+        payloads = dict.fromkeys(peers, Payload(meta={"ask": ask}))
+        data = self.endpoint.seal("hello", step=0, round=0, payloads=payloads)
+        self.send(self.topics.hello(self.name), data)
+
+    def on_hello(self, key: str, data: bytes) -> None:
+        """A greeting: opening it confirmed its sender; answer one that asks."""
+        got = self.open(data)
+        if got is None:
+            return
+        self.greeted(got.envelope.sender)
+        if got.envelope.kind != "hello":
+            self.counters["unexpected"] += 1
+        elif got.payload.meta.get("ask") is True:
+            self.greet([got.sender], ask=False)
 
     def send(self, key: str, data: bytes) -> None:
         """Publish a sealed batch."""
@@ -159,5 +212,7 @@ class Node:
         return path
 
     def close(self) -> None:
-        """Close the Zenoh session."""
+        """Stop greeting; close the Zenoh session."""
+        if self._greeter is not None:
+            self._greeter.cancel()
         self.transport.close()

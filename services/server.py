@@ -57,6 +57,7 @@ from protocol.separation import CONTRIBUTION, PairShares, Separation, server_out
 from protocol.simulation import gain_triple_shapes, zero_mask_scale
 from protocol.wire import Payload, expect_array, expect_meta
 from services.config import Config, formation_of
+from services.messaging import Token
 from services.mission import fallback_of, plan_of, public_gain, separation_of, timeline_of
 from services.node import SETUP_LOST_S, Node, StartupError, private_files, too_few_servers
 from services.rejoin import TAGS as RECOVERY_TAGS
@@ -221,7 +222,7 @@ class Server:
         self.failed_mask_blocks: set[int] = set()
         # Rejoining (services.rejoin): blocks before this one were dealt without this server.
         self.first_dealt_block = 0
-        self.ready_servers: set[int] = set()  # other servers with a ready token
+        self.ready_tokens: dict[int, Token] = {}  # other servers' newest ready tokens
         self.latest_step = -1  # newest step of an accepted input
         self.live_declared = False
         self.serving = False  # setup done (or shares recovered): steps are served
@@ -237,7 +238,7 @@ class Server:
         )
         self.triple_batches: dict[int, asyncio.Task[list[Triple]]] = {}
         self.live_servers: set[int] = {index}  # token declared and heard from lately
-        self.tokens: set[int] = {index}  # live token declared (signed; anyone may copy one)
+        self.live_tokens: dict[int, Token] = {}  # other servers' newest live tokens
         self.heard: dict[int, float] = {}  # when each server last sent something genuine
         self.rounds = 0
         self.setup_rounds = 0
@@ -262,6 +263,8 @@ class Server:
         node.install_signal_handlers()
         node.transport.subscribe(topics.all("in"), self.on_agent_sample)
         node.transport.subscribe(topics.all("round"), self.on_round_sample)
+        node.greeted = self.on_heard
+        node.start_greeting()
         node.transport.watch_liveliness(f"{topics.prefix}/live/**", self.on_liveliness)
         node.transport.watch_liveliness(f"{topics.prefix}/ready/**", self.on_ready)
         node.transport.declare(topics.outputs(node.name), block=False)
@@ -458,12 +461,35 @@ class Server:
         return sorted((self.ready_servers & self.live_servers) - {self.j})
 
     def on_ready(self, key: str, alive: bool) -> None:
-        """Track which other servers announced themselves ready (signed tokens only)."""
-        parsed = self.node.read_token("ready", key)
-        party = None if parsed is None else server_party(parsed[0], self.n)
-        if party is None or party == self.j:
+        """Another server's ready token (it finished its setup)."""
+        self._track(self.ready_tokens, self.node.read_token("ready", key), alive)
+
+    def _track(self, tokens: dict[int, Token], token: Token | None, alive: bool) -> None:
+        """Keep each other server's newest genuine token of one kind while declared."""
+        party = None if token is None else server_party(token.node, self.n)
+        if token is None or party is None or party == self.j:
             return
-        (self.ready_servers.add if alive else self.ready_servers.discard)(party)
+        held = tokens.get(party)
+        if alive and (held is None or held.session <= token.session):
+            tokens[party] = token
+        elif not alive and held == token:
+            del tokens[party]
+
+    def _current(self, tokens: dict[int, Token]) -> set[int]:
+        """Servers whose token is from the session they are up in now (a replayed or copied
+        one of a server that is not counts for nothing)."""
+        return {party for party, token in tokens.items() if self.node.current(token)}
+
+    @property
+    def ready_servers(self) -> set[int]:
+        """Other servers that finished their setup and are up in that session."""
+        return self._current(self.ready_tokens)
+
+    @property
+    def tokens(self) -> set[int]:
+        """This server and the others declaring a live token in their current session (one
+        can still be a copy: :meth:`refresh_live`)."""
+        return self._current(self.live_tokens) | {self.j}
 
     def item_shape(self, item: str) -> tuple[int, ...]:
         """Public shape of a recoverable share: the plan gain (2N D, 4N (Np + D)) or a mask
@@ -521,13 +547,17 @@ class Server:
         return self.byzantine and where in self.cfg.faults.byzantine_in
 
     def on_liveliness(self, key: str, alive: bool) -> None:
-        """Track which servers declare a live token (signed tokens only)."""
-        parsed = self.node.read_token("live", key)
-        party = None if parsed is None else server_party(parsed[0], self.n)
-        if party is None or party == self.j:
-            return
-        (self.tokens.add if alive else self.tokens.discard)(party)
+        """Another server's live token."""
+        self._track(self.live_tokens, self.node.read_token("live", key), alive)
         self.refresh_live()
+
+    def on_heard(self, party: int) -> None:
+        """A genuine message from ``party`` (a round message or a greeting): it is up."""
+        if party >= AGENT_BASE:
+            return
+        self.heard[party] = time.monotonic()
+        if party not in self.live_servers and party in self.tokens:
+            self.refresh_live()
 
     def refresh_live(self, *, prune: bool = False) -> None:
         """The live view: servers with a live token heard from within ``timing.silence_s``.
@@ -537,12 +567,13 @@ class Server:
         been read); rounds stop waiting for the dead."""
         now = time.monotonic()
         silence = self.cfg.timing.silence_s
-        heard = {j for j in self.tokens if now - self.heard.get(j, -math.inf) <= silence}
-        live = heard | {self.j} if prune else heard | (self.live_servers & self.tokens)
+        tokens = self.tokens
+        heard = {j for j in tokens if now - self.heard.get(j, -math.inf) <= silence}
+        live = heard | {self.j} if prune else heard | (self.live_servers & tokens)
         if live == self.live_servers:
             return
         for j in sorted(self.live_servers - live):
-            if j in self.tokens:
+            if j in tokens:
                 self.node.counters["silent_with_token"] += 1
                 self.node.log("silent", server=server_name(j), seconds=silence)
         changed = sorted(live ^ self.live_servers)
@@ -552,11 +583,10 @@ class Server:
 
     async def heartbeat_forever(self) -> None:
         """Tell the other servers this one is up (a sealed, empty round message,
-        :data:`HEARTBEATS_PER_SILENCE` times per ``timing.silence_s``), and, once serving,
-        drop those not heard from. Not during the setup, whose long computations keep loops
-        busy for seconds (a server that drops a slow one alone would compute with other sets
-        than the rest); nor in a pass that comes late (this loop was busy: what arrived
-        meanwhile may not be read yet)."""
+        :data:`HEARTBEATS_PER_SILENCE` times per ``timing.silence_s``), and drop those not
+        heard from for that long, during the setup too (a copy of a crashed server's token
+        would hold its rounds until their deadline, attempt after attempt). Not in a pass
+        that comes late: this loop was busy, what arrived meanwhile may not be read yet."""
         others = [server_name(k) for k in range(self.n) if k != self.j]
         payloads = dict.fromkeys(others, Payload(meta={"tag": HEARTBEAT}))
         topic = self.node.topics.rounds(self.node.name)
@@ -568,7 +598,7 @@ class Server:
             due += every
             await asyncio.sleep(max(0.0, due - time.monotonic()))
             late = time.monotonic() - due > every / 2
-            self.refresh_live(prune=self.serving and not late)
+            self.refresh_live(prune=not late)
             due = max(due, time.monotonic())
 
     # -- round programs over Zenoh -----------------------------------------------------------
@@ -581,9 +611,7 @@ class Server:
         if env.kind != "round" or env.sender >= AGENT_BASE:
             self.node.counters["unexpected"] += 1
             return
-        self.heard[env.sender] = time.monotonic()
-        if env.sender not in self.live_servers and env.sender in self.tokens:
-            self.refresh_live()
+        self.on_heard(env.sender)
         if payload.meta.get("tag") == HEARTBEAT:
             return
         recovering = payload.meta.get("tag")

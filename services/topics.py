@@ -88,6 +88,10 @@ class Topics:
         """Server -> agents: control shares."""
         return f"{self.prefix}/out/{server}"
 
+    def hello(self, node: str) -> str:
+        """Node -> node: greetings that confirm each other's sessions."""
+        return f"{self.prefix}/hello/{node}"
+
     def status(self, node: str) -> str:
         """Public progress (step number and latency only; no secrets)."""
         return f"{self.prefix}/status/{node}"

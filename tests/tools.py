@@ -1,6 +1,7 @@
 """The system tools the suite runs, and what a test does when one is missing.
 
-A test that needs a program outside Python (``ip``, ``iptables``, ``docker-compose``) asks
+A test that needs a program outside Python (``ip``, ``iptables``, ``docker-compose``,
+``faketime``) asks
 :func:`require` for it. On a user's machine a missing tool skips that test, naming the tool and
 the Debian package that brings it. Under CI (``CI=true``) it fails instead: CI installs every
 package in :data:`PACKAGES` (``.ci/run``), so a skip there would hide a missing install step.
@@ -35,6 +36,7 @@ PACKAGES = {
     "dockerd": "docker.io",
     "debootstrap": "debootstrap",
     "chromium": "chromium",
+    "faketime": "faketime",
 }
 
 

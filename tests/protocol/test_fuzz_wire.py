@@ -51,7 +51,9 @@ def envelope_map(**fields: Any) -> dict[str, Any]:
         "step": 12,
         "round": 3,
         "sender": 2,
+        "session": 1,
         "recipient": 5,
+        "recipient_session": 1,
         "seq": 1_700_000_000_000_000,
         "timestamp_ns": 1_700_000_000_000_000_000,
         "body": b"\x00" * 40,
@@ -88,7 +90,7 @@ SAMPLES = [
     pack(envelope_map(recipient=-1, body=b"")),
     pack(payload_map()),
     pack(payload_map(arrays={}, meta={})),
-    encode_envelope(Envelope("input", "m", 0, 0, 1001, 3, 1, 1, b"\xff" * 100)),
+    encode_envelope(Envelope("input", "m", 0, 0, 1001, 7, 3, 7, 1, 1, b"\xff" * 100)),
     encode_payload(Payload(arrays={"u": np.zeros((3, 2)), "b": np.zeros(0, dtype=np.uint8)})),
 ]
 

@@ -88,7 +88,9 @@ envelopes = st.builds(
     step=st.integers(0, INT64_MAX),
     round=st.integers(0, INT64_MAX),
     sender=st.integers(0, INT64_MAX),
+    session=st.integers(0, INT64_MAX),
     recipient=st.integers(BROADCAST, INT64_MAX),
+    recipient_session=st.integers(0, INT64_MAX),
     seq=st.integers(0, INT64_MAX),
     timestamp_ns=st.integers(0, INT64_MAX),
     body=st.binary(max_size=64),
@@ -102,7 +104,9 @@ def make_envelope(**changes: Any) -> Envelope:
         step=7,
         round=2,
         sender=3,
+        session=900,
         recipient=5,
+        recipient_session=800,
         seq=1001,
         timestamp_ns=1_700_000_000_000_000_000,
         body=b"\x00ciphertext\xff",
@@ -211,7 +215,9 @@ def test_header_covers_every_field_but_body() -> None:
         "step": 8,
         "round": 3,
         "sender": 4,
+        "session": 901,
         "recipient": BROADCAST,
+        "recipient_session": 801,
         "seq": 1002,
         "timestamp_ns": 1,
     }
@@ -230,7 +236,9 @@ def test_header_is_canonical_msgpack_of_the_fields() -> None:
         "step",
         "round",
         "sender",
+        "session",
         "recipient",
+        "recipient_session",
         "seq",
         "timestamp_ns",
     ]
@@ -324,7 +332,7 @@ def test_limits_must_be_positive_integers() -> None:
 
 @pytest.mark.parametrize("decoder", [decode_envelope, decode_payload])
 def test_other_versions_are_unsupported(decoder: Callable[[bytes], object]) -> None:
-    rejects(decoder, pack({"v": 2}), UnsupportedVersion, "v")
+    rejects(decoder, pack({"v": WIRE_VERSION + 1}), UnsupportedVersion, "v")
     rejects(decoder, pack({"v": 0, "anything": 1}), UnsupportedVersion, "v")
     rejects(decoder, pack({"v": "1"}), WrongType, "v")
     rejects(decoder, pack({"v": True}), WrongType, "v")
@@ -335,7 +343,8 @@ def test_other_versions_are_unsupported(decoder: Callable[[bytes], object]) -> N
 
 def test_unknown_and_missing_envelope_fields() -> None:
     rejects(decode_envelope, pack(raw_envelope(extra=1)), WrongType, "extra")
-    for name in ("kind", "mission", "step", "round", "sender", "recipient", "seq", "body"):
+    names = ("kind", "mission", "step", "round", "sender", "session", "recipient", "seq", "body")
+    for name in names:
         message = raw_envelope()
         del message[name]
         rejects(decode_envelope, pack(message), WrongType, name)
@@ -379,6 +388,8 @@ def test_unknown_and_missing_payload_fields() -> None:
         ("sender", -1),
         ("recipient", -2),
         ("recipient", False),
+        ("session", -1),
+        ("recipient_session", True),
         ("seq", -5),
         ("timestamp_ns", -1),
         ("body", "text"),

@@ -42,7 +42,7 @@ from protocol.wire import (
 )
 from services.agent import parse_output
 from services.config import load_config
-from services.messaging import Endpoint, Received
+from services.messaging import Endpoint, Received, Token
 from services.mission import separation_of
 from services.pilot import Answer, Pilot
 from services.server import parse_input, parse_model, parse_round
@@ -59,13 +59,18 @@ NAMES = [server_name(j) for j in range(4)] + [agent_name(i) for i in range(2)]
 KEYS = {name: NodeKeys.generate(name) for name in NAMES}
 ROSTER = Roster(k.public() for k in KEYS.values())
 ME = "server-1"
-#: Every endpoint here reads this one clock reading: samples sealed at import are as fresh
-#: to a receiver made minutes later (the freshness checks have their own tests).
+#: Every endpoint here reads this one clock reading, so every one of a node is in the same
+#: session: samples sealed at import open at a receiver made later (sessions have their own
+#: tests).
 EPOCH_NS = time.time_ns()
+SESSION = EPOCH_NS // 1000
 
 
 def endpoint(name: str) -> Endpoint:
-    return Endpoint(KEYS[name], ROSTER, MISSION, clock=lambda: EPOCH_NS)
+    made = Endpoint(KEYS[name], ROSTER, MISSION, clock=lambda: EPOCH_NS)
+    for peer in NAMES:
+        made.learn(peer, SESSION)
+    return made
 
 
 def output_arrays() -> dict[str, np.ndarray]:
@@ -107,7 +112,6 @@ def check_open(receiver: Endpoint, data: bytes) -> Received | None:
         "forged",
         "replayed",
         "stale",
-        "future",
         "invalid",
         "unknown_sender",
     }
@@ -138,11 +142,13 @@ def test_fuzz_open_mutated_batches(data: bytes) -> None:
 
 def seal_raw(sender: str, plaintext: bytes, *, seq: int, body: object = None) -> bytes:
     """What Endpoint.seal makes, but with any plaintext (or any batch body) for ME."""
-    base = Envelope("input", MISSION, 3, 0, party_of(sender), BROADCAST, seq, EPOCH_NS, b"")
-    header = envelope_header(replace(base, recipient=party_of(ME)))
+    base = Envelope(
+        "input", MISSION, 3, 0, party_of(sender), SESSION, BROADCAST, 0, seq, EPOCH_NS, b""
+    )
+    header = envelope_header(replace(base, recipient=party_of(ME), recipient_session=SESSION))
     channel = Channel(KEYS[sender], ROSTER[ME], mission=MISSION)
     if body is None:
-        body = {party_of(ME): channel.seal(header, plaintext, seq=seq)}
+        body = {party_of(ME): [SESSION, channel.seal(header, plaintext, seq=seq)]}
     return encode_envelope(replace(base, body=msgpack.packb(body)))
 
 
@@ -212,7 +218,7 @@ def test_fuzz_open_hostile_batch_bodies(body: object) -> None:
 )
 def test_batch_bodies_that_msgpack_itself_refuses_are_counted(body: bytes) -> None:
     """A list or map as a batch key used to raise TypeError out of Endpoint.open."""
-    env = Envelope("input", MISSION, 3, 0, party_of("agent-0"), BROADCAST, 1, EPOCH_NS, body)
+    env = Envelope("input", MISSION, 3, 0, party_of("agent-0"), 1, BROADCAST, 0, 1, EPOCH_NS, body)
     receiver = endpoint(ME)
     assert receiver.open(encode_envelope(env)) is None
     assert receiver.rejected == {"malformed": 1}
@@ -399,11 +405,12 @@ def test_fuzz_node_names(name: str) -> None:
     prefix = f"swarmshare/{MISSION}"
     assert reader.read_token(prefix, "ready", f"{prefix}/ready/server-1/{name}") is None
     genuine = endpoint("server-1").token(prefix, "ready", 1_000)
-    assert reader.read_token(prefix, "ready", genuine) == ("server-1", 1_000)
-    # the signature covers kind, node and time: no chunk can be swapped
+    assert reader.read_token(prefix, "ready", genuine) == Token("server-1", 1_000, SESSION)
+    # the signature covers kind, node, time and session: no chunk can be swapped
     for forged in (
         genuine.replace("/ready/", "/start/"),
         genuine.replace("/1000/", "/1001/"),
+        genuine.replace(f"/{SESSION}/", f"/{SESSION + 1}/"),
         genuine.replace("server-1", "server-2"),
         genuine.replace("/ready/server-1/", f"/ready/{name}/"),
     ):
@@ -417,15 +424,17 @@ def test_tokens_are_read_only_when_signed_by_their_node() -> None:
     prefix = f"swarmshare/{MISSION}"
     reader = endpoint("agent-0")
     genuine = endpoint("server-3").token(prefix, "live", 42)
-    assert reader.read_token(prefix, "live", genuine) == ("server-3", 42)
+    assert reader.read_token(prefix, "live", genuine) == Token("server-3", 42, SESSION)
     signature = genuine.rsplit("/", 1)[1]
     other = endpoint("server-2").token(prefix, "live", 42).rsplit("/", 1)[1]
+    at = f"42/{SESSION}"
     refused = [
-        f"{prefix}/live/server-3/42",  # unsigned (the old layout)
-        f"{prefix}/live/server-3/42/{other}",  # another node's signature
-        f"{prefix}/live/server-3/42/{signature[:-2]}",  # truncated
-        f"{prefix}/live/server-3/42/{'0' * 128}",
-        f"{prefix}/live/outsider-0/42/{signature}",
+        f"{prefix}/live/server-3/{at}",  # unsigned
+        f"{prefix}/live/server-3/42/{signature}",  # no session (the old layout)
+        f"{prefix}/live/server-3/{at}/{other}",  # another node's signature
+        f"{prefix}/live/server-3/{at}/{signature[:-2]}",  # truncated
+        f"{prefix}/live/server-3/{at}/{'0' * 128}",
+        f"{prefix}/live/outsider-0/{at}/{signature}",
         genuine + "/extra",
     ]
     assert all(reader.read_token(prefix, "live", key) is None for key in refused)
@@ -438,7 +447,7 @@ def test_unicode_digits_are_not_node_indices() -> None:
     for name in ("server-²", "server-٣", "server-" + "1" * 5000, "server-03", "server-+3"):
         assert server_party(name, 13) is None
         prefix = f"swarmshare/{MISSION}"
-        key = f"{prefix}/ready/server-1/{name[7:]}/{'0' * 128}"
+        key = f"{prefix}/ready/server-1/{name[7:]}/1/{'0' * 128}"
         assert endpoint("agent-0").read_token(prefix, "ready", key) is None
         with pytest.raises(ValueError, match="not a node name"):
             party_of(name)

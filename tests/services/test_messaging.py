@@ -1,5 +1,7 @@
 """Freshness of the encrypted batches: nonces never repeat across restarts, whatever the
-clock does, and a batch from an earlier run (same keys) is refused.
+clock does; a batch recorded before its recipient restarted (in this run or an earlier one,
+same keys) is refused; a token counts only while its node is up in the session that signed
+it.
 
 The attacker here is the strongest the design admits without keys: it records every batch a
 node ever sent and plays them back to any node at any time, and the node's clock may step
@@ -17,7 +19,7 @@ from protocol.crypto import NodeKeys, Roster
 from protocol.errors import ConfigError
 from protocol.wire import Payload, decode_envelope
 from services import messaging
-from services.messaging import CLOCK_SKEW_S, Endpoint
+from services.messaging import Endpoint
 
 MISSION = "paper"
 KEYS = {name: NodeKeys.generate(name) for name in ("server-0", "agent-0")}
@@ -49,9 +51,10 @@ def test_a_restart_with_the_clock_stepped_back_never_reuses_a_nonce(tmp_path: Pa
     sent = [_send(first, k) for k in range(5)]
     # the process dies; its clock comes back an hour early
     again = Endpoint(KEYS["agent-0"], ROSTER, MISSION, seq_file=seq_file, clock=Clock(T0 - HOUR))
+    receiver = Endpoint(KEYS["server-0"], ROSTER, MISSION, clock=Clock(T0 - HOUR))
+    again.learn("server-0", receiver.session)
     later = [_send(again, k) for k in range(5)]
     assert min(map(_seq, later)) > max(map(_seq, sent))
-    receiver = Endpoint(KEYS["server-0"], ROSTER, MISSION, clock=Clock(T0 - HOUR))
     assert all(receiver.open(d) is not None for d in later)
     # without the high-water file the same restart reuses the first run's numbers: the
     # nonces repeat under the same key (and the receiver takes the new batches for replays)
@@ -72,29 +75,71 @@ def test_a_crash_between_reservations_still_never_reuses_a_nonce(
     assert _seq(_send(after, 0)) > max(used)
 
 
-def test_a_batch_from_an_earlier_run_is_refused_as_stale(tmp_path: Path) -> None:
-    old_run = Endpoint(KEYS["agent-0"], ROSTER, MISSION, clock=Clock(T0 - HOUR))
-    recorded = _send(old_run, 7)
-    skew = int(CLOCK_SKEW_S * 1e9)
-    # a server started just now, or restarted later in this run, refuses it
-    for started in (T0, T0 + HOUR):
-        server = Endpoint(KEYS["server-0"], ROSTER, MISSION, clock=Clock(started))
-        assert server.open(recorded) is None
-        assert server.rejected == {"stale": 1}
-    # what a peer sent shortly before the server (re)started is still taken (resent rounds)
-    server = Endpoint(KEYS["server-0"], ROSTER, MISSION, clock=Clock(T0))
-    recent = Endpoint(KEYS["agent-0"], ROSTER, MISSION, clock=Clock(T0 - skew + 10**9))
-    assert server.open(_send(recent, 7)) is not None
+def _restart(name: str, seq_file: Path, now: int) -> Endpoint:
+    return Endpoint(KEYS[name], ROSTER, MISSION, seq_file=seq_file, clock=Clock(now))
 
 
-def test_a_batch_dated_beyond_the_clock_skew_is_refused(tmp_path: Path) -> None:
-    skew = int(CLOCK_SKEW_S * 1e9)
-    server = Endpoint(KEYS["server-0"], ROSTER, MISSION, clock=Clock(T0))
-    ahead = Endpoint(KEYS["agent-0"], ROSTER, MISSION, clock=Clock(T0 + skew + 10**9))
-    assert server.open(_send(ahead, 1)) is None
-    assert server.rejected == {"future": 1}
-    near = Endpoint(KEYS["agent-0"], ROSTER, MISSION, clock=Clock(T0 + skew - 10**9))
-    assert server.open(_send(near, 1)) is not None
+def _pair(tmp_path: Path) -> tuple[Endpoint, Endpoint]:
+    """An agent and a server that know each other's sessions."""
+    agent = _restart("agent-0", tmp_path / "agent-0.seq", T0)
+    server = _restart("server-0", tmp_path / "server-0.seq", T0)
+    agent.learn("server-0", server.session)
+    server.learn("agent-0", agent.session)
+    return agent, server
+
+
+def test_sessions_grow_across_restarts_whatever_the_clock(tmp_path: Path) -> None:
+    seq_file = tmp_path / "agent-0.seq"
+    sessions = [_restart("agent-0", seq_file, now).session for now in (T0, T0 - HOUR, 0, T0)]
+    assert sessions == sorted(set(sessions))
+
+
+def test_a_batch_sealed_before_its_recipient_restarted_is_refused(tmp_path: Path) -> None:
+    """Whenever it was recorded (this run or an earlier one under the same keys) and
+    whatever the clocks say: the recipient's new session was not known to the sender."""
+    agent, server = _pair(tmp_path)
+    recorded = [_send(agent, k) for k in range(3)]
+    assert server.open(recorded[0]) is not None
+    again = _restart("server-0", tmp_path / "server-0.seq", T0)  # same clock reading
+    assert [again.open(d) for d in recorded] == [None] * 3
+    assert again.rejected == {"stale": 3}
+    agent.learn("server-0", again.session)
+    assert again.open(_send(agent, 3)) is not None
+
+
+def test_a_batch_from_a_session_its_sender_has_left_is_refused(tmp_path: Path) -> None:
+    agent, server = _pair(tmp_path)
+    unseen = _send(agent, 0)  # recorded on the way, never delivered
+    later = _restart("agent-0", tmp_path / "agent-0.seq", T0 - HOUR)
+    later.learn("server-0", server.session)
+    assert server.open(_send(later, 1)) is not None
+    assert server.open(unseen) is None
+    assert server.rejected == {"stale": 1}
+
+
+def test_a_token_counts_only_while_its_session_is_confirmed(tmp_path: Path) -> None:
+    """A signed token can be copied and replayed by anyone: it counts once its node sealed
+    something for the reader's own session, and only for that node's newest session."""
+    prefix = f"swarmshare/{MISSION}"
+    server = _restart("server-0", tmp_path / "server-0.seq", T0)
+    agent = _restart("agent-0", tmp_path / "agent-0.seq", T0)
+    old = agent.read_token(prefix, "ready", server.token(prefix, "ready", 5))
+    assert old is not None and not agent.current(old)  # a replay looks just like this
+    server.learn("agent-0", agent.session)
+    assert agent.open(server.seal("hello", step=0, round=0, payloads={"agent-0": Payload()}))
+    assert agent.current(old) and agent.unconfirmed() == []
+    # the server restarts: its token of the earlier session no longer counts, nor its new
+    # one until the new session is confirmed
+    restarted = _restart("server-0", tmp_path / "server-0.seq", T0 - HOUR)
+    new = agent.read_token(prefix, "ready", restarted.token(prefix, "ready", 6))
+    assert new is not None and not agent.current(new) and not agent.current(old)
+    assert agent.unconfirmed() == ["server-0"]
+    restarted.learn("agent-0", agent.session)
+    agent.open(restarted.seal("hello", step=0, round=0, payloads={"agent-0": Payload()}))
+    assert agent.current(new) and not agent.current(old)
+    # the old token read again (a replay) changes nothing
+    assert agent.read_token(prefix, "ready", server.token(prefix, "ready", 5)) == old
+    assert agent.current(new) and not agent.current(old)
 
 
 def test_a_high_water_file_that_is_not_one_stops_the_node(tmp_path: Path) -> None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +21,9 @@ import pytest
 
 from tests.system.helpers import (
     AGENTS,
+    Eavesdropper,
     event,
+    free_port,
     kill_node,
     launch,
     log_events,
@@ -38,13 +41,16 @@ SERVERS = 13
 INTO_GAINS_S = 2.0
 
 
-def _kill_during_gains(out: Path, killed: int, *flags: str) -> tuple[Any, list[list[str]]]:
+def _kill_during_gains(
+    out: Path, killed: int, *flags: str, before_kill: Callable[[], None] = lambda: None
+) -> tuple[Any, list[list[str]]]:
     """Launch a model-privacy mission; SIGKILL the ``killed`` highest servers while the
     gains are computed; the launch and the killed servers' command lines."""
     run = launch(
         out, "--privacy", "model", "--mult", "reshare", "--speed", "max",
         "--set", "mission.failure_window_s=[]", *flags,
     )  # fmt: skip
+    before_kill()
     run.wait_for_event("server-0", "model_received")
     time.sleep(INTO_GAINS_S)
     argvs = [kill_node(node_pid(out, "server", SERVERS - 1 - k)) for k in range(killed)]
@@ -75,6 +81,57 @@ def test_three_servers_crashing_in_the_setup_leave_a_secure_mission(tmp_path: Pa
         again = event(out / "logs" / f"{name}.log", "gains_again")
         assert again is not None and {10, 11, 12} >= set(again["down"]) != set(), (name, again)
         assert event(out / "logs" / f"{name}.log", "gains_unchecked") is None
+    assert not tracebacks(out / "logs")
+
+
+def test_a_copied_token_of_a_server_crashing_in_the_setup_does_not_hold_it(
+    tmp_path: Path,
+) -> None:
+    """An outsider declares a copy of every genuine live token (anyone on the router can
+    declare a key it saw); server-12 is killed in the gain computation. Its token lives on,
+    but it is silent: within ``timing.silence_s`` (8 s here) the others drop it
+    (``silent``) and compute the gains without it, and the agents stop waiting for it.
+    Held live, it would fail every attempt of the setup at the round deadline."""
+    out = tmp_path / "run"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    copies: dict[str, Any] = {}
+    watchers: list[Any] = []
+
+    def copy_tokens() -> None:
+        outsider = Eavesdropper(endpoint)
+        outsider.subscriber.undeclare()  # it watches tokens only
+
+        def copy(sample: Any) -> None:
+            key = str(sample.key_expr)
+            if "/live/server-" in key and key not in copies:
+                copies[key] = outsider.session.liveliness().declare_token(key)
+
+        watchers.extend([outsider, outsider.session.liveliness().declare_subscriber(
+            "swarmshare/paper/live/**", copy, history=True
+        )])  # fmt: skip
+
+    run, _ = _kill_during_gains(
+        out, 1, "--duration", "3", "--listen", endpoint, "--set", "timing.silence_s=8.0",
+        before_kill=copy_tokens,
+    )  # fmt: skip
+    try:
+        assert any("/server-12/" in key for key in copies), sorted(copies)
+        assert run.wait() == 0, run.stderr_tail()
+    finally:
+        if watchers:
+            watchers[1].undeclare()
+            for token in copies.values():
+                token.undeclare()
+            watchers[0].close()
+        run.stop()
+    m = _metrics(out)
+    assert m["secure_steps"] == m["steps"] * AGENTS, m["fallback_reasons"]
+    assert m["control_nmse"] <= 1e-12 and m["collisions"] == 0
+    for name in _survivors(1):
+        events = log_events(out / "logs" / f"{name}.log")
+        assert any(e["event"] == "silent" and e["server"] == "server-12" for e in events), name
+        again = event(out / "logs" / f"{name}.log", "gains_again")
+        assert again is not None and again["down"] == [12], (name, again)
     assert not tracebacks(out / "logs")
 
 
