@@ -21,10 +21,19 @@ about ``1 / (2 ln 2 MASK_RATIO**2)`` bits per scalar and recovery.
 
 The arithmetic is double-double end to end (exact Lagrange weights, exact products,
 compensated sums), so masks many orders of magnitude above the shares cost no precision.
+
+Checking the helpers. r sees only the sum, so one lying helper moves r's share by whatever it
+adds, unseen. But honest shares lie exactly on one polynomial (the gain shares are
+double-doubles consistent to ~1e-24 of their size), so two *disjoint* helper sets recover
+the same value up to the rounding of their masked sums (:func:`agreement_tolerance`);
+:func:`agree` compares two recoveries at that precision. A liar in one set of the pair is
+caught; it takes one liar in each set, adding the same amount, to pass.
 """
 
 from __future__ import annotations
 
+import math
+import random
 from collections.abc import Mapping, Sequence
 from fractions import Fraction
 from functools import lru_cache
@@ -118,6 +127,86 @@ def mask_sigma(
     top = max(abs(scheme.points[h]) for h in helpers)
     bound = coefficient_scale * sum(top**k for k in range(len(helpers)))
     return MASK_RATIO * float(np.max(np.abs(hi))) * bound
+
+
+def agreement_tolerance(sigma: float, helpers: int) -> float:
+    """The largest elementwise difference two honest recoveries of one share, each from
+    ``helpers`` helpers with masks of std at most ``sigma``, can show.
+
+    A recovery is a double-double sum of ``2 helpers`` parts (each answer's hi and lo); each
+    answer is itself a double-double sum of ``helpers + 3`` terms, ``helpers - 1`` of them
+    masks. Summing m terms this way errs by at most about ``m**2 u**2`` times the sum of their
+    magnitudes (u = 2**-53), and a mask is below 8 sigma (a Gaussian draw past 8 std has
+    probability 1e-15 per scalar), an answer below ``8 sigma sqrt(helpers)``. Two recoveries
+    differ by at most twice one's error. For 5 helpers this is 4.7e-28 sigma; measured on the
+    paper mission's gain shares, 4.4e-31 sigma at most. There sigma is 3.4e9, so a lie that
+    passes moves a gain share (entries up to 50) by less than 1.6e-18.
+    """
+    u2 = 2.0**-106
+    per_answer = (helpers + 3) ** 2 * u2 * (helpers - 1) * 8 * sigma
+    parts = (2 * helpers) ** 2 * u2 * helpers * 8 * sigma * math.sqrt(helpers)
+    return 2 * (helpers * per_answer + parts)
+
+
+def agree(a: DoubleDouble, b: DoubleDouble, *, tolerance: float) -> bool:
+    """Whether two recoveries of one share are equal within ``tolerance``, elementwise."""
+    difference = (a[0] - b[0]) + (a[1] - b[1])
+    return bool(np.all(np.abs(difference) <= tolerance))
+
+
+#: A helper set tried and the class of what it gave (equal classes: shares that agree).
+Tried = tuple[tuple[int, ...], int]
+
+
+def confirmed(tried: Sequence[Tried]) -> tuple[int, int] | None:
+    """Indices of two disjoint helper sets of ``tried`` whose shares agree, if any."""
+    for i, (first, value) in enumerate(tried):
+        for k in range(i):
+            earlier, other = tried[k]
+            if other == value and set(earlier).isdisjoint(first):
+                return k, i
+    return None
+
+
+def next_helpers(
+    candidates: Sequence[int], size: int, tried: Sequence[Tried], rng: random.Random
+) -> tuple[int, ...]:
+    """The next helper set of a checked recovery: one that, with an earlier set, can be the
+    disjoint pair of honest sets that confirms the share.
+
+    It supposes at most one helper lies, and keeps the suppositions the results allow
+    (nobody lies, or helper x does: then every set without x gave one class). It pairs with
+    the earlier set that is honest under most of them, and takes the candidates outside it
+    that are the liar under fewest (ties: in the order given for the first two sets, then at
+    random). With one liar among 12 candidates and sets of 5 the true share is confirmed
+    within 8 sets, wherever the liar is and whatever it adds; two liars adding the same
+    amount may get theirs confirmed (see the module docstring).
+    """
+    pool = list(candidates)
+    if len(pool) < size:
+        raise SchemeError(f"{len(pool)} candidates, a recovery needs {size}")
+    suppositions: list[int | None] = [
+        x
+        for x in [None, *pool]
+        if len({value for helpers, value in tried if x is None or x not in helpers}) <= 1
+    ]
+    suspected = {c: suppositions.count(c) for c in pool}
+    best: tuple[int, tuple[int, ...]] | None = None
+    for earlier in [helpers for helpers, _ in tried] or [()]:
+        rest = [c for c in pool if c not in earlier]
+        if len(rest) < size:
+            continue
+        if len(tried) >= 2:  # the first two: the best candidates, then the best others
+            rng.shuffle(rest)
+        rest.sort(key=suspected.__getitem__)
+        chosen = tuple(sorted(rest[:size]))
+        honest = sum(x is None or (x not in earlier and x not in chosen) for x in suppositions)
+        if best is None or honest > best[0]:
+            best = (honest, chosen)
+    if best is None:  # no earlier set leaves room for a disjoint one
+        rng.shuffle(pool)
+        return tuple(sorted(pool[:size]))
+    return best[1]
 
 
 #: A helper's share of an item: float64, or a double-double (hi, lo).

@@ -436,7 +436,8 @@ class FaultsConfig:
         servers), ``"masks"`` (as a zero-mask dealer, a sharing of
         :data:`protocol.faults.MASK_BIAS` instead of zero), ``"resharing"`` (as a combiner
         of the gain computation's re-sharings, ``h +`` :data:`protocol.faults.RESHARE_SHIFT`
-        instead of its share h, consistently), or several.
+        instead of its share h, consistently), ``"recovery"`` (as a helper of a restarted
+        server, its gain share tampered as ``byzantine_mode`` says), or several.
     """
 
     seed: int = 0
@@ -1126,7 +1127,7 @@ def _faults(t: _Table, mission: MissionConfig, protocol: ProtocolConfig) -> Faul
 
 #: How a Byzantine test server corrupts its shares, and where.
 BYZANTINE_MODES: Final = ("random", "scaled", "offset", "subtle")
-BYZANTINE_TARGETS: Final = ("outputs", "rounds", "masks", "resharing")
+BYZANTINE_TARGETS: Final = ("outputs", "rounds", "masks", "resharing", "recovery")
 
 
 def _byzantine(t: _Table, servers: int) -> tuple[int, ...]:

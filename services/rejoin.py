@@ -6,7 +6,8 @@ an authenticated, encrypted ``round`` message tagged ``recover_request`` whose s
 nonce, listing H and the items it wants (``gain``, ``zero.<block>``). Every helper answers r
 alone (``recover_answer``: each item as ``<item>.hi`` and ``<item>.lo``) or says why it cannot
 (``recover_refused``). r sums a complete set of answers; a silent or refusing helper is
-avoided in the next attempt.
+avoided in the next attempt. :meth:`Recovery.recover_checked` takes shares only once two
+disjoint helper sets gave the same ones (:func:`protocol.recovery.agree`).
 
 A helper answers each (requester, nonce) once, so a replayed request gets nothing new.
 """
@@ -14,7 +15,9 @@ A helper answers each (requester, nonce) once, so a replayed request gets nothin
 from __future__ import annotations
 
 import asyncio
+import functools
 import os
+import random
 from collections import deque
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
@@ -41,6 +44,8 @@ ANSWER_TIMEOUT_S = 5.0
 ATTEMPTS = 8
 #: Pause before trying again when too few helpers are ready.
 RETRY_PAUSE_S = 0.5
+#: Helper sets a checked recovery asks before it gives up.
+CHECKED_ATTEMPTS = 12
 #: Requests remembered to refuse replays.
 REMEMBERED = 4096
 
@@ -128,8 +133,7 @@ class Recovery:
             After :data:`ATTEMPTS` attempts without a complete set of answers.
         """
         wanted = tuple(items)
-        degree = max(self._degree(item) for item in wanted)
-        size = max(degree, self.scheme.threshold) + 1
+        size = self._size(wanted)
         avoid: set[int] = set()
         reasons: set[str] = set()  # why helpers refused
         for attempt in range(ATTEMPTS):
@@ -161,6 +165,80 @@ class Recovery:
             )
         refused = f" (refused: {'; '.join(sorted(reasons))})" if reasons else ""
         raise RecoveryFailed(f"no helper set gave {list(wanted)} in {ATTEMPTS} attempts{refused}")
+
+    async def recover_checked(
+        self, items: Sequence[str], *, candidates: Callable[[], list[int]]
+    ) -> tuple[dict[str, DoubleDouble], tuple[int, ...]]:
+        """As :meth:`recover`, but the shares must come out the same from two disjoint
+        helper sets: one helper that lies is never believed (it takes a liar in each set of
+        the pair, adding the same, to pass). The sets are chosen to find such a pair despite
+        one liar (:func:`protocol.recovery.next_helpers`); each that confirms nothing is
+        logged (``recovery_disagreed``). With fewer than two sets' worth of candidates, one
+        set's shares are taken unchecked (logged).
+
+        Raises
+        ------
+        RecoveryFailed
+            If no two disjoint sets agreed in :data:`CHECKED_ATTEMPTS` sets, or as
+            :meth:`recover`.
+        """
+        wanted = tuple(items)
+        size = self._size(wanted)
+        if len(candidates()) < 2 * size:
+            got, helpers = await self.recover(wanted, candidates=candidates)
+            self.node.log("recovery_unchecked", items=list(wanted), helpers=list(helpers))
+            return got, helpers
+        draw = random.Random(os.urandom(16))
+        tried: list[recovery.Tried] = []
+        values: list[dict[str, DoubleDouble]] = []
+        for _ in range(CHECKED_ATTEMPTS):
+            everyone = candidates()
+            if len(everyone) < size:
+                await asyncio.sleep(RETRY_PAUSE_S)
+                continue
+            chosen = recovery.next_helpers(everyone, size, tried, draw)
+            order = [*chosen, *(c for c in everyone if c not in chosen)]  # stand-ins last
+            got, helpers = await self.recover(wanted, candidates=functools.partial(list, order))
+            same = [
+                k for k, value in enumerate(values) if self._agree(value, got, tried[k][0], helpers)
+            ]
+            tried.append((helpers, tried[same[0]][1] if same else len(tried)))
+            values.append(got)
+            pair = recovery.confirmed(tried)
+            if pair is not None:
+                first, second = (tried[k][0] for k in pair)
+                return got, tuple(sorted(first + second))
+            if len(tried) > 1:
+                self.node.counters["recovery_disagreed"] += 1
+                self.node.log("recovery_disagreed", items=list(wanted), helpers=list(helpers))
+        raise RecoveryFailed(
+            f"no two disjoint helper sets gave the same {list(wanted)} in {CHECKED_ATTEMPTS} "
+            "sets: helpers are lying"
+        )
+
+    def _agree(
+        self,
+        a: dict[str, DoubleDouble],
+        b: dict[str, DoubleDouble],
+        first: tuple[int, ...],
+        second: tuple[int, ...],
+    ) -> bool:
+        for item in a:
+            sigma = max(
+                recovery.mask_sigma(
+                    self.scheme, helpers, self.party, coefficient_scale=self.scales(item)
+                )
+                for helpers in (first, second)
+            )
+            tolerance = recovery.agreement_tolerance(sigma, len(first))
+            if not recovery.agree(a[item], b[item], tolerance=tolerance):
+                return False
+        return True
+
+    def _size(self, items: tuple[str, ...]) -> int:
+        """How many helpers a recovery of ``items`` asks."""
+        degree = max(self._degree(item) for item in items)
+        return max(degree, self.scheme.threshold) + 1
 
     def _degree(self, item: str) -> int:
         degree = self.degrees(item)

@@ -414,7 +414,7 @@ class Server:
         started = time.monotonic()
         self.rejoined = True
         self.node.log("rejoining", ready=sorted(self.ready_servers))
-        shares, helpers = await self.recovery.recover(["gain"], candidates=self.helpers)
+        shares, helpers = await self.recovery.recover_checked(["gain"], candidates=self.helpers)
         self.gain_share = shares["gain"]
         self.node.log("gain_recovered", helpers=list(helpers))
         step = await self.rejoin_step()
@@ -525,6 +525,10 @@ class Server:
                     f"the gains were computed by only {len(self.unchecked_by)} servers "
                     f"{sorted(self.unchecked_by)}, without redundancy to check them"
                 )
+            if self.tampering("recovery"):
+                hi, lo = self.gain_share
+                mode, rng = self.cfg.faults.byzantine_mode, self.byzantine_rng
+                return tamper(hi, mode, rng), lo
             return self.gain_share
         block = mask_block(item)
         deal = None if block is None else self.mask_deals.get(block)

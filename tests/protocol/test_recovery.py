@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import random
 
 import numpy as np
 import pytest
@@ -10,14 +11,20 @@ import pytest
 from protocol.arithmetic import Context, Noise, deal_zero
 from protocol.crypto import NodeKeys, mask_seed, pairwise_key
 from protocol.errors import SchemeError
+from protocol.exact import share_dd, shift_dd
 from protocol.recovery import (
     MASK_RATIO,
+    Tried,
+    agree,
+    agreement_tolerance,
     answer,
     check_helpers,
     combine,
+    confirmed,
     context,
     lagrange_at,
     mask_sigma,
+    next_helpers,
 )
 from protocol.rng import ChaChaGaussian, SeededGaussian
 from protocol.rounds import Failed, Finished, Machine, Output
@@ -314,3 +321,99 @@ def test_a_server_whose_dealer_set_differs_fails_instead_of_mixing_sharings() ->
     masks = np.stack([np.asarray(results[j])[0] for j in others])  # (hi, lo): the hi parts
     assert np.allclose(reconstruct(masks, scheme, others, degree=2 * t), 0.0, atol=1e-9)
     assert np.std(masks) > 1.0
+
+
+# -- checking the helpers: two disjoint sets must agree ---------------------------------------
+
+FIRST, SECOND = (0, 1, 3, 4, 5), (6, 7, 8, 9, 10)
+#: The paper mission's gain shares: entries up to ~50, coefficient scale ~7.5.
+GAIN_SCALE = 7.5
+
+
+def _masked(
+    shares: tuple[np.ndarray, np.ndarray],
+    helpers: tuple[int, ...],
+    *,
+    seed: int,
+    lie: tuple[int, float] | None = None,
+) -> tuple[tuple[np.ndarray, np.ndarray], float]:
+    """Server 2's share recovered from ``helpers`` (one of them adding ``lie``), and the
+    masks' std."""
+    seeds = seeds_for(helpers, seed)
+    sigma = mask_sigma(SCHEME, helpers, 2, coefficient_scale=GAIN_SCALE)
+    answers = {
+        j: answer(
+            {"g": (shares[0][j], shares[1][j])},
+            scheme=SCHEME,
+            party=j,
+            requester=2,
+            helpers=helpers,
+            seeds=seeds[j],
+            sigmas={"g": sigma},
+        )
+        for j in helpers
+    }
+    if lie is not None:
+        liar, amount = lie
+        hi, lo = answers[liar]["g"]
+        answers[liar]["g"] = shift_dd(hi, lo, np.full(hi.shape, amount))
+    return combine(answers, ["g"])["g"], sigma
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_disjoint_helper_sets_agree_to_the_tolerance_and_a_lie_past_it_is_caught(
+    seed: int,
+) -> None:
+    """Honest shares (double-double, on one polynomial) recovered from two disjoint sets
+    differ by the rounding of the masked sums only: far inside
+    :func:`agreement_tolerance`. The largest lie the check accepts moves the share by that
+    tolerance (1.6e-18 for these masks, against entries up to 50); twice it is caught."""
+    secret = np.random.default_rng(seed).normal(0.0, 20.0, 600)
+    shares = share_dd(secret, SCHEME, SeededGaussian(seed), sigma=GAIN_SCALE)
+    a, s1 = _masked(shares, FIRST, seed=seed)
+    b, s2 = _masked(shares, SECOND, seed=seed + 100)
+    tolerance = agreement_tolerance(max(s1, s2), len(FIRST))
+    difference = np.max(np.abs((a[0] - b[0]) + (a[1] - b[1])))
+    assert difference <= tolerance / 100, (difference, tolerance)
+    assert agree(a, b, tolerance=tolerance)
+    assert tolerance < 2e-18
+    for liar in (6, 10):
+        lied, _ = _masked(shares, SECOND, seed=seed + 100, lie=(liar, 2 * tolerance))
+        assert not agree(a, lied, tolerance=tolerance)
+
+
+def _check(liar: int | None, lies: str, seed: int) -> tuple[int, bool]:
+    """Run the helper-set choice against one liar: how many sets until two disjoint ones
+    agreed, and whether what they agreed on is the true share."""
+    rng = random.Random(seed)
+    tried: list[Tried] = []
+    values: list[int] = []
+    for attempt in range(1, CHECKED_SETS + 1):
+        helpers = next_helpers(range(12), 5, tried, rng)
+        lie = 1 if lies == "the same" else 100 + attempt
+        value = lie if liar in helpers else 0
+        cls = values.index(value) if value in values else len(values)
+        values.append(value)
+        tried.append((helpers, cls))
+        pair = confirmed(tried)
+        if pair is not None:
+            return attempt, all(values[k] == 0 for k in pair)
+    raise AssertionError(f"nothing confirmed in {CHECKED_SETS} sets: {tried}")
+
+
+#: services.rejoin.CHECKED_ATTEMPTS.
+CHECKED_SETS = 12
+
+
+@pytest.mark.parametrize("lies", ["the same", "differently"])
+def test_one_lying_helper_never_gets_its_share_confirmed(lies: str) -> None:
+    """Whoever of 12 candidates lies, and whether it adds the same amount to every set it
+    is in or a new one each time, the true share is confirmed within 8 sets."""
+    counts = []
+    for liar in [None, *range(12)]:
+        for seed in range(5):
+            sets, true = _check(liar, lies, seed)
+            assert true, (liar, seed)
+            counts.append(sets)
+    assert max(counts) <= 8, counts
+    assert counts[:5] == [2] * 5  # nobody lies: the first two sets

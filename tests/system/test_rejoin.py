@@ -175,6 +175,30 @@ def test_killed_server_recovers_its_shares_and_serves_again(tmp_path: Path) -> N
     )
 
 
+def test_a_helper_lying_about_its_gain_share_is_not_believed(tmp_path: Path) -> None:
+    """Server 5 answers the restarted server's recovery with its gain share plus 1e-6 of
+    itself (``faults.byzantine_in = ["recovery"]``, mode ``offset``). The restarted server
+    takes a share only once two disjoint helper sets agree: the first set has server 5 in it
+    and disagrees with the second; the share it takes comes from two sets without it, and
+    the agents never name the restarted server. Believed, the lie would have had every agent
+    name it (an honest server) for the rest of the mission."""
+    duration_s = 20.0
+    got = _fly_and_restart_a_server(
+        tmp_path / "run",
+        "--privacy", "model", "--riccati", "cached", "--mult", "beaver",
+        "--set", "faults.byzantine=[5]", "--set", 'faults.byzantine_in=["recovery"]',
+        "--set", 'faults.byzantine_mode="offset"',
+        duration_s=duration_s,
+    )  # fmt: skip
+    m = _check_mission(got, round(duration_s / DT_S))
+    events = got["events"]
+    assert "recovery_disagreed" in events, sorted(events)
+    helpers = events["gain_recovered"]["helpers"]
+    assert len(helpers) == 10 and 5 not in helpers, helpers
+    assert VICTIM not in m["servers_flagged"], m["servers_flagged"]
+    assert "serving_again" in events, sorted(events)
+
+
 def test_killed_server_rejoins_in_state_privacy(tmp_path: Path) -> None:
     """State privacy has no long-lived secret: the restarted server just serves again."""
     duration_s = 12.0
