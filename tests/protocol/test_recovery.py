@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import random
+from typing import Any
 
 import numpy as np
 import pytest
@@ -43,15 +44,18 @@ def seeds_for(helpers: tuple[int, ...], seed: int) -> dict[int, dict[int, bytes]
     return {j: {k: pair[(min(j, k), max(j, k))] for k in helpers if k != j} for j in helpers}
 
 
-def recover(
-    shares: dict[str, np.ndarray],
+def recover_dd(
+    shares: dict[str, Any],
     requester: int,
     helpers: tuple[int, ...],
     *,
     coefficient_scale: float,
     seed: int = 0,
-) -> dict[str, np.ndarray]:
-    """Every helper answers, the requester combines (all in memory)."""
+    lie: tuple[int, float] | None = None,
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Every helper answers (helper ``lie[0]`` adding ``lie[1]`` to its answers), the
+    requester combines, all in memory: double-doubles by item. ``shares[name][j]`` is
+    helper j's share, float64 or double-double."""
     seeds = seeds_for(helpers, seed)
     sigma = mask_sigma(SCHEME, helpers, requester, coefficient_scale=coefficient_scale)
     answers = {
@@ -66,7 +70,24 @@ def recover(
         )
         for j in helpers
     }
-    return {name: hi + lo for name, (hi, lo) in combine(answers, sorted(shares)).items()}
+    if lie is not None:
+        liar, amount = lie
+        for name, (hi, lo) in answers[liar].items():
+            answers[liar][name] = shift_dd(hi, lo, np.full(hi.shape, amount))
+    return combine(answers, sorted(shares))
+
+
+def recover(
+    shares: dict[str, np.ndarray],
+    requester: int,
+    helpers: tuple[int, ...],
+    *,
+    coefficient_scale: float,
+    seed: int = 0,
+) -> dict[str, np.ndarray]:
+    """:func:`recover_dd`, each share rounded to float64."""
+    got = recover_dd(shares, requester, helpers, coefficient_scale=coefficient_scale, seed=seed)
+    return {name: hi + lo for name, (hi, lo) in got.items()}
 
 
 @pytest.mark.parametrize(
@@ -339,25 +360,11 @@ def _masked(
 ) -> tuple[tuple[np.ndarray, np.ndarray], float]:
     """Server 2's share recovered from ``helpers`` (one of them adding ``lie``), and the
     masks' std."""
-    seeds = seeds_for(helpers, seed)
-    sigma = mask_sigma(SCHEME, helpers, 2, coefficient_scale=GAIN_SCALE)
-    answers = {
-        j: answer(
-            {"g": (shares[0][j], shares[1][j])},
-            scheme=SCHEME,
-            party=j,
-            requester=2,
-            helpers=helpers,
-            seeds=seeds[j],
-            sigmas={"g": sigma},
-        )
-        for j in helpers
-    }
-    if lie is not None:
-        liar, amount = lie
-        hi, lo = answers[liar]["g"]
-        answers[liar]["g"] = shift_dd(hi, lo, np.full(hi.shape, amount))
-    return combine(answers, ["g"])["g"], sigma
+    per_server = list(zip(*shares, strict=True))
+    got = recover_dd(
+        {"g": per_server}, 2, helpers, coefficient_scale=GAIN_SCALE, seed=seed, lie=lie
+    )
+    return got["g"], mask_sigma(SCHEME, helpers, 2, coefficient_scale=GAIN_SCALE)
 
 
 @pytest.mark.parametrize("seed", range(4))
