@@ -272,7 +272,8 @@ class Endpoint:
     def read_token(self, prefix: str, kind: str, key: str) -> Token | None:
         """A token of this ``kind`` signed by a roster member, or ``None`` (counted in
         :attr:`rejected` as ``fake_token``): a token anybody on the router can declare, so
-        one that does not verify never changes what a node does. Its session is learned
+        one that does not verify never changes what a node does. One from a session older
+        than its node's newest known is a replay (``old_token``). Its session is learned
         (:meth:`learn`); act on it only if :meth:`current`."""
         parts = key.split("/")
         head = prefix.split("/")
@@ -287,6 +288,9 @@ class Endpoint:
                 and pub is not None
                 and token_signed(pub, signed, signature)
             ):
+                if number < self.sessions.get(node, 0):
+                    self.rejected["old_token"] += 1  # a replay: its node has started since
+                    return None
                 self.learn(node, number)
                 return Token(node, when, number)
         self.rejected["fake_token"] += 1

@@ -137,8 +137,9 @@ def test_a_token_counts_only_while_its_session_is_confirmed(tmp_path: Path) -> N
     restarted.learn("agent-0", agent.session)
     agent.open(restarted.seal("hello", step=0, round=0, payloads={"agent-0": Payload()}))
     assert agent.current(new) and not agent.current(old)
-    # the old token read again (a replay) changes nothing
-    assert agent.read_token(prefix, "ready", server.token(prefix, "ready", 5)) == old
+    # the old token read again (a replay) is refused and changes nothing
+    assert agent.read_token(prefix, "ready", server.token(prefix, "ready", 5)) is None
+    assert agent.rejected == {"old_token": 1}
     assert agent.current(new) and not agent.current(old)
 
 

@@ -42,6 +42,8 @@ PREFIX = "swarmshare/paper"
 NODES = [f"server-{j}" for j in range(13)] + [f"agent-{i}" for i in range(6)]
 #: How fast the recording is played back into the new run (samples per second).
 REPLAY_HZ = 1000.0
+#: How often the recorded tokens are declared again.
+REDECLARE_S = 2.0
 
 
 class Recorder(Eavesdropper):
@@ -60,13 +62,15 @@ class Recorder(Eavesdropper):
 
 
 class Replayer(Eavesdropper):
-    """A keyless client on the new run's router: declares every recorded token at once and
-    publishes every recorded sample, in order, at :data:`REPLAY_HZ`, until stopped."""
+    """A keyless client on the new run's router: declares every recorded token at once, and
+    again every :data:`REDECLARE_S` (so that nodes read them mid-run too), and publishes
+    every recorded sample, in order, at :data:`REPLAY_HZ`, until stopped."""
 
     def __init__(self, endpoint: str, tokens: set[str], samples: list[tuple[str, bytes]]):
         super().__init__(endpoint)
         self.subscriber.undeclare()  # it only talks
-        self.declared = [self.session.liveliness().declare_token(key) for key in sorted(tokens)]
+        self.tokens = sorted(tokens)
+        self.declared = [self.session.liveliness().declare_token(key) for key in self.tokens]
         self.samples = samples
         self.sent = 0
         self.done = threading.Event()
@@ -75,7 +79,7 @@ class Replayer(Eavesdropper):
 
     def _replay(self) -> None:
         publishers = {key: self.session.declare_publisher(key) for key, _ in self.samples}
-        due = time.monotonic()
+        due = redeclare = time.monotonic()
         while not self.done.is_set():
             for key, payload in self.samples:
                 if self.done.is_set():
@@ -84,6 +88,12 @@ class Replayer(Eavesdropper):
                 self.sent += 1
                 due += 1 / REPLAY_HZ
                 time.sleep(max(0.0, due - time.monotonic()))
+                if time.monotonic() - redeclare > REDECLARE_S:
+                    for token in self.declared:
+                        token.undeclare()
+                    liveliness = self.session.liveliness()
+                    self.declared = [liveliness.declare_token(key) for key in self.tokens]
+                    redeclare = time.monotonic()
 
     def close(self) -> None:
         self.done.set()
@@ -151,7 +161,13 @@ def test_a_whole_earlier_run_played_back_into_a_new_one_is_refused(tmp_path: Pat
     # (every sample carries one for at least one node that reads its key).
     stale = m["faults"].get("rejected_stale", 0)
     assert replayer.sent > 0 and stale >= replayer.sent, (stale, replayer.sent, m["faults"])
-    print(f"\nplayed back {replayer.sent} samples and {len(tokens)} tokens: {stale} refused")
+    # ...and run 1's tokens, once their nodes were up again, as replays
+    old = m["faults"].get("rejected_old_token", 0)
+    assert old > 0, m["faults"]
+    print(
+        f"\nplayed back {replayer.sent} samples and {len(tokens)} tokens: {stale} ciphertexts "
+        f"and {old} token readings refused"
+    )
 
 
 def _envelopes(samples: list[tuple[str, bytes]], sender: int) -> list[dict[str, Any]]:
