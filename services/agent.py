@@ -78,8 +78,6 @@ class Agent:
         self.live_tokens: dict[str, Token] = {}
         self.ready_tokens: dict[str, Token] = {}
         self.start_tokens: dict[str, Token] = {}
-        self.heard: dict[int, float] = {}  # when each server's last output arrived
-        self.flying_since = math.inf
         self.records: list[dict[str, Any]] = []
         self.model_payloads: dict[str, Payload] | None = None
         self.rejoining = False
@@ -386,7 +384,6 @@ class Agent:
             self.node.counters["late_output"] += 1  # the step is flown already
             if env.step <= self.step - self.cfg.control.plan_steps:
                 return  # and too old for its plan to cover the step being flown
-        self.heard[env.sender] = time.monotonic()
         slot = self.outputs[env.step]
         if env.sender in slot:
             self.node.counters["duplicate_output"] += 1
@@ -398,16 +395,8 @@ class Agent:
         """One server's output (validated: shapes, dtypes, finiteness)."""
         return parse_output(self.cfg, self.pilot.separation, payload)
 
-    def answering(self, now: float) -> set[int]:
-        """Live servers, less those that sent no output for ``timing.silence_s`` while this
-        agent flew: a copy of a crashed server's token outlives it, and would have every
-        step wait for it."""
-        silence = self.cfg.timing.silence_s
-        since = self.flying_since
-        return {j for j in self.live_servers if now - self.heard.get(j, since) <= silence}
-
     async def collect(self, step: int, deadline: float) -> None:
-        """Wait for the servers' answers to ``step``: until every :meth:`answering` one did, or
+        """Wait for the servers' answers to ``step``: until every live server answered, or
         (in real time) :attr:`enough` of those not caught lying did
         ``timing.straggler_wait_s`` ago, or the deadline passes."""
         speed = self.cfg.timing.speed
@@ -417,7 +406,7 @@ class Agent:
         while True:
             now = time.monotonic()
             have = self.outputs.get(step, {})
-            if have and len(have) >= max(len(self.answering(now)), self.degree + 1):
+            if have and len(have) >= max(len(self.live_servers), self.degree + 1):
                 return
             trusted = len(have.keys() - self.pilot.wrong_servers)
             if since is None and trusted >= self.enough:
@@ -436,7 +425,6 @@ class Agent:
         cfg, dt = self.cfg, self.cfg.mission.dt_s
         speed = cfg.timing.speed
         wall0 = time.time()
-        self.flying_since = time.monotonic()
         self.open_steps_file()
         for step in range(first, self.steps):
             if self.node.stopping.is_set():

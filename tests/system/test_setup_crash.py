@@ -90,8 +90,8 @@ def test_a_copied_token_of_a_server_crashing_in_the_setup_does_not_hold_it(
     """An outsider declares a copy of every genuine live token (anyone on the router can
     declare a key it saw); server-12 is killed in the gain computation. Its token lives on,
     but it is silent: within ``timing.silence_s`` (8 s here) the others drop it
-    (``silent``) and compute the gains without it, and the agents stop waiting for it.
-    Held live, it would fail every attempt of the setup at the round deadline."""
+    (``silent``) and compute the gains without it. Held live, it would fail every attempt
+    of the setup at the round deadline."""
     out = tmp_path / "run"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     copies: dict[str, Any] = {}
