@@ -149,7 +149,10 @@ class Transport:
         return publisher
 
     def put(self, key: str, data: bytes) -> None:
-        """Publish ``data`` on ``key``."""
+        """Publish ``data`` on ``key`` (nothing once closed: a handler still queued on the
+        loop when the node stopped may answer what it read)."""
+        if self._closed:
+            return
         if self.faults is not None and not self.faults.on_send(self.fault_time_s()):
             return
         self.declare(key).put(data)
@@ -195,9 +198,9 @@ class Transport:
 
         return arrive
 
-    def _deliver(self, handler: Handler, key: str, data: bytes) -> None:
-        if not self._closed:  # a sample held back past close() is lost with the session
-            handler(key, data)
+    def _deliver(self, handler: Callable[..., None], *args: object) -> None:
+        if not self._closed:  # what is still queued at close() is lost with the session
+            handler(*args)
 
     def declare_token(self, key: str) -> None:
         """Announce this node as alive under ``key`` until the transport closes."""
@@ -217,7 +220,7 @@ class Transport:
 
     def _hand_over(self, handler: Callable[..., None], *args: object) -> None:
         with contextlib.suppress(RuntimeError):  # the loop is closing: shutting down
-            self._loop.call_soon_threadsafe(handler, *args)
+            self._loop.call_soon_threadsafe(self._deliver, handler, *args)
 
     def close(self) -> None:
         """Undeclare everything, drop samples still held back, and close the session."""
