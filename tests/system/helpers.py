@@ -166,8 +166,19 @@ def event(path: Path, name: str) -> dict[str, Any] | None:
 
 
 def tracebacks(out: Path) -> list[str]:
-    """Names of the node logs that contain a Python traceback."""
-    return sorted(p.name for p in (out / "logs").glob("*.log") if "Traceback" in p.read_text())
+    """``<log>: <exception>`` for each node log in ``out/logs`` that holds a Python
+    traceback (the first one's exception line). Fails if there are no logs there: a wrong
+    folder would find nothing."""
+    logs = sorted((out / "logs").glob("*.log"))
+    assert logs, f"no node logs in {out / 'logs'}"
+    found = []
+    for log in logs:
+        text = log.read_text()
+        if "Traceback" in text:
+            lines = text[text.index("Traceback") :].splitlines()[1:]
+            raised = next((line for line in lines if line and not line[0].isspace()), "?")
+            found.append(f"{log.name}: {raised[:300]}")
+    return found
 
 
 def read_trajectories(out: Path) -> tuple[list[str], list[list[str]]]:

@@ -81,7 +81,7 @@ def test_three_servers_crashing_in_the_setup_leave_a_secure_mission(tmp_path: Pa
         again = event(out / "logs" / f"{name}.log", "gains_again")
         assert again is not None and {10, 11, 12} >= set(again["down"]) != set(), (name, again)
         assert event(out / "logs" / f"{name}.log", "gains_unchecked") is None
-    assert not tracebacks(out / "logs")
+    assert tracebacks(out) == []
 
 
 def test_a_copied_token_of_a_server_crashing_in_the_setup_does_not_hold_it(
@@ -132,7 +132,7 @@ def test_a_copied_token_of_a_server_crashing_in_the_setup_does_not_hold_it(
         assert any(e["event"] == "silent" and e["server"] == "server-12" for e in events), name
         again = event(out / "logs" / f"{name}.log", "gains_again")
         assert again is not None and again["down"] == [12], (name, again)
-    assert not tracebacks(out / "logs")
+    assert tracebacks(out) == []
 
 
 def test_four_servers_crashing_leave_2t_plus_1_that_finish_but_fly_nothing_unchecked(
