@@ -18,6 +18,7 @@ import asyncio
 import functools
 import os
 import random
+import time
 from collections import deque
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
@@ -46,6 +47,10 @@ ATTEMPTS = 8
 RETRY_PAUSE_S = 0.5
 #: Helper sets a checked recovery asks before it gives up.
 CHECKED_ATTEMPTS = 12
+#: How long a checked recovery waits for two sets' worth of helpers before it takes one
+#: set unchecked: a restarted server confirms the others' sessions one greeting at a time,
+#: slowly on a loaded machine, and one liar is believed by an unchecked recovery.
+CHECK_WAIT_S = 20.0
 #: Requests remembered to refuse replays.
 REMEMBERED = 4096
 
@@ -173,8 +178,8 @@ class Recovery:
         helper sets: one helper that lies is never believed (it takes a liar in each set of
         the pair, adding the same, to pass). The sets are chosen to find such a pair despite
         one liar (:func:`protocol.recovery.next_helpers`); each that confirms nothing is
-        logged (``recovery_disagreed``). With fewer than two sets' worth of candidates, one
-        set's shares are taken unchecked (logged).
+        logged (``recovery_disagreed``). With fewer than two sets' worth of candidates for
+        :data:`CHECK_WAIT_S`, one set's shares are taken unchecked (logged).
 
         Raises
         ------
@@ -184,7 +189,7 @@ class Recovery:
         """
         wanted = tuple(items)
         size = self._size(wanted)
-        if len(candidates()) < 2 * size:
+        if not await self._await_candidates(candidates, 2 * size):
             got, helpers = await self.recover(wanted, candidates=candidates)
             self.node.log("recovery_unchecked", items=list(wanted), helpers=list(helpers))
             return got, helpers
@@ -215,6 +220,18 @@ class Recovery:
             f"no two disjoint helper sets gave the same {list(wanted)} in {CHECKED_ATTEMPTS} "
             "sets: helpers are lying"
         )
+
+    async def _await_candidates(self, candidates: Callable[[], list[int]], count: int) -> bool:
+        """Whether ``count`` candidates are there within :data:`CHECK_WAIT_S` (at once
+        False if the team has too few servers to give them)."""
+        if self.scheme.n - 1 < count:
+            return False
+        deadline = time.monotonic() + CHECK_WAIT_S
+        while len(candidates()) < count:
+            if time.monotonic() > deadline or self.node.stopping.is_set():
+                return False
+            await asyncio.sleep(RETRY_PAUSE_S)
+        return True
 
     def _agree(
         self,

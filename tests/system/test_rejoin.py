@@ -190,11 +190,12 @@ def test_a_helper_lying_about_its_gain_share_is_not_believed(tmp_path: Path) -> 
         "--set", 'faults.byzantine_mode="offset"',
         duration_s=duration_s,
     )  # fmt: skip
-    m = _check_mission(got, round(duration_s / DT_S))
-    events = got["events"]
+    events = got["events"]  # how the share was taken first: it explains what follows
+    assert "recovery_unchecked" not in events, events["recovery_unchecked"]
     assert "recovery_disagreed" in events, sorted(events)
     helpers = events["gain_recovered"]["helpers"]
     assert len(helpers) == 10 and 5 not in helpers, helpers
+    m = _check_mission(got, round(duration_s / DT_S))
     assert VICTIM not in m["servers_flagged"], m["servers_flagged"]
     assert "serving_again" in events, sorted(events)
 
