@@ -208,20 +208,23 @@ def test_outsider_declaring_fake_tokens_for_every_node_changes_nothing(tmp_path:
 MASK_BLOCK = 64
 
 
+@pytest.mark.timeout(600)
 def test_a_copied_genuine_token_does_not_keep_a_crashed_server_live(tmp_path: Path) -> None:
     """The outsider declares a copy of every genuine live token it sees (a signed token is
     any key anyone on the router may declare again); server-0, a zero-mask dealer, is then
     killed as the flight starts. Its token lives on, but it is silent: block 2's masks,
-    dealt at step 64, are likely dealt waiting for it and fail; within
-    ``timing.silence_s`` (8 s) the others drop it, and block 3's masks, dealt at step 128,
-    are dealt without it.
-    Holding a dead dealer in the live view would cost every step from block 2 on."""
+    dealt at step 64 (12.8 s in, at half real time), are dealt waiting for it and fail;
+    within ``timing.silence_s`` (16 s) the others drop it, and block 3's masks, dealt at
+    step 128 (25.6 s in), are dealt without it.
+    Holding a dead dealer in the live view would cost every step from block 2 on. Half real
+    time, as in the rejoin tests: at full speed, under the suite's load (load average 20),
+    a third of the steps before the kill were secure, too few to compare blocks by."""
     out = tmp_path / "run"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run = launch(
-        out, "--privacy", "model", "--mult", "reshare", "--speed", "1", "--duration", "30",
+        out, "--privacy", "model", "--mult", "reshare", "--speed", "0.5", "--duration", "30",
         "--listen", endpoint, "--set", "mission.failure_window_s=[]",
-        "--set", "timing.silence_s=8.0",
+        "--set", "timing.silence_s=16.0",
     )  # fmt: skip
     outsider = Eavesdropper(endpoint)
     # it watches tokens only: a client taking all traffic, slower than the router sends it,
@@ -258,7 +261,7 @@ def test_a_copied_genuine_token_does_not_keep_a_crashed_server_live(tmp_path: Pa
         chosen = [r for r in records if low <= r["step"] < high]
         return sum(r["secure"] is not None for r in chosen) / len(chosen)
 
-    # Real time on a loaded 2-core machine misses deadlines in every block alike; with the
+    # Paced flight on a loaded 2-core machine misses deadlines in every block alike; with the
     # dead dealer still in the live view, block 3 on would have no secure step at all.
     before, after = secure(0, 2 * MASK_BLOCK), secure(3 * MASK_BLOCK, 10**9)
     assert after >= 0.5 * before, (before, after)
