@@ -33,7 +33,7 @@ from protocol.separation import PairShares, Separation, quorum
 from protocol.sharing import share
 from protocol.wire import Payload, expect_array
 from services.config import Config
-from services.messaging import Token
+from services.messaging import Tokens
 from services.node import SETUP_LOST_S, Node, StartupError, private_files, too_few_servers
 from services.pilot import STATUSES, Answer, Decision, Pilot, record, status_of
 from services.topics import agent_name, server_name, server_party
@@ -74,10 +74,14 @@ class Agent:
         self.outputs: dict[int, dict[int, Answer]] = defaultdict(dict)
         self.step = 0  # the step being flown
         self.arrived = asyncio.Event()
+        servers = {server_name(j) for j in range(cfg.protocol.servers)}
+        agents = {agent_name(i) for i in range(cfg.mission.agents)}
         # Signed tokens by node: acted on only while current (their session confirmed).
-        self.live_tokens: dict[str, Token] = {}
-        self.ready_tokens: dict[str, Token] = {}
-        self.start_tokens: dict[str, Token] = {}
+        self.live_tokens = Tokens(self.node.endpoint, "live", servers.__contains__)
+        self.ready_tokens = Tokens(
+            self.node.endpoint, "ready", (servers | agents).__contains__, keep=True
+        )
+        self.start_tokens = Tokens(self.node.endpoint, "start", agents.__contains__, keep=True)
         self.records: list[dict[str, Any]] = []
         self.model_payloads: dict[str, Payload] | None = None
         self.rejoining = False
@@ -95,9 +99,8 @@ class Agent:
         node.install_signal_handlers()
         node.transport.subscribe(topics.all("out"), self.on_output)
         node.start_greeting()
-        node.transport.watch_liveliness(f"{topics.prefix}/live/**", self.on_liveliness)
-        node.transport.watch_liveliness(f"{topics.prefix}/ready/**", self.on_ready)
-        node.transport.watch_liveliness(f"{topics.prefix}/start/**", self.on_start)
+        for tokens in (self.live_tokens, self.ready_tokens, self.start_tokens):
+            node.watch_tokens(tokens)
         node.transport.declare_token(node.token("live"))
         node.transport.declare(topics.inputs(node.name), block=False)
         node.transport.declare(topics.status(node.name), block=False)
@@ -114,73 +117,24 @@ class Agent:
             self.write_outputs()
             node.close()
 
-    def on_liveliness(self, key: str, alive: bool) -> None:
-        """A server's live token (it is up)."""
-        self._track(self.live_tokens, self.node.read_token("live", key), alive, servers=True)
-
-    def on_ready(self, key: str, alive: bool) -> None:
-        """A node's ready token (a server finished its setup; an agent waits to start)."""
-        token = self.node.read_token("ready", key)
-        self._track(self.ready_tokens, token, alive, servers=True, agents=True, keep=True)
-
-    def on_start(self, key: str, alive: bool) -> None:
-        """Another agent's start token: the mission runs, its step 0 was at t0."""
-        token = self.node.read_token("start", key)
-        self._track(self.start_tokens, token, alive, agents=True, keep=True)
-
-    def _track(
-        self,
-        tokens: dict[str, Token],
-        token: Token | None,
-        alive: bool,
-        *,
-        servers: bool = False,
-        agents: bool = False,
-        keep: bool = False,
-    ) -> None:
-        """Keep each node's newest genuine token of one kind, of this mission's servers
-        and/or agents (this one's own too); ``keep`` it after it goes (a ready node stays
-        ready)."""
-        if token is None:
-            return
-        is_server = server_party(token.node, self.cfg.protocol.servers) is not None
-        is_agent = token.node in {agent_name(i) for i in range(self.cfg.mission.agents)}
-        if not ((servers and is_server) or (agents and is_agent)):
-            return
-        held = tokens.get(token.node)
-        if alive and (held is None or held.session <= token.session):
-            tokens[token.node] = token
-        elif not alive and not keep and held == token:
-            del tokens[token.node]
-
-    def _current(self, tokens: dict[str, Token]) -> dict[str, int]:
-        """``node -> ms`` of the tokens whose node is up in the session that declared them
-        (a replayed or copied token of a node that is not is ignored), and this agent's."""
-        me = self.node.endpoint.session
-        return {
-            node: t.ms
-            for node, t in tokens.items()
-            if self.node.current(t) or (node == self.node.name and t.session == me)
-        }
-
     @property
     def live_servers(self) -> set[int]:
         """Servers up now."""
         n = self.cfg.protocol.servers
-        parties = (server_party(node, n) for node in self._current(self.live_tokens))
+        parties = (server_party(node, n) for node in self.live_tokens.current())
         return {p for p in parties if p is not None}
 
     @property
     def ready(self) -> dict[str, int]:
         """Nodes ready now: ``node -> ms`` of their ready announcement."""
-        return self._current(self.ready_tokens)
+        return {node: token.ms for node, token in self.ready_tokens.current().items()}
 
     @property
     def mission_t0(self) -> float | None:
         """The running mission's start time from another agent's start token, if any."""
-        starts = self._current(self.start_tokens)
+        starts = self.start_tokens.current()
         starts.pop(self.node.name, None)
-        return max(starts.values()) / 1e3 if starts else None
+        return max(t.ms for t in starts.values()) / 1e3 if starts else None
 
     async def join(self) -> float | None:
         """Wait for the servers, hand them the model if needed, agree on the start time.

@@ -85,6 +85,48 @@ class Token:
     session: int
 
 
+class Tokens:
+    """Each node's newest genuine token of one ``kind``, as one endpoint reads them.
+
+    Only the current ones count (:meth:`Endpoint.current`): a replayed or copied token of a
+    node that is not up in that session counts for nothing.
+
+    Parameters
+    ----------
+    endpoint:
+        The reading node's endpoint.
+    kind:
+        The token kind (``live``, ``ready``, ``start``).
+    accept:
+        Which nodes' tokens to keep (by node name).
+    keep:
+        Keep a token after it goes (a ready node stays ready).
+    """
+
+    def __init__(
+        self, endpoint: Endpoint, kind: str, accept: Callable[[str], bool], *, keep: bool = False
+    ) -> None:
+        self.endpoint = endpoint
+        self.kind = kind
+        self.accept = accept
+        self.keep = keep
+        self.held: dict[str, Token] = {}
+
+    def update(self, token: Token | None, alive: bool) -> None:
+        """A genuine token of this kind appeared (``alive``) or went; ``None``: not one."""
+        if token is None or not self.accept(token.node):
+            return
+        held = self.held.get(token.node)
+        if alive and (held is None or held.session <= token.session):
+            self.held[token.node] = token
+        elif not alive and not self.keep and held == token:
+            del self.held[token.node]
+
+    def current(self) -> dict[str, Token]:
+        """The tokens that count, by node name."""
+        return {name: t for name, t in self.held.items() if self.endpoint.current(t)}
+
+
 @dataclass(frozen=True)
 class Received:
     """A message that passed every check."""
@@ -252,7 +294,9 @@ class Endpoint:
     def current(self, token: Token) -> bool:
         """Whether ``token`` is from its node's newest session, and that session is
         confirmed: the node is up now and declared it (a copy or a replay of an old one is
-        not)."""
+        not). This node's own token: whether it is from this session."""
+        if token.node == self.keys.node:
+            return token.session == self.session
         newest = self.sessions.get(token.node)
         return token.session == newest and self.confirmed.get(token.node) == newest
 

@@ -23,7 +23,7 @@ from protocol.faults import FaultInjector, node_rng
 from protocol.wire import Payload
 from services.config import Config
 from services.keys import check_certificate, check_roster, load_node_keys, load_roster
-from services.messaging import CLOCK_SKEW_S, Endpoint, Received, Token
+from services.messaging import CLOCK_SKEW_S, Endpoint, Received, Token, Tokens
 from services.topics import Topics, server_name
 from services.transport import Transport
 
@@ -135,6 +135,17 @@ class Node:
         if got is not None and got.node != self.name and not self.current(got):
             self.greet([got.node])
         return got
+
+    def watch_tokens(self, tokens: Tokens, then: Callable[[], None] | None = None) -> None:
+        """Keep ``tokens`` up to date with the genuine tokens of their kind (:meth:`read_token`);
+        call ``then`` after each change."""
+
+        def on_token(key: str, alive: bool) -> None:
+            tokens.update(self.read_token(tokens.kind, key), alive)
+            if then is not None:
+                then()
+
+        self.transport.watch_liveliness(f"{self.topics.prefix}/{tokens.kind}/**", on_token)
 
     def current(self, token: Token) -> bool:
         """Whether ``token``'s node is up in the session that declared it (see

@@ -57,7 +57,7 @@ from protocol.separation import CONTRIBUTION, PairShares, Separation, server_out
 from protocol.simulation import gain_triple_shapes, zero_mask_scale
 from protocol.wire import Payload, expect_array, expect_meta
 from services.config import Config, formation_of
-from services.messaging import Token
+from services.messaging import Tokens
 from services.mission import fallback_of, plan_of, public_gain, separation_of, timeline_of
 from services.node import SETUP_LOST_S, Node, StartupError, private_files, too_few_servers
 from services.rejoin import TAGS as RECOVERY_TAGS
@@ -222,7 +222,8 @@ class Server:
         self.failed_mask_blocks: set[int] = set()
         # Rejoining (services.rejoin): blocks before this one were dealt without this server.
         self.first_dealt_block = 0
-        self.ready_tokens: dict[int, Token] = {}  # other servers' newest ready tokens
+        others = {server_name(k) for k in range(self.n) if k != index}
+        self.ready_tokens = Tokens(self.node.endpoint, "ready", others.__contains__)
         self.latest_step = -1  # newest step of an accepted input
         self.live_declared = False
         self.serving = False  # setup done (or shares recovered): steps are served
@@ -238,7 +239,7 @@ class Server:
         )
         self.triple_batches: dict[int, asyncio.Task[list[Triple]]] = {}
         self.live_servers: set[int] = {index}  # token declared and heard from lately
-        self.live_tokens: dict[int, Token] = {}  # other servers' newest live tokens
+        self.live_tokens = Tokens(self.node.endpoint, "live", others.__contains__)
         self.heard: dict[int, float] = {}  # when each server last sent something genuine
         self.rounds = 0
         self.setup_rounds = 0
@@ -265,8 +266,8 @@ class Server:
         node.transport.subscribe(topics.all("round"), self.on_round_sample)
         node.greeted = self.on_heard
         node.start_greeting()
-        node.transport.watch_liveliness(f"{topics.prefix}/live/**", self.on_liveliness)
-        node.transport.watch_liveliness(f"{topics.prefix}/ready/**", self.on_ready)
+        node.watch_tokens(self.live_tokens, then=self.refresh_live)
+        node.watch_tokens(self.ready_tokens)
         node.transport.declare(topics.outputs(node.name), block=False)
         node.transport.declare(topics.rounds(node.name), block=True)
         poller = asyncio.create_task(self.poll_forever())
@@ -460,36 +461,20 @@ class Server:
         """Servers that may help recover: ready and live, not this one."""
         return sorted((self.ready_servers & self.live_servers) - {self.j})
 
-    def on_ready(self, key: str, alive: bool) -> None:
-        """Another server's ready token (it finished its setup)."""
-        self._track(self.ready_tokens, self.node.read_token("ready", key), alive)
-
-    def _track(self, tokens: dict[int, Token], token: Token | None, alive: bool) -> None:
-        """Keep each other server's newest genuine token of one kind while declared."""
-        party = None if token is None else server_party(token.node, self.n)
-        if token is None or party is None or party == self.j:
-            return
-        held = tokens.get(party)
-        if alive and (held is None or held.session <= token.session):
-            tokens[party] = token
-        elif not alive and held == token:
-            del tokens[party]
-
-    def _current(self, tokens: dict[int, Token]) -> set[int]:
-        """Servers whose token is from the session they are up in now (a replayed or copied
-        one of a server that is not counts for nothing)."""
-        return {party for party, token in tokens.items() if self.node.current(token)}
+    def _parties(self, tokens: Tokens) -> set[int]:
+        parties = (server_party(name, self.n) for name in tokens.current())
+        return {p for p in parties if p is not None}
 
     @property
     def ready_servers(self) -> set[int]:
         """Other servers that finished their setup and are up in that session."""
-        return self._current(self.ready_tokens)
+        return self._parties(self.ready_tokens)
 
     @property
     def tokens(self) -> set[int]:
         """This server and the others declaring a live token in their current session (one
         can still be a copy: :meth:`refresh_live`)."""
-        return self._current(self.live_tokens) | {self.j}
+        return self._parties(self.live_tokens) | {self.j}
 
     def item_shape(self, item: str) -> tuple[int, ...]:
         """Public shape of a recoverable share: the plan gain (2N D, 4N (Np + D)) or a mask
@@ -549,11 +534,6 @@ class Server:
     def tampering(self, where: str) -> bool:
         """Whether this server is a Byzantine test server tampering with ``where``."""
         return self.byzantine and where in self.cfg.faults.byzantine_in
-
-    def on_liveliness(self, key: str, alive: bool) -> None:
-        """Another server's live token."""
-        self._track(self.live_tokens, self.node.read_token("live", key), alive)
-        self.refresh_live()
 
     def on_heard(self, party: int) -> None:
         """A genuine message from ``party`` (a round message or a greeting): it is up."""

@@ -19,7 +19,7 @@ from protocol.crypto import NodeKeys, Roster
 from protocol.errors import ConfigError
 from protocol.wire import Payload, decode_envelope
 from services import messaging
-from services.messaging import Endpoint
+from services.messaging import Endpoint, Tokens
 
 MISSION = "paper"
 KEYS = {name: NodeKeys.generate(name) for name in ("server-0", "agent-0")}
@@ -141,6 +141,41 @@ def test_a_token_counts_only_while_its_session_is_confirmed(tmp_path: Path) -> N
     assert agent.read_token(prefix, "ready", server.token(prefix, "ready", 5)) is None
     assert agent.rejected == {"old_token": 1}
     assert agent.current(new) and not agent.current(old)
+
+
+def test_a_book_of_tokens_counts_each_node_once_and_only_while_it_is_up(tmp_path: Path) -> None:
+    """What agents and servers act on: the newest token of each accepted node, while its
+    session is confirmed. The strongest input a keyless outsider has is a genuine token
+    declared again after its node crashed (or after it restarted): neither counts."""
+    prefix = f"swarmshare/{MISSION}"
+    agent, server = _pair(tmp_path)
+    live = Tokens(agent, "live", lambda name: name.startswith("server-"))
+    ready = Tokens(agent, "ready", lambda name: True, keep=True)
+    first = agent.read_token(prefix, "live", server.token(prefix, "live", 5))
+    mine = agent.read_token(prefix, "ready", agent.token(prefix, "ready", 5))
+    live.update(first, alive=True)
+    live.update(mine, alive=True)  # not a server: not kept
+    ready.update(mine, alive=True)
+    assert live.current() == {} and ready.current() == {"agent-0": mine}
+    agent.open(server.seal("hello", step=0, round=0, payloads={"agent-0": Payload()}))
+    assert live.current() == {"server-0": first}
+    # the server restarts: the first session's token, declared again by anyone, no longer
+    # counts, and an older one read after the newer is not taken over it
+    restarted = _restart("server-0", tmp_path / "server-0.seq", T0 - HOUR)
+    second = agent.read_token(prefix, "live", restarted.token(prefix, "live", 6))
+    live.update(second, alive=True)
+    live.update(first, alive=True)
+    assert live.held == {"server-0": second} and live.current() == {}
+    restarted.learn("agent-0", agent.session)
+    agent.open(restarted.seal("hello", step=0, round=0, payloads={"agent-0": Payload()}))
+    assert live.current() == {"server-0": second}
+    # the old token going (its copy undeclared) leaves the new one; the new one going ends it
+    live.update(first, alive=False)
+    assert live.current() == {"server-0": second}
+    live.update(second, alive=False)
+    assert live.current() == {}
+    ready.update(mine, alive=False)  # kept: a ready node stays ready
+    assert ready.current() == {"agent-0": mine}
 
 
 def test_a_high_water_file_that_is_not_one_stops_the_node(tmp_path: Path) -> None:
