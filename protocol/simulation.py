@@ -11,12 +11,11 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import lru_cache
 from typing import Any
 
 import numpy as np
 
-from protocol.arithmetic import Context, Noise, deal_zero, generate_triples
+from protocol.arithmetic import Context, deal_zero, generate_triples
 from protocol.control import (
     INPUT,
     Formation,
@@ -33,6 +32,7 @@ from protocol.errors import LocalError, SchemeError
 from protocol.exact import DoubleDouble, share_dd
 from protocol.rng import SeededGaussian
 from protocol.rounds import Failed, Finished, Machine, Output, Program, Request, RoundMessage
+from protocol.settings import Settings, gain_triple_shapes, zero_mask_scale
 from protocol.sharing import Scheme, default_points, share
 
 
@@ -143,29 +143,6 @@ class Bus:
                 self._failed.append(event)
             else:
                 self.stats.anomalies.append(event)
-
-
-@dataclass(frozen=True)
-class Settings:
-    """Protocol choices for :class:`EncryptedLQR` (the services' config maps onto these)."""
-
-    privacy: str = "model"  # "state" | "model"
-    riccati: str = "cached"  # "cached" | "per-step"
-    mult: str = "beaver"  # "beaver" | "reshare"
-    servers: int = 13
-    threshold: int = 4
-    state_sigma: float = 1000.0
-    noise: Noise = field(default_factory=Noise)
-    scales: Scales | None = None  # None: the nominal scales of the formation
-
-    def __post_init__(self) -> None:
-        for name, value, allowed in (
-            ("privacy", self.privacy, ("state", "model")),
-            ("riccati", self.riccati, ("cached", "per-step")),
-            ("mult", self.mult, ("beaver", "reshare")),
-        ):
-            if value not in allowed:
-                raise SchemeError(f"{name} must be one of {allowed}, got {value!r}")
 
 
 Tamper = Callable[[int, np.ndarray], np.ndarray]
@@ -318,32 +295,3 @@ class EncryptedLQR:
             self.steps,
             lambda j: deal_zero(self.contexts[j], (n_out,), degree=degree, scale=scale),
         )
-
-
-def zero_mask_scale(settings: Settings, scales: Scales) -> float:
-    """Coefficient std of the degree-2t zero mask: the size of the product's coefficients
-    (a gain share's noise times a state share's)."""
-    return settings.noise.share_ratio * scales["g"] * settings.state_sigma
-
-
-@lru_cache(maxsize=16)
-def gain_triple_shapes(
-    formation: Formation, noise: Noise, scales: Scales
-) -> tuple[tuple[tuple[int, ...], tuple[int, ...]], ...]:
-    """Factor shapes of every triple one :func:`secure_plan_gains` run consumes, in order.
-
-    Found by running the program once on a single plaintext server (n = 1, t = 0), where
-    every round completes at once and the context records what it consumed; cached, since
-    the per-step schedule asks for it every step.
-    """
-    solo = Context(0, Scheme((1.0,), 0), SeededGaussian(0), noise)
-    model = formation_model(formation)
-    bus = Bus([Machine(0, 1)])
-    bus.run(
-        "dry",
-        0,
-        lambda j: secure_plan_gains(
-            solo, "beaver", model, formation.horizon, formation.plan_steps, scales
-        ),
-    )
-    return tuple(solo.consumed)

@@ -27,8 +27,9 @@ from protocol.decoding import ROUNDED, decode
 from protocol.errors import SwarmshareError
 from protocol.rng import ChaChaGaussian, SeededGaussian
 from protocol.rounds import Exchange, Machine, Received
+from protocol.settings import Settings
 from protocol.sharing import Scheme, default_points, reconstruct, share
-from protocol.simulation import Bus, EncryptedLQR, Settings
+from protocol.simulation import Bus, EncryptedLQR
 from services.config import NetworkConfig, load_config
 from services.transport import sample_cost
 

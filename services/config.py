@@ -34,8 +34,8 @@ from protocol.arithmetic import Noise
 from protocol.control import Formation, Scales
 from protocol.errors import ConfigError
 from protocol.faults import Partition, Rule, key_expr_error
+from protocol.settings import Settings
 from protocol.sharing import Scheme, default_points
-from protocol.simulation import Settings
 from services.topics import agent_name, server_name
 
 if TYPE_CHECKING:

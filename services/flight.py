@@ -31,8 +31,9 @@ from protocol.errors import ConfigError
 from protocol.exact import DoubleDouble, share_dd
 from protocol.rng import SeededGaussian
 from protocol.separation import PairShares
+from protocol.settings import zero_mask_scale
 from protocol.sharing import Scheme
-from protocol.simulation import EncryptedLQR, zero_mask_scale
+from protocol.simulation import EncryptedLQR
 from services import metrics
 from services.config import Config, formation_of
 from services.mission import public_gain
@@ -115,7 +116,7 @@ def fly(
 
 class _Masks:
     """Each step's degree-2t zero sharing of the outputs, as large as the servers' dealt
-    ones: the sum of t + 1 dealers' sharings of :func:`protocol.simulation.zero_mask_scale`."""
+    ones: the sum of t + 1 dealers' sharings of :func:`protocol.settings.zero_mask_scale`."""
 
     def __init__(self, cfg: Config, seed: int) -> None:
         p = cfg.protocol

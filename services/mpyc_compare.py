@@ -55,8 +55,9 @@ from protocol.control import (
 from protocol.errors import ConfigError, LocalError
 from protocol.rng import SeededGaussian
 from protocol.rounds import Machine
+from protocol.settings import Settings
 from protocol.sharing import Scheme
-from protocol.simulation import Bus, EncryptedLQR, Settings
+from protocol.simulation import Bus, EncryptedLQR
 from services.bench import PAPER, nmse
 from services.config import load_config
 from services.launcher import LaunchError, free_port

@@ -54,7 +54,7 @@ from protocol.rounds import (
     RoundMessage,
 )
 from protocol.separation import CONTRIBUTION, PairShares, Separation, server_outputs
-from protocol.simulation import gain_triple_shapes, zero_mask_scale
+from protocol.settings import gain_triple_shapes, zero_mask_scale
 from protocol.wire import Payload, expect_array, expect_meta
 from services.config import Config, formation_of
 from services.messaging import Tokens

@@ -18,7 +18,8 @@ from protocol.control import (
 )
 from protocol.errors import ReconstructionError
 from protocol.exact import reconstruct_dd
-from protocol.simulation import EncryptedLQR, Faults, Settings
+from protocol.settings import Settings
+from protocol.simulation import EncryptedLQR, Faults
 
 PAPER = Formation(agents=6, dt_s=0.1, horizon=10, position_weight=10.0, effort_weight=0.1)
 NMSE_MAX = 1e-12

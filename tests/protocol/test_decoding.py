@@ -30,8 +30,9 @@ from protocol.errors import ReconstructionError
 from protocol.exact import share_dd
 from protocol.mission import Fallback
 from protocol.rng import SeededGaussian
+from protocol.settings import Settings
 from protocol.sharing import Scheme, default_points
-from protocol.simulation import EncryptedLQR, Settings
+from protocol.simulation import EncryptedLQR
 from tests.attacks import best_attack
 from tests.fuzzing import cases
 

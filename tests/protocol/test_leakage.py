@@ -19,8 +19,8 @@ from protocol.leakage import (
     worst_coalition,
 )
 from protocol.rng import SeededGaussian
+from protocol.settings import Settings
 from protocol.sharing import Scheme, default_points, share
-from protocol.simulation import Settings
 
 
 def _empirical_bits(

@@ -32,7 +32,8 @@ from protocol.control import Formation, plan_matrix, stack_inputs
 from protocol.decoding import ROUNDED, relations
 from protocol.errors import LocalError
 from protocol.exact import DoubleDouble, exact_zero_weights
-from protocol.simulation import EncryptedLQR, Settings
+from protocol.settings import Settings
+from protocol.simulation import EncryptedLQR
 
 PAPER = Formation(agents=6, dt_s=0.1, horizon=10, position_weight=10.0, effort_weight=0.1)
 BUDGET = 1e-6

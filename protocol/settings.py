@@ -1,0 +1,65 @@
+"""Protocol choices, and what follows from them before any server starts: the size of the
+zero masks and the triples one gain computation consumes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+from protocol.arithmetic import Context, Noise
+from protocol.control import Formation, Scales, formation_model, secure_plan_gains
+from protocol.errors import LocalError, SchemeError
+from protocol.rng import SeededGaussian
+from protocol.rounds import Finished, Machine
+from protocol.sharing import Scheme
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Protocol choices: how the servers compute (the services' config maps onto these; the
+    in-memory :class:`~protocol.simulation.EncryptedLQR` takes them too)."""
+
+    privacy: str = "model"  # "state" | "model"
+    riccati: str = "cached"  # "cached" | "per-step"
+    mult: str = "beaver"  # "beaver" | "reshare"
+    servers: int = 13
+    threshold: int = 4
+    state_sigma: float = 1000.0
+    noise: Noise = field(default_factory=Noise)
+    scales: Scales | None = None  # None: the nominal scales of the formation
+
+    def __post_init__(self) -> None:
+        for name, value, allowed in (
+            ("privacy", self.privacy, ("state", "model")),
+            ("riccati", self.riccati, ("cached", "per-step")),
+            ("mult", self.mult, ("beaver", "reshare")),
+        ):
+            if value not in allowed:
+                raise SchemeError(f"{name} must be one of {allowed}, got {value!r}")
+
+
+def zero_mask_scale(settings: Settings, scales: Scales) -> float:
+    """Coefficient std of the degree-2t zero mask: the size of the product's coefficients
+    (a gain share's noise times a state share's)."""
+    return settings.noise.share_ratio * scales["g"] * settings.state_sigma
+
+
+@lru_cache(maxsize=16)
+def gain_triple_shapes(
+    formation: Formation, noise: Noise, scales: Scales
+) -> tuple[tuple[tuple[int, ...], tuple[int, ...]], ...]:
+    """Factor shapes of every triple one :func:`secure_plan_gains` run consumes, in order.
+
+    Found by running the program once on a single plaintext server (n = 1, t = 0), where
+    every round completes at once and the context records what it consumed; cached, since
+    the per-step schedule asks for it every step.
+    """
+    solo = Context(0, Scheme((1.0,), 0), SeededGaussian(0), noise)
+    model = formation_model(formation)
+    program = secure_plan_gains(
+        solo, "beaver", model, formation.horizon, formation.plan_steps, scales
+    )
+    out = Machine(0, 1).start("dry", 0, program, now=0.0)
+    if not any(isinstance(event, Finished) for event in out.events):
+        raise LocalError(f"the gain program did not finish alone: {out.events}")
+    return tuple(solo.consumed)
