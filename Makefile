@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo static check test compose-test fuzz bench clean
+.PHONY: demo static check test test-slow compose-test fuzz bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -29,10 +29,15 @@ static: $(STAMP)
 check: static
 	$(BIN)/pytest -q -n auto -m "not system and not compose"
 
-# Everything: `check`, then the system tests one at a time (they time real missions; about
-# 21 minutes more here).
+# `check`, then the system tests one at a time (they time real missions), but those marked
+# slow (about 10 minutes more here).
 test: check
-	$(BIN)/pytest -q -m system
+	$(BIN)/pytest -q -m "system and not slow"
+
+# The slow system tests: crashes in the setup, restarts, replays, loss on every key (about
+# 15 minutes here). `.ci/run` runs them after `make test`.
+test-slow: $(STAMP)
+	$(BIN)/pytest -q -m "system and slow"
 
 # The paper mission from docker-compose.yml on a Docker engine (started here if none runs):
 # installs Docker, docker-compose and debootstrap if missing, builds the image, flies, tears down.

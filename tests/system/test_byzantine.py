@@ -14,6 +14,7 @@ pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
 SHORT = ("--speed", "max", "--duration", "3", "--set", "mission.failure_window_s=[]")
 
 
+@pytest.mark.slow
 def test_two_byzantine_servers_are_corrected_and_named(tmp_path: Path) -> None:
     """model/beaver, t = 4, n = 13: servers 3 and 7 send random shares in every Beaver
     opening of the Riccati recursion and in every output. Openings and outputs are
@@ -40,6 +41,7 @@ def test_two_byzantine_servers_are_corrected_and_named(tmp_path: Path) -> None:
     assert all(not r["wrong"] for recs in steps for r in recs[1:])
 
 
+@pytest.mark.slow
 def test_too_many_byzantine_servers_make_agents_fall_back(tmp_path: Path) -> None:
     """Three tampering servers exceed what degree-2t outputs from 13 servers can correct (2):
     decoding fails, and the agents fly their local fallback instead of a wrong control (the

@@ -208,6 +208,7 @@ def test_outsider_declaring_fake_tokens_for_every_node_changes_nothing(tmp_path:
 MASK_BLOCK = 64
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_a_copied_genuine_token_does_not_keep_a_crashed_server_live(tmp_path: Path) -> None:
     """The outsider declares a copy of every genuine live token it sees (a signed token is

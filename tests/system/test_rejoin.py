@@ -38,7 +38,7 @@ from tests.system.helpers import (
     wait_until,
 )
 
-pytestmark = [pytest.mark.system, pytest.mark.timeout(420)]
+pytestmark = [pytest.mark.system, pytest.mark.slow, pytest.mark.timeout(420)]
 
 NMSE_TOL = 1e-12
 SPEED = 0.5

@@ -375,6 +375,7 @@ def test_delayed_server_costs_no_step(tmp_path: Path) -> None:
 # -- 6b: messages lost on every key ----------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_loss_on_every_key_including_rounds_is_repaired(tmp_path: Path) -> None:
     """The transport drops 5 % of the samples on every key, the servers' round messages
     included (model privacy: the Riccati recursion and the mask deals are rounds that wait

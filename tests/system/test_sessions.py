@@ -36,7 +36,7 @@ from tests.system.helpers import (
 )
 from tests.tools import require
 
-pytestmark = [pytest.mark.system, pytest.mark.timeout(600)]
+pytestmark = [pytest.mark.system, pytest.mark.slow, pytest.mark.timeout(600)]
 
 PREFIX = "swarmshare/paper"
 NODES = [f"server-{j}" for j in range(13)] + [f"agent-{i}" for i in range(6)]

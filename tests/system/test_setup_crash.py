@@ -34,7 +34,7 @@ from tests.system.helpers import (
     wait_until,
 )
 
-pytestmark = [pytest.mark.system, pytest.mark.timeout(400)]
+pytestmark = [pytest.mark.system, pytest.mark.slow, pytest.mark.timeout(400)]
 
 SERVERS = 13
 #: Into the gain computation (it takes about 10 s here) when the servers are killed.
