@@ -1,7 +1,5 @@
-"""What server and agent processes share: structured logs, keys, transport, signals.
-
-Each process logs one JSON object per line to stderr (the launcher sends it to
-``DIR/logs/<node>.log``) and writes its result file when it stops.
+"""What server and agent processes share: logs (:mod:`services.log`), keys, transport,
+greetings, signals; each writes its result file when it stops.
 """
 
 from __future__ import annotations
@@ -11,7 +9,6 @@ import json
 import os
 import resource
 import signal
-import sys
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -23,6 +20,7 @@ from protocol.faults import FaultInjector, node_rng
 from protocol.wire import Payload
 from services.config import Config
 from services.keys import check_certificate, check_roster, load_node_keys, load_roster
+from services.log import Log
 from services.messaging import CLOCK_SKEW_S, Endpoint, Received, Token, Tokens
 from services.topics import Topics, server_name
 from services.transport import Transport
@@ -59,17 +57,6 @@ def private_files() -> None:
     """Make every file and folder this process (and every child it starts) creates private
     to its user."""
     os.umask(PRIVATE_UMASK)
-
-
-class Log:
-    """One JSON line per event on stderr."""
-
-    def __init__(self, node: str) -> None:
-        self.node = node
-
-    def __call__(self, event: str, **fields: Any) -> None:
-        record = {"t": round(time.time(), 6), "node": self.node, "event": event, **fields}
-        print(json.dumps(record, default=str), file=sys.stderr, flush=True)
 
 
 class Node:

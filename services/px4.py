@@ -44,7 +44,7 @@ from mavsdk.plugins.offboard import AccelerationNed, Offboard, PositionNedYaw, V
 from mavsdk.plugins.telemetry import FlightMode, LandedState, Telemetry
 
 from services.config import ControlConfig, VehicleConfig
-from services.node import Log
+from services.log import Log
 from services.topics import agent_name
 from services.vehicles import FloatArray, SimVehicle, VehicleError
 

@@ -42,7 +42,7 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink
 
 from protocol.errors import ConfigError
-from services.node import Log
+from services.log import Log
 from services.vehicles import SimVehicle
 
 FloatArray = NDArray[np.float64]
