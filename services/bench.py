@@ -352,20 +352,15 @@ def scaling(
 
 
 def suite() -> dict[str, Any]:
-    """Every figure of the benchmark in one go: core, latency, per-step, scaling (and MPyC when
-    installed)."""
-    result: dict[str, Any] = {
+    """Every figure of this module's benchmark in one go: core, latency, per-step, scaling
+    (``bench all`` adds MPyC's, :mod:`services.mpyc_compare`)."""
+    return {
         "machine": _machine(),
         "core": core(),
         "latency": latency(),
         "per_step": per_step(),
         "scaling": scaling(),
     }
-    from services import mpyc_compare
-
-    # MPyC is an optional extra: without it the suite says so instead of comparing
-    result["mpyc"] = mpyc_compare.run() if mpyc_compare.available() else mpyc_compare.INSTALL_HINT
-    return result
 
 
 def _machine() -> dict[str, Any]:
@@ -431,7 +426,6 @@ MISSION_TARGETS: dict[str, Callable[[], dict[str, Any]]] = {
     "latency": latency,
     "per-step": per_step,
     "scaling": scaling,
-    "all": suite,
 }
 
 

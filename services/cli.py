@@ -230,6 +230,11 @@ def _bench(args: argparse.Namespace) -> int:
         render = mpyc_compare.render
     elif args.target == "faults":
         result, render = bench.fault_matrix(), bench.render_faults
+    elif args.target == "all":
+        result, render = bench.suite(), bench.render_missions
+        # MPyC is an optional extra: without it the suite says so instead of comparing
+        available = mpyc_compare.available()
+        result["mpyc"] = mpyc_compare.run() if available else mpyc_compare.INSTALL_HINT
     elif args.target in bench.MISSION_TARGETS:
         result, render = bench.MISSION_TARGETS[args.target](), bench.render_missions
     else:
