@@ -60,6 +60,12 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
+def free_endpoint() -> str:
+    """A Zenoh endpoint on an unused loopback port: for a router to listen on (``--listen``)
+    and a test's own clients (an eavesdropper, an outsider) to join."""
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
 def wait_until(
     condition: Callable[[], T | None], timeout: float, what: str, interval: float = 0.1
 ) -> T:

@@ -24,7 +24,15 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake
 from websockets.sync.client import ClientConnection, connect
 from websockets.typing import Subprotocol
 
-from tests.system.helpers import AGENTS, REPO, free_port, launch, swarmshare, wait_until
+from tests.system.helpers import (
+    AGENTS,
+    REPO,
+    free_endpoint,
+    free_port,
+    launch,
+    swarmshare,
+    wait_until,
+)
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
 
@@ -153,7 +161,7 @@ def test_a_live_client_sees_the_mission_fly_at_10_hz(
 def test_view_serves_a_running_missions_public_channels_only(
     tmp_path: Path, watchers: list[Watcher]
 ) -> None:
-    router = f"tcp/127.0.0.1:{free_port()}"
+    router = free_endpoint()
     out = tmp_path / "run"
     run = launch(
         out, "--speed", "1", "--privacy", "state", "--set", "mission.duration_s=20",

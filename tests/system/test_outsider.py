@@ -24,7 +24,7 @@ import pytest
 from tests.system.helpers import (
     Eavesdropper,
     agent_steps,
-    free_port,
+    free_endpoint,
     kill_node,
     launch,
     log_events,
@@ -116,7 +116,7 @@ def _reheader(payload: bytes, gen: random.Random) -> bytes:
 
 def test_outsider_replaying_and_forging_at_1000_per_second(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     run = launch(
         out, "--privacy", "state", "--speed", "max", "--duration", "20", "--listen", endpoint,
         "--set", "mission.failure_window_s=[]",
@@ -165,7 +165,7 @@ def test_outsider_declaring_fake_tokens_for_every_node_changes_nothing(tmp_path:
     rejoin with no helper, and a far-future start time every agent into waiting for 2058.
     Signed tokens only count: the mission starts and flies as if nobody were there."""
     out = tmp_path / "run"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     run = launch(
         out, "--privacy", "model", "--mult", "reshare", "--speed", "max", "--duration", "3",
         "--listen", endpoint, "--set", "mission.failure_window_s=[]",
@@ -221,7 +221,7 @@ def test_a_copied_genuine_token_does_not_keep_a_crashed_server_live(tmp_path: Pa
     time, as in the rejoin tests: at full speed, under the suite's load (load average 20),
     a third of the steps before the kill were secure, too few to compare blocks by."""
     out = tmp_path / "run"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     run = launch(
         out, "--privacy", "model", "--mult", "reshare", "--speed", "0.5", "--duration", "30",
         "--listen", endpoint, "--set", "mission.failure_window_s=[]",
@@ -282,7 +282,7 @@ def test_an_outsider_flooding_4_mib_samples_on_every_key_leaves_memory_bounded(
     every input, output and round key of the mission (about 1.5 GB): each node reads what
     it can and drops the rest past its backlog bound, and nothing else changes."""
     out = tmp_path / "run"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     run = launch(
         out, "--privacy", "state", "--speed", "max", "--duration", "20", "--listen", endpoint,
         "--set", "mission.failure_window_s=[]",

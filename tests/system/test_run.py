@@ -28,7 +28,7 @@ from tests.system.helpers import (
     agent_steps,
     cmdline,
     describe,
-    free_port,
+    free_endpoint,
     launch,
     node_pid,
     read_json,
@@ -266,7 +266,7 @@ def _leaks(needles: dict[bytes, str], samples: list[tuple[str, bytes]]) -> list[
 
 def test_eavesdropper_sees_no_state(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     run = launch(out, *SHORT, "--privacy", "state", "--listen", endpoint)
     spy = None
     try:

@@ -22,7 +22,7 @@ import pytest
 
 from tests.system.helpers import (
     Eavesdropper,
-    free_port,
+    free_endpoint,
     kill_node,
     launch,
     log_events,
@@ -122,7 +122,7 @@ def test_a_whole_earlier_run_played_back_into_a_new_one_is_refused(tmp_path: Pat
     made = run_cli("keygen", "--out", str(keys), "--servers", "13", "--agents", "6")
     assert made.returncode == 0, made.stderr
     out = tmp_path / "run"
-    first_endpoint = f"tcp/127.0.0.1:{free_port()}"
+    first_endpoint = free_endpoint()
     first = _fly(out, keys, first_endpoint)
     recorder = Recorder(first_endpoint)
     try:
@@ -138,7 +138,7 @@ def test_a_whole_earlier_run_played_back_into_a_new_one_is_refused(tmp_path: Pat
     assert kinds["live"] >= 19 and kinds["ready"] >= 19 and kinds["start"] >= 6, kinds
     assert len(samples) > 1000, len(samples)
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     second = _fly(out, keys, endpoint)
     replayer = Replayer(endpoint, tokens, samples)
     try:
@@ -206,7 +206,7 @@ def test_a_server_restarted_with_its_clock_an_hour_back_never_repeats_a_nonce(
     restart is a new and greater session, and the server serves again."""
     behind = _an_hour_behind()
     out = tmp_path / "run"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     run = launch(
         out, "--privacy", "state", "--speed", "1", "--duration", "12", "--listen", endpoint,
         "--set", "mission.failure_window_s=[]",

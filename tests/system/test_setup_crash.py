@@ -23,7 +23,7 @@ from tests.system.helpers import (
     AGENTS,
     Eavesdropper,
     event,
-    free_port,
+    free_endpoint,
     kill_node,
     launch,
     log_events,
@@ -93,7 +93,7 @@ def test_a_copied_token_of_a_server_crashing_in_the_setup_does_not_hold_it(
     (``silent``) and compute the gains without it. Held live, it would fail every attempt
     of the setup at the round deadline."""
     out = tmp_path / "run"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     copies: dict[str, Any] = {}
     watchers: list[Any] = []
 
