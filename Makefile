@@ -30,12 +30,12 @@ check: static
 	$(BIN)/pytest -q -n auto -m "not system and not compose"
 
 # `check`, then the system tests one at a time (they time real missions), but those marked
-# slow (about 10 minutes more here).
+# slow (about 9 minutes more here).
 test: check
 	$(BIN)/pytest -q -m "system and not slow"
 
-# The slow system tests: crashes in the setup, restarts, replays, loss on every key (about
-# 15 minutes here). `.ci/run` runs them after `make test`.
+# The slow system tests: crashes in the setup, restarts, replays, floods, loss on every key
+# (about 15 minutes here). `.ci/run` runs them after `make test`.
 test-slow: $(STAMP)
 	$(BIN)/pytest -q -m "system and slow"
 

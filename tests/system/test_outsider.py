@@ -114,6 +114,7 @@ def _reheader(payload: bytes, gen: random.Random) -> bytes:
     return bytes(msgpack.packb(env))
 
 
+@pytest.mark.slow
 def test_outsider_replaying_and_forging_at_1000_per_second(tmp_path: Path) -> None:
     out = tmp_path / "run"
     endpoint = free_endpoint()
@@ -275,6 +276,7 @@ FLOOD_S = 20.0
 FLOOD_BYTES = 4 << 20
 
 
+@pytest.mark.slow
 def test_an_outsider_flooding_4_mib_samples_on_every_key_leaves_memory_bounded(
     tmp_path: Path,
 ) -> None:
