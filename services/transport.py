@@ -1,4 +1,4 @@
-"""The Zenoh adapter: the only module that imports zenoh (STYLE: thin adapters).
+"""The Zenoh adapter: the only module that imports zenoh, and a thin one.
 
 Sessions use explicit endpoints with multicast scouting off by default. Zenoh runs callbacks
 on its own threads; ours do no work there: they copy the payload and hand it to the asyncio
