@@ -13,27 +13,16 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
-from collections.abc import Iterator
 from typing import Any
 
-import pytest
 import zenoh
 
 from services.config import NetworkConfig
-from services.launcher import free_port
-from services.transport import Router, Transport, router_config, zenoh_config
+from services.transport import Transport, zenoh_config
 
 TOKENS = "swarmshare/test/live/**"
 #: Generous bound for anything to happen on a loaded 2-core machine.
 WAIT_S = 20.0
-
-
-@pytest.fixture
-def endpoint() -> Iterator[str]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = Router(router_config([endpoint]))
-    yield endpoint
-    router.close()
 
 
 def _token_queued_then(endpoint: str, *, close: bool) -> list[str]:

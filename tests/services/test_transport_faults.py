@@ -11,11 +11,10 @@ import asyncio
 import random
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-import pytest
 import zenoh
 
 from protocol.faults import FaultInjector, Partition, Rule, key_expr_error, key_matches
@@ -27,14 +26,6 @@ FAULTED = "swarmshare/test/round/server-0"
 PROBE = "swarmshare/test/status/server-0"
 #: Generous bound for anything to happen on a loaded 2-core machine.
 WAIT_S = 20.0
-
-
-@pytest.fixture
-def endpoint() -> Iterator[str]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = Router(router_config([endpoint]))
-    yield endpoint
-    router.close()
 
 
 @dataclass
