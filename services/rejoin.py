@@ -47,9 +47,10 @@ ATTEMPTS = 8
 RETRY_PAUSE_S = 0.5
 #: Helper sets a checked recovery asks before it gives up.
 CHECKED_ATTEMPTS = 12
-#: How long a checked recovery waits for two sets' worth of helpers before it takes one
-#: set unchecked: a restarted server confirms the others' sessions one greeting at a time,
-#: slowly on a loaded machine, and one liar is believed by an unchecked recovery.
+#: How long a checked recovery waits for two sets' worth of helpers to be confirmed, while
+#: enough have announced themselves, before it takes one set unchecked: a restarted server
+#: confirms the others' sessions one greeting at a time, slowly on a loaded machine, and one
+#: liar is believed by an unchecked recovery.
 CHECK_WAIT_S = 20.0
 #: Requests remembered to refuse replays.
 REMEMBERED = 4096
@@ -172,14 +173,20 @@ class Recovery:
         raise RecoveryFailed(f"no helper set gave {list(wanted)} in {ATTEMPTS} attempts{refused}")
 
     async def recover_checked(
-        self, items: Sequence[str], *, candidates: Callable[[], list[int]]
+        self,
+        items: Sequence[str],
+        *,
+        candidates: Callable[[], list[int]],
+        announced: Callable[[], int],
     ) -> tuple[dict[str, DoubleDouble], tuple[int, ...]]:
         """As :meth:`recover`, but the shares must come out the same from two disjoint
         helper sets: one helper that lies is never believed (it takes a liar in each set of
         the pair, adding the same, to pass). The sets are chosen to find such a pair despite
         one liar (:func:`protocol.recovery.next_helpers`); each that confirms nothing is
-        logged (``recovery_disagreed``). With fewer than two sets' worth of candidates for
-        :data:`CHECK_WAIT_S`, one set's shares are taken unchecked (logged).
+        logged (``recovery_disagreed``). ``announced`` counts the servers that may become
+        candidates (they announced themselves; their sessions may not be confirmed yet). With
+        fewer than two sets' worth of them, or of candidates after :data:`CHECK_WAIT_S`, one
+        set's shares are taken unchecked (logged).
 
         Raises
         ------
@@ -189,7 +196,7 @@ class Recovery:
         """
         wanted = tuple(items)
         size = self._size(wanted)
-        if not await self._await_candidates(candidates, 2 * size):
+        if not await self._await_candidates(candidates, announced, 2 * size):
             got, helpers = await self.recover(wanted, candidates=candidates)
             self.node.log("recovery_unchecked", items=list(wanted), helpers=list(helpers))
             return got, helpers
@@ -221,14 +228,15 @@ class Recovery:
             "sets: helpers are lying"
         )
 
-    async def _await_candidates(self, candidates: Callable[[], list[int]], count: int) -> bool:
-        """Whether ``count`` candidates are there within :data:`CHECK_WAIT_S` (at once
-        False if the team has too few servers to give them)."""
-        if self.scheme.n - 1 < count:
-            return False
+    async def _await_candidates(
+        self, candidates: Callable[[], list[int]], announced: Callable[[], int], count: int
+    ) -> bool:
+        """Whether ``count`` candidates are there within :data:`CHECK_WAIT_S`, waiting only
+        while at least ``count`` servers have announced themselves."""
         deadline = time.monotonic() + CHECK_WAIT_S
         while len(candidates()) < count:
-            if time.monotonic() > deadline or self.node.stopping.is_set():
+            late = time.monotonic() > deadline or self.node.stopping.is_set()
+            if late or announced() < count:
                 return False
             await asyncio.sleep(RETRY_PAUSE_S)
         return True

@@ -415,7 +415,9 @@ class Server:
         started = time.monotonic()
         self.rejoined = True
         self.node.log("rejoining", ready=sorted(self.ready_servers))
-        shares, helpers = await self.recovery.recover_checked(["gain"], candidates=self.helpers)
+        shares, helpers = await self.recovery.recover_checked(
+            ["gain"], candidates=self.helpers, announced=lambda: len(self.ready_tokens.held)
+        )
         self.gain_share = shares["gain"]
         self.node.log("gain_recovered", helpers=list(helpers))
         step = await self.rejoin_step()
