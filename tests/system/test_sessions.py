@@ -188,7 +188,7 @@ def _an_hour_behind() -> list[str]:
     preloaded by ``env``, which execs: signals reach the program itself)."""
     require("faketime")
     libs = sorted(Path("/usr/lib").glob("*/faketime/libfaketime.so.1"))
-    assert libs, "the faketime package installed no libfaketime.so.1 under /usr/lib"
+    assert libs, "no libfaketime.so.1 under /usr/lib (apt-get install libfaketime)"
     return [
         "env",
         f"LD_PRELOAD={libs[0]}",
