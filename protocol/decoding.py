@@ -17,10 +17,10 @@ honest computation has, not at float64's:
   a public gain or gain shares re-shared as double-doubles, exact products and sums) is
   within a few ``(k u)^2 |terms|`` of the polynomial, with ``k`` the length of the sums that
   made it (up to ~1 300 for a plan row on a shared gain) and ``|terms|`` within a few tens
-  of ``|y|``; a share recovered by a restarted server carries recovery masks
-  a million times its size, so ``1e6 (k u)^2``. The tolerance :data:`EXACT` = 2^-72 of
-  ``sum_j |c_j| |y_j|`` is over a hundred times that bound (measured honest residuals are
-  below 2^-90 of it).
+  of ``|y|``; a share recovered by a restarted server is summed from answers a
+  million times its size, in three words, and keeps ``2^-90`` of it. The tolerance
+  :data:`EXACT` = 2^-72 of ``sum_j |c_j| |y_j|`` is over a hundred times that bound
+  (measured honest residuals are below 2^-90 of it).
 
 What wrong shares can still do is what the tolerance lets through: the adversarial tests
 solve for the corruption of the liars' shares that moves the decoded value most while every

@@ -79,6 +79,31 @@ def sum_rows(terms: FloatArray) -> tuple[FloatArray, FloatArray]:
     return hi, carry - (hi - total)
 
 
+#: VecSum passes before a word of :func:`sum_rows3` is taken.
+_DISTILL_PASSES = 3
+
+
+def sum_rows3(terms: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Triple-word sum over the last axis: ``hi + mid + lo`` is the exact sum to about
+    ``eps^3`` of the terms' magnitudes, where :func:`sum_rows` keeps ``eps^2`` of them.
+
+    For sums that cancel by far more than 1e16: a share recovered from answers masked a
+    million times its size (:mod:`protocol.recovery`) keeps ``eps^2`` of *its own* size only
+    from three words. Each word is distilled out (Ogita–Rump–Oishi VecSum, repeated: the
+    error-free TwoSum cascade keeps the exact sum in the vector and gathers its rounded value
+    in the last entry); what is left is the exact remainder, from which the next is taken.
+    """
+    rest = np.array(terms, dtype=np.float64)
+    words = []
+    for _ in range(2):
+        for _ in range(_DISTILL_PASSES):
+            for k in range(1, rest.shape[-1]):
+                rest[..., k], rest[..., k - 1] = two_sum(rest[..., k], rest[..., k - 1])
+        words.append(rest[..., -1].copy())
+        rest = rest[..., :-1]
+    return words[0], words[1], rest.sum(axis=-1)
+
+
 def _cascade(terms: FloatArray) -> tuple[FloatArray, FloatArray]:
     """:func:`sum_rows` for long rows: TwoSum of the two halves, level by level, the exact
     errors of each level summed in float64 (they are ~eps of the terms, so their rounding

@@ -23,18 +23,23 @@ The arithmetic is double-double end to end (exact Lagrange weights, exact produc
 compensated sums), so masks many orders of magnitude above the shares cost no precision.
 
 Checking the helpers. r sees only the sum, so one lying helper moves r's share by whatever it
-adds, unseen. But honest shares lie exactly on one polynomial (the gain shares are
-double-doubles consistent to ~1e-24 of their size), so two *disjoint* helper sets recover
-the same value up to the rounding of their masked sums (:func:`agreement_tolerance`);
-:func:`agree` compares two recoveries at that precision. A liar in one set of the pair is
-caught; it takes one liar in each set, adding the same amount, to pass.
+adds, unseen. But honest shares lie exactly on one polynomial (double-doubles consistent to
+~1e-24 of their size), so every honest helper set recovers the same value up to the rounding
+of its masked sum (:func:`agreement_tolerance`); :func:`agree` compares two recoveries at that
+precision. r asks several sets and takes a share only from a group of sets that agree and have
+no helper in common (:func:`confirmed`): a liar can only be in some of them, and the sets
+without it give the true share. For a gain share (degree t, 5 of 12 helpers) two disjoint
+sets are such a group; for a zero mask (degree 2t, 9 of 12) it takes at least four.
+:func:`next_helpers` chooses the sets. It takes two liars adding the same amount, each in
+some sets of the group, to pass.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import random
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from fractions import Fraction
 from functools import lru_cache
 
@@ -43,13 +48,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.errors import SchemeError
-from protocol.exact import DoubleDouble, sum_rows, two_prod
+from protocol.exact import DoubleDouble, sum_rows3, two_prod, two_sum
 from protocol.rng import ChaChaGaussian
 from protocol.sharing import Scheme
 
 FloatArray = NDArray[np.float64]
-#: An answer: by item name, the weighted and masked share as a double-double (hi, lo).
-Answer = Mapping[str, tuple[FloatArray, FloatArray]]
+#: Three words of one number (hi, mid, lo): an answer, a million times the share it hides,
+#: keeps the share to double-double precision only in three.
+Words = tuple[FloatArray, FloatArray, FloatArray]
+#: An answer: by item name, the weighted and masked share.
+Answer = Mapping[str, Words]
 
 #: Mask std over the public bound on one helper's weighted share.
 MASK_RATIO = 1e6
@@ -129,23 +137,39 @@ def mask_sigma(
     return MASK_RATIO * float(np.max(np.abs(hi))) * bound
 
 
-def agreement_tolerance(sigma: float, helpers: int) -> float:
-    """The largest elementwise difference two honest recoveries of one share, each from
-    ``helpers`` helpers with masks of std at most ``sigma``, can show.
+#: How far honest shares may sit off their polynomial, relative to the public bound on a
+#: share (:func:`mask_sigma`'s): dealt in double-double (a zero mask; two recoveries from
+#: different helpers differ by 2^-109 of it)...
+DEALT = 2.0**-100
+#: ...or computed on shares and re-shared exactly (the gain: ~1e-24 of its entries).
+COMPUTED = 2.0**-72
 
-    A recovery is a double-double sum of ``2 helpers`` parts (each answer's hi and lo); each
-    answer is itself a double-double sum of ``helpers + 3`` terms, ``helpers - 1`` of them
-    masks. Summing m terms this way errs by at most about ``m**2 u**2`` times the sum of their
-    magnitudes (u = 2**-53), and a mask is below 8 sigma (a Gaussian draw past 8 std has
-    probability 1e-15 per scalar), an answer below ``8 sigma sqrt(helpers)``. Two recoveries
-    differ by at most twice one's error. For 5 helpers this is 4.7e-28 sigma; measured on the
-    paper mission's gain shares, 4.4e-31 sigma at most. There sigma is 3.4e9, so a lie that
-    passes moves a gain share (entries up to 50) by less than 1.6e-18.
+
+def agreement_tolerance(sigma: float, helpers: int, *, consistency: float) -> float:
+    """The largest elementwise difference two honest recoveries of one share, each from
+    ``helpers`` helpers with masks of std at most ``sigma``, can show, for shares consistent
+    to ``consistency`` (:data:`DEALT`, :data:`COMPUTED`).
+
+    Two parts, each counted twice (two recoveries):
+
+    - The masks' rounding. An answer is a three-word sum of ``helpers + 3`` terms,
+      ``helpers - 1`` of them masks, and a recovery one of ``3 helpers`` words; summing m
+      terms so errs by about ``(m u)**3`` times the sum of their magnitudes (u = 2**-53).
+      A mask is below 8 sigma (a Gaussian draw past 8 std has probability 1e-15 per
+      scalar), an answer below ``8 sigma sqrt(helpers)``.
+    - The shares' own. Each helper's weighted share is off by ``lambda_j`` times its
+      share's error, below ``consistency`` times the public bound, and ``lambda_j`` times
+      that bound is below ``sigma / MASK_RATIO``.
+
+    The second dominates by far: for a zero mask (9 helpers) the tolerance is 2^-115 sigma,
+    2^-83 of the requester's share (the agents' output check is at 2^-72), where two honest
+    recoveries differ by 2^-128 sigma; for a gain share (5 helpers), 2^-89 sigma.
     """
-    u2 = 2.0**-106
-    per_answer = (helpers + 3) ** 2 * u2 * (helpers - 1) * 8 * sigma
-    parts = (2 * helpers) ** 2 * u2 * helpers * 8 * sigma * math.sqrt(helpers)
-    return 2 * (helpers * per_answer + parts)
+    u3 = 2.0**-159
+    per_answer = (helpers + 3) ** 3 * u3 * (helpers - 1) * 8 * sigma
+    words = (3 * helpers) ** 3 * u3 * helpers * 8 * sigma * math.sqrt(helpers)
+    shares = helpers * sigma / MASK_RATIO * consistency
+    return 2 * (helpers * per_answer + words + shares)
 
 
 def agree(a: DoubleDouble, b: DoubleDouble, *, tolerance: float) -> bool:
@@ -158,55 +182,105 @@ def agree(a: DoubleDouble, b: DoubleDouble, *, tolerance: float) -> bool:
 Tried = tuple[tuple[int, ...], int]
 
 
-def confirmed(tried: Sequence[Tried]) -> tuple[int, int] | None:
-    """Indices of two disjoint helper sets of ``tried`` whose shares agree, if any."""
-    for i, (first, value) in enumerate(tried):
-        for k in range(i):
-            earlier, other = tried[k]
-            if other == value and set(earlier).isdisjoint(first):
-                return k, i
+def confirmed(tried: Sequence[Tried]) -> tuple[int, ...] | None:
+    """Indices of sets of ``tried`` that gave one class and have no helper in common, if any.
+
+    One liar can make wrong shares agree only in sets it is in, so such a group's share is
+    the true one unless two or more helpers lie. For sets smaller than half the candidates
+    (a gain share) the group is two disjoint sets; for larger ones (a mask, of degree 2t) it
+    takes more.
+    """
+    for value in sorted({value for _, value in tried}):
+        group = [k for k, (_, v) in enumerate(tried) if v == value]
+        if not set(tried[group[0]][0]).intersection(*(tried[k][0] for k in group[1:])):
+            return tuple(group)
     return None
+
+
+#: Candidate sets scored per choice when their number is larger (then searched locally).
+_ENUMERATED = 4096
 
 
 def next_helpers(
     candidates: Sequence[int], size: int, tried: Sequence[Tried], rng: random.Random
 ) -> tuple[int, ...]:
-    """The next helper set of a checked recovery: one that, with an earlier set, can be the
-    disjoint pair of honest sets that confirms the share.
+    """The next helper set of a checked recovery: the one that brings a :func:`confirmed`
+    group of honest sets closest, over every supposition the results still allow.
 
-    It supposes at most one helper lies, and keeps the suppositions the results allow
-    (nobody lies, or helper x does: then every set without x gave one class). It pairs with
-    the earlier set that is honest under most of them, and takes the candidates outside it
-    that are the liar under fewest (ties: in the order given for the first two sets, then at
-    random). With one liar among 12 candidates and sets of 5 the true share is confirmed
-    within 8 sets, wherever the liar is and whatever it adds; two liars adding the same
-    amount may get theirs confirmed (see the module docstring).
+    It supposes at most one helper lies. A supposition is "nobody lies" or "helper x does";
+    it holds while every tried set without x gave one class. Under it those sets are honest,
+    and what is left to confirm is the helpers in all of them (every helper, if there are
+    none). A new set makes progress under a supposition it is honest under (it avoids x) by
+    leaving out helpers still to confirm; the set chosen makes the most progress summed over
+    the suppositions, "nobody lies" first (ties: the order given for the first two sets,
+    then at random). Nobody lying, 12 candidates confirm in 2 sets of 5 (a gain share) or 4
+    of 9 (a mask); with one liar, whoever it is and whatever it adds, within 5 sets of 5 or
+    13 of 9 (tested).
+
+    Raises
+    ------
+    SchemeError
+        If there are fewer than ``size`` candidates.
     """
     pool = list(candidates)
     if len(pool) < size:
         raise SchemeError(f"{len(pool)} candidates, a recovery needs {size}")
-    suppositions: list[int | None] = [
-        x
-        for x in [None, *pool]
-        if len({value for helpers, value in tried if x is None or x not in helpers}) <= 1
-    ]
-    suspected = {c: suppositions.count(c) for c in pool}
-    best: tuple[int, tuple[int, ...]] | None = None
-    for earlier in [helpers for helpers, _ in tried] or [()]:
-        rest = [c for c in pool if c not in earlier]
-        if len(rest) < size:
-            continue
-        if len(tried) >= 2:  # the first two: the best candidates, then the best others
-            rng.shuffle(rest)
-        rest.sort(key=suspected.__getitem__)
-        chosen = tuple(sorted(rest[:size]))
-        honest = sum(x is None or (x not in earlier and x not in chosen) for x in suppositions)
-        if best is None or honest > best[0]:
-            best = (honest, chosen)
-    if best is None:  # no earlier set leaves room for a disjoint one
-        rng.shuffle(pool)
-        return tuple(sorted(pool[:size]))
-    return best[1]
+    open_by: dict[int | None, frozenset[int]] = {}  # supposition: helpers to confirm
+    for x in [None, *pool]:
+        honest = [(set(helpers), value) for helpers, value in tried if x not in helpers]
+        if len({value for _, value in honest}) > 1:
+            continue  # two honest sets disagree: x is not the only liar
+        open_by[x] = frozenset(set(pool).intersection(*(h for h, _ in honest)))
+    everyone = frozenset(pool)
+
+    def score(chosen: frozenset[int]) -> tuple[float, float]:
+        """Progress if nobody lies (the common case first), then over every supposition."""
+        left_out = everyone - chosen
+        made = {x: len(todo & left_out) / len(todo) for x, todo in open_by.items() if todo}
+        return made.get(None, 0.0), sum(v for x, v in made.items() if x not in chosen)
+
+    rank = {c: k for k, c in enumerate(pool)}
+    ordered = len(tried) < 2
+
+    def key(chosen: frozenset[int]) -> tuple[tuple[float, float], float]:
+        tie = -sum(rank[c] for c in chosen) if ordered else rng.random()
+        return score(chosen), tie
+
+    if math.comb(len(pool), size) <= _ENUMERATED:
+        best = max((frozenset(c) for c in itertools.combinations(pool, size)), key=key)
+    else:
+        best = _local_search(pool, size, score, rng)
+    return tuple(sorted(best))
+
+
+def _local_search(
+    pool: list[int],
+    size: int,
+    score: Callable[[frozenset[int]], tuple[float, float]],
+    rng: random.Random,
+    starts: int = 8,
+) -> frozenset[int]:
+    """The best set found by single swaps from a few starts (the first: the first ``size``
+    candidates), for pools too large to score every set."""
+    found = []
+    for start in range(starts):
+        order = list(pool) if start == 0 else rng.sample(pool, len(pool))
+        current = frozenset(order[:size])
+        better = True
+        while better:
+            better = False
+            swaps = (
+                (current - {inside}) | {outside}
+                for inside in sorted(current)
+                for outside in pool
+                if outside not in current
+            )
+            for swapped in swaps:
+                if score(swapped) > score(current):
+                    current, better = swapped, True
+                    break
+        found.append(current)
+    return max(found, key=score)
 
 
 #: A helper's share of an item: float64, or a double-double (hi, lo).
@@ -222,7 +296,7 @@ def answer(
     helpers: Sequence[int],
     seeds: Mapping[int, bytes],
     sigmas: Mapping[str, float],
-) -> dict[str, tuple[FloatArray, FloatArray]]:
+) -> dict[str, Words]:
     """Helper ``party``'s answer to a recovery: ``lambda_j s_j + z_j`` for each item.
 
     Parameters
@@ -240,7 +314,7 @@ def answer(
     Returns
     -------
     dict
-        By item, the answer as a double-double (hi, lo) of the share's shape.
+        By item, the answer in three words (hi, mid, lo) of the share's shape.
 
     Raises
     ------
@@ -271,7 +345,7 @@ def answer(
         for k in others:
             sign = 1.0 if party < k else -1.0
             terms.append(sign * (sigmas[name] * streams[k].normal(s.shape)))
-        out[name] = sum_rows(np.stack(terms, axis=-1))
+        out[name] = sum_rows3(np.stack(terms, axis=-1))
     return out
 
 
@@ -293,5 +367,7 @@ def combine(answers: Mapping[int, Answer], items: Sequence[str]) -> dict[str, Do
             parts.extend(np.asarray(a, dtype=np.float64) for a in got)
         if len({p.shape for p in parts}) != 1:
             raise SchemeError(f"answers for {name!r} have different shapes")
-        out[name] = sum_rows(np.stack(parts, axis=-1))
+        hi, mid, lo = sum_rows3(np.stack(parts, axis=-1))
+        top, rest = two_sum(hi, mid)
+        out[name] = (top, rest + lo)
     return out

@@ -437,7 +437,7 @@ class FaultsConfig:
         :data:`protocol.faults.MASK_BIAS` instead of zero), ``"resharing"`` (as a combiner
         of the gain computation's re-sharings, ``h +`` :data:`protocol.faults.RESHARE_SHIFT`
         instead of its share h, consistently), ``"recovery"`` (as a helper of a restarted
-        server, its gain share tampered as ``byzantine_mode`` says), or several.
+        server, its gain and mask shares tampered as ``byzantine_mode`` says), or several.
     """
 
     seed: int = 0

@@ -4,10 +4,11 @@ The math is :mod:`protocol.recovery`; this module carries it on the round topics
 requester r picks helpers H among the servers that announced themselves ready and sends each
 an authenticated, encrypted ``round`` message tagged ``recover_request`` whose step is a random
 nonce, listing H and the items it wants (``gain``, ``zero.<block>``). Every helper answers r
-alone (``recover_answer``: each item as ``<item>.hi`` and ``<item>.lo``) or says why it cannot
-(``recover_refused``). r sums a complete set of answers; a silent or refusing helper is
-avoided in the next attempt. :meth:`Recovery.recover_checked` takes shares only once two
-disjoint helper sets gave the same ones (:func:`protocol.recovery.agree`).
+alone (``recover_answer``: each item in three words, ``<item>.hi``, ``.mid`` and ``.lo``) or
+says why it cannot (``recover_refused``). r sums a complete set of answers; a silent or
+refusing helper is avoided in the next attempt. :meth:`Recovery.recover_checked` takes shares
+only once a group of helper sets with no helper in common gave the same ones
+(:func:`protocol.recovery.confirmed`).
 
 A helper answers each (requester, nonce) once, so a replayed request gets nothing new.
 """
@@ -45,12 +46,12 @@ ANSWER_TIMEOUT_S = 5.0
 ATTEMPTS = 8
 #: Pause before trying again when too few helpers are ready.
 RETRY_PAUSE_S = 0.5
-#: Helper sets a checked recovery asks before it gives up.
-CHECKED_ATTEMPTS = 12
-#: How long a checked recovery waits for two sets' worth of helpers to be confirmed, while
-#: enough have announced themselves, before it takes one set unchecked: a restarted server
-#: confirms the others' sessions one greeting at a time, slowly on a loaded machine, and one
-#: liar is believed by an unchecked recovery.
+#: Helper sets a checked recovery asks before it gives up (one liar among 12 candidates
+#: takes at most 13 sets of 9: :func:`protocol.recovery.next_helpers`).
+CHECKED_ATTEMPTS = 16
+#: How long a checked recovery waits for the candidates it wants to be confirmed, while
+#: enough have announced themselves, before it makes do with those there: a restarted server
+#: confirms the others' sessions one greeting at a time, slowly on a loaded machine.
 CHECK_WAIT_S = 20.0
 #: Requests remembered to refuse replays.
 REMEMBERED = 4096
@@ -178,25 +179,36 @@ class Recovery:
         *,
         candidates: Callable[[], list[int]],
         announced: Callable[[], int],
+        unchecked: bool,
     ) -> tuple[dict[str, DoubleDouble], tuple[int, ...]]:
-        """As :meth:`recover`, but the shares must come out the same from two disjoint
-        helper sets: one helper that lies is never believed (it takes a liar in each set of
-        the pair, adding the same, to pass). The sets are chosen to find such a pair despite
-        one liar (:func:`protocol.recovery.next_helpers`); each that confirms nothing is
-        logged (``recovery_disagreed``). ``announced`` counts the servers that may become
-        candidates (they announced themselves; their sessions may not be confirmed yet). With
-        fewer than two sets' worth of them, or of candidates after :data:`CHECK_WAIT_S`, one
-        set's shares are taken unchecked (logged).
+        """As :meth:`recover`, but the shares must come out the same from a group of helper
+        sets with no helper in common (:func:`protocol.recovery.confirmed`): one helper that
+        lies is never believed. The sets are chosen to find such a group despite one liar
+        (:func:`protocol.recovery.next_helpers`); each set that confirms nothing is logged
+        (``recovery_disagreed``).
+
+        A check needs two candidates more than a set (so that honest sets can leave out the
+        liar and still differ). It waits up to :data:`CHECK_WAIT_S` for every other server,
+        or two sets' worth, to be a candidate, while ``announced`` (the servers that
+        announced themselves; their sessions may not be confirmed yet) says they may come.
+        With fewer, one set's shares are taken unchecked (logged) if ``unchecked``, else the
+        recovery fails.
 
         Raises
         ------
         RecoveryFailed
-            If no two disjoint sets agreed in :data:`CHECKED_ATTEMPTS` sets, or as
-            :meth:`recover`.
+            If no group agreed in :data:`CHECKED_ATTEMPTS` sets, if a check is not possible
+            and ``unchecked`` is false, or as :meth:`recover`.
         """
         wanted = tuple(items)
         size = self._size(wanted)
-        if not await self._await_candidates(candidates, announced, 2 * size):
+        await self._await_candidates(candidates, announced, min(2 * size, self.scheme.n - 1))
+        if len(candidates()) < size + 2:
+            if not unchecked:
+                raise RecoveryFailed(
+                    f"{len(candidates())} servers can help, a checked recovery of "
+                    f"{list(wanted)} needs {size + 2}"
+                )
             got, helpers = await self.recover(wanted, candidates=candidates)
             self.node.log("recovery_unchecked", items=list(wanted), helpers=list(helpers))
             return got, helpers
@@ -216,30 +228,28 @@ class Recovery:
             ]
             tried.append((helpers, tried[same[0]][1] if same else len(tried)))
             values.append(got)
-            pair = recovery.confirmed(tried)
-            if pair is not None:
-                first, second = (tried[k][0] for k in pair)
-                return got, tuple(sorted(first + second))
-            if len(tried) > 1:
+            group = recovery.confirmed(tried)
+            if group is not None:
+                return got, tuple(sorted({h for k in group for h in tried[k][0]}))
+            if len(tried) > 1 and not same:
                 self.node.counters["recovery_disagreed"] += 1
                 self.node.log("recovery_disagreed", items=list(wanted), helpers=list(helpers))
         raise RecoveryFailed(
-            f"no two disjoint helper sets gave the same {list(wanted)} in {CHECKED_ATTEMPTS} "
+            f"no group of helper sets gave the same {list(wanted)} in {CHECKED_ATTEMPTS} "
             "sets: helpers are lying"
         )
 
     async def _await_candidates(
         self, candidates: Callable[[], list[int]], announced: Callable[[], int], count: int
-    ) -> bool:
-        """Whether ``count`` candidates are there within :data:`CHECK_WAIT_S`, waiting only
-        while at least ``count`` servers have announced themselves."""
+    ) -> None:
+        """Until ``count`` candidates are there, :data:`CHECK_WAIT_S` have passed, or fewer
+        than ``count`` servers have announced themselves."""
         deadline = time.monotonic() + CHECK_WAIT_S
         while len(candidates()) < count:
             late = time.monotonic() > deadline or self.node.stopping.is_set()
             if late or announced() < count:
-                return False
+                return
             await asyncio.sleep(RETRY_PAUSE_S)
-        return True
 
     def _agree(
         self,
@@ -255,7 +265,8 @@ class Recovery:
                 )
                 for helpers in (first, second)
             )
-            tolerance = recovery.agreement_tolerance(sigma, len(first))
+            consistency = recovery.DEALT if mask_block(item) is not None else recovery.COMPUTED
+            tolerance = recovery.agreement_tolerance(sigma, len(first), consistency=consistency)
             if not recovery.agree(a[item], b[item], tolerance=tolerance):
                 return False
         return True
@@ -296,6 +307,7 @@ class Recovery:
         pending.answers[sender] = {
             item: (
                 np.array(expect_array(payload, f"{item}.hi", shape=self.shapes(item))),
+                np.array(expect_array(payload, f"{item}.mid", shape=self.shapes(item))),
                 np.array(expect_array(payload, f"{item}.lo", shape=self.shapes(item))),
             )
             for item in pending.items
@@ -379,8 +391,9 @@ class Recovery:
             sigmas=sigmas,
         )
         arrays = {}
-        for item, (hi, lo) in answered.items():
-            arrays[f"{item}.hi"], arrays[f"{item}.lo"] = hi, lo
+        for item, words in answered.items():
+            for name, word in zip(("hi", "mid", "lo"), words, strict=True):
+                arrays[f"{item}.{name}"] = word
         self._reply(sender, nonce, Payload(arrays=arrays, meta={"tag": ANSWER}))
         self.node.log("recovery_helped", requester=server_name(sender), items=list(items))
 

@@ -391,12 +391,14 @@ class Server:
     async def rejoin(self) -> None:
         """Recover this server's shares from the others and serve again.
 
-        1. Its share of G from t + 1 ready servers (no live token yet: nobody waits for it).
+        1. Its share of G from ready servers: two disjoint sets of t + 1 must agree (no live
+           token yet: nobody waits for it).
         2. At a step early in a mask block, it announces itself live, so the next deal (at
            the next block's start, for the block after it) includes it.
         3. Its shares of this block's and the next block's zero masks, dealt before it was
-           back, from 2t + 1 servers. Without them it stays silent until the first block
-           dealt with it (an output without its mask would reveal G_j x_j to the agent).
+           back, checked as the gain share is (a group of helper sets with no helper in
+           common must agree). Without them it stays silent until the first block dealt
+           with it (an output without its mask would reveal G_j x_j to the agent).
 
         Raises
         ------
@@ -415,8 +417,9 @@ class Server:
         started = time.monotonic()
         self.rejoined = True
         self.node.log("rejoining", ready=sorted(self.ready_servers))
+        announced = self.announced_servers
         shares, helpers = await self.recovery.recover_checked(
-            ["gain"], candidates=self.helpers, announced=lambda: len(self.ready_tokens.held)
+            ["gain"], candidates=self.helpers, announced=announced, unchecked=True
         )
         self.gain_share = shares["gain"]
         self.node.log("gain_recovered", helpers=list(helpers))
@@ -432,7 +435,9 @@ class Server:
             if len(self.helpers()) < 2 * protocol.threshold + 1:
                 break
             try:
-                masks, _ = await self.recovery.recover([f"zero.{b}"], candidates=self.helpers)
+                masks, helpers = await self.recovery.recover_checked(
+                    [f"zero.{b}"], candidates=self.helpers, announced=announced, unchecked=False
+                )
             except RecoveryFailed as error:
                 self.node.log("masks_not_recovered", block=b, error=str(error))
                 continue
@@ -440,6 +445,7 @@ class Server:
             done.set_result(masks[f"zero.{b}"])
             self.mask_deals[b] = done
             recovered.append(b)
+            self.node.log("masks_recovered", block=b, helpers=list(helpers))
         self.node.log(
             "recovered",
             seconds=round(time.monotonic() - started, 3),
@@ -458,6 +464,11 @@ class Server:
                 return step
             await asyncio.sleep(0.01)
         return None
+
+    def announced_servers(self) -> int:
+        """How many other servers announced themselves ready (their sessions may not be
+        confirmed yet: they may soon be helpers)."""
+        return len(self.ready_tokens.held)
 
     def helpers(self) -> list[int]:
         """Servers that may help recover: ready and live, not this one."""
@@ -512,21 +523,24 @@ class Server:
                     f"the gains were computed by only {len(self.unchecked_by)} servers "
                     f"{sorted(self.unchecked_by)}, without redundancy to check them"
                 )
-            if self.tampering("recovery"):
-                hi, lo = self.gain_share
-                mode, rng = self.cfg.faults.byzantine_mode, self.byzantine_rng
-                return tamper(hi, mode, rng), lo
-            return self.gain_share
+            share = self.gain_share
+            return self._tampered(share) if self.tampering("recovery") else share
         block = mask_block(item)
         deal = None if block is None else self.mask_deals.get(block)
         if deal is None:
             return f"holds no masks of block {block}"
         try:
-            return await asyncio.wait_for(asyncio.shield(deal), REJOIN_PROBE_S)
+            masks = await asyncio.wait_for(asyncio.shield(deal), REJOIN_PROBE_S)
         except TimeoutError:
             return f"masks of block {block} not dealt yet"
         except SwarmshareError as error:
             return f"masks of block {block} failed: {error}"
+        return self._tampered(masks) if self.tampering("recovery") else masks
+
+    def _tampered(self, share: DoubleDouble) -> DoubleDouble:
+        """A Byzantine test server's lie about its share (``faults.byzantine_mode``)."""
+        hi, lo = share
+        return tamper(hi, self.cfg.faults.byzantine_mode, self.byzantine_rng), lo
 
     @property
     def byzantine(self) -> bool:

@@ -11,9 +11,12 @@ import pytest
 
 from protocol.arithmetic import Context, Noise, deal_zero
 from protocol.crypto import NodeKeys, mask_seed, pairwise_key
+from protocol.decoding import EXACT, decode, relation_values, relations
 from protocol.errors import SchemeError
-from protocol.exact import share_dd, shift_dd
+from protocol.exact import share_dd, two_sum
 from protocol.recovery import (
+    COMPUTED,
+    DEALT,
     MASK_RATIO,
     Tried,
     agree,
@@ -72,8 +75,10 @@ def recover_dd(
     }
     if lie is not None:
         liar, amount = lie
-        for name, (hi, lo) in answers[liar].items():
-            answers[liar][name] = shift_dd(hi, lo, np.full(hi.shape, amount))
+        for name, (hi, mid, lo) in answers[liar].items():
+            top, carry = two_sum(hi, np.full(hi.shape, amount))
+            middle, rest = two_sum(mid, carry)
+            answers[liar][name] = (top, middle, lo + rest)
     return combine(answers, sorted(shares))
 
 
@@ -158,7 +163,7 @@ def test_a_single_answer_is_uncorrelated_with_the_weighted_share() -> None:
         seeds = seeds_for(helpers, 1000 + trial)[j]
 
         def answered(mask: float, s: np.ndarray = s, seeds: dict[int, bytes] = seeds) -> np.ndarray:
-            hi, lo = answer(
+            hi, mid, lo = answer(
                 {"g": s},
                 scheme=SCHEME,
                 party=j,
@@ -167,7 +172,7 @@ def test_a_single_answer_is_uncorrelated_with_the_weighted_share() -> None:
                 seeds=seeds,
                 sigmas={"g": mask},
             )["g"]
-            return hi + lo
+            return hi + (mid + lo)
 
         plain = answered(0.0)
         weighted.append(lam * s)
@@ -195,7 +200,7 @@ def test_a_coalition_with_the_requester_learns_only_the_honest_sum() -> None:
         shares = share(secret, SCHEME, SeededGaussian(trial), sigma=scale)
         seeds = seeds_for(helpers, 500 + trial)
         for h in honest:
-            hi, lo = answer(
+            hi, mid, lo = answer(
                 {"g": shares[h]},
                 scheme=SCHEME,
                 party=h,
@@ -208,7 +213,7 @@ def test_a_coalition_with_the_requester_learns_only_the_honest_sum() -> None:
                 (1.0 if h < c else -1.0) * sigma * ChaChaGaussian(seeds[h][c]).normal((40,))
                 for c in coalition
             )
-            residues[h].append(hi + lo - known)
+            residues[h].append(hi + (mid + lo) - known)
             weighted[h].append(lam[h] * shares[h])
         total = residues[3][-1] + residues[4][-1]
         # (float64 residues of sigma-sized numbers: the requester's own sum is exact)
@@ -371,56 +376,116 @@ def _masked(
 def test_disjoint_helper_sets_agree_to_the_tolerance_and_a_lie_past_it_is_caught(
     seed: int,
 ) -> None:
-    """Honest shares (double-double, on one polynomial) recovered from two disjoint sets
-    differ by the rounding of the masked sums only: far inside
-    :func:`agreement_tolerance`. The largest lie the check accepts moves the share by that
-    tolerance (1.6e-18 for these masks, against entries up to 50); twice it is caught."""
+    """Honest gain shares (double-double, on one polynomial) recovered from two disjoint
+    sets differ far inside :func:`agreement_tolerance`. The largest lie the check accepts
+    moves the share by that tolerance (~5e-18 for these masks, against entries up to 50);
+    twice it is caught."""
     secret = np.random.default_rng(seed).normal(0.0, 20.0, 600)
     shares = share_dd(secret, SCHEME, SeededGaussian(seed), sigma=GAIN_SCALE)
     a, s1 = _masked(shares, FIRST, seed=seed)
     b, s2 = _masked(shares, SECOND, seed=seed + 100)
-    tolerance = agreement_tolerance(max(s1, s2), len(FIRST))
+    tolerance = agreement_tolerance(max(s1, s2), len(FIRST), consistency=COMPUTED)
     difference = np.max(np.abs((a[0] - b[0]) + (a[1] - b[1])))
     assert difference <= tolerance / 100, (difference, tolerance)
     assert agree(a, b, tolerance=tolerance)
-    assert tolerance < 2e-18
+    assert tolerance < 1e-17
     for liar in (6, 10):
         lied, _ = _masked(shares, SECOND, seed=seed + 100, lie=(liar, 2 * tolerance))
         assert not agree(a, lied, tolerance=tolerance)
 
 
-def _check(liar: int | None, lies: str, seed: int) -> tuple[int, bool]:
-    """Run the helper-set choice against one liar: how many sets until two disjoint ones
-    agreed, and whether what they agreed on is the true share."""
+#: Helper sets of 9 for a degree-2t zero mask of server 2 (no helper in all three).
+MASK_SETS = (
+    (0, 1, 3, 4, 5, 6, 7, 8, 9),
+    (1, 3, 4, 5, 6, 7, 10, 11, 12),
+    (0, 4, 5, 6, 8, 9, 10, 11, 12),
+)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_recovered_zero_mask_is_exact_enough_for_the_agents_check(seed: int) -> None:
+    """A zero-mask share recovered from answers masked a million times its size keeps it
+    to 2^-90 (three-word answers; with two words it kept only 2^-72, the agents' output
+    tolerance itself, and an honest server's output was at times named). Put in place of
+    the true share, every relation of the 13 shares holds within 2^-80 of its scale, and
+    nobody is named. Recoveries from different sets agree far inside the tolerance, and a
+    lie of twice it is caught."""
+    hi, lo = share_dd(np.zeros(768), SCHEME, SeededGaussian(seed), sigma=1.0, degree=2 * T)
+    per_server = list(zip(hi, lo, strict=True))
+    got, sigmas = [], []
+    for k, helpers in enumerate(MASK_SETS):
+        recovered = recover_dd({"z": per_server}, 2, helpers, coefficient_scale=1.0, seed=k)
+        got.append(recovered["z"])
+        sigmas.append(mask_sigma(SCHEME, helpers, 2, coefficient_scale=1.0))
+    error = (got[0][0] - hi[2]) + (got[0][1] - lo[2])
+    assert np.max(np.abs(error)) < 2.0**-90 * np.max(np.abs(hi[2]))
+    hi[2], lo[2] = got[0]
+    parties = tuple(range(N))
+    rel = relations(SCHEME.points, parties, 2 * T)
+    scale = np.abs(rel.hi) @ np.abs(hi)
+    assert np.all(np.abs(relation_values(hi, lo, rel)) < 2.0**-80 * scale)
+    assert decode(hi, lo, SCHEME, parties, degree=2 * T, bound=EXACT).wrong == ()
+    tolerance = agreement_tolerance(max(sigmas), 9, consistency=DEALT)
+    for other in got[1:]:
+        difference = np.max(np.abs((got[0][0] - other[0]) + (got[0][1] - other[1])))
+        assert difference <= tolerance / 100, (difference, tolerance)
+    lied = recover_dd(
+        {"z": per_server}, 2, MASK_SETS[1], coefficient_scale=1.0, seed=1, lie=(5, 2 * tolerance)
+    )["z"]
+    assert not agree(got[0], lied, tolerance=tolerance)
+
+
+def _check(liar: int | None, lies: str, seed: int, candidates: int, size: int) -> tuple[int, bool]:
+    """Run the helper-set choice against one liar: how many sets until a group of them
+    agreed with no helper in common, and whether what they agreed on is the true share."""
     rng = random.Random(seed)
     tried: list[Tried] = []
     values: list[int] = []
     for attempt in range(1, CHECKED_SETS + 1):
-        helpers = next_helpers(range(12), 5, tried, rng)
+        helpers = next_helpers(range(candidates), size, tried, rng)
         lie = 1 if lies == "the same" else 100 + attempt
         value = lie if liar in helpers else 0
         cls = values.index(value) if value in values else len(values)
         values.append(value)
         tried.append((helpers, cls))
-        pair = confirmed(tried)
-        if pair is not None:
-            return attempt, all(values[k] == 0 for k in pair)
+        group = confirmed(tried)
+        if group is not None:
+            return attempt, all(values[k] == 0 for k in group)
     raise AssertionError(f"nothing confirmed in {CHECKED_SETS} sets: {tried}")
 
 
 #: services.rejoin.CHECKED_ATTEMPTS.
-CHECKED_SETS = 12
+CHECKED_SETS = 16
 
 
 @pytest.mark.parametrize("lies", ["the same", "differently"])
-def test_one_lying_helper_never_gets_its_share_confirmed(lies: str) -> None:
+@pytest.mark.parametrize(
+    ("size", "honest_sets", "most_sets"),
+    [(5, 2, 5), (9, 4, 13)],
+    ids=["gain share, degree t", "zero mask, degree 2t"],
+)
+def test_one_lying_helper_never_gets_its_share_confirmed(
+    lies: str, size: int, honest_sets: int, most_sets: int
+) -> None:
     """Whoever of 12 candidates lies, and whether it adds the same amount to every set it
-    is in or a new one each time, the true share is confirmed within 8 sets."""
+    is in or a new one each time, the true share is confirmed, within ``most_sets`` sets;
+    with nobody lying, in the fewest sets that can have no helper in common."""
     counts = []
     for liar in [None, *range(12)]:
-        for seed in range(5):
-            sets, true = _check(liar, lies, seed)
+        for seed in range(3):
+            sets, true = _check(liar, lies, seed, 12, size)
             assert true, (liar, seed)
             counts.append(sets)
-    assert max(counts) <= 8, counts
-    assert counts[:5] == [2] * 5  # nobody lies: the first two sets
+    assert max(counts) <= most_sets, counts
+    assert counts[:3] == [honest_sets] * 3  # nobody lies
+
+
+def test_a_group_of_agreeing_sets_confirms_only_without_a_common_helper() -> None:
+    """Agreeing sets confirm once no helper is in all of them (the whole class is the
+    group); four sets that all have helper 0 do not (helper 0 alone could have made them
+    agree), and a fifth without it does."""
+    assert confirmed([((0, 1), 0), ((1, 2), 0), ((2, 3), 0)]) == (0, 1, 2)
+    assert confirmed([((0, 1), 0), ((2, 3), 1)]) is None
+    shared = [(tuple(sorted({0, *rest})), 0) for rest in ((1, 2, 3), (4, 5, 6), (7, 8), (9, 1))]
+    assert confirmed(shared) is None
+    assert confirmed([*shared, ((1, 2, 3), 0)]) == (0, 1, 2, 3, 4)

@@ -101,12 +101,11 @@ def _check_mission(got: dict[str, Any], steps: int) -> dict[str, Any]:
         problems.append(f"steps {m['steps']} != {steps}")
     if m["control_nmse"] is None or m["control_nmse"] > NMSE_TOL:
         problems.append(f"control_nmse {m['control_nmse']}")
-    # Known defect, not yet found: under the full suite's load an honest server that helped
-    # the restart is sometimes named for one wrong output share in the recovered mask
-    # block (seen: server 0, agent 3, one step of block 2, in 3 of 5 runs; never alone;
-    # the README's rejoin section). Nothing more than that one share is tolerated.
+    # Nobody is named: the restarted server's recovered shares are as exact as the others'
+    # (recovered masks once kept only 2^-72 of their size, the agents' tolerance itself,
+    # and under load an honest helper was at times named for one share of that block).
     named_steps = [s for recs in agent_steps(got["log"].parent.parent) for s in recs if s["wrong"]]
-    if len(m["servers_flagged"]) > 1 or len(named_steps) > 1:
+    if m["servers_flagged"] or named_steps:
         problems.append(f"servers_flagged {m['servers_flagged']} in {len(named_steps)} steps")
     if m["collisions"] != 0:
         problems.append(f"collisions {m['collisions']}")
@@ -175,13 +174,15 @@ def test_killed_server_recovers_its_shares_and_serves_again(tmp_path: Path) -> N
     )
 
 
-def test_a_helper_lying_about_its_gain_share_is_not_believed(tmp_path: Path) -> None:
-    """Server 5 answers the restarted server's recovery with its gain share plus 1e-6 of
-    itself (``faults.byzantine_in = ["recovery"]``, mode ``offset``). The restarted server
-    takes a share only once two disjoint helper sets agree: the first set has server 5 in it
-    and disagrees with the second; the share it takes comes from two sets without it, and
-    the agents never name the restarted server. Believed, the lie would have had every agent
-    name it (an honest server) for the rest of the mission."""
+def test_a_helper_lying_about_its_shares_is_not_believed(tmp_path: Path) -> None:
+    """Server 5 answers the restarted server's recoveries with its shares plus 1e-6 of
+    themselves (``faults.byzantine_in = ["recovery"]``, mode ``offset``): its gain share and
+    its zero masks. The restarted server takes a share only from a group of helper sets
+    with no helper in common that agree: the gain share from two disjoint sets without
+    server 5, each mask block from four or more sets of 9 whose server-5-free ones agree.
+    The agents never name the restarted server. Believed, either lie would have had every
+    agent name it (an honest server): the gain's for the rest of the mission, a mask's from
+    the first step of its block."""
     duration_s = 20.0
     got = _fly_and_restart_a_server(
         tmp_path / "run",
@@ -190,14 +191,19 @@ def test_a_helper_lying_about_its_gain_share_is_not_believed(tmp_path: Path) -> 
         "--set", 'faults.byzantine_mode="offset"',
         duration_s=duration_s,
     )  # fmt: skip
-    events = got["events"]  # how the share was taken first: it explains what follows
+    events = got["events"]  # how the shares were taken first: it explains what follows
     assert "recovery_unchecked" not in events, events["recovery_unchecked"]
     assert "recovery_disagreed" in events, sorted(events)
     helpers = events["gain_recovered"]["helpers"]
     assert len(helpers) == 10 and 5 not in helpers, helpers
+    masks = [e for e in log_events(got["log"]) if e.get("event") == "masks_recovered"]
+    assert masks, f"no mask block recovered: {events.get('masks_not_recovered')}"
+    for e in masks:  # the helpers of the sets that confirmed
+        assert 5 not in e["helpers"] and len(e["helpers"]) >= 9, e
     m = _check_mission(got, round(duration_s / DT_S))
     assert VICTIM not in m["servers_flagged"], m["servers_flagged"]
     assert "serving_again" in events, sorted(events)
+    print(f"\nlying helper: mask blocks {[e['block'] for e in masks]} recovered, checked")
 
 
 def test_killed_server_rejoins_in_state_privacy(tmp_path: Path) -> None:
