@@ -398,6 +398,7 @@ class Agent:
                 if decision.basis is not None and decision.secure is None:
                     self.node.counters["undecodable_output"] += 1
                 self.node.counters["wrong_shares"] += len(decision.wrong)
+                self.node.counters["shares_left_out_unnamed"] += len(decision.unnamed)
             else:
                 decision = self.pilot.offline(step, state)
             latency_ms = (time.monotonic() - sent) * 1e3

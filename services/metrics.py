@@ -535,11 +535,13 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
         r.get("why") or "unknown" for recs in steps for r in recs if r["secure"] is None
     )
     first_named: dict[str, int] = {}
+    left_out: Counter[str] = Counter()
     for recs in steps:
         for r in recs:
             for server in r.get("wrong", []):
                 name = server_name(int(server))
                 first_named[name] = min(first_named.get(name, r["step"]), r["step"])
+            left_out.update(server_name(int(s)) for s in r.get("left_out", []))
     return {
         "steps": n_steps,
         "agents": cfg.mission.agents,
@@ -574,6 +576,7 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
         "faults": faults,
         "servers_flagged": wrong,
         "servers_first_named_at_step": dict(sorted(first_named.items())),
+        "servers_left_out_unnamed": dict(sorted(left_out.items())),
         "fallback_reasons": dict(sorted(reasons.items())),
         **flight(cfg, trajectory_csv),
     }

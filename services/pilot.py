@@ -63,6 +63,9 @@ class Decision:
     #: Why no secure control flies (None when one does): no answers, or why they did not
     #: decode (e.g. no redundancy to check them, shares inconsistent beyond correction).
     why: str | None = None
+    #: Servers whose shares were left out with nobody named: the inconsistency was too near
+    #: the tolerance to tell who was off (a liar probing the check's edge shows up here).
+    unnamed: tuple[int, ...] = ()
 
     @property
     def held(self) -> bool:
@@ -230,6 +233,7 @@ class Pilot:
                     reading,
                     self.obeyed(reading),
                     ahead,
+                    unnamed=tuple(sorted(set(servers) - set(decoded.used) - set(decoded.wrong))),
                 )
         if tried is None:
             return self.offline(step, x)
@@ -367,6 +371,7 @@ def record(
         "secure": None if d.secure is None else d.secure.tolist(),
         "basis": None if d.basis is None else list(d.basis),
         "wrong": list(d.wrong),
+        "left_out": list(d.unnamed),
         "shares": d.shares,
         "alerts": [] if reading is None else np.flatnonzero(reading.alerts).tolist(),
         "bearings": []

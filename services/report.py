@@ -627,6 +627,10 @@ METRIC_INFO: dict[str, tuple[str, str]] = {
     "disclosures": ("what the separation test reveals on purpose, per agent", ""),
     "faults": ("messages counted and dropped, by kind", ""),
     "servers_flagged": ("servers caught sending wrong shares", ""),
+    "servers_left_out_unnamed": (
+        "agent-steps a server's share was left out, too near the tolerance to name it",
+        "",
+    ),
     "steps": ("control steps flown", ""),
     "agents": ("agents N", ""),
     "servers": ("servers n", ""),

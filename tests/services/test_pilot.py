@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 
 from protocol.control import INPUT, agent_dynamics, stack_inputs
+from protocol.decoding import CLEAR_LIAR, EXACT, consistent
 from protocol.rng import SeededGaussian
 from protocol.wire import Payload
 from services.agent import parse_output
 from services.config import Config, load_config
 from services.mission import public_gain
-from services.pilot import Answer, Decision, Pilot
+from services.pilot import Answer, Decision, Pilot, record
 from services.server import Frame, parse_input, step_outputs
 
 PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
@@ -160,6 +161,41 @@ def test_a_just_detectable_offset_is_named(cfg: Config) -> None:
     assert decision.wrong == (6,) and 6 in pilot.wrong_servers
     assert decision.secure is not None
     np.testing.assert_allclose(decision.secure, _plan_input(cfg, STEP, 0), rtol=1e-9, atol=1e-12)
+
+
+def test_a_share_left_out_too_near_the_tolerance_to_name_anyone_is_reported(
+    cfg: Config,
+) -> None:
+    """Two servers probe the check's edge: 6 is clearly off, 7 sits between an eighth of
+    the tolerance and the tolerance. The value is decoded without 6, but the rest hold
+    only to the tolerance, so nobody is named (it could be pinned on an honest sender);
+    the decision says whose share was left out, and the step record carries it."""
+    pilot = _pilot(cfg, range(STEP, STEP + 1))
+    answers = _answers(cfg, STEP)
+    answers[6].u[0][1] += 1e-8 * abs(answers[6].u[0][1])
+    parties = tuple(p for p in sorted(answers) if p != 6)
+    hi = np.stack([answers[p].u[0] for p in parties])
+    lo = np.stack([answers[p].u[1] for p in parties])
+    at = parties.index(7)
+
+    def holds(offset: float, bound: float) -> bool:
+        moved = lo.copy()  # the low word: an offset far below the share's own ulp
+        moved[at, 1] += offset
+        return consistent(hi, moved, pilot.scheme, parties, pilot.degree, bound)
+
+    low, high = 0.0, 1e-6 * abs(hi[at, 1])  # holds at EXACT / 8 at low, fails EXACT at high
+    for _ in range(200):
+        mid = (low + high) / 2
+        low, high = (mid, high) if holds(mid, EXACT) else (low, mid)
+    offset = low * 0.99
+    assert holds(offset, EXACT) and not holds(offset, EXACT / CLEAR_LIAR)
+    answers[7].u[1][1] += offset
+    decision = pilot.decide(STEP, _states(cfg, STEP)[0], {STEP: answers})
+    assert decision.secure is not None and decision.wrong == () and decision.unnamed == (6,)
+    assert pilot.wrong_servers == set()
+    assert record(STEP, 0.0, np.zeros(4), decision.u, decision, 1.0, True, "secure")[
+        "left_out"
+    ] == [6]
 
 
 def _separation_answers(cfg: Config, step: int, states: np.ndarray) -> dict[int, Answer]:
