@@ -27,15 +27,16 @@ from typing import IO, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.control import INPUT, Scales, agent_dynamics, formation_model
+from protocol.control import Scales, agent_dynamics, formation_model
 from protocol.errors import RemoteError
-from protocol.separation import PairShares, Separation, quorum
+from protocol.messages import Answer
+from protocol.separation import quorum
 from protocol.sharing import share
-from protocol.wire import Payload, expect_array
+from protocol.wire import Payload
 from services.config import Config
 from services.messaging import Tokens
 from services.node import SETUP_LOST_S, Node, StartupError, private_files, too_few_servers
-from services.pilot import STATUSES, Answer, Decision, Pilot, record, status_of
+from services.pilot import STATUSES, Decision, Pilot, record, status_of
 from services.topics import agent_name, server_name, server_party
 from services.vehicles import SimVehicle, Vehicle, make_vehicle, sim_vehicle
 
@@ -347,7 +348,12 @@ class Agent:
 
     def parse_output(self, payload: Payload) -> Answer:
         """One server's output (validated: shapes, dtypes, finiteness)."""
-        return parse_output(self.cfg, self.pilot.separation, payload)
+        return Answer.parse(
+            payload,
+            agents=self.cfg.mission.agents,
+            plan_steps=self.cfg.control.plan_steps,
+            separation=self.pilot.separation,
+        )
 
     async def collect(self, step: int, deadline: float) -> None:
         """Wait for the servers' answers to ``step``: until every live server answered, or
@@ -434,8 +440,8 @@ class Agent:
         """Share the state (and the separation contribution) with every server, each share
         encrypted for its server."""
         payloads = {
-            server_name(j): Payload(arrays=arrays)
-            for j, arrays in enumerate(self.pilot.inputs(step, x))
+            server_name(j): Payload(arrays=shares.arrays())
+            for j, shares in enumerate(self.pilot.inputs(step, x))
         }
         data = self.node.endpoint.seal("input", step=step, round=0, payloads=payloads)
         self.node.send(self.node.topics.inputs(self.node.name), data)
@@ -497,36 +503,6 @@ def previous_records(path: Path) -> list[dict[str, Any]]:
             break
         records.append(rec)
     return records
-
-
-def parse_output(cfg: Config, separation: Separation | None, payload: Payload) -> Answer:
-    """One server's output for an agent, validated: shapes and dtypes here, finiteness and
-    sizes by the codec.
-
-    Raises
-    ------
-    WireError
-        Naming the array that is missing or has the wrong dtype or shape.
-    """
-    n, plan = cfg.mission.agents, cfg.control.plan_steps
-    u = expect_array(payload, "u", shape=(INPUT * plan,))
-    u_lo = expect_array(payload, "u_lo", shape=(INPUT * plan,))
-    basis = expect_array(payload, "basis", shape=(n,), dtype=np.int64)
-    pairs = valid = None
-    if separation is not None and "sep_m" in payload.arrays:
-        pairs = PairShares(
-            *(
-                np.array(expect_array(payload, name, shape=shape))
-                for name, shape in (
-                    ("sep_m", (n, separation.taus)),
-                    ("sep_m_lo", (n, separation.taus)),
-                    ("sep_b", (n, 2)),
-                    ("sep_b_lo", (n, 2)),
-                )
-            )
-        )
-        valid = np.array(expect_array(payload, "sep_valid", shape=(n,), dtype=np.bool_))
-    return Answer((np.array(u), np.array(u_lo)), tuple(basis.tolist()), pairs, valid)
 
 
 def main(cfg: Config, index: int) -> int:

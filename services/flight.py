@@ -29,15 +29,15 @@ from numpy.typing import NDArray
 from protocol.control import INPUT, Scales
 from protocol.errors import ConfigError
 from protocol.exact import DoubleDouble, share_dd
+from protocol.messages import Answer
 from protocol.rng import SeededGaussian
-from protocol.separation import PairShares
 from protocol.settings import zero_mask_scale
 from protocol.sharing import Scheme
 from protocol.simulation import EncryptedLQR
 from services import metrics
 from services.config import Config, formation_of
 from services.mission import public_gain
-from services.pilot import Answer, Pilot, record
+from services.pilot import Pilot, record
 from services.server import Frame, step_outputs
 from services.topics import agent_name
 from services.vehicles import sim_vehicle
@@ -88,21 +88,20 @@ def fly(
             frame = Frame.at(pilots[0].timeline, pilots[0].formation, step)
             mask = None if masks is None else masks.next()
             for j in range(cfg.protocol.servers):
-                arrays = step_outputs(
+                outputs = step_outputs(
                     cfg,
                     frame,
                     shared[j],
-                    [(s[j]["x"], s[j]["x_lo"]) for s in sent],
+                    [s[j].x for s in sent],
                     basis,
                     mask=None if mask is None else (mask[0][j], mask[1][j]),
                     separation=pilots[0].separation,
                     contributions={
-                        i: {k[4:]: v for k, v in s[j].items() if k.startswith("sep_")}
-                        for i, s in enumerate(sent)
+                        i: c for i, s in enumerate(sent) if (c := s[j].contribution) is not None
                     },
                 )
-                for i, out in enumerate(arrays):
-                    answers[i][j] = _answer(out)
+                for i, answer in enumerate(outputs):
+                    answers[i][j] = answer
         for i, (pilot, vehicle) in enumerate(zip(pilots, vehicles, strict=True)):
             x = states[i]
             decision = pilot.decide(step, x, {step: answers[i]}) if up else pilot.offline(step, x)
@@ -130,16 +129,6 @@ class _Masks:
 
     def next(self) -> tuple[np.ndarray, np.ndarray]:
         return share_dd(np.zeros(self.size), self.scheme, self.rng, sigma=self.scale)
-
-
-def _answer(arrays: dict[str, Any]) -> Answer:
-    pairs = valid = None
-    if "sep_m" in arrays:
-        pairs = PairShares(*(arrays[k] for k in ("sep_m", "sep_m_lo", "sep_b", "sep_b_lo")))
-        valid = arrays["sep_valid"]
-    return Answer(
-        (arrays["u"], arrays["u_lo"]), tuple(int(b) for b in arrays["basis"]), pairs, valid
-    )
 
 
 def flight_metrics(cfg: Config, records: list[list[dict[str, Any]]]) -> dict[str, Any]:

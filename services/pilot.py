@@ -20,9 +20,10 @@ from protocol.control import INPUT
 from protocol.decoding import EXACT, decode_output
 from protocol.errors import ReconstructionError
 from protocol.exact import share_dd
+from protocol.messages import Answer, Input
 from protocol.mission import anchor_of, origins_of
 from protocol.rng import ChaChaGaussian, GaussianSource
-from protocol.separation import PairShares, Reading, contribution, quorum, read
+from protocol.separation import Reading, contribution, quorum, read
 from protocol.sharing import Decoded
 from services.config import Config, formation_of
 from services.mission import (
@@ -36,16 +37,6 @@ from services.safety import Filtered, safety_of
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
-
-
-@dataclass(frozen=True)
-class Answer:
-    """One server's output for one agent and step."""
-
-    u: tuple[FloatArray, FloatArray]  # double-double control share
-    basis: tuple[int, ...]
-    pairs: PairShares | None = None
-    valid: BoolArray | None = None  # partners the separation outputs cover
 
 
 @dataclass(frozen=True)
@@ -147,34 +138,32 @@ class Pilot:
         window = self.cfg.mission.failure_window_s
         return window is None or not window[0] <= t_s < window[1]
 
-    def inputs(self, step: int, x: FloatArray) -> list[dict[str, FloatArray]]:
-        """Per server, the arrays this agent sends it for ``step``: its state shares relative
-        to the step's origin (double-double), and its separation contribution."""
+    def inputs(self, step: int, x: FloatArray) -> list[Input]:
+        """Per server, this agent's input for ``step``: its state shares relative to the
+        step's origin (double-double), and its separation contribution."""
         self.sent[step] = np.array(x, dtype=np.float64)
         for old in [k for k in self.sent if k <= step - self.formation.plan_steps]:
             del self.sent[old]
         refs = self.timeline.at(step)
         relative = x - origins_of(refs)[self.i]
         hi, lo = share_dd(relative, self.scheme, self.rng, sigma=self.cfg.protocol.state_sigma)
-        per_server: list[dict[str, FloatArray]] = [
-            {"x": hi[j], "x_lo": lo[j]} for j in range(self.scheme.n)
+        if self.separation is None:
+            return [Input((hi[j], lo[j])) for j in range(self.scheme.n)]
+        parts = contribution(
+            self.separation,
+            self.i,
+            x,
+            anchor_of(refs),
+            self.alerts,
+            self.scheme,
+            self.rng,
+            radius_m=self.safety.alert_radius(
+                x, self.separation.alert_radius_m, self.cfg.control.min_separation_m
+            ),
+        )
+        return [
+            Input((hi[j], lo[j]), {k: v[j] for k, v in parts.items()}) for j in range(self.scheme.n)
         ]
-        if self.separation is not None:
-            parts = contribution(
-                self.separation,
-                self.i,
-                x,
-                anchor_of(refs),
-                self.alerts,
-                self.scheme,
-                self.rng,
-                radius_m=self.safety.alert_radius(
-                    x, self.separation.alert_radius_m, self.cfg.control.min_separation_m
-                ),
-            )
-            for j, arrays in enumerate(per_server):
-                arrays.update({f"sep_{k}": v[j] for k, v in parts.items()})
-        return per_server
 
     def offline(self, step: int, x: FloatArray) -> Decision:
         """The local fallback (no answer from the servers); separation is unknown, so the

@@ -39,6 +39,7 @@ from protocol.control import (
 from protocol.errors import QuorumLost, RemoteError, SwarmshareError, WrongType
 from protocol.exact import DoubleDouble, shift_dd
 from protocol.faults import biased_zero_deal, shifted_resharing, tamper
+from protocol.messages import Answer, Input
 from protocol.mission import Timeline, anchor_of, origins_of
 from protocol.recovery import Share
 from protocol.rng import ChaChaGaussian
@@ -53,7 +54,7 @@ from protocol.rounds import (
     Request,
     RoundMessage,
 )
-from protocol.separation import CONTRIBUTION, PairShares, Separation, server_outputs
+from protocol.separation import PairShares, Separation, server_outputs
 from protocol.settings import gain_triple_shapes, zero_mask_scale
 from protocol.wire import Payload, expect_array, expect_meta
 from services.config import Config, formation_of
@@ -865,15 +866,15 @@ class Server:
         """Buffer one agent's shares for ``step``; process the step when complete or due.
         An input more than :data:`STEP_WINDOW` steps ahead of the team is refused (counted
         ``far_step``): one agent cannot make the server skip the others' steps."""
-        x, x_lo, separation = parse_input(self.cfg, self.separation, step, payload)
+        received = parse_input(self.cfg, self.separation, step, payload)
+        (x, x_lo), separation = received.x, received.contribution
         if not self.window.admit(agent, step):
             self.node.counters["far_step"] += 1
             return
         held = self.inputs[agent]
         self.latest_step = max(self.latest_step, step)
         if self.recorded is not None:
-            sep = {f"sep_{k}": v for k, v in (separation or {}).items()}
-            self.recorded.setdefault((agent, step), {"x": x, "x_lo": x_lo, **sep})
+            self.recorded.setdefault((agent, step), received.arrays())
         if step in held.shares:
             self.node.counters["duplicate_input"] += 1
             return
@@ -998,16 +999,17 @@ class Server:
             if basis[i] == step and step in held.separation
         }
         frame = Frame.at(self.timeline, self.formation, step)
-        arrays = step_outputs(
+        answers = step_outputs(
             self.cfg,
             frame,
             gain,
             states,
-            basis,
+            [b for b in basis if b is not None],  # all are (checked above)
             mask=mask,
             separation=self.separation,
             contributions=fresh,
         )
+        arrays = [answer.arrays() for answer in answers]
         if self.tampering("outputs"):
             mode, rng = self.cfg.faults.byzantine_mode, self.byzantine_rng
             arrays = [
@@ -1040,11 +1042,8 @@ def parse_round(payload: Payload) -> tuple[str, dict[str, FloatArray]]:
     return tag, dict(payload.arrays)
 
 
-def parse_input(
-    cfg: Config, separation: Separation | None, step: int, payload: Payload
-) -> tuple[FloatArray, FloatArray, dict[str, FloatArray] | None]:
-    """An agent's input for ``step``: its double-double state share and, with the
-    separation test on, its contribution shares (copies, writable).
+def parse_input(cfg: Config, separation: Separation | None, step: int, payload: Payload) -> Input:
+    """An agent's input for ``step`` (:class:`protocol.messages.Input`).
 
     Raises
     ------
@@ -1053,13 +1052,7 @@ def parse_input(
     """
     if step >= cfg.mission.steps:
         raise WrongType("step", f"{step} is past the mission's last step {cfg.mission.steps - 1}")
-    x = np.array(expect_array(payload, "x", shape=(STATE,)))
-    x_lo = np.array(expect_array(payload, "x_lo", shape=(STATE,)))
-    if separation is None:
-        return x, x_lo, None
-    shapes = separation.shapes()
-    parts = {k: np.array(expect_array(payload, f"sep_{k}", shape=shapes[k])) for k in CONTRIBUTION}
-    return x, x_lo, parts
+    return Input.parse(payload, separation)
 
 
 def parse_model(cfg: Config, agent: int, payload: Payload) -> dict[str, FloatArray]:
@@ -1105,13 +1098,13 @@ def step_outputs(
     frame: Frame,
     gain: FloatArray | DoubleDouble,
     states: Sequence[tuple[FloatArray, FloatArray]],
-    basis: Sequence[int | None],
+    basis: Sequence[int],
     *,
     mask: DoubleDouble | None,
     separation: Separation | None,
     contributions: Mapping[int, Mapping[str, FloatArray]],
-) -> list[dict[str, NDArray[Any]]]:
-    """One server's output arrays for every agent at ``step`` (pure: shares in, shares out).
+) -> list[Answer]:
+    """One server's answer to every agent at ``step`` (pure: shares in, shares out).
 
     Parameters
     ----------
@@ -1132,27 +1125,18 @@ def step_outputs(
     n = cfg.mission.agents
     joint = (np.concatenate([p[0] for p in states]), np.concatenate([p[1] for p in states]))
     u_hi, u_lo = output_shares(gain, joint, frame.refs, zero_mask=mask)
-    basis_array = np.array(basis, dtype=np.int64)
     # the plan's rows are [u_0 of agents 0..N-1; u_1 ...]: agent i gets (D, 2)
     u_hi, u_lo = u_hi.reshape(-1, n, INPUT), u_lo.reshape(-1, n, INPUT)
-    arrays: list[dict[str, NDArray[Any]]] = [
-        {"u": u_hi[:, i].ravel(), "u_lo": u_lo[:, i].ravel(), "basis": basis_array}
-        for i in range(n)
-    ]
+    plans = [(u_hi[:, i].ravel(), u_lo[:, i].ravel()) for i in range(n)]
+    steps = tuple(int(b) for b in basis)
     if separation is None:
-        return arrays
+        return [Answer(plan, steps) for plan in plans]
     stacked = (np.stack([p[0] for p in states]), np.stack([p[1] for p in states]))
     outputs = server_outputs(separation, stacked, frame.origins, contributions, frame.anchor_m)
     valid = np.zeros(n, dtype=np.bool_)
     valid[list(contributions)] = True
-    for i, out in enumerate(arrays):
-        pairs = outputs.get(i)
-        out["sep_valid"] = valid
-        if pairs is None:
-            pairs = PairShares.zeros(n, separation.taus)
-        out["sep_m"], out["sep_m_lo"] = pairs.m, pairs.m_lo
-        out["sep_b"], out["sep_b_lo"] = pairs.bearing, pairs.bearing_lo
-    return arrays
+    nothing = PairShares.zeros(n, separation.taus)
+    return [Answer(plan, steps, outputs.get(i, nothing), valid) for i, plan in enumerate(plans)]
 
 
 def write_inputs(

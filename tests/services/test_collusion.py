@@ -62,10 +62,8 @@ def fake_run(out: Path, cfg: Config, recorders: tuple[int, ...], *, seed: int = 
             x = plan.agent_refs(step * dt)[0, i] + gen.normal(0.0, [0.3, 0.3, 0.1, 0.1])
             sent = pilot.inputs(step, x)
             for j in recorders:
-                payload = decode_payload(encode_payload(Payload(arrays=sent[j])))
-                x_hi, x_lo, parts = parse_input(cfg, sep, step, payload)
-                seps = {f"sep_{k}": v for k, v in (parts or {}).items()}
-                recorded[j][(i, step)] = {"x": x_hi, "x_lo": x_lo, **seps}
+                payload = decode_payload(encode_payload(Payload(arrays=sent[j].arrays())))
+                recorded[j][(i, step)] = parse_input(cfg, sep, step, payload).arrays()
             record = {"step": step, "t_s": step * dt, "x": x.tolist(), "u": [0.0, 0.0]}
             record |= {"secure": None, "basis": None, "latency_ms": 1.0, "link_up": True}
             lines.append(json.dumps(record))

@@ -5,7 +5,7 @@ validation.
   bytes, mutated sealed batches, authenticated batches with hostile plaintexts, hostile batch
   bodies. It never raises, counts every rejection, and hands out only what the sender sealed.
 - The handlers' validation, on payloads that decoded fine but are wrong for the handler:
-  the agent's :func:`services.agent.parse_output`, the server's
+  the agent's :meth:`protocol.messages.Answer.parse`, the server's
   :func:`services.server.parse_input`, :func:`~services.server.parse_model` and
   :func:`~services.server.parse_round`. Each returns checked arrays or raises a
   :class:`~protocol.errors.WireError` naming the array.
@@ -29,6 +29,7 @@ from hypothesis import strategies as st
 
 from protocol.crypto import Channel, NodeKeys, Roster
 from protocol.errors import WireError
+from protocol.messages import Answer
 from protocol.rng import SeededGaussian
 from protocol.separation import PairShares
 from protocol.wire import (
@@ -40,11 +41,10 @@ from protocol.wire import (
     encode_payload,
     envelope_header,
 )
-from services.agent import parse_output
 from services.config import load_config
 from services.messaging import Endpoint, Received, Token
 from services.mission import separation_of
-from services.pilot import Answer, Pilot
+from services.pilot import Pilot
 from services.server import parse_input, parse_model, parse_round
 from services.topics import agent_name, node_of, party_of, server_name, server_party
 from tests.fuzzing import cases, check_message, mutated, only_remote_errors
@@ -229,7 +229,7 @@ def test_batch_bodies_that_msgpack_itself_refuses_are_counted(body: bytes) -> No
 
 def input_arrays() -> dict[str, np.ndarray]:
     pilot = Pilot(CFG, 0, SeededGaussian(0))
-    return pilot.inputs(3, pilot.initial_state())[1]
+    return pilot.inputs(3, pilot.initial_state())[1].arrays()
 
 
 def model_arrays(owner: bool) -> dict[str, np.ndarray]:
@@ -286,7 +286,12 @@ def expect_checked(call: Any, payload: Payload) -> Any:
 @cases(300)
 @given(wrong_payloads("output"))
 def test_fuzz_agent_output_validation(payload: Payload) -> None:
-    answer = expect_checked(lambda p: parse_output(CFG, SEP, p), payload)
+    answer = expect_checked(
+        lambda p: Answer.parse(
+            p, agents=CFG.mission.agents, plan_steps=CFG.control.plan_steps, separation=SEP
+        ),
+        payload,
+    )
     if answer is not None:
         assert SEP is not None
         assert answer.u[0].shape == answer.u[1].shape == (2,)
@@ -303,7 +308,7 @@ def test_fuzz_server_input_validation(payload: Payload, step: int) -> None:
     parsed = expect_checked(lambda p: parse_input(CFG, SEP, step, p), payload)
     if parsed is not None:
         assert step < CFG.mission.steps
-        x, x_lo, parts = parsed
+        (x, x_lo), parts = parsed.x, parsed.contribution
         assert x.shape == x_lo.shape == (4,) and x.flags.writeable
         assert SEP is not None and parts is not None
         assert {k: v.shape for k, v in parts.items()} == SEP.shapes()

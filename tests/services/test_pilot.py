@@ -9,12 +9,13 @@ import pytest
 
 from protocol.control import INPUT, agent_dynamics, stack_inputs
 from protocol.decoding import CLEAR_LIAR, EXACT, consistent
+from protocol.messages import Answer
 from protocol.rng import SeededGaussian
-from protocol.wire import Payload
-from services.agent import parse_output
+from protocol.separation import Separation
+from protocol.wire import Payload, decode_payload, encode_payload
 from services.config import Config, load_config
 from services.mission import public_gain
-from services.pilot import Answer, Decision, Pilot, record
+from services.pilot import Decision, Pilot, record
 from services.server import Frame, parse_input, step_outputs
 
 PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
@@ -42,18 +43,25 @@ def _answers(cfg: Config, step: int, basis: list[int] | None = None) -> dict[int
     frame = Frame.at(pilots[0].timeline, pilots[0].formation, step)
     out = {}
     for j in range(cfg.protocol.servers):
-        arrays = step_outputs(
+        answers = step_outputs(
             cfg,
             frame,
             public_gain(cfg),
-            [(s[j]["x"], s[j]["x_lo"]) for s in sent],
+            [s[j].x for s in sent],
             basis or [step] * cfg.mission.agents,
             mask=None,
             separation=None,
             contributions={},
         )
-        out[j] = parse_output(cfg, None, Payload(arrays=arrays[0]))
+        out[j] = _received(cfg, None, answers[0])
     return out
+
+
+def _received(cfg: Config, sep: Separation | None, answer: Answer) -> Answer:
+    """An answer as the agent reads it off the wire."""
+    payload = decode_payload(encode_payload(Payload(arrays=answer.arrays())))
+    plan = cfg.control.plan_steps
+    return Answer.parse(payload, agents=cfg.mission.agents, plan_steps=plan, separation=sep)
 
 
 def _pilot(cfg: Config, shared: range) -> Pilot:
@@ -207,19 +215,20 @@ def _separation_answers(cfg: Config, step: int, states: np.ndarray) -> dict[int,
     out = {}
     for j in range(cfg.protocol.servers):
         contributions = {
-            i: parse_input(cfg, sep, step, Payload(arrays=s[j]))[2] for i, s in enumerate(sent)
+            i: parse_input(cfg, sep, step, Payload(arrays=s[j].arrays())).contribution
+            for i, s in enumerate(sent)
         }
-        arrays = step_outputs(
+        answers = step_outputs(
             cfg,
             frame,
             public_gain(cfg),
-            [(s[j]["x"], s[j]["x_lo"]) for s in sent],
+            [s[j].x for s in sent],
             [step] * cfg.mission.agents,
             mask=None,
             separation=sep,
             contributions={i: c for i, c in contributions.items() if c is not None},
         )
-        out[j] = parse_output(cfg, sep, Payload(arrays=arrays[0]))
+        out[j] = _received(cfg, sep, answers[0])
     return out
 
 

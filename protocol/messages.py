@@ -1,0 +1,118 @@
+"""What an agent and a server send each other every step: the one home of both schemas.
+
+An agent sends each server an :class:`Input` (envelope kind ``input``): its share of its
+state relative to the step's origin, a double-double (arrays ``x`` and ``x_lo``), and, with
+the separation test on, its share of its contribution (``sep_<name>`` for every name of
+:data:`protocol.separation.CONTRIBUTION`). Each server answers each agent with an
+:class:`Answer` (kind ``output``): its share of the agent's plan, D inputs as a double-double
+(``u``, ``u_lo``), the step each agent's state it used is from (``basis``, int64), and, with
+the test on, its shares of the agent's separation outputs (``sep_m``, ``sep_m_lo``,
+``sep_b``, ``sep_b_lo``) and the partners they cover (``sep_valid``, bool).
+
+``arrays()`` writes a message's payload arrays; ``parse`` reads a received payload,
+checking every array's presence, dtype and shape (the codec has checked finiteness and
+sizes), and returns writable copies.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from protocol.control import INPUT, STATE
+from protocol.exact import DoubleDouble
+from protocol.separation import CONTRIBUTION, PairShares, Separation
+from protocol.wire import Payload, expect_array
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+_PAIRS = ("sep_m", "sep_m_lo", "sep_b", "sep_b_lo")
+
+
+@dataclass(frozen=True)
+class Input:
+    """One agent's input to one server for one step."""
+
+    x: DoubleDouble  # the state share, relative to the step's origin, (4,) each
+    contribution: dict[str, FloatArray] | None = None  # by CONTRIBUTION name
+
+    def arrays(self) -> dict[str, FloatArray]:
+        """The payload arrays."""
+        out = {"x": self.x[0], "x_lo": self.x[1]}
+        for name, value in (self.contribution or {}).items():
+            out[f"sep_{name}"] = value
+        return out
+
+    @classmethod
+    def parse(cls, payload: Payload, separation: Separation | None) -> Input:
+        """A received input (its contribution read only with the test on).
+
+        Raises
+        ------
+        WireError
+            Naming the array that is missing or misshapen.
+        """
+        x = np.array(expect_array(payload, "x", shape=(STATE,)))
+        x_lo = np.array(expect_array(payload, "x_lo", shape=(STATE,)))
+        if separation is None:
+            return cls((x, x_lo))
+        shapes = separation.shapes()
+        parts = {
+            k: np.array(expect_array(payload, f"sep_{k}", shape=shapes[k])) for k in CONTRIBUTION
+        }
+        return cls((x, x_lo), parts)
+
+
+@dataclass(frozen=True)
+class Answer:
+    """One server's answer to one agent for one step."""
+
+    u: DoubleDouble  # the plan share, (INPUT * D,) each
+    basis: tuple[int, ...]  # per agent, the step of the state share it was computed from
+    pairs: PairShares | None = None
+    valid: BoolArray | None = None  # partners the separation outputs cover
+
+    def arrays(self) -> dict[str, NDArray[Any]]:
+        """The payload arrays."""
+        out: dict[str, NDArray[Any]] = {
+            "u": self.u[0],
+            "u_lo": self.u[1],
+            "basis": np.array(self.basis, dtype=np.int64),
+        }
+        if self.pairs is not None and self.valid is not None:
+            p = self.pairs
+            out.update(zip(_PAIRS, (p.m, p.m_lo, p.bearing, p.bearing_lo), strict=True))
+            out["sep_valid"] = self.valid
+        return out
+
+    @classmethod
+    def parse(
+        cls, payload: Payload, *, agents: int, plan_steps: int, separation: Separation | None
+    ) -> Answer:
+        """A received answer (its separation outputs read only with the test on, and only
+        if sent).
+
+        Raises
+        ------
+        WireError
+            Naming the array that is missing or has the wrong dtype or shape.
+        """
+        n = agents
+        u = np.array(expect_array(payload, "u", shape=(INPUT * plan_steps,)))
+        u_lo = np.array(expect_array(payload, "u_lo", shape=(INPUT * plan_steps,)))
+        basis = expect_array(payload, "basis", shape=(n,), dtype=np.int64)
+        pairs = valid = None
+        if separation is not None and "sep_m" in payload.arrays:
+            shapes = ((n, separation.taus), (n, separation.taus), (n, 2), (n, 2))
+            pairs = PairShares(
+                *(
+                    np.array(expect_array(payload, name, shape=shape))
+                    for name, shape in zip(_PAIRS, shapes, strict=True)
+                )
+            )
+            valid = np.array(expect_array(payload, "sep_valid", shape=(n,), dtype=np.bool_))
+        return cls((u, u_lo), tuple(int(b) for b in basis), pairs, valid)
