@@ -87,7 +87,7 @@ def masked_opening_noise_var(scheme: Scheme, dealers: int) -> float:
     ``K1 M K2`` (a known linear image of M) plus ``K1 M U2 + U1 M K2 + U1 M U2``, whose
     variance relative to it is ``2 rho + rho^2`` with ``rho = (d - t) / t``. Counting that
     as a Gaussian channel on each entry of M is an approximation (the noise multiplies M,
-    and K1's and K2's condition spreads it unevenly), stated as such in the README. With no
+    and K1's and K2's condition spreads it unevenly), stated as such in docs/security.md. With no
     dealer in the coalition the opened matrix depends on M only through its singular values.
     """
     t = scheme.threshold

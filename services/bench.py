@@ -456,7 +456,7 @@ def render_missions(result: dict[str, Any], prefix: str = "") -> str:
 # -- the fault matrix ------------------------------------------------------------------------
 
 _ALL = "swarmshare/**"
-#: Each fault or attack of the README's fault matrix, as config overrides of the paper
+#: Each fault or attack of the fault matrix (docs/faults.md), as config overrides of the paper
 #: mission (real time; the agents' 10-15 s link cut is part of the paper scenario itself).
 FAULTS: dict[str, dict[str, object]] = {
     "none": {"mission.failure_window_s": []},

@@ -430,7 +430,7 @@ def build_parser() -> argparse.ArgumentParser:
         "paper mission per mode; per-step: the Riccati on shares every step; scaling: agents "
         "6-50 and servers 5-25; all: those four (and the scaling plot next to --out); "
         "stress: stress scenarios over seeds; teams: every team size on every server count, "
-        "both privacy modes, in process; faults: the README's fault matrix; "
+        "both privacy modes, in process; faults: the fault matrix (docs/faults.md); "
         "collusion: t colluding servers estimate the states from a real run's shares; "
         "mpyc: the same encrypted LQR in MPyC beside ours (needs the mpyc extra)",
     )

@@ -1,4 +1,4 @@
-"""Zenoh key expressions of a mission (documented in the README).
+"""Zenoh key expressions of a mission (documented in docs/architecture.md).
 
 Everything lives under ``swarmshare/<mission>/``; one key per sending node and message kind,
 so a subscriber picks traffic by wildcard and every message is one publication (batched:

@@ -4,7 +4,7 @@ An attacker controlling some servers knows the honest shares and the check's tol
 best move is the error vector, on its own shares only, that moves the decoded control the
 most while every parity relation stays within tolerance: a linear programme, solved here
 with the check's own relations and tolerance. The test then sends that corruption (at
-0.999 of the boundary) through the decoder, and asserts what the README claims: in both
+0.999 of the boundary) through the decoder, and asserts what docs/security.md claims: in both
 privacy modes (exact outputs: a public gain, or gain shares re-shared exactly) no accepted
 corruption moves the control by 1e-6 m/s^2 (the worst found is ~1e-13); anything larger is
 caught and named.
