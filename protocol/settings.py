@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import Literal, get_args
 
 from protocol.arithmetic import Context, Noise
 from protocol.control import Formation, Scales, formation_model, secure_plan_gains
@@ -13,15 +14,25 @@ from protocol.rng import SeededGaussian
 from protocol.rounds import Finished, Machine
 from protocol.sharing import Scheme
 
+#: What is secret: the states only (the model and gains public) or the model too.
+Privacy = Literal["state", "model"]
+#: When the gains are computed on shares: once at setup, or every step.
+Riccati = Literal["cached", "per-step"]
+#: How shares are multiplied.
+Mult = Literal["beaver", "reshare"]
+PRIVACY: tuple[Privacy, ...] = get_args(Privacy)
+RICCATI: tuple[Riccati, ...] = get_args(Riccati)
+MULT: tuple[Mult, ...] = get_args(Mult)
+
 
 @dataclass(frozen=True)
 class Settings:
     """Protocol choices: how the servers compute (the services' config maps onto these; the
     in-memory :class:`~protocol.simulation.EncryptedLQR` takes them too)."""
 
-    privacy: str = "model"  # "state" | "model"
-    riccati: str = "cached"  # "cached" | "per-step"
-    mult: str = "beaver"  # "beaver" | "reshare"
+    privacy: Privacy = "model"
+    riccati: Riccati = "cached"
+    mult: Mult = "beaver"
     servers: int = 13
     threshold: int = 4
     state_sigma: float = 1000.0
@@ -29,11 +40,12 @@ class Settings:
     scales: Scales | None = None  # None: the nominal scales of the formation
 
     def __post_init__(self) -> None:
-        for name, value, allowed in (
-            ("privacy", self.privacy, ("state", "model")),
-            ("riccati", self.riccati, ("cached", "per-step")),
-            ("mult", self.mult, ("beaver", "reshare")),
-        ):
+        choices: tuple[tuple[str, str, tuple[str, ...]], ...] = (
+            ("privacy", self.privacy, PRIVACY),
+            ("riccati", self.riccati, RICCATI),
+            ("mult", self.mult, MULT),
+        )
+        for name, value, allowed in choices:
             if value not in allowed:
                 raise SchemeError(f"{name} must be one of {allowed}, got {value!r}")
 

@@ -28,25 +28,24 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final
+from typing import TYPE_CHECKING, Any, Final, TypeVar
 
 from protocol.arithmetic import Noise
 from protocol.control import Formation, Scales
 from protocol.errors import ConfigError
 from protocol.faults import Partition, Rule, key_expr_error
-from protocol.settings import Settings
+from protocol.settings import MULT, PRIVACY, RICCATI, Mult, Privacy, Riccati, Settings
 from protocol.sharing import Scheme, default_points
 from services.topics import agent_name, server_name
 
+#: One of a setting's allowed strings (a mode).
+_Choice = TypeVar("_Choice", bound=str)
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
 
 MAX_AGENTS: Final = 64
 MIN_SERVERS: Final = 3
 MAX_SERVERS: Final = 64
-PRIVACY: Final = ("state", "model")
-RICCATI: Final = ("cached", "per-step")
-MULT: Final = ("beaver", "reshare")
 MODES: Final = ("peer", "client")
 PROTOCOLS: Final = ("tcp", "udp", "tls", "quic")
 SECTIONS: Final = (
@@ -283,9 +282,9 @@ class ProtocolConfig:
     state_sigma: float = 1000.0
     share_ratio: float = 10.0
     mask_ratio: float = 1.0
-    privacy: str = "model"
-    riccati: str = "cached"
-    mult: str = "beaver"
+    privacy: Privacy = "model"
+    riccati: Riccati = "cached"
+    mult: Mult = "beaver"
     prediction_steps: int = 60
     separation_mask_log_std: float = 5.0
 
@@ -1267,12 +1266,12 @@ class _Table:
     def positive(self, name: str, high: float | None = None) -> float:
         return self.number(name, 0.0, high, open_low=True)
 
-    def choice(self, name: str, allowed: tuple[str, ...]) -> str:
+    def choice(self, name: str, allowed: tuple[_Choice, ...]) -> _Choice:
         value = _as_str(self.key(name), self.get(name))
         if value not in allowed:
             options = " or ".join(f'"{a}"' for a in allowed)
             raise ConfigError(self.key(name), f"must be {options}, got {value!r}")
-        return value
+        return allowed[allowed.index(value)]
 
     def flag(self, name: str) -> bool:
         value = self.get(name)

@@ -55,7 +55,7 @@ from protocol.control import (
 from protocol.errors import ConfigError, LocalError
 from protocol.rng import SeededGaussian
 from protocol.rounds import Machine
-from protocol.settings import Settings
+from protocol.settings import Mult, Settings
 from protocol.sharing import Scheme
 from protocol.simulation import Bus, EncryptedLQR
 from services.bench import PAPER, nmse
@@ -280,7 +280,7 @@ def _children_cpu_s() -> float:
 
 
 def our_side(
-    formation: Formation, x0: FloatArray, *, parties: int, threshold: int, mult: str
+    formation: Formation, x0: FloatArray, *, parties: int, threshold: int, mult: Mult
 ) -> dict[str, Any]:
     """One per-step gain computation and output on ``parties`` in-memory servers."""
     settings = Settings(
@@ -314,7 +314,7 @@ def our_side(
     }
 
 
-def zenoh_side(horizon: int, *, parties: int, threshold: int, mult: str) -> dict[str, Any]:
+def zenoh_side(horizon: int, *, parties: int, threshold: int, mult: Mult) -> dict[str, Any]:
     """The same gain computation and output through the real runtime: ``parties`` server
     processes, one agent and a router over Zenoh, sealed messages, one per-step mission step
     at speed "max" (the agent's state is its own, so NMSE is against the plaintext control

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from protocol.errors import ConfigError, SwarmshareError
+from protocol.settings import PRIVACY, Privacy
 from services import flight, metrics
 from services.config import load_config
 from services.mission import check_fits
@@ -25,7 +26,6 @@ from services.mission import check_fits
 PAPER = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 AGENTS = (2, 3, 4, 5, 7, 9, 12, 16, 24)
 SERVERS = (5, 7, 13, 25)
-PRIVACY = ("state", "model")
 NMSE_MAX = 1e-12
 
 
@@ -43,7 +43,7 @@ def threshold_for(servers: int) -> int:
 def run(
     agents: Sequence[int] = AGENTS,
     servers: Sequence[int] = SERVERS,
-    privacy: Sequence[str] = PRIVACY,
+    privacy: Sequence[Privacy] = PRIVACY,
     seeds: int = 3,
     *,
     progress: Callable[[str], None] = lambda _: None,

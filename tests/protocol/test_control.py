@@ -18,7 +18,7 @@ from protocol.control import (
 )
 from protocol.errors import ReconstructionError
 from protocol.exact import reconstruct_dd
-from protocol.settings import Settings
+from protocol.settings import Mult, Privacy, Riccati, Settings
 from protocol.simulation import EncryptedLQR, Faults
 
 PAPER = Formation(agents=6, dt_s=0.1, horizon=10, position_weight=10.0, effort_weight=0.1)
@@ -75,7 +75,7 @@ def test_the_condensed_problem_has_the_recursions_gain() -> None:
 
 
 @pytest.mark.parametrize("mult", ["beaver", "reshare"])
-def test_the_gains_take_tens_of_rounds_and_are_exact(mult: str) -> None:
+def test_the_gains_take_tens_of_rounds_and_are_exact(mult: Mult) -> None:
     """The paper problem (6 agents, horizon 10, plans of 4 steps): 24 rounds with its
     checks, where the recursion with Newton inversions took 199; the plan gain as exact as
     the products that form it."""
@@ -132,7 +132,7 @@ def test_shape_term_couples_agents() -> None:
         ("model", "per-step", "reshare"),
     ],
 )
-def test_encrypted_lqr_matches_plaintext(privacy: str, riccati: str, mult: str) -> None:
+def test_encrypted_lqr_matches_plaintext(privacy: Privacy, riccati: Riccati, mult: Mult) -> None:
     lqr = EncryptedLQR(
         PAPER,
         Settings(privacy=privacy, riccati=riccati, mult=mult),
@@ -147,7 +147,7 @@ def test_encrypted_lqr_matches_plaintext(privacy: str, riccati: str, mult: str) 
 
 
 @pytest.mark.parametrize(("privacy", "correctable"), [("state", 4), ("model", 2)])
-def test_wrong_output_shares_are_corrected_and_named(privacy: str, correctable: int) -> None:
+def test_wrong_output_shares_are_corrected_and_named(privacy: Privacy, correctable: int) -> None:
     bad = {
         1: lambda k, s: s + 7.0,
         6: lambda k, s: -s,
@@ -161,7 +161,7 @@ def test_wrong_output_shares_are_corrected_and_named(privacy: str, correctable: 
 
 
 @pytest.mark.parametrize(("privacy", "too_many"), [("state", 5), ("model", 3)])
-def test_too_many_wrong_servers_is_an_error_not_a_value(privacy: str, too_many: int) -> None:
+def test_too_many_wrong_servers_is_an_error_not_a_value(privacy: Privacy, too_many: int) -> None:
     gen = np.random.default_rng(8)
     tamper = {j: (lambda k, s: s + gen.normal(0, 10.0, s.shape)) for j in range(too_many)}
     lqr = EncryptedLQR(PAPER, Settings(privacy=privacy), seed=9, tamper=tamper)
@@ -196,7 +196,7 @@ def test_plan_matrix_is_the_receding_horizon_loop_on_the_model() -> None:
 @pytest.mark.parametrize(
     ("privacy", "mult"), [("state", "beaver"), ("model", "beaver"), ("model", "reshare")]
 )
-def test_encrypted_plan_matches_the_receding_horizon_loop(privacy: str, mult: str) -> None:
+def test_encrypted_plan_matches_the_receding_horizon_loop(privacy: Privacy, mult: Mult) -> None:
     formation = Formation(agents=6, horizon=10, plan_steps=4)
     lqr = EncryptedLQR(formation, Settings(privacy=privacy, mult=mult), seed=8)
     lqr.pregenerate_triples()

@@ -30,7 +30,7 @@ from protocol.errors import ReconstructionError
 from protocol.exact import share_dd
 from protocol.mission import Fallback
 from protocol.rng import SeededGaussian
-from protocol.settings import Settings
+from protocol.settings import Privacy, Settings
 from protocol.sharing import Scheme, default_points
 from protocol.simulation import EncryptedLQR
 from tests.attacks import best_attack
@@ -44,7 +44,7 @@ BUDGET = 1e-6
 Outputs = dict[int, tuple[np.ndarray, np.ndarray]]
 
 
-def _honest(privacy: str) -> tuple[EncryptedLQR, Outputs]:
+def _honest(privacy: Privacy) -> tuple[EncryptedLQR, Outputs]:
     """One step's real output shares (every server's, the whole plan) and the controller."""
     captured: list[Outputs] = []
 
@@ -63,7 +63,7 @@ def _honest(privacy: str) -> tuple[EncryptedLQR, Outputs]:
 
 
 @functools.cache
-def honest(privacy: str) -> tuple[EncryptedLQR, Outputs]:
+def honest(privacy: Privacy) -> tuple[EncryptedLQR, Outputs]:
     """:func:`_honest`, once per privacy mode (the model setup takes seconds)."""
     return _honest(privacy)
 
@@ -82,7 +82,7 @@ def _stack(outputs: Outputs, parties: tuple[int, ...]) -> tuple[np.ndarray, np.n
     sign=st.sampled_from([1.0, -1.0]),
 )
 def test_the_largest_accepted_corruption_stays_within_the_claimed_bound(
-    privacy: str, data: st.DataObject, sign: float
+    privacy: Privacy, data: st.DataObject, sign: float
 ) -> None:
     lqr, outputs = honest(privacy)
     degree = lqr.settings.threshold * (1 if privacy == "state" else 2)
@@ -106,7 +106,7 @@ def test_the_largest_accepted_corruption_stays_within_the_claimed_bound(
 @pytest.mark.parametrize("privacy", ["state", "model"])
 @pytest.mark.parametrize("answers", [10, 11, 13])
 def test_a_corruption_past_the_tolerance_is_caught_and_its_sender_named(
-    privacy: str, answers: int
+    privacy: Privacy, answers: int
 ) -> None:
     """The same attacker at 1.01 times what the LP found (twice over, so beyond the
     boundary in every relation it touches) on one server: corrected and named, or refused."""
@@ -130,7 +130,7 @@ def test_a_corruption_past_the_tolerance_is_caught_and_its_sender_named(
 
 
 @pytest.mark.parametrize("privacy", ["state", "model"])
-def test_exactly_degree_plus_one_answers_are_never_a_control(privacy: str) -> None:
+def test_exactly_degree_plus_one_answers_are_never_a_control(privacy: Privacy) -> None:
     """No redundancy: one share off by 1e6 would decode to -3e5 m/s^2, so nothing decodes."""
     lqr, outputs = honest(privacy)
     degree = lqr.settings.threshold * (1 if privacy == "state" else 2)
@@ -143,7 +143,7 @@ def test_exactly_degree_plus_one_answers_are_never_a_control(privacy: str) -> No
 
 
 @pytest.mark.parametrize("privacy", ["state", "model"])
-def test_todays_attack_under_the_old_relative_tolerance_is_caught(privacy: str) -> None:
+def test_todays_attack_under_the_old_relative_tolerance_is_caught(privacy: Privacy) -> None:
     """One server offsets every share by just under 1e-9 of the largest share (what the old
     relative check let through, moving u by ~3 m/s^2): now named at once."""
     lqr, outputs = honest(privacy)
@@ -178,7 +178,7 @@ def test_predicted_shares_stay_exactly_consistent() -> None:
 
 @pytest.mark.parametrize("privacy", ["state", "model"])
 def test_a_corruption_near_the_tolerance_is_never_pinned_on_an_honest_sender(
-    privacy: str,
+    privacy: Privacy,
 ) -> None:
     """One liar pushes its share just past what the check accepts, in the LP's worst
     direction, by 1 to 4 times: the decoder may correct it and name it, or correct it and

@@ -32,7 +32,7 @@ from protocol.control import Formation, plan_matrix, stack_inputs
 from protocol.decoding import ROUNDED, relations
 from protocol.errors import LocalError
 from protocol.exact import DoubleDouble, exact_zero_weights
-from protocol.settings import Settings
+from protocol.settings import Mult, Settings
 from protocol.simulation import EncryptedLQR
 
 PAPER = Formation(agents=6, dt_s=0.1, horizon=10, position_weight=10.0, effort_weight=0.1)
@@ -120,7 +120,7 @@ def controls_error(lqr: EncryptedLQR, seed: int) -> float:
 
 @pytest.mark.parametrize("mult", ["reshare", "beaver"])
 def test_a_combiner_shifting_its_value_past_the_tolerance_is_named_then_left_out(
-    mult: str,
+    mult: Mult,
 ) -> None:
     lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult=mult), seed=3)
     lqr.pregenerate_triples()
@@ -139,7 +139,7 @@ def test_a_combiner_shifting_its_value_past_the_tolerance_is_named_then_left_out
 
 @pytest.mark.parametrize("mult", ["reshare", "beaver"])
 def test_the_largest_shift_the_check_lets_through_moves_no_control_by_the_budget(
-    mult: str,
+    mult: Mult,
 ) -> None:
     lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult=mult), seed=4)
     lqr.pregenerate_triples()
