@@ -1,9 +1,10 @@
 """In-process flight: the whole closed loop on shares in one process, without a network.
 
 Every step, each agent's :class:`services.pilot.Pilot` shares its state and separation
-contribution, every server's :func:`services.server.step_outputs` computes its output shares
-from exactly what it would receive, and each pilot decodes, filters and flies on a built-in
-vehicle: the same code as the runtime, minus Zenoh, encryption and clocks. It runs a mission
+contribution, every server's step core (:class:`services.steps.Steps`, what the runtime's
+servers run) takes exactly what it would receive and answers, and each pilot decodes,
+filters and flies on a built-in vehicle: the same code as the runtime, minus Zenoh,
+encryption and clocks. It runs a mission
 in seconds, so the stress scenarios and the team sweep can be flown over many seeds
 (``swarmshare bench stress``, ``swarmshare bench teams``).
 
@@ -38,7 +39,7 @@ from services import metrics
 from services.config import Config, formation_of
 from services.mission import public_gain
 from services.pilot import Pilot, record
-from services.server import Frame, step_outputs
+from services.steps import Steps
 from services.topics import agent_name
 from services.vehicles import sim_vehicle
 
@@ -76,6 +77,7 @@ def fly(
     else:
         shared = model_gains(cfg, seed=seed) if gains is None else gains
     masks = _Masks(cfg, seed) if model else None
+    cores = [Steps(cfg) for _ in range(cfg.protocol.servers)]
     states = [v.state.copy() for v in vehicles]
     records: list[list[dict[str, Any]]] = [[] for _ in pilots]
     for step in range(cfg.mission.steps):
@@ -84,24 +86,17 @@ def fly(
         answers: list[dict[int, Answer]] = [{} for _ in pilots]
         if up:
             sent = [p.inputs(step, x) for p, x in zip(pilots, states, strict=True)]
-            basis = [step] * n_agents
-            frame = Frame.at(pilots[0].timeline, pilots[0].formation, step)
             mask = None if masks is None else masks.next()
-            for j in range(cfg.protocol.servers):
-                outputs = step_outputs(
-                    cfg,
-                    frame,
-                    shared[j],
-                    [s[j].x for s in sent],
-                    basis,
-                    mask=None if mask is None else (mask[0][j], mask[1][j]),
-                    separation=pilots[0].separation,
-                    contributions={
-                        i: c for i, s in enumerate(sent) if (c := s[j].contribution) is not None
-                    },
-                )
-                for i, answer in enumerate(outputs):
+            for j, core in enumerate(cores):
+                for i, shares in enumerate(sent):
+                    core.receive(i, step, shares[j])
+                core.close(step)
+                basis = core.basis(step)
+                assert basis is not None  # every input of the step is in
+                mask_j = None if mask is None else (mask[0][j], mask[1][j])
+                for i, answer in enumerate(core.answers(step, basis, shared[j], mask_j)):
                     answers[i][j] = answer
+                core.served(step)
         for i, (pilot, vehicle) in enumerate(zip(pilots, vehicles, strict=True)):
             x = states[i]
             decision = pilot.decide(step, x, {step: answers[i]}) if up else pilot.offline(step, x)

@@ -19,7 +19,6 @@ import math
 import os
 import time
 from collections.abc import Generator, Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -30,17 +29,14 @@ from protocol.arithmetic import Context, Triple, deal_zero, generate_triples
 from protocol.control import (
     INPUT,
     STATE,
-    Formation,
     Model,
     Scales,
-    output_shares,
     secure_plan_gains,
 )
 from protocol.errors import QuorumLost, RemoteError, SwarmshareError, WrongType
-from protocol.exact import DoubleDouble, shift_dd
+from protocol.exact import DoubleDouble
 from protocol.faults import biased_zero_deal, shifted_resharing, tamper
-from protocol.messages import Answer, Input
-from protocol.mission import Timeline, anchor_of, origins_of
+from protocol.messages import Input
 from protocol.recovery import Share
 from protocol.rng import ChaChaGaussian
 from protocol.rounds import (
@@ -54,15 +50,16 @@ from protocol.rounds import (
     Request,
     RoundMessage,
 )
-from protocol.separation import PairShares, Separation, server_outputs
+from protocol.separation import Separation
 from protocol.settings import gain_triple_shapes, zero_mask_scale
 from protocol.wire import Payload, expect_array, expect_meta
-from services.config import Config, formation_of
+from services.config import Config
 from services.messaging import Tokens
-from services.mission import fallback_of, plan_of, public_gain, separation_of, timeline_of
+from services.mission import public_gain
 from services.node import SETUP_LOST_S, Node, StartupError, private_files, too_few_servers
 from services.rejoin import TAGS as RECOVERY_TAGS
 from services.rejoin import Recovery, RecoveryFailed, RejoinError, mask_block
+from services.steps import Arrival, Steps
 from services.topics import AGENT_BASE, agent_name, node_of, server_name, server_party
 
 FloatArray = NDArray[np.float64]
@@ -85,10 +82,6 @@ SETUP_ROUND_TIMEOUT_S = 60.0
 HEARTBEATS_PER_SILENCE = 4
 #: The tag of that message.
 HEARTBEAT = "heartbeat"
-#: How many steps ahead of the team (:class:`StepWindow`) an agent's input may be; a server
-#: refuses later ones. Agents step together: real-time lag is a few steps, a restarted
-#: agent resumes at the team's step.
-STEP_WINDOW = 64
 #: How long a server lets the live view settle before it computes the gains again without
 #: the servers that went down during an attempt (crashes are seen a few ms apart).
 LIVE_SETTLE_S = 1.0
@@ -110,69 +103,6 @@ REJOIN_AFTER_BLOCK_START_STEPS = 2
 REJOIN_BEFORE_BLOCK_END_STEPS = 12
 
 
-@dataclass
-class AgentInputs:
-    """The state shares this server holds of one agent, by step."""
-
-    shares: dict[int, tuple[FloatArray, FloatArray]] = field(default_factory=dict)  # hi, lo
-    separation: dict[int, dict[str, FloatArray]] = field(default_factory=dict)
-
-    def basis_for(self, step: int) -> int | None:
-        """The step whose share stands in for ``step``: itself, else the latest earlier."""
-        if step in self.shares:
-            return step
-        earlier = [k for k in self.shares if k < step]
-        return max(earlier) if earlier else None
-
-    def forget_before(self, step: int) -> None:
-        """Drop shares older than ``step`` except the newest (still needed as a basis)."""
-        keep = max(self.shares) if self.shares else None
-        for k in [k for k in self.shares if k < step and k != keep]:
-            del self.shares[k]
-        for k in [k for k in self.separation if k < step]:
-            del self.separation[k]
-
-
-@dataclass
-class StepWindow:
-    """Which agents' input steps a server takes: none more than :data:`STEP_WINDOW` ahead of
-    the team's step, the lower median of the newest step each agent has sent (an agent that
-    runs ahead, or claims a step far ahead, moves it by nothing)."""
-
-    claimed: list[int]  # per agent, the newest step it sent, taken or not
-
-    @classmethod
-    def of(cls, agents: int) -> StepWindow:
-        return cls([-1] * agents)
-
-    @property
-    def team_step(self) -> int:
-        return sorted(self.claimed)[(len(self.claimed) - 1) // 2]
-
-    def admit(self, agent: int, step: int) -> bool:
-        """Note that ``agent`` sent ``step``; whether to take it."""
-        self.claimed[agent] = max(self.claimed[agent], step)
-        return step <= self.team_step + STEP_WINDOW
-
-
-@dataclass(frozen=True)
-class Prediction:
-    """A silent agent's state share predicted from its ``basis`` step to ``step``, absolute
-    (origin added), as a double-double."""
-
-    basis: int
-    step: int
-    absolute: DoubleDouble
-
-
-@dataclass
-class StepState:
-    """Inputs arriving for one step."""
-
-    agents: set[int] = field(default_factory=set)
-    timer: asyncio.TimerHandle | None = None
-
-
 class Server:
     """One server process's state and event handlers."""
 
@@ -182,10 +112,8 @@ class Server:
         self.n = cfg.protocol.servers
         self.agents = cfg.mission.agents
         self.node = Node(cfg, server_name(index))
-        self.formation = formation_of(cfg)
-        self.timeline = timeline_of(cfg, plan_of(cfg))
-        self.fallback = fallback_of(cfg)
-        self.separation = separation_of(cfg)
+        self.steps = Steps(cfg, self.node.counters)
+        self.formation = self.steps.formation
         self.scales = Scales.nominal(self.formation)
         self.settings = cfg.protocol.settings(self.scales)
         # One context per kind of program: gains, triples and zero-mask deals run
@@ -204,11 +132,6 @@ class Server:
             window_steps=64,
             resend_after_s=ROUND_RESEND_S,
         )
-        self.inputs = {i: AgentInputs() for i in range(self.agents)}
-        self.window = StepWindow.of(self.agents)
-        self.predicted: dict[int, Prediction] = {}
-        self.pending: dict[int, StepState] = {}
-        self.done_step = -1
         self.queue: asyncio.Queue[int] = asyncio.Queue()
         self.futures: dict[tuple[str, int], asyncio.Future[Any]] = {}
         self.model_parts: dict[int, dict[str, FloatArray]] = {}
@@ -225,7 +148,6 @@ class Server:
         self.first_dealt_block = 0
         others = {server_name(k) for k in range(self.n) if k != index}
         self.ready_tokens = Tokens(self.node.endpoint, "ready", others.__contains__)
-        self.latest_step = -1  # newest step of an accepted input
         self.live_declared = False
         self.serving = False  # setup done (or shares recovered): steps are served
         self.rejoined = False
@@ -460,7 +382,7 @@ class Server:
         :data:`REJOIN_AFTER_BLOCK_START_STEPS`); None if asked to stop meanwhile."""
         low, high = REJOIN_AFTER_BLOCK_START_STEPS, MASK_BLOCK - REJOIN_BEFORE_BLOCK_END_STEPS
         while not self.node.stopping.is_set():
-            step = self.latest_step
+            step = self.steps.latest_step
             if step >= 0 and low <= step % MASK_BLOCK <= high:
                 return step
             await asyncio.sleep(0.01)
@@ -863,48 +785,21 @@ class Server:
             self.node.log("invalid_input", sender=node_of(got.envelope.sender), error=str(error))
 
     def on_input(self, agent: int, step: int, payload: Payload) -> None:
-        """Buffer one agent's shares for ``step``; process the step when complete or due.
-        An input more than :data:`STEP_WINDOW` steps ahead of the team is refused (counted
-        ``far_step``): one agent cannot make the server skip the others' steps."""
-        received = parse_input(self.cfg, self.separation, step, payload)
-        (x, x_lo), separation = received.x, received.contribution
-        if not self.window.admit(agent, step):
-            self.node.counters["far_step"] += 1
-            return
-        held = self.inputs[agent]
-        self.latest_step = max(self.latest_step, step)
-        if self.recorded is not None:
+        """Hold one agent's input for ``step`` (:meth:`services.steps.Steps.receive`); serve
+        the step once every input is in, or ``input_wait_s`` after the first."""
+        received = parse_input(self.cfg, self.steps.separation, step, payload)
+        arrival = self.steps.receive(agent, step, received)
+        if self.recorded is not None and arrival is not Arrival.FAR:
             self.recorded.setdefault((agent, step), received.arrays())
-        if step in held.shares:
-            self.node.counters["duplicate_input"] += 1
-            return
-        # A late share still serves as the basis of the agent's next predictions: dropping
-        # it would leave the server predicting from ever older shares (worse and costlier).
-        held.shares[step] = (x, x_lo)
-        if step <= self.done_step:
-            self.node.counters["late_input"] += 1
-            return
-        if separation is not None:
-            held.separation[step] = separation
-        state = self.pending.get(step)
-        if state is None:
-            state = StepState()
-            self.pending[step] = state
-            state.timer = self.node.loop.call_later(self.input_wait_s, self.step_due, step)
-        state.agents.add(agent)
-        if len(state.agents) == self.agents:
+        if arrival is Arrival.STARTED:
+            self.node.loop.call_later(self.input_wait_s, self.step_due, step)
+        elif arrival is Arrival.COMPLETE:
             self.step_due(step)
 
     def step_due(self, step: int) -> None:
         """All inputs are in, or the input deadline passed: queue the step once."""
-        state = self.pending.pop(step, None)
-        if state is None:
-            return
-        if state.timer is not None:
-            state.timer.cancel()
-        if len(state.agents) < self.agents:
-            self.node.counters["steps_with_predicted_agents"] += 1
-        self.queue.put_nowait(step)
+        if self.steps.close(step):
+            self.queue.put_nowait(step)
 
     def on_model(self, agent: int, payload: Payload) -> None:
         """Model shares of one agent (its A_i, B_i; the owner also Q, R, P_f)."""
@@ -932,37 +827,14 @@ class Server:
         """Process queued steps in order."""
         while True:
             step = await self.queue.get()
-            if step <= self.done_step:
+            if step <= self.steps.done_step:
                 continue
             try:
                 if await self.serve(step):
-                    self.done_step = max(self.done_step, step)
+                    self.steps.served(step)
             except Exception as error:  # one bad step must not stop the server
                 self.node.counters["step_failed"] += 1
                 self.node.log("step_failed", step=step, error=repr(error))
-
-    def state_share(self, agent: int, step: int, basis: int) -> tuple[FloatArray, FloatArray]:
-        """Agent's share for ``step`` relative to that step's origin: received, or predicted
-        from its ``basis`` share (for at most ``protocol.prediction_steps``, then held).
-
-        The prediction is affine with public coefficients: the origins and references enter
-        the high part once, the low part goes through the linear map alone. It continues
-        from the last prediction made from the same basis (the same operations in the same
-        order as from the basis itself), so a silent agent costs one step of it per step.
-        """
-        hi, lo = self.inputs[agent].shares[basis]
-        target = basis + min(step - basis, self.cfg.protocol.prediction_steps)
-        if target == basis:
-            return hi, lo
-        made = self.predicted.get(agent)
-        if made is None or made.basis != basis or made.step > target:
-            made = Prediction(basis, basis, shift_dd(hi, lo, self.timeline.origins(basis)[agent]))
-        if made.step < target:
-            ahead = target - made.step
-            refs = self.timeline.window(made.step, ahead + self.formation.horizon + 1)[:, agent]
-            made = Prediction(basis, target, self.fallback.predict(made.absolute, refs, ahead))
-            self.predicted[agent] = made
-        return shift_dd(*made.absolute, -self.timeline.origins(step)[agent])
 
     async def serve(self, step: int) -> bool:
         """Compute and send every agent's output share for ``step``.
@@ -973,11 +845,10 @@ class Server:
         if not self.serving:
             self.node.counters["steps_before_ready"] += 1
             return True
-        basis = [self.inputs[i].basis_for(step) for i in range(self.agents)]
-        if any(b is None for b in basis):
+        basis = self.steps.basis(step)
+        if basis is None:
             self.node.counters["step_without_inputs"] += 1
             return False
-        states = [self.state_share(i, step, b) for i, b in enumerate(basis) if b is not None]
         mask = None
         if self.cfg.protocol.privacy == "model":
             if self.cfg.protocol.riccati == "per-step":
@@ -993,22 +864,7 @@ class Server:
         gain = self.public_gain if self.gain_share is None else self.gain_share
         if gain is None:
             raise RuntimeError("no gains: setup did not finish")
-        fresh = {
-            i: held.separation[step]
-            for i, held in self.inputs.items()
-            if basis[i] == step and step in held.separation
-        }
-        frame = Frame.at(self.timeline, self.formation, step)
-        answers = step_outputs(
-            self.cfg,
-            frame,
-            gain,
-            states,
-            [b for b in basis if b is not None],  # all are (checked above)
-            mask=mask,
-            separation=self.separation,
-            contributions=fresh,
-        )
+        answers = self.steps.answers(step, basis, gain, mask)
         arrays = [answer.arrays() for answer in answers]
         if self.tampering("outputs"):
             mode, rng = self.cfg.faults.byzantine_mode, self.byzantine_rng
@@ -1022,8 +878,6 @@ class Server:
         self.steps_served += 1
         if self.rejoined and self.steps_served == 1:
             self.node.log("serving_again", step=step)
-        for held in self.inputs.values():
-            held.forget_before(step - 2)
         return True
 
 
@@ -1073,70 +927,6 @@ def parse_model(cfg: Config, agent: int, payload: Payload) -> dict[str, FloatArr
         "pf": (n4, n4),
     }
     return {k: np.array(expect_array(payload, k, shape=shapes[k])) for k in names}
-
-
-@dataclass(frozen=True)
-class Frame:
-    """The public numbers of one step: origins (N, 4), relative references
-    (Np + D, 4N) for the plan and the separation anchor (2,)."""
-
-    origins: FloatArray
-    refs: FloatArray
-    anchor_m: FloatArray
-
-    @classmethod
-    def at(cls, timeline: Timeline, formation: Formation, step: int) -> Frame:
-        """The frame of ``step``."""
-        refs = timeline.window(step, formation.horizon + formation.plan_steps)
-        origins = origins_of(refs[0])
-        relative = refs.reshape(len(refs), -1) - origins.reshape(1, -1)
-        return cls(origins, relative, anchor_of(refs[0]))
-
-
-def step_outputs(
-    cfg: Config,
-    frame: Frame,
-    gain: FloatArray | DoubleDouble,
-    states: Sequence[tuple[FloatArray, FloatArray]],
-    basis: Sequence[int],
-    *,
-    mask: DoubleDouble | None,
-    separation: Separation | None,
-    contributions: Mapping[int, Mapping[str, FloatArray]],
-) -> list[Answer]:
-    """One server's answer to every agent at ``step`` (pure: shares in, shares out).
-
-    Parameters
-    ----------
-    gain:
-        This server's share of G, a double-double (or the public G).
-    states:
-        Per agent, this server's double-double share of its state relative to the step's
-        origin (received, or predicted from ``basis``).
-    mask:
-        This server's share of a degree-2t zero sharing (``model`` privacy), or None.
-    separation:
-        The separation test's parameters, or None when it is off.
-    contributions:
-        Separation contributions of the agents whose shares for this very step arrived:
-        only they take part (a predicted position is a guess); ``sep_valid`` names them, the
-        same on every server of a basis.
-    """
-    n = cfg.mission.agents
-    joint = (np.concatenate([p[0] for p in states]), np.concatenate([p[1] for p in states]))
-    u_hi, u_lo = output_shares(gain, joint, frame.refs, zero_mask=mask)
-    # the plan's rows are [u_0 of agents 0..N-1; u_1 ...]: agent i gets (D, 2)
-    u_hi, u_lo = u_hi.reshape(-1, n, INPUT), u_lo.reshape(-1, n, INPUT)
-    plans = [(u_hi[:, i].ravel(), u_lo[:, i].ravel()) for i in range(n)]
-    steps = tuple(int(b) for b in basis)
-    if separation is None:
-        return [Answer(plan, steps) for plan in plans]
-    stacked = (np.stack([p[0] for p in states]), np.stack([p[1] for p in states]))
-    outputs = server_outputs(separation, stacked, frame.origins, contributions, frame.anchor_m)
-    valid = np.zeros(n, dtype=np.bool_)
-    valid[list(contributions)] = True
-    nothing = PairShares.zeros(n, separation.taus)
-    return [Answer(plan, steps, outputs.get(i, nothing), valid) for i, plan in enumerate(plans)]
 
 
 def write_inputs(

@@ -16,7 +16,8 @@ from protocol.wire import Payload, decode_payload, encode_payload
 from services.config import Config, load_config
 from services.mission import public_gain
 from services.pilot import Decision, Pilot, record
-from services.server import Frame, parse_input, step_outputs
+from services.server import parse_input
+from services.steps import Frame, step_outputs
 
 PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
 STEP = 40  # the step being flown

@@ -1,0 +1,174 @@
+"""The server's step logic without I/O (:mod:`services.steps`): when a step is due, what is
+held, how a silent agent is predicted on its share, and what is answered."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from protocol.exact import reconstruct_dd
+from protocol.messages import Input
+from protocol.rng import SeededGaussian
+from services.config import Config, load_config
+from services.mission import public_gain
+from services.pilot import Pilot
+from services.steps import STEP_WINDOW, Arrival, Frame, Steps, StepWindow, step_outputs
+
+PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
+STEP = 40
+
+
+@pytest.fixture(scope="module")
+def cfg() -> Config:
+    return load_config(PAPER, {"protocol.privacy": "state", "mission.failure_window_s": []})
+
+
+def _inputs(cfg: Config, step: int) -> list[list[Input]]:
+    """Per agent, its inputs for ``step`` (one per server), from a state near its slot."""
+    out = []
+    for i in range(cfg.mission.agents):
+        pilot = Pilot(cfg, i, SeededGaussian(10 * step + i))
+        x = pilot.timeline.at(step)[i] + np.array([0.05, -0.03, 0.01, 0.02]) * (i + 1)
+        out.append(pilot.inputs(step, x))
+    return out
+
+
+def _truth(cfg: Config, step: int) -> np.ndarray:
+    """The states :func:`_inputs` shared for ``step``, (N, 4)."""
+    pilot = Pilot(cfg, 0)
+    return np.stack(
+        [
+            pilot.timeline.at(step)[i] + np.array([0.05, -0.03, 0.01, 0.02]) * (i + 1)
+            for i in range(cfg.mission.agents)
+        ]
+    )
+
+
+def test_a_step_is_due_once_every_input_is_in_and_answered_as_computed_directly(
+    cfg: Config,
+) -> None:
+    core = Steps(cfg)
+    sent = _inputs(cfg, STEP)
+    arrivals = [core.receive(i, STEP, sent[i][0]) for i in range(cfg.mission.agents)]
+    assert arrivals == [Arrival.STARTED] + [Arrival.WAITING] * 4 + [Arrival.COMPLETE]
+    assert core.close(STEP) and not core.close(STEP)  # served once
+    basis = core.basis(STEP)
+    assert basis == [STEP] * cfg.mission.agents
+    got = core.answers(STEP, basis, public_gain(cfg), None)
+    frame = Frame.at(core.timeline, core.formation, STEP)
+    want = step_outputs(
+        cfg,
+        frame,
+        public_gain(cfg),
+        [s[0].x for s in sent],
+        basis,
+        mask=None,
+        separation=core.separation,
+        contributions={i: c for i, s in enumerate(sent) if (c := s[0].contribution) is not None},
+    )
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a.u[0], b.u[0])
+        assert a.basis == b.basis
+        assert a.valid is not None and bool(np.all(a.valid))
+
+
+def test_a_silent_agent_is_predicted_on_its_share_through_the_fallback(cfg: Config) -> None:
+    """Agent 2 sends step 40 and then nothing: every server predicts its step-41 and
+    step-43 shares from its step-40 share; decoded, they are the fallback closed loop's
+    prediction of its true state (relative to each step's origin), and the separation
+    test leaves it out (its position would be a guess)."""
+    servers = cfg.protocol.servers
+    cores = [Steps(cfg) for _ in range(servers)]
+    first, later = _inputs(cfg, STEP), {k: _inputs(cfg, k) for k in (STEP + 1, STEP + 3)}
+    for j, core in enumerate(cores):
+        for i in range(cfg.mission.agents):
+            core.receive(i, STEP, first[i][j])
+        core.close(STEP)
+        core.served(STEP)
+        for k, sent in later.items():
+            arrivals = [core.receive(i, k, sent[i][j]) for i in range(cfg.mission.agents) if i != 2]
+            assert Arrival.COMPLETE not in arrivals  # waits for agent 2 until the deadline
+            assert core.close(k)
+    assert cores[0].counters["steps_with_predicted_agents"] == 2
+    truth = _truth(cfg, STEP)[2]
+    core = cores[0]
+    scheme = cfg.protocol.scheme()
+    for k in later:
+        basis = core.basis(k)
+        assert basis is not None and basis[2] == STEP and basis[0] == k
+        shares = [c.state_share(2, k, STEP) for c in cores]
+        hi = np.stack([s[0] for s in shares])
+        lo = np.stack([s[1] for s in shares])
+        decoded = reconstruct_dd(hi, lo, scheme, tuple(range(servers)), degree=scheme.threshold)
+        refs = core.timeline.window(STEP, k - STEP + core.formation.horizon + 1)[:, 2]
+        want = core.fallback.predict((truth, np.zeros(4)), refs, k - STEP)
+        np.testing.assert_allclose(
+            decoded, want[0] - core.timeline.origins(k)[2], rtol=0, atol=1e-9
+        )
+        answers = core.answers(k, basis, public_gain(cfg), None)
+        assert answers[0].valid is not None and not answers[0].valid[2]
+
+
+def test_duplicate_late_and_far_inputs_are_counted_and_a_late_one_kept_as_a_basis(
+    cfg: Config,
+) -> None:
+    core = Steps(cfg)
+    sent = _inputs(cfg, STEP)
+    for i in range(cfg.mission.agents - 1):
+        core.receive(i, STEP, sent[i][0])
+    assert core.receive(0, STEP, sent[0][0]) is Arrival.DUPLICATE
+    assert core.close(STEP)
+    core.served(STEP)
+    last = cfg.mission.agents - 1
+    assert core.receive(last, STEP, sent[last][0]) is Arrival.LATE
+    assert core.basis(STEP + 1) == [STEP] * cfg.mission.agents  # the late share stands in
+    assert core.receive(0, STEP + 10**6, sent[0][0]) is Arrival.FAR
+    assert core.counters == {
+        "duplicate_input": 1,
+        "late_input": 1,
+        "far_step": 1,
+        "steps_with_predicted_agents": 1,
+    }
+
+
+def test_served_steps_forget_old_shares_but_keep_each_agents_newest(cfg: Config) -> None:
+    core = Steps(cfg)
+    for k in range(STEP, STEP + 5):
+        sent = _inputs(cfg, k)
+        agents = range(cfg.mission.agents) if k < STEP + 2 else range(1, cfg.mission.agents)
+        for i in agents:
+            core.receive(i, k, sent[i][0])
+        core.close(k)
+        core.served(k)
+    assert sorted(core.inputs[1].shares) == [STEP + 2, STEP + 3, STEP + 4]
+    assert sorted(core.inputs[0].shares) == [STEP + 1]  # silent since: its newest is kept
+
+
+def test_one_agent_claiming_a_far_step_moves_the_team_by_nothing() -> None:
+    window = StepWindow.of(6)
+    for agent in range(6):
+        assert window.admit(agent, 0)
+    assert not window.admit(3, 10**9)  # refused: the server would skip everybody's steps
+    assert window.team_step == 0
+    for agent in range(6):
+        assert window.admit(agent, 1)
+    assert window.team_step == 1
+    assert not window.admit(3, 2 + STEP_WINDOW)  # still refused once the team moves on
+    assert window.admit(3, 1 + STEP_WINDOW)  # running ahead within the window is fine
+
+
+def test_a_server_that_starts_late_follows_the_team_once_half_have_sent() -> None:
+    """A restarted server sees step 3000 first: taken once the lower median reaches it."""
+    window = StepWindow.of(6)
+    assert [window.admit(agent, 3000) for agent in range(6)] == [False] * 3 + [True] * 3
+    assert window.team_step == 3000
+    assert all(window.admit(agent, 3001) for agent in range(6))
+
+
+def test_two_agents_one_running_away() -> None:
+    window = StepWindow.of(2)
+    assert window.admit(0, 5) is True  # the lower median is agent 1's -1: 5 is in the window
+    assert window.admit(1, 10**6) is False
+    assert window.team_step == 5
