@@ -15,6 +15,7 @@ gets its shares of the gains and of the current zero masks back from them
 from __future__ import annotations
 
 import asyncio
+import enum
 import math
 import os
 import time
@@ -103,6 +104,23 @@ REJOIN_AFTER_BLOCK_START_STEPS = 2
 REJOIN_BEFORE_BLOCK_END_STEPS = 12
 
 
+class Phase(enum.Enum):
+    """Where a server is in its life; :data:`NEXT` says where it may go from each."""
+
+    STARTING = "starting"  #: looking for a running mission, waiting for the model
+    SETTING_UP = "setting_up"  #: computing the gains and the first masks with the others
+    REJOINING = "rejoining"  #: recovering its shares from the others (a restart)
+    SERVING = "serving"  #: answering every step
+
+
+NEXT: dict[Phase, frozenset[Phase]] = {
+    Phase.STARTING: frozenset({Phase.SETTING_UP, Phase.REJOINING, Phase.SERVING}),
+    Phase.SETTING_UP: frozenset({Phase.SERVING}),
+    Phase.REJOINING: frozenset({Phase.SERVING}),
+    Phase.SERVING: frozenset(),
+}
+
+
 class Server:
     """One server process's state and event handlers."""
 
@@ -149,8 +167,8 @@ class Server:
         others = {server_name(k) for k in range(self.n) if k != index}
         self.ready_tokens = Tokens(self.node.endpoint, "ready", others.__contains__)
         self.live_declared = False
-        self.serving = False  # setup done (or shares recovered): steps are served
-        self.rejoined = False
+        self.phase = Phase.STARTING
+        self.rejoined = False  # it went through Phase.REJOINING (reported in its result)
         self.recovery = Recovery(
             self.node,
             index,
@@ -202,7 +220,8 @@ class Server:
             await asyncio.wait({setup, stopped}, return_when=asyncio.FIRST_COMPLETED)
             if setup.done():
                 setup.result()  # raises what the setup raised
-                self.serving = True
+                if self.phase is not Phase.SERVING:
+                    self.enter(Phase.SERVING)
                 node.mark_setup_done()
                 self.setup_rounds = self.rounds
                 node.transport.declare_token(node.token("ready"))
@@ -263,6 +282,7 @@ class Server:
                 raise self.too_few_up(f"for {SETUP_LOST_S:.0f} s")
             await asyncio.sleep(0.05)
         self.node.log("model_received")
+        self.enter(Phase.SETTING_UP)
         # Canonical dealer and combiner sets come from the live view; start from a full
         # one so every server picks the same sets (a server that never came up is left out
         # by all of them once the grace time has passed).
@@ -291,6 +311,13 @@ class Server:
         return too_few_servers(self.fewest, self.n, self.live_servers, how_long)
 
     # -- rejoining -----------------------------------------------------------------------
+
+    def enter(self, phase: Phase) -> None:
+        """Move to ``phase`` (logged); a move :data:`NEXT` does not allow is a bug."""
+        if phase not in NEXT[self.phase]:
+            raise RuntimeError(f"server phase {self.phase.value} cannot go to {phase.value}")
+        self.node.log("phase", was=self.phase.value, now=phase.value)
+        self.phase = phase
 
     def declare_live(self) -> None:
         """Announce this server as up (once)."""
@@ -338,6 +365,7 @@ class Server:
                 "a restarted server cannot join; restart the mission"
             )
         started = time.monotonic()
+        self.enter(Phase.REJOINING)
         self.rejoined = True
         self.node.log("rejoining", ready=sorted(self.ready_servers))
         announced = self.announced_servers
@@ -352,7 +380,7 @@ class Server:
         block = step // MASK_BLOCK
         self.first_dealt_block = block + 2
         self.declare_live()
-        self.serving = True
+        self.enter(Phase.SERVING)  # its gain share is back: it serves and helps others
         recovered = []
         for b in (block, block + 1):  # one request a block: a failed deal costs only its own
             if len(self.helpers()) < 2 * protocol.threshold + 1:
@@ -436,7 +464,7 @@ class Server:
 
     async def holding(self, item: str) -> Share | str:
         """This server's share of a recoverable item, or why it cannot give it."""
-        if not self.serving:
+        if self.phase is not Phase.SERVING:
             return "not serving yet"
         if item == "gain":
             if self.cfg.protocol.riccati != "cached" or self.gain_share is None:
@@ -842,7 +870,7 @@ class Server:
         Returns False, leaving the step open for late inputs, while some agent has never
         reported (there is nothing to predict it from).
         """
-        if not self.serving:
+        if self.phase is not Phase.SERVING:
             self.node.counters["steps_before_ready"] += 1
             return True
         basis = self.steps.basis(step)
