@@ -126,10 +126,12 @@ def _view(args: argparse.Namespace) -> int:
 
 
 def _server(args: argparse.Namespace) -> int:
-    from services import server
+    from services import byzantine, server
     from services.config import load_config
 
-    return server.main(load_config(args.config), args.id)
+    cfg = load_config(args.config)
+    kind = byzantine.ByzantineServer if args.id in cfg.faults.byzantine else server.Server
+    return server.main(cfg, args.id, kind)
 
 
 def _agent(args: argparse.Namespace) -> int:

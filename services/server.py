@@ -36,7 +36,6 @@ from protocol.control import (
 )
 from protocol.errors import QuorumLost, RemoteError, SwarmshareError, WrongType
 from protocol.exact import DoubleDouble
-from protocol.faults import biased_zero_deal, shifted_resharing, tamper
 from protocol.messages import Input
 from protocol.recovery import Share
 from protocol.rng import ChaChaGaussian
@@ -195,7 +194,6 @@ class Server:
         self.recorded: dict[tuple[int, int], dict[str, FloatArray]] | None = (
             {} if index in cfg.files.record_inputs else None
         )
-        self.byzantine_rng = np.random.default_rng([cfg.faults.seed, index])
 
     # -- wiring --------------------------------------------------------------------------
 
@@ -474,8 +472,7 @@ class Server:
                     f"the gains were computed by only {len(self.unchecked_by)} servers "
                     f"{sorted(self.unchecked_by)}, without redundancy to check them"
                 )
-            share = self.gain_share
-            return self._tampered(share) if self.tampering("recovery") else share
+            return self.helping(self.gain_share)
         block = mask_block(item)
         deal = None if block is None else self.mask_deals.get(block)
         if deal is None:
@@ -486,21 +483,31 @@ class Server:
             return f"masks of block {block} not dealt yet"
         except SwarmshareError as error:
             return f"masks of block {block} failed: {error}"
-        return self._tampered(masks) if self.tampering("recovery") else masks
+        return self.helping(masks)
 
-    def _tampered(self, share: DoubleDouble) -> DoubleDouble:
-        """A Byzantine test server's lie about its share (``faults.byzantine_mode``)."""
-        hi, lo = share
-        return tamper(hi, self.cfg.faults.byzantine_mode, self.byzantine_rng), lo
+    # -- what a Byzantine test server changes (services.byzantine): honest here -------------
 
-    @property
-    def byzantine(self) -> bool:
-        """Whether this server is a Byzantine test server (``faults.byzantine``)."""
-        return self.j in self.cfg.faults.byzantine
+    def helping(self, share: DoubleDouble) -> DoubleDouble:
+        """The share this server answers a recovery with: its own."""
+        return share
 
-    def tampering(self, where: str) -> bool:
-        """Whether this server is a Byzantine test server tampering with ``where``."""
-        return self.byzantine and where in self.cfg.faults.byzantine_in
+    def sending(
+        self, tag: str, recipient: int, arrays: dict[str, FloatArray]
+    ) -> dict[str, FloatArray]:
+        """A round message's arrays as sent: as the program made them."""
+        return arrays
+
+    def answering(self, arrays: list[dict[str, NDArray[Any]]]) -> list[dict[str, NDArray[Any]]]:
+        """The agents' answers as sent: as computed."""
+        return arrays
+
+    def without_gains(self, error: SwarmshareError) -> DoubleDouble | None:
+        """The gain share to serve with when the gain computation failed: none (it fails)."""
+        return None
+
+    def without_mask(self) -> DoubleDouble | None:
+        """The mask to serve with when a step has none: none (no output goes without one)."""
+        return None
 
     def on_heard(self, party: int) -> None:
         """A genuine message from ``party`` (a round message or a greeting): it is up."""
@@ -589,15 +596,7 @@ class Server:
         for msg in out.messages:
             group = groups.setdefault((msg.tag, msg.step, msg.round), {})
             arrays = {k: np.asarray(v, dtype=np.float64) for k, v in msg.arrays.items()}
-            if self.tampering("rounds") and msg.tag == "gains" and msg.recipient != self.j:
-                arrays = {
-                    k: tamper(v, self.cfg.faults.byzantine_mode, self.byzantine_rng)
-                    for k, v in arrays.items()
-                }
-            if self.tampering("masks") and msg.tag == "zero":
-                arrays = biased_zero_deal(arrays)
-            if self.tampering("resharing") and msg.tag in ("gains", "triples"):
-                arrays = shifted_resharing(arrays)
+            arrays = self.sending(msg.tag, msg.recipient, arrays)
             group[server_name(msg.recipient)] = Payload(arrays=arrays, meta={"tag": msg.tag})
         requests: dict[tuple[str, int, int], dict[str, Payload]] = {}
         for req in out.requests:
@@ -707,12 +706,9 @@ class Server:
             try:
                 return await self.compute_gains(attempt, setup=True)
             except SwarmshareError as error:
-                if self.byzantine:
-                    # a Byzantine test server keeps lying: with zero gain shares, tampered
-                    # like any other output, rather than stopping
-                    self.node.log("byzantine_without_gains", error=str(error))
-                    zeros = np.zeros(self.item_shape("gain"))
-                    return zeros, zeros.copy()
+                instead = self.without_gains(error)
+                if instead is not None:
+                    return instead
                 named = self.liars() - caught
                 down = self.ctx.available() - self.live_servers
                 lost = isinstance(error, QuorumLost) and bool(down)
@@ -724,11 +720,6 @@ class Server:
                 if down:
                     await asyncio.sleep(LIVE_SETTLE_S)
         raise AssertionError("unreachable")
-
-    def byzantine_mask(self) -> DoubleDouble:
-        """What a Byzantine test server adds when it has no zero mask: nothing."""
-        _, width = self.item_shape("zero.0")
-        return np.zeros(width), np.zeros(width)
 
     def liars(self) -> set[int]:
         """Servers this one caught sending a wrong value, in any program."""
@@ -884,8 +875,8 @@ class Server:
                 # take seconds anyway: its rounds wait like setup rounds
                 self.gain_share = await self.compute_gains(step, setup=True)
             mask = await self.step_mask(step)
-            if mask is None and self.byzantine:
-                mask = self.byzantine_mask()  # a Byzantine test server answers regardless
+            if mask is None:
+                mask = self.without_mask()
             if mask is None:  # never an output without its mask
                 self.node.counters["steps_without_mask"] += 1
                 return True
@@ -893,13 +884,7 @@ class Server:
         if gain is None:
             raise RuntimeError("no gains: setup did not finish")
         answers = self.steps.answers(step, basis, gain, mask)
-        arrays = [answer.arrays() for answer in answers]
-        if self.tampering("outputs"):
-            mode, rng = self.cfg.faults.byzantine_mode, self.byzantine_rng
-            arrays = [
-                {k: tamper(v, mode, rng) if v.dtype == np.float64 else v for k, v in a.items()}
-                for a in arrays
-            ]
+        arrays = self.answering([answer.arrays() for answer in answers])
         payloads = {agent_name(i): Payload(arrays=arrays[i]) for i in range(self.agents)}
         data = self.node.endpoint.seal("output", step=step, round=0, payloads=payloads)
         self.node.send(self.node.topics.outputs(self.node.name), data)
@@ -1013,13 +998,13 @@ def _chunks(
     return batches
 
 
-def main(cfg: Config, index: int) -> int:
-    """Entry point of ``swarmshare server``."""
+def main(cfg: Config, index: int, kind: type[Server] = Server) -> int:
+    """Entry point of ``swarmshare server`` (``kind``: a Byzantine test server's class)."""
 
     private_files()
 
     async def go() -> None:
-        await Server(cfg, index).run()
+        await kind(cfg, index).run()
 
     asyncio.run(go())
     return 0
