@@ -43,7 +43,7 @@ from protocol.errors import (
 )
 
 WIRE_VERSION: Final = 2
-KINDS: Final = ("input", "round", "output", "control", "hello")
+KINDS: Final = ("input", "round", "output", "model", "hello")
 BROADCAST: Final = -1
 """The ``recipient`` of a message addressed to every node."""
 

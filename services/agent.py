@@ -303,7 +303,7 @@ class Agent:
                 server_name(j): Payload(arrays={k: v[j] for k, v in shares.items()})
                 for j in range(self.cfg.protocol.servers)
             }
-        data = self.node.endpoint.seal("control", step=0, round=0, payloads=self.model_payloads)
+        data = self.node.endpoint.seal("model", step=0, round=0, payloads=self.model_payloads)
         self.node.send(self.node.topics.inputs(self.node.name), data)
 
     def formation_model_parts(self) -> dict[str, FloatArray]:

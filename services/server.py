@@ -795,7 +795,7 @@ class Server:
         try:
             if got.envelope.kind == "input":
                 self.on_input(agent, got.envelope.step, got.payload)
-            elif got.envelope.kind == "control":
+            elif got.envelope.kind == "model":
                 self.on_model(agent, got.payload)
             else:
                 self.node.counters["unexpected"] += 1

@@ -306,7 +306,7 @@ def test_aead_round_trip_property(plaintext: bytes, header: bytes, seq: int) -> 
 
 
 def test_signature_round_trip(bob: NodeKeys) -> None:
-    header = envelope_header(make_envelope(recipient=BROADCAST, kind="control"))
+    header = envelope_header(make_envelope(recipient=BROADCAST, kind="model"))
     blob = sign(bob, header, b"control payload")
     assert verify(bob.public(), header, blob) == b"control payload"
     assert verify(bob.public(), header, sign(bob, header, b"")) == b""
