@@ -178,8 +178,8 @@ def test_a_helper_lying_about_its_shares_is_not_believed(tmp_path: Path) -> None
     """Server 5 answers the restarted server's recoveries with its shares plus 1e-6 of
     themselves (``faults.byzantine_in = ["recovery"]``, mode ``offset``): its gain share and
     its zero masks. The restarted server takes a share only from a group of helper sets
-    with no helper in common that agree: the gain share from two disjoint sets without
-    server 5, each mask block from four or more sets of 9 whose server-5-free ones agree.
+    with no helper in common that agree: the gain share from two or more sets of 5 without
+    server 5, each mask block from four or more sets of 9 without it.
     The agents never name the restarted server. Believed, either lie would have had every
     agent name it (an honest server): the gain's for the rest of the mission, a mask's from
     the first step of its block."""
@@ -194,8 +194,8 @@ def test_a_helper_lying_about_its_shares_is_not_believed(tmp_path: Path) -> None
     events = got["events"]  # how the shares were taken first: it explains what follows
     assert "recovery_unchecked" not in events, events["recovery_unchecked"]
     assert "recovery_disagreed" in events, sorted(events)
-    helpers = events["gain_recovered"]["helpers"]
-    assert len(helpers) == 10 and 5 not in helpers, helpers
+    helpers = events["gain_recovered"]["helpers"]  # of the agreeing sets (2 or more)
+    assert 5 not in helpers, helpers
     masks = [e for e in log_events(got["log"]) if e.get("event") == "masks_recovered"]
     assert masks, f"no mask block recovered: {events.get('masks_not_recovered')}"
     for e in masks:  # the helpers of the sets that confirmed
