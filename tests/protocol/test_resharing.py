@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Generator, Iterator, Mapping
 from contextlib import contextmanager
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -184,10 +185,11 @@ def test_two_lying_combiners_are_both_named() -> None:
 
 
 @contextmanager
-def lying_opener(liar: int, factor: float) -> Iterator[list[int]]:
+def lying_opener(liar: int, factor: float, to: int | None = None) -> Iterator[list[int]]:
     """Make ``liar`` add ``factor`` times the largest shift the decoder accepts (sized by the
     public magnitude of the terms, as the check is) to its shares of every Beaver opening
-    (the same sign everywhere). Yields the count."""
+    (the same sign everywhere): in what it sends everyone, or only server ``to`` (an
+    equivocator: the others get its true shares). Yields the count."""
     honest = arithmetic.open_values
     lies: list[int] = []
 
@@ -198,19 +200,33 @@ def lying_opener(liar: int, factor: float) -> Iterator[list[int]]:
         degree: int | None = None,
         scales: Mapping[str, float] | None = None,
     ) -> Generator[Any, Any, dict[str, np.ndarray]]:
-        if ctx.party == liar and scales:
-            deg = ctx.t if degree is None else degree
-            parties = tuple(range(ctx.scheme.n))
-            rel = relations(ctx.scheme.points, parties, deg)
-            column = np.abs(rel.hi[:, liar])
-            shifted = dict(shares)
+        if ctx.party != liar or not scales:
+            return (yield from honest(ctx, shares, degree=degree, scales=scales))
+        deg = ctx.t if degree is None else degree
+        parties = tuple(range(ctx.scheme.n))
+        rel = relations(ctx.scheme.points, parties, deg)
+        column = np.abs(rel.hi[:, liar])
+
+        def shifted(arrays: Mapping[str, Any]) -> dict[str, Any]:
+            out = dict(arrays)
             for name, scale in scales.items():
                 room = ROUNDED * (np.abs(rel.hi) @ share_magnitude(ctx, parties, deg, scale))
                 reach = room[column > 0] / column[column > 0]
-                shifted[name] = shares[name] + factor * float(np.min(reach))
-            shares = shifted
-            lies.append(1)
-        return (yield from honest(ctx, shares, degree=degree, scales=scales))
+                out[name] = arrays[name] + factor * float(np.min(reach))
+            return out
+
+        lies.append(1)
+        if to is None:
+            return (yield from honest(ctx, shifted(shares), degree=degree, scales=scales))
+        program = honest(ctx, shares, degree=degree, scales=scales)
+        first = next(program)
+        outgoing = {**first.outgoing, to: shifted(first.outgoing[to])}
+        received = yield replace(first, outgoing=outgoing)
+        try:
+            while True:
+                received = yield program.send(received)
+        except StopIteration as done:
+            return done.value  # type: ignore[no-any-return]
 
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(arithmetic, "open_values", open_values)
@@ -232,3 +248,22 @@ def test_a_lie_in_every_beaver_opening_is_named_or_moves_no_control_by_the_budge
     honest = [c for c in lqr.contexts if c.party != 10]
     assert all(c.flagged == ({10} if named else set()) for c in honest)
     assert controls_error(lqr, 2) < BUDGET
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason="not defended yet: each server decodes a Beaver opening from the float64 shares "
+    "it got, so a value off by the subset frames it (docs/security.md)",
+)
+def test_an_opener_telling_one_server_another_share_frames_nobody() -> None:
+    """Server 10 sends server 3 (only) its opening shares plus 0.9 of the decoder's room,
+    every opening of the gain computation. Server 3 then opens slightly different values,
+    its later products are off the others' polynomial, and today the re-sharing check names
+    the honest server 3 on every server. Defended, nobody honest is named."""
+    lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult="beaver"), seed=4)
+    lqr.pregenerate_triples()
+    with lying_opener(10, 0.9, to=3) as lies:
+        lqr.compute_gains()
+    assert len(lies) == 9
+    assert all(3 not in c.flagged for c in lqr.contexts)
