@@ -266,6 +266,7 @@ def _local_search(
     for start in range(starts):
         order = list(pool) if start == 0 else rng.sample(pool, len(pool))
         current = frozenset(order[:size])
+        now = score(current)
         better = True
         while better:
             better = False
@@ -276,11 +277,11 @@ def _local_search(
                 if outside not in current
             )
             for swapped in swaps:
-                if score(swapped) > score(current):
-                    current, better = swapped, True
+                if (after := score(swapped)) > now:
+                    current, now, better = swapped, after, True
                     break
-        found.append(current)
-    return max(found, key=score)
+        found.append((now, current))
+    return max(found, key=lambda scored: scored[0])[1]
 
 
 #: A helper's share of an item: float64, or a double-double (hi, lo).

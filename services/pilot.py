@@ -36,7 +36,6 @@ from services.mission import (
 from services.safety import Filtered, safety_of
 
 FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
 
 
 @dataclass(frozen=True)

@@ -223,10 +223,13 @@ class Recovery:
             chosen = recovery.next_helpers(everyone, size, tried, draw)
             order = [*chosen, *(c for c in everyone if c not in chosen)]  # stand-ins last
             got, helpers = await self.recover(wanted, candidates=functools.partial(list, order))
+            # a class is named by the index of its first recovery, which stands for it
             same = [
-                k for k, value in enumerate(values) if self._agree(value, got, tried[k][0], helpers)
+                cls
+                for cls in sorted({cls for _, cls in tried})
+                if self._agree(values[cls], got, tried[cls][0], helpers)
             ]
-            tried.append((helpers, tried[same[0]][1] if same else len(tried)))
+            tried.append((helpers, same[0] if same else len(tried)))
             values.append(got)
             group = recovery.confirmed(tried)
             if group is not None:

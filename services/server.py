@@ -339,8 +339,8 @@ class Server:
     async def rejoin(self) -> None:
         """Recover this server's shares from the others and serve again.
 
-        1. Its share of G from ready servers: two disjoint sets of t + 1 must agree (no live
-           token yet: nobody waits for it).
+        1. Its share of G from ready servers: helper sets of t + 1 with no helper in common
+           must agree (no live token yet: nobody waits for it).
         2. At a step early in a mask block, it announces itself live, so the next deal (at
            the next block's start, for the block after it) includes it.
         3. Its shares of this block's and the next block's zero masks, dealt before it was

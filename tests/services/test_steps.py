@@ -25,25 +25,19 @@ def cfg() -> Config:
     return load_config(PAPER, {"protocol.privacy": "state", "mission.failure_window_s": []})
 
 
-def _inputs(cfg: Config, step: int) -> list[list[Input]]:
-    """Per agent, its inputs for ``step`` (one per server), from a state near its slot."""
-    out = []
-    for i in range(cfg.mission.agents):
-        pilot = Pilot(cfg, i, SeededGaussian(10 * step + i))
-        x = pilot.timeline.at(step)[i] + np.array([0.05, -0.03, 0.01, 0.02]) * (i + 1)
-        out.append(pilot.inputs(step, x))
-    return out
-
-
 def _truth(cfg: Config, step: int) -> np.ndarray:
-    """The states :func:`_inputs` shared for ``step``, (N, 4)."""
-    pilot = Pilot(cfg, 0)
-    return np.stack(
-        [
-            pilot.timeline.at(step)[i] + np.array([0.05, -0.03, 0.01, 0.02]) * (i + 1)
-            for i in range(cfg.mission.agents)
-        ]
-    )
+    """Every agent's state at ``step``, near its slot, (N, 4)."""
+    offsets = np.array([0.05, -0.03, 0.01, 0.02]) * np.arange(1, cfg.mission.agents + 1)[:, None]
+    return np.asarray(Pilot(cfg, 0).timeline.at(step) + offsets)
+
+
+def _inputs(cfg: Config, step: int) -> list[list[Input]]:
+    """Per agent, its inputs for ``step`` (one per server), from :func:`_truth`'s state."""
+    states = _truth(cfg, step)
+    return [
+        Pilot(cfg, i, SeededGaussian(10 * step + i)).inputs(step, states[i])
+        for i in range(cfg.mission.agents)
+    ]
 
 
 def test_a_step_is_due_once_every_input_is_in_and_answered_as_computed_directly(
