@@ -26,7 +26,7 @@ Np stages of Newton inversions (~200).
 
 from __future__ import annotations
 
-from collections.abc import Generator
+from collections.abc import Generator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -113,6 +113,20 @@ class Model:
     q: FloatArray
     r: FloatArray
     pf: FloatArray
+
+
+def joint_model(blocks: Mapping[int, Mapping[str, FloatArray]], owner: int) -> Model:
+    """The joint model from each agent's block (``a`` and ``b``; the ``owner``'s also the
+    joint ``q``, ``r`` and ``pf``): block-diagonal dynamics, a structure that is public.
+    Linear, so it assembles shares as well as values."""
+    n = len(blocks)
+    a = np.zeros((STATE * n, STATE * n))
+    b = np.zeros((STATE * n, INPUT * n))
+    for i, parts in blocks.items():
+        a[STATE * i : STATE * (i + 1), STATE * i : STATE * (i + 1)] = parts["a"]
+        b[STATE * i : STATE * (i + 1), INPUT * i : INPUT * (i + 1)] = parts["b"]
+    weights = blocks[owner]
+    return Model(a, b, weights["q"], weights["r"], weights["pf"])
 
 
 def agent_dynamics(dt_s: float) -> tuple[FloatArray, FloatArray]:

@@ -9,6 +9,10 @@ the separation test on, its share of its contribution (``sep_<name>`` for every 
 the test on, its shares of the agent's separation outputs (``sep_m``, ``sep_m_lo``,
 ``sep_b``, ``sep_b_lo``) and the partners they cover (``sep_valid``, bool).
 
+Before the mission an agent also sends each server its shares of its model block
+(kind ``model``, :func:`parse_model`), and the servers' round programs exchange
+float64 arrays tagged with their program (kind ``round``, :func:`parse_round`).
+
 ``arrays()`` writes a message's payload arrays; ``parse`` reads a received payload,
 checking every array's presence, dtype and shape (the codec has checked finiteness and
 sizes), and returns writable copies.
@@ -23,9 +27,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.control import INPUT, STATE
+from protocol.errors import WrongType
 from protocol.exact import DoubleDouble
 from protocol.separation import CONTRIBUTION, PairShares, Separation
-from protocol.wire import Payload, expect_array
+from protocol.wire import Payload, expect_array, expect_meta
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -48,14 +53,19 @@ class Input:
         return out
 
     @classmethod
-    def parse(cls, payload: Payload, separation: Separation | None) -> Input:
-        """A received input (its contribution read only with the test on).
+    def parse(
+        cls, payload: Payload, separation: Separation | None, *, step: int, mission_steps: int
+    ) -> Input:
+        """A received input for ``step`` (its contribution read only with the test on).
 
         Raises
         ------
         WireError
-            Naming the array that is missing or misshapen.
+            If ``step`` is past the mission's last one, or naming the array that is missing
+            or misshapen.
         """
+        if step >= mission_steps:
+            raise WrongType("step", f"{step} is past the mission's last step {mission_steps - 1}")
         x = np.array(expect_array(payload, "x", shape=(STATE,)))
         x_lo = np.array(expect_array(payload, "x_lo", shape=(STATE,)))
         if separation is None:
@@ -116,3 +126,45 @@ class Answer:
             )
             valid = np.array(expect_array(payload, "sep_valid", shape=(n,), dtype=np.bool_))
         return cls((u, u_lo), tuple(int(b) for b in basis), pairs, valid)
+
+
+#: The model arrays every agent sends (its block of the joint dynamics), and those the
+#: mission owner adds (the joint weights).
+MODEL_BLOCK = ("a", "b")
+MODEL_WEIGHTS = ("q", "r", "pf")
+
+
+def parse_model(payload: Payload, *, agents: int, owner: bool) -> dict[str, FloatArray]:
+    """An agent's model shares: A_i (4, 4) and B_i (4, 2); the owner's also Q, R and P_f of
+    the joint model (``agents`` agents).
+
+    Raises
+    ------
+    WireError
+        If an array is missing or misshapen.
+    """
+    n4, n2 = STATE * agents, INPUT * agents
+    shapes = {
+        "a": (STATE, STATE),
+        "b": (STATE, INPUT),
+        "q": (n4, n4),
+        "r": (n2, n2),
+        "pf": (n4, n4),
+    }
+    names = MODEL_BLOCK + MODEL_WEIGHTS if owner else MODEL_BLOCK
+    return {k: np.array(expect_array(payload, k, shape=shapes[k])) for k in names}
+
+
+def parse_round(payload: Payload) -> tuple[str, dict[str, FloatArray]]:
+    """The tag and arrays of a server's round message (every array float64).
+
+    Raises
+    ------
+    WireError
+        If the tag is missing or not text, or an array is not float64.
+    """
+    tag = expect_meta(payload, "tag", str)
+    for name, array in payload.arrays.items():
+        if array.dtype != np.float64:
+            raise WrongType(f"arrays.{name}.dtype", f"round arrays are <f8, got {array.dtype.str}")
+    return tag, dict(payload.arrays)

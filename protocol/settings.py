@@ -1,5 +1,6 @@
 """Protocol choices, and what follows from them before any server starts: the size of the
-zero masks and the triples one gain computation consumes."""
+zero masks, the triples one gain computation consumes, and the shares a server holds for
+the whole mission (:class:`Items`)."""
 
 from __future__ import annotations
 
@@ -7,12 +8,18 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Literal, get_args
 
+import numpy as np
+
 from protocol.arithmetic import Context, Noise
-from protocol.control import Formation, Scales, formation_model, secure_plan_gains
+from protocol.control import INPUT, STATE, Formation, Scales, formation_model, secure_plan_gains
 from protocol.errors import LocalError, SchemeError
 from protocol.rng import SeededGaussian
 from protocol.rounds import Finished, Machine
 from protocol.sharing import Scheme
+from protocol.wire import decimal
+
+#: Steps of zero masks dealt per round program (a block).
+MASK_BLOCK = 64
 
 #: What is secret: the states only (the model and gains public) or the model too.
 Privacy = Literal["state", "model"]
@@ -75,3 +82,51 @@ def gain_triple_shapes(
     if not any(isinstance(event, Finished) for event in out.events):
         raise LocalError(f"the gain program did not finish alone: {out.events}")
     return tuple(solo.consumed)
+
+
+def mask_block(item: str) -> int | None:
+    """The block of a ``zero.<block>`` item, else None."""
+    head, _, tail = item.partition(".")
+    return decimal(tail) if head == "zero" else None
+
+
+@dataclass(frozen=True)
+class Items:
+    """The shares a server holds for the whole mission (``model`` privacy), which a
+    restarted server recovers, and how each is shared: the plan gain (``gain``: degree t)
+    and each block of zero masks (``zero.<block>``: degree 2t, a row of one plan's width per
+    step, each the sum of t + 1 dealers' sharings)."""
+
+    threshold: int
+    gain_shape: tuple[int, int]
+    gain_scale: float  # the public coefficient scale of each sharing
+    deal_scale: float  # that of one dealer's sharing of a zero mask
+
+    @classmethod
+    def of(cls, settings: Settings, formation: Formation, scales: Scales) -> Items:
+        n, plan = formation.agents, formation.plan_steps
+        return cls(
+            threshold=settings.threshold,
+            gain_shape=(INPUT * n * plan, STATE * n * (formation.horizon + plan)),
+            gain_scale=settings.noise.share_ratio * scales["g"],
+            deal_scale=zero_mask_scale(settings, scales),
+        )
+
+    @property
+    def mask_width(self) -> int:
+        """One plan of every agent: D inputs each."""
+        return self.gain_shape[0]
+
+    def shape(self, item: str) -> tuple[int, ...]:
+        return self.gain_shape if item == "gain" else (MASK_BLOCK, self.mask_width)
+
+    def degree(self, item: str) -> int | None:
+        """The item's sharing degree (None: not an item)."""
+        if item == "gain":
+            return self.threshold
+        return 2 * self.threshold if mask_block(item) is not None else None
+
+    def scale(self, item: str) -> float:
+        if item == "gain":
+            return self.gain_scale
+        return self.deal_scale * float(np.sqrt(self.threshold + 1))

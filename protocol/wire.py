@@ -21,6 +21,7 @@ rather than at every receiver.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from types import MappingProxyType
@@ -94,6 +95,16 @@ _PAYLOAD_KEYS: Final = frozenset({"v", "arrays", "meta"})
 _ARRAY_KEYS: Final = frozenset({"dtype", "shape", "data"})
 
 _T = TypeVar("_T", int, float, str, bool)
+
+#: A node index, step or timestamp as this code writes it in a key or a name: ASCII digits,
+#: no sign, no leading zero, at most 18 of them (an int64). ``str.isdigit`` alone would pass
+#: "²", which ``int`` refuses.
+_DECIMAL = re.compile(r"0|[1-9][0-9]{0,17}")
+
+
+def decimal(text: str) -> int | None:
+    """The number written in ``text`` in canonical decimal (see :data:`_DECIMAL`), else None."""
+    return int(text) if _DECIMAL.fullmatch(text) else None
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,8 @@
 """A Byzantine test server: the faults ``faults.byzantine`` names, for tests and benches.
 
-:class:`ByzantineServer` is a :class:`services.server.Server` that lies where
-``faults.byzantine_in`` says, as ``faults.byzantine_mode`` says (:mod:`protocol.faults`):
+:class:`Byzantine` is the conduct (:class:`services.conduct.Conduct`) of a server that lies
+where ``faults.byzantine_in`` says, as ``faults.byzantine_mode`` says
+(:mod:`protocol.faults`):
 
 - ``"outputs"``: every float64 array of its answers to the agents, tampered;
 - ``"rounds"``: its gain computation's messages to the other servers, tampered;
@@ -11,8 +12,8 @@
 - ``"recovery"``: as a helper of a restarted server, its gain and mask shares tampered.
 
 It keeps lying when its own computation fails (zero gain shares, zero masks), so the tests
-see what an attacker that never stops does. Only ``swarmshare server`` picks this class, for
-the ids the config names; the honest server's hooks it overrides do nothing.
+see what an attacker that never stops does. Only ``swarmshare server`` picks it, for the ids
+the config names.
 """
 
 from __future__ import annotations
@@ -25,17 +26,17 @@ from numpy.typing import NDArray
 from protocol.errors import SwarmshareError
 from protocol.exact import DoubleDouble
 from protocol.faults import biased_zero_deal, shifted_resharing, tamper
+from services.conduct import Conduct
 from services.config import Config
-from services.server import Server
 
 FloatArray = NDArray[np.float64]
 
 
-class ByzantineServer(Server):
-    """A server that lies (see the module docstring)."""
+class Byzantine(Conduct):
+    """The conduct of a server that lies (see the module docstring)."""
 
     def __init__(self, cfg: Config, index: int) -> None:
-        super().__init__(cfg, index)
+        self.j = index
         self.lies_in = frozenset(cfg.faults.byzantine_in)
         self.mode = cfg.faults.byzantine_mode
         self.rng = np.random.default_rng([cfg.faults.seed, index])
@@ -68,11 +69,8 @@ class ByzantineServer(Server):
             for a in arrays
         ]
 
-    def without_gains(self, error: SwarmshareError) -> DoubleDouble | None:
-        self.node.log("byzantine_without_gains", error=str(error))
-        zeros = np.zeros(self.item_shape("gain"))
-        return zeros, zeros.copy()
+    def without_gains(self, error: SwarmshareError, shape: tuple[int, ...]) -> DoubleDouble | None:
+        return np.zeros(shape), np.zeros(shape)
 
-    def without_mask(self) -> DoubleDouble | None:
-        _, width = self.item_shape("zero.0")
+    def without_mask(self, width: int) -> DoubleDouble | None:
         return np.zeros(width), np.zeros(width)

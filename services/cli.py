@@ -126,12 +126,14 @@ def _view(args: argparse.Namespace) -> int:
 
 
 def _server(args: argparse.Namespace) -> int:
-    from services import byzantine, server
+    from services import byzantine, conduct, server
     from services.config import load_config
 
     cfg = load_config(args.config)
-    kind = byzantine.ByzantineServer if args.id in cfg.faults.byzantine else server.Server
-    return server.main(cfg, args.id, kind)
+    lying = args.id in cfg.faults.byzantine
+    return server.main(
+        cfg, args.id, byzantine.Byzantine(cfg, args.id) if lying else conduct.Conduct()
+    )
 
 
 def _agent(args: argparse.Namespace) -> int:

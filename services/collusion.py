@@ -74,7 +74,7 @@ def recorders(cfg: Config) -> tuple[tuple[int, ...], int]:
 
 def load_inputs(out: Path, server: int) -> dict[str, NDArray[Any]]:
     """What ``files.record_inputs`` made server ``server`` save (see
-    :func:`services.server.write_inputs`)."""
+    :func:`services.node.write_inputs`)."""
     path = out / "nodes" / f"{server_name(server)}.inputs.npz"
     try:
         with np.load(path, allow_pickle=False) as data:

@@ -59,13 +59,14 @@ from protocol.wire import (
     BROADCAST,
     Envelope,
     Payload,
+    decimal,
     decode_envelope,
     decode_payload,
     encode_envelope,
     encode_payload,
     envelope_headers,
 )
-from services.topics import decimal, node_of, party_of
+from services.topics import node_of, party_of
 
 MAX_RECIPIENTS = 256
 #: How far apart the clocks of a mission's nodes may be (a token dated further ahead is

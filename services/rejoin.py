@@ -1,4 +1,8 @@
-"""Share recovery over Zenoh: a restarted server asks, the others answer.
+"""A restarted server rejoins a running mission: it recovers its shares from the others.
+
+:func:`rejoin` is the orchestration (its gain share, then a step to come back at, then the
+zero masks of the blocks dealt without it); :class:`Recovery` carries each recovery over
+the round topics, as requester and as helper.
 
 The math is :mod:`protocol.recovery`; this module carries it on the round topics. The
 requester r picks helpers H among the servers that announced themselves ready and sends each
@@ -31,10 +35,12 @@ from protocol import recovery
 from protocol.crypto import mask_seed
 from protocol.errors import RemoteError, SchemeError, SwarmshareError, WrongType
 from protocol.exact import DoubleDouble
+from protocol.settings import MASK_BLOCK, Items, mask_block
 from protocol.sharing import Scheme
 from protocol.wire import Payload, expect_array, expect_meta
+from services.masks import Masks
 from services.node import Node
-from services.topics import decimal, server_name
+from services.topics import server_name
 
 FloatArray = NDArray[np.float64]
 
@@ -55,6 +61,11 @@ CHECKED_ATTEMPTS = 16
 CHECK_WAIT_S = 20.0
 #: Requests remembered to refuse replays.
 REMEMBERED = 4096
+#: A rejoining server announces itself live only at a step at least this far into a block
+#: (the block's and the next one's masks are dealt by then) and this far from its end (so
+#: every server sees it live before the next deal freezes the dealer set).
+REJOIN_AFTER_BLOCK_START_STEPS = 2
+REJOIN_BEFORE_BLOCK_END_STEPS = 12
 
 
 class RecoveryFailed(SwarmshareError):
@@ -92,12 +103,8 @@ class Recovery:
         This server's id.
     scheme:
         The sharing scheme (points, threshold).
-    shapes:
-        The public shape of each item's share.
-    degrees:
-        The degree of each item's sharing (``None``: not an item this server knows).
-    scales:
-        The public coefficient scale of each item's sharing (sets the mask).
+    items:
+        What can be recovered, and how each item is shared.
     holding:
         This server's share of an item, or why it has none (as helper).
     """
@@ -108,17 +115,13 @@ class Recovery:
         party: int,
         scheme: Scheme,
         *,
-        shapes: Callable[[str], tuple[int, ...]],
-        degrees: Callable[[str], int | None],
-        scales: Callable[[str], float],
+        items: Items,
         holding: Holding,
     ) -> None:
         self.node = node
         self.party = party
         self.scheme = scheme
-        self.shapes = shapes
-        self.degrees = degrees
-        self.scales = scales
+        self.items = items
         self.holding = holding
         self.pending: Pending | None = None
         self._seen: deque[tuple[int, int]] = deque(maxlen=REMEMBERED)
@@ -264,7 +267,7 @@ class Recovery:
         for item in a:
             sigma = max(
                 recovery.mask_sigma(
-                    self.scheme, helpers, self.party, coefficient_scale=self.scales(item)
+                    self.scheme, helpers, self.party, coefficient_scale=self.items.scale(item)
                 )
                 for helpers in (first, second)
             )
@@ -280,7 +283,7 @@ class Recovery:
         return max(degree, self.scheme.threshold) + 1
 
     def _degree(self, item: str) -> int:
-        degree = self.degrees(item)
+        degree = self.items.degree(item)
         if degree is None:
             raise SchemeError(f"{item!r} is not a recoverable item")
         return degree
@@ -309,9 +312,9 @@ class Recovery:
             return
         pending.answers[sender] = {
             item: (
-                np.array(expect_array(payload, f"{item}.hi", shape=self.shapes(item))),
-                np.array(expect_array(payload, f"{item}.mid", shape=self.shapes(item))),
-                np.array(expect_array(payload, f"{item}.lo", shape=self.shapes(item))),
+                np.array(expect_array(payload, f"{item}.hi", shape=self.items.shape(item))),
+                np.array(expect_array(payload, f"{item}.mid", shape=self.items.shape(item))),
+                np.array(expect_array(payload, f"{item}.lo", shape=self.items.shape(item))),
             )
             for item in pending.items
         }
@@ -336,7 +339,7 @@ class Recovery:
             int(h) for h in expect_array(payload, "helpers", shape=(None,), dtype=np.int64)
         )
         items = tuple(expect_meta(payload, "items", str).split(" "))
-        if len(set(items)) != len(items) or any(self.degrees(i) is None for i in items):
+        if len(set(items)) != len(items) or any(self.items.degree(i) is None for i in items):
             raise WrongType("meta.items", f"unknown or repeated items {list(items)}")
         degree = max(self._degree(item) for item in items)
         recovery.check_helpers(self.scheme, sender, helpers, degree=degree)
@@ -380,7 +383,7 @@ class Recovery:
         }
         sigmas = {
             item: recovery.mask_sigma(
-                self.scheme, helpers, sender, coefficient_scale=self.scales(item)
+                self.scheme, helpers, sender, coefficient_scale=self.items.scale(item)
             )
             for item in items
         }
@@ -406,10 +409,79 @@ class Recovery:
         self.node.send(self.node.topics.rounds(self.node.name), data)
 
 
-def mask_block(item: str) -> int | None:
-    """The block of a ``zero.<block>`` item, else None."""
-    head, _, tail = item.partition(".")
-    return decimal(tail) if head == "zero" else None
+async def rejoin(
+    recovery: Recovery,
+    masks: Masks,
+    *,
+    helpers: Callable[[], list[int]],
+    announced: Callable[[], int],
+    latest_step: Callable[[], int],
+    serving: Callable[[DoubleDouble], None],
+) -> None:
+    """Recover a restarted server's shares from the others; it serves again meanwhile.
+
+    1. Its share of G from ready servers (``helpers``): helper sets of t + 1 with no
+       helper in common must agree (no live token yet: nobody waits for it).
+    2. At a step early in a mask block (``latest_step``: the newest input step), it calls
+       ``serving`` with the gain share: it announces itself live, so the next deal (at the
+       next block's start, for the block after it) includes it, and serves.
+    3. Its shares of this block's and the next block's zero masks, dealt before it was
+       back, checked as the gain share is. Without them it stays silent until the first
+       block dealt with it (an output without its mask would reveal G_j x_j to the agent).
+
+    ``announced`` gives how many other servers announced themselves ready (their sessions may
+    not be confirmed yet: they may soon be helpers).
+
+    Raises
+    ------
+    RecoveryFailed
+        If the gain shares could not be recovered.
+    """
+    node = recovery.node
+    started = time.monotonic()
+    shares, chosen = await recovery.recover_checked(
+        ["gain"], candidates=helpers, announced=announced, unchecked=True
+    )
+    node.log("gain_recovered", helpers=list(chosen))
+    step = await _rejoin_step(node, latest_step)
+    if step is None:
+        return  # asked to stop
+    block = step // MASK_BLOCK
+    masks.first_dealt_block = block + 2
+    serving(shares["gain"])
+    recovered = []
+    for b in (block, block + 1):  # one request a block: a failed deal costs only its own
+        if len(helpers()) < 2 * recovery.items.threshold + 1:
+            break
+        try:
+            got, chosen = await recovery.recover_checked(
+                [f"zero.{b}"], candidates=helpers, announced=announced, unchecked=False
+            )
+        except RecoveryFailed as error:
+            node.log("masks_not_recovered", block=b, error=str(error))
+            continue
+        masks.recovered(b, got[f"zero.{b}"])
+        recovered.append(b)
+        node.log("masks_recovered", block=b, helpers=list(chosen))
+    node.log(
+        "recovered",
+        seconds=round(time.monotonic() - started, 3),
+        at_step=step,
+        mask_blocks=recovered,
+        first_dealt_block=masks.first_dealt_block,
+    )
+
+
+async def _rejoin_step(node: Node, latest_step: Callable[[], int]) -> int | None:
+    """The newest input step once it is early enough in its mask block (see
+    :data:`REJOIN_AFTER_BLOCK_START_STEPS`); None if asked to stop meanwhile."""
+    low, high = REJOIN_AFTER_BLOCK_START_STEPS, MASK_BLOCK - REJOIN_BEFORE_BLOCK_END_STEPS
+    while not node.stopping.is_set():
+        step = latest_step()
+        if step >= 0 and low <= step % MASK_BLOCK <= high:
+            return step
+        await asyncio.sleep(0.01)
+    return None
 
 
 def _pick(candidates: list[int], size: int, avoid: set[int]) -> tuple[int, ...] | None:

@@ -146,6 +146,13 @@ class Steps:
         self.waiting: dict[int, set[int]] = {}  # step: agents whose input is in
         self.done_step = -1  # newest step served
         self.latest_step = -1  # newest step of an accepted input
+        timing = cfg.timing
+        #: How long after its first input a step is served without the missing ones. At
+        #: speed "max" nothing is due at a wall-clock time: agents are paced by their
+        #: controls, so wait long enough to absorb scheduling jitter on a loaded machine.
+        self.input_wait_s = (
+            timing.input_wait_s if timing.speed is not None else timing.max_wait_s / 2
+        )
 
     def receive(self, agent: int, step: int, got: Input) -> Arrival:
         """Hold ``agent``'s input for ``step``.

@@ -7,13 +7,11 @@ a node's message for all its recipients travels as one sample).
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 
+from protocol.wire import decimal
+
 ROOT = "swarmshare"
-#: A node index or timestamp as written by this code: ASCII digits, no sign, no leading zero,
-#: at most 18 of them (an int64). ``str.isdigit`` alone would pass "²", which ``int`` refuses.
-_DECIMAL = re.compile(r"0|[1-9][0-9]{0,17}")
 
 
 def server_name(j: int) -> str:
@@ -28,11 +26,6 @@ def agent_name(i: int) -> str:
 
 #: Envelope party ids: servers are 0..n-1, agents AGENT_BASE + i.
 AGENT_BASE = 1000
-
-
-def decimal(text: str) -> int | None:
-    """The number written in ``text`` in canonical decimal (see :data:`_DECIMAL`), else None."""
-    return int(text) if _DECIMAL.fullmatch(text) else None
 
 
 def party_of(node: str) -> int:

@@ -2,7 +2,7 @@
 
 The agents' real sharing code (:meth:`services.pilot.Pilot.inputs`) shares states near the
 references; the shares go through the codec and the server's own input validation and
-recorder (:func:`services.server.parse_input`, :func:`services.server.write_inputs`). The
+recorder (:meth:`protocol.messages.Input.parse`, :func:`services.node.write_inputs`). The
 real-mission version is tests/system/test_collusion.py.
 """
 
@@ -17,6 +17,7 @@ import pytest
 
 from protocol.coalition import estimator
 from protocol.leakage import share_noise_var, worst_coalition
+from protocol.messages import Input
 from protocol.rng import SeededGaussian
 from protocol.sharing import Scheme, default_points, share
 from protocol.wire import Payload, decode_payload, encode_payload
@@ -24,8 +25,8 @@ from services import collusion
 from services.config import Config, load_config
 from services.metrics import RunFolderError
 from services.mission import plan_of, separation_of
+from services.node import write_inputs
 from services.pilot import Pilot
-from services.server import parse_input, write_inputs
 from services.topics import agent_name, server_name
 
 STEPS = 40
@@ -63,7 +64,9 @@ def fake_run(out: Path, cfg: Config, recorders: tuple[int, ...], *, seed: int = 
             sent = pilot.inputs(step, x)
             for j in recorders:
                 payload = decode_payload(encode_payload(Payload(arrays=sent[j].arrays())))
-                recorded[j][(i, step)] = parse_input(cfg, sep, step, payload).arrays()
+                recorded[j][(i, step)] = Input.parse(
+                    payload, sep, step=step, mission_steps=cfg.mission.steps
+                ).arrays()
             record = {"step": step, "t_s": step * dt, "x": x.tolist(), "u": [0.0, 0.0]}
             record |= {"secure": None, "basis": None, "latency_ms": 1.0, "link_up": True}
             lines.append(json.dumps(record))

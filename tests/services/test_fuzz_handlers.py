@@ -6,8 +6,8 @@ validation.
   bodies. It never raises, counts every rejection, and hands out only what the sender sealed.
 - The handlers' validation, on payloads that decoded fine but are wrong for the handler:
   the agent's :meth:`protocol.messages.Answer.parse`, the server's
-  :func:`services.server.parse_input`, :func:`~services.server.parse_model` and
-  :func:`~services.server.parse_round`. Each returns checked arrays or raises a
+  :meth:`protocol.messages.Input.parse`, :func:`~protocol.messages.parse_model` and
+  :func:`~protocol.messages.parse_round`. Each returns checked arrays or raises a
   :class:`~protocol.errors.WireError` naming the array.
 - What an agent makes of hostile but well-formed answers (:meth:`services.pilot.Pilot.decide`
   and the safety filter): never an exception, never a non-finite or out-of-limit command.
@@ -29,7 +29,7 @@ from hypothesis import strategies as st
 
 from protocol.crypto import Channel, NodeKeys, Roster
 from protocol.errors import WireError
-from protocol.messages import Answer
+from protocol.messages import Answer, Input, parse_model, parse_round
 from protocol.rng import SeededGaussian
 from protocol.separation import PairShares
 from protocol.wire import (
@@ -45,7 +45,6 @@ from services.config import load_config
 from services.messaging import Endpoint, Received, Token
 from services.mission import separation_of
 from services.pilot import Pilot
-from services.server import parse_input, parse_model, parse_round
 from services.topics import agent_name, node_of, party_of, server_name, server_party
 from tests.fuzzing import cases, check_message, mutated, only_remote_errors
 
@@ -305,7 +304,9 @@ def test_fuzz_agent_output_validation(payload: Payload) -> None:
 @cases(300)
 @given(wrong_payloads("input"), st.integers(0, 2**63 - 1))
 def test_fuzz_server_input_validation(payload: Payload, step: int) -> None:
-    parsed = expect_checked(lambda p: parse_input(CFG, SEP, step, p), payload)
+    parsed = expect_checked(
+        lambda p: Input.parse(p, SEP, step=step, mission_steps=CFG.mission.steps), payload
+    )
     if parsed is not None:
         assert step < CFG.mission.steps
         (x, x_lo), parts = parsed.x, parsed.contribution
@@ -317,7 +318,9 @@ def test_fuzz_server_input_validation(payload: Payload, step: int) -> None:
 @cases(200)
 @given(st.sampled_from(["model", "owner_model"]).flatmap(wrong_payloads), st.integers(0, 5))
 def test_fuzz_server_model_validation(payload: Payload, agent: int) -> None:
-    parts = expect_checked(lambda p: parse_model(CFG, agent, p), payload)
+    parts = expect_checked(
+        lambda p: parse_model(p, agents=N_AGENTS, owner=agent == CFG.mission.owner), payload
+    )
     if parts is not None:
         wanted = {"a", "b", "q", "r", "pf"} if agent == CFG.mission.owner else {"a", "b"}
         assert set(parts) == wanted

@@ -9,14 +9,13 @@ import pytest
 
 from protocol.control import INPUT, agent_dynamics, stack_inputs
 from protocol.decoding import CLEAR_LIAR, EXACT, consistent
-from protocol.messages import Answer
+from protocol.messages import Answer, Input
 from protocol.rng import SeededGaussian
 from protocol.separation import Separation
 from protocol.wire import Payload, decode_payload, encode_payload
 from services.config import Config, load_config
 from services.mission import public_gain
 from services.pilot import Decision, Pilot, record
-from services.server import parse_input
 from services.steps import Frame, step_outputs
 
 PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
@@ -216,7 +215,9 @@ def _separation_answers(cfg: Config, step: int, states: np.ndarray) -> dict[int,
     out = {}
     for j in range(cfg.protocol.servers):
         contributions = {
-            i: parse_input(cfg, sep, step, Payload(arrays=s[j].arrays())).contribution
+            i: Input.parse(
+                Payload(arrays=s[j].arrays()), sep, step=step, mission_steps=cfg.mission.steps
+            ).contribution
             for i, s in enumerate(sent)
         }
         answers = step_outputs(

@@ -1,8 +1,13 @@
-"""The server's lifecycle table."""
+"""The server's lifecycle table, and how its round messages and triples are batched."""
 
 from __future__ import annotations
 
-from services.server import NEXT, Phase
+import numpy as np
+
+from protocol.wire import Payload
+from services.gains import TRIPLE_CHUNK_COUNT, chunks
+from services.lifecycle import NEXT, Phase
+from services.round_link import split_payloads
 
 
 def test_every_phase_is_reached_from_starting_and_every_path_ends_serving() -> None:
@@ -15,3 +20,27 @@ def test_every_phase_is_reached_from_starting_and_every_path_ends_serving() -> N
     assert reached == set(Phase)
     assert [p for p in Phase if not NEXT[p]] == [Phase.SERVING]  # the only end
     assert Phase.STARTING not in set().union(*NEXT.values())  # nothing goes back
+
+
+def test_a_rounds_payloads_are_split_under_the_budget_and_none_is_lost() -> None:
+    sizes = [5, 1, 3, 9, 2, 2]  # kB; 9 is over the budget alone
+    payloads = {
+        f"server-{k}": Payload(arrays={"v": np.zeros(kb * 128)}) for k, kb in enumerate(sizes)
+    }
+    parts = split_payloads(payloads, budget=6 * 1024)
+    assert [list(p) for p in parts] == [
+        ["server-0", "server-1"],
+        ["server-2"],
+        ["server-3"],
+        ["server-4", "server-5"],
+    ]
+
+
+def test_triples_are_made_in_chunks_within_the_byte_and_count_budgets() -> None:
+    shapes = [((10, 10), (10, 10))] * 70 + [((200, 200), (200, 1))]
+    batches = chunks(shapes, budget=96 * 1024)
+    assert [s for batch in batches for s in batch] == shapes
+    for batch in batches:
+        size = sum(8 * (np.prod(a) + np.prod(b)) for a, b in batch)
+        assert len(batch) <= TRIPLE_CHUNK_COUNT
+        assert size <= 96 * 1024 or len(batch) == 1

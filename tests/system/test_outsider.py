@@ -204,7 +204,7 @@ def test_outsider_declaring_fake_tokens_for_every_node_changes_nothing(tmp_path:
         assert result is not None and result["faults"].get("rejected_fake_token", 0) > 0
 
 
-#: Steps of zero masks per deal (services.server.MASK_BLOCK): block b + 1 is dealt as
+#: Steps of zero masks per deal (protocol.settings.MASK_BLOCK): block b + 1 is dealt as
 #: block b begins, by the 2t + 1 lowest-numbered live servers.
 MASK_BLOCK = 64
 

@@ -47,7 +47,7 @@ PACED = ("--set", "mission.failure_window_s=[]", "--speed", str(SPEED))
 #: must deal again in step with the others.
 VICTIM = 2
 KILL_AT_S = 5.0
-#: Steps of zero masks per deal (services.server.MASK_BLOCK).
+#: Steps of zero masks per deal (protocol.settings.MASK_BLOCK).
 MASK_BLOCK = 64
 #: How much less often the restarted agent may fly a secure control than the others over
 #: the same steps. Deadline misses themselves are not asserted: a real-time run on a 2-core

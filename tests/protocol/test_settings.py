@@ -1,0 +1,39 @@
+"""What follows from the protocol choices before any server starts: the long-lived items."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from protocol.control import Formation, Scales, agent_dynamics, formation_model, joint_model
+from protocol.settings import MASK_BLOCK, Items, Settings, mask_block, zero_mask_scale
+
+
+def test_items_are_the_plan_gain_of_degree_t_and_mask_blocks_of_degree_2t() -> None:
+    formation = Formation(agents=6, plan_steps=4, horizon=10)
+    scales = Scales.nominal(formation)
+    settings = Settings(threshold=4)
+    items = Items.of(settings, formation, scales)
+    assert items.shape("gain") == (2 * 6 * 4, 4 * 6 * (10 + 4))
+    assert items.shape("zero.7") == (MASK_BLOCK, 2 * 6 * 4) == (MASK_BLOCK, items.mask_width)
+    assert (items.degree("gain"), items.degree("zero.0"), items.degree("zero.12")) == (4, 8, 8)
+    # a mask is the sum of t + 1 dealers' sharings
+    assert items.scale("zero.3") == pytest.approx(zero_mask_scale(settings, scales) * np.sqrt(5))
+    assert items.scale("gain") == settings.noise.share_ratio * scales["g"]
+
+
+@pytest.mark.parametrize("item", ["zero.", "zero.01", "zero.-1", "zero.²", "zero.1.5", "gains", ""])
+def test_anything_but_a_canonical_block_is_not_an_item(item: str) -> None:
+    assert mask_block(item) is None
+    assert Items(4, (8, 8), 1.0, 1.0).degree(item) is None
+
+
+def test_the_joint_model_assembled_from_the_agents_blocks_is_the_formation_model() -> None:
+    formation = Formation(agents=5)
+    whole = formation_model(formation)
+    a, b = agent_dynamics(formation.dt_s)
+    blocks = {i: {"a": a, "b": b} for i in range(5)}
+    blocks[3] |= {"q": whole.q, "r": whole.r, "pf": whole.pf}
+    model = joint_model(blocks, owner=3)
+    for name in ("a", "b", "q", "r", "pf"):
+        np.testing.assert_array_equal(getattr(model, name), getattr(whole, name))
