@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from protocol.control import Scales, agent_dynamics, formation_model
 from protocol.errors import RemoteError
-from protocol.messages import Answer
+from protocol.messages import MODEL_BLOCK, MODEL_WEIGHTS, Answer
 from protocol.separation import quorum
 from protocol.sharing import share
 from protocol.wire import Payload
@@ -309,10 +309,10 @@ class Agent:
     def formation_model_parts(self) -> dict[str, FloatArray]:
         """This agent's A_i, B_i, and for the owner the joint weights."""
         a, b = agent_dynamics(self.cfg.mission.dt_s)
-        parts = {"a": a, "b": b}
+        parts = dict(zip(MODEL_BLOCK, (a, b), strict=True))
         if self.i == self.cfg.mission.owner:
             joint = formation_model(self.pilot.formation)
-            parts.update({"q": joint.q, "r": joint.r, "pf": joint.pf})
+            parts.update(zip(MODEL_WEIGHTS, (joint.q, joint.r, joint.pf), strict=True))
         return parts
 
     # -- outputs ---------------------------------------------------------------------------
