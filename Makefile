@@ -17,12 +17,18 @@ demo: $(STAMP)
 	$(BIN)/swarmshare run --scenario scenarios/paper.toml --out runs/paper
 
 # Lint, format check, types over protocol/, services/ and tests/, and the import layers
-# (pyproject.toml's [tool.importlinter]).
-static: $(STAMP)
+# (pyproject.toml's [tool.importlinter]). Types and layers are read as the installed package
+# is named, swarmshare.protocol and swarmshare.services: .pkg/swarmshare links to the folders.
+static: $(STAMP) .pkg/swarmshare
 	$(BIN)/ruff check protocol services tests
 	$(BIN)/ruff format --check protocol services tests
 	$(BIN)/mypy
-	$(BIN)/lint-imports
+	PYTHONPATH=.pkg $(BIN)/lint-imports
+
+.pkg/swarmshare:
+	mkdir -p $@
+	ln -sfn ../../protocol $@/protocol
+	ln -sfn ../../services $@/services
 
 # The everyday loop: static checks and every test that starts no process network, on every
 # core (about 6 minutes on 2 cores).
@@ -55,4 +61,4 @@ bench: $(STAMP)
 	$(BIN)/swarmshare run --scenario scenarios/paper.toml --out runs/paper --json
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) .pkg .pytest_cache .mypy_cache .ruff_cache

@@ -15,16 +15,18 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PATH=/opt/swarmshare/bin:$PATH
 
 # The project lives in its own virtual environment, whatever Python packages the base has.
-# Dependencies first, so that a code change does not reinstall numpy, scipy and zenoh.
+# Dependencies first (the base ones and the px4 extra, for agents flying PX4 and the
+# emulator), so that a code change does not reinstall numpy, scipy and zenoh.
 WORKDIR /src
 COPY pyproject.toml README.md ./
 RUN python3 -m venv /opt/swarmshare \
- && python3 -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt \
+ && python3 -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; print('\n'.join(p['dependencies'] + p['optional-dependencies']['px4']))" > /tmp/requirements.txt \
  && pip install --quiet -r /tmp/requirements.txt \
  && rm /tmp/requirements.txt
 COPY protocol protocol
 COPY services services
-RUN pip install --quiet --no-deps . && rm -rf /src
+COPY scenarios scenarios
+RUN pip install --quiet --no-deps '.[px4]' && rm -rf /src
 
 # An unprivileged user owns the key and result folders; named volumes mounted there start out
 # with this ownership, and key files must belong to the user who reads them (mode 0600).

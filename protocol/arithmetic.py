@@ -27,9 +27,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.decoding import EXACT, ROUNDED, decode, relation_values, relations
-from protocol.errors import ReconstructionError, SchemeError
-from protocol.exact import (
+from swarmshare.protocol.decoding import EXACT, ROUNDED, decode, relation_values, relations
+from swarmshare.protocol.errors import ReconstructionError, SchemeError
+from swarmshare.protocol.exact import (
     DoubleDouble,
     affine_dd,
     combine_dd,
@@ -40,9 +40,9 @@ from protocol.exact import (
     share_dd,
     sum_rows,
 )
-from protocol.rng import GaussianSource
-from protocol.rounds import Exchange, Received
-from protocol.sharing import Scheme, reconstruct, share
+from swarmshare.protocol.rng import GaussianSource
+from swarmshare.protocol.rounds import Exchange, Received
+from swarmshare.protocol.sharing import Scheme, reconstruct, share
 
 FloatArray = NDArray[np.float64]
 

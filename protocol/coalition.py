@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.errors import SchemeError
-from protocol.sharing import Scheme
+from swarmshare.protocol.errors import SchemeError
+from swarmshare.protocol.sharing import Scheme
 
 FloatArray = NDArray[np.float64]
 

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.arithmetic import (
+from swarmshare.protocol.arithmetic import (
     SUMMED_TOLERANCE,
     Context,
     flush_checks,
@@ -41,9 +41,9 @@ from protocol.arithmetic import (
     multiply,
     reshare_exact,
 )
-from protocol.errors import SchemeError
-from protocol.exact import DoubleDouble, affine_dd
-from protocol.rounds import Exchange, Received
+from swarmshare.protocol.errors import SchemeError
+from swarmshare.protocol.exact import DoubleDouble, affine_dd
+from swarmshare.protocol.rounds import Exchange, Received
 
 FloatArray = NDArray[np.float64]
 STATE = 4  # px, py, vx, vy

@@ -41,9 +41,9 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.errors import ReconstructionError
-from protocol.exact import dot_dd, reconstruct_dd
-from protocol.sharing import Decoded, Scheme
+from swarmshare.protocol.errors import ReconstructionError
+from swarmshare.protocol.exact import dot_dd, reconstruct_dd
+from swarmshare.protocol.sharing import Decoded, Scheme
 
 FloatArray = NDArray[np.float64]
 

@@ -17,8 +17,8 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.rng import GaussianSource
-from protocol.sharing import Scheme
+from swarmshare.protocol.rng import GaussianSource
+from swarmshare.protocol.sharing import Scheme
 
 FloatArray = NDArray[np.float64]
 #: A value as hi + lo, ``|lo| <= ulp(hi) / 2``: about 106 bits.

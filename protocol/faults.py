@@ -1,6 +1,6 @@
 """Fault injection decisions: which sample is dropped, delayed, reordered or duplicated (pure).
 
-The Zenoh adapter (:mod:`services.transport`) asks a :class:`FaultInjector` what to do with
+The Zenoh adapter (:mod:`services.network.transport`) asks a :class:`FaultInjector` what to do with
 each sample and schedules the answer; everything random comes from the numpy generator the
 caller injects, so a run with the same seed and the same arrival order makes the same
 decisions. Faults are applied where a sample is received, so every sender-to-receiver link
@@ -26,8 +26,8 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.errors import SchemeError
-from protocol.exact import two_sum
+from swarmshare.protocol.errors import SchemeError
+from swarmshare.protocol.exact import two_sum
 
 #: How many uniforms one received sample consumes: drop, duplicate, then (jitter, reorder) for
 #: each of the two possible copies. Fixed, so one rate's decisions do not depend on the others.

@@ -23,8 +23,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from protocol.errors import SchemeError
-from protocol.sharing import Scheme
+from swarmshare.protocol.errors import SchemeError
+from swarmshare.protocol.sharing import Scheme
 
 
 def bits(prior_var: float, precision: float) -> float:

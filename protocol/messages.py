@@ -26,11 +26,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.control import INPUT, STATE
-from protocol.errors import WrongType
-from protocol.exact import DoubleDouble
-from protocol.separation import CONTRIBUTION, PairShares, Separation
-from protocol.wire import Payload, expect_array, expect_meta
+from swarmshare.protocol.control import INPUT, STATE
+from swarmshare.protocol.errors import WrongType
+from swarmshare.protocol.exact import DoubleDouble
+from swarmshare.protocol.separation import CONTRIBUTION, PairShares, Separation
+from swarmshare.protocol.wire import Payload, expect_array, expect_meta
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

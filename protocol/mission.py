@@ -15,7 +15,7 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from protocol.control import (
+from swarmshare.protocol.control import (
     STATE,
     Formation,
     agent_dynamics,
@@ -23,8 +23,8 @@ from protocol.control import (
     gain_matrix,
     origin,
 )
-from protocol.errors import SchemeError
-from protocol.exact import DoubleDouble, affine_dd
+from swarmshare.protocol.errors import SchemeError
+from swarmshare.protocol.exact import DoubleDouble, affine_dd
 
 FloatArray = NDArray[np.float64]
 

@@ -47,10 +47,10 @@ import msgpack
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.errors import SchemeError
-from protocol.exact import DoubleDouble, sum_rows3, two_prod, two_sum
-from protocol.rng import ChaChaGaussian
-from protocol.sharing import Scheme
+from swarmshare.protocol.errors import SchemeError
+from swarmshare.protocol.exact import DoubleDouble, sum_rows3, two_prod, two_sum
+from swarmshare.protocol.rng import ChaChaGaussian
+from swarmshare.protocol.sharing import Scheme
 
 FloatArray = NDArray[np.float64]
 #: Three words of one number (hi, mid, lo): an answer, a million times the share it hides,

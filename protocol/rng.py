@@ -14,7 +14,7 @@ import numpy as np
 from cryptography.hazmat.primitives.ciphers import Cipher, algorithms
 from numpy.typing import NDArray
 
-from protocol.errors import SchemeError
+from swarmshare.protocol.errors import SchemeError
 
 _TWO_POW_53 = float(2**53)
 

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.errors import LocalError, QuorumLost
+from swarmshare.protocol.errors import LocalError, QuorumLost
 
 Arrays = Mapping[str, NDArray[Any]]
 Received = Mapping[int, Arrays]

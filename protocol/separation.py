@@ -35,11 +35,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.decoding import EXACT, decode_output
-from protocol.errors import SchemeError
-from protocol.exact import DoubleDouble, share_dd, sum_rows, two_prod
-from protocol.rng import GaussianSource
-from protocol.sharing import Scheme
+from swarmshare.protocol.decoding import EXACT, decode_output
+from swarmshare.protocol.errors import SchemeError
+from swarmshare.protocol.exact import DoubleDouble, share_dd, sum_rows, two_prod
+from swarmshare.protocol.rng import GaussianSource
+from swarmshare.protocol.sharing import Scheme
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

@@ -10,13 +10,20 @@ from typing import Literal, get_args
 
 import numpy as np
 
-from protocol.arithmetic import Context, Noise
-from protocol.control import INPUT, STATE, Formation, Scales, formation_model, secure_plan_gains
-from protocol.errors import LocalError, SchemeError
-from protocol.rng import SeededGaussian
-from protocol.rounds import Finished, Machine
-from protocol.sharing import Scheme
-from protocol.wire import decimal
+from swarmshare.protocol.arithmetic import Context, Noise
+from swarmshare.protocol.control import (
+    INPUT,
+    STATE,
+    Formation,
+    Scales,
+    formation_model,
+    secure_plan_gains,
+)
+from swarmshare.protocol.errors import LocalError, SchemeError
+from swarmshare.protocol.rng import SeededGaussian
+from swarmshare.protocol.rounds import Finished, Machine
+from swarmshare.protocol.sharing import Scheme
+from swarmshare.protocol.wire import decimal
 
 #: Steps of zero masks dealt per round program (a block).
 MASK_BLOCK = 64

@@ -14,8 +14,8 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.errors import ReconstructionError, SchemeError
-from protocol.rng import GaussianSource
+from swarmshare.protocol.errors import ReconstructionError, SchemeError
+from swarmshare.protocol.rng import GaussianSource
 
 FloatArray = NDArray[np.float64]
 

@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from protocol.arithmetic import Context, deal_zero, generate_triples
-from protocol.control import (
+from swarmshare.protocol.arithmetic import Context, deal_zero, generate_triples
+from swarmshare.protocol.control import (
     INPUT,
     Formation,
     Model,
@@ -27,13 +27,21 @@ from protocol.control import (
     plan_matrix,
     secure_plan_gains,
 )
-from protocol.decoding import EXACT, decode_output
-from protocol.errors import LocalError, SchemeError
-from protocol.exact import DoubleDouble, share_dd
-from protocol.rng import SeededGaussian
-from protocol.rounds import Failed, Finished, Machine, Output, Program, Request, RoundMessage
-from protocol.settings import Settings, gain_triple_shapes, zero_mask_scale
-from protocol.sharing import Scheme, default_points, share
+from swarmshare.protocol.decoding import EXACT, decode_output
+from swarmshare.protocol.errors import LocalError, SchemeError
+from swarmshare.protocol.exact import DoubleDouble, share_dd
+from swarmshare.protocol.rng import SeededGaussian
+from swarmshare.protocol.rounds import (
+    Failed,
+    Finished,
+    Machine,
+    Output,
+    Program,
+    Request,
+    RoundMessage,
+)
+from swarmshare.protocol.settings import Settings, gain_triple_shapes, zero_mask_scale
+from swarmshare.protocol.sharing import Scheme, default_points, share
 
 
 @dataclass

@@ -31,7 +31,7 @@ import msgpack
 import numpy as np
 import numpy.typing as npt
 
-from protocol.errors import (
+from swarmshare.protocol.errors import (
     ConfigError,
     EncodeError,
     NonFinite,

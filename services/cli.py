@@ -13,7 +13,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from protocol.errors import ConfigError, LocalError, SwarmshareError
+from swarmshare.protocol.errors import ConfigError, LocalError, SwarmshareError
 
 EXIT_USAGE = 2
 EXIT_FAILURE = 1
@@ -43,7 +43,7 @@ def _positive_int(text: str) -> int:
 
 def _overrides(args: argparse.Namespace) -> dict[str, object]:
     """Config overrides from the ``run`` flags that were given."""
-    from services.config import faults_overrides, parse_override
+    from swarmshare.services.config import faults_overrides, parse_override
 
     mapping = {
         "servers": "protocol.servers",
@@ -70,8 +70,8 @@ def _overrides(args: argparse.Namespace) -> dict[str, object]:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from services import launcher
-    from services.config import load_config
+    from swarmshare.services import launcher
+    from swarmshare.services.config import load_config
 
     cfg = load_config(args.scenario, _overrides(args))
     out = args.out or Path("runs") / cfg.mission.name
@@ -88,7 +88,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _summary(result: dict[str, Any], out: Path, *, with_report: bool) -> None:
-    from services import report, view
+    from swarmshare.services.analysis import report, view
 
     print(f"done: {result['steps']} steps of {result['agents']} agents.")
     for line in report.verdict(result):
@@ -96,13 +96,13 @@ def _summary(result: dict[str, Any], out: Path, *, with_report: bool) -> None:
     logs = f", logs in {out / 'logs'}" if (out / "logs").is_dir() else ""
     recording = f", {out / view.RECORDING}" if (out / view.RECORDING).is_file() else ""
     print(f"results: {out / 'metrics.json'}, {out / 'trajectories.csv'}{recording}{logs}")
-    if with_report:
+    if with_report and (out / report.REPORT_NAME).is_file():
         print(f"report: {out / report.REPORT_NAME}")
 
 
 def _report(args: argparse.Namespace) -> int:
-    from services import report, view
-    from services.config import load_config
+    from swarmshare.services.analysis import report, view
+    from swarmshare.services.config import load_config
 
     folder = args.dir
     if args.dir.suffix == ".mcap":
@@ -118,16 +118,16 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _view(args: argparse.Namespace) -> int:
-    from services import view
-    from services.config import load_config
+    from swarmshare.services.analysis import view
+    from swarmshare.services.config import load_config
 
     cfg = load_config(args.config)
     return view.watch(cfg, args.connect, args.port)
 
 
 def _server(args: argparse.Namespace) -> int:
-    from services import byzantine, conduct, server
-    from services.config import load_config
+    from swarmshare.services.config import load_config
+    from swarmshare.services.nodes import byzantine, conduct, server
 
     cfg = load_config(args.config)
     lying = args.id in cfg.faults.byzantine
@@ -137,8 +137,8 @@ def _server(args: argparse.Namespace) -> int:
 
 
 def _agent(args: argparse.Namespace) -> int:
-    from services import agent
-    from services.config import load_config
+    from swarmshare.services.config import load_config
+    from swarmshare.services.nodes import agent
 
     return agent.main(load_config(args.config), args.id)
 
@@ -147,7 +147,7 @@ def _router(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from services.transport import Router, router_config
+    from swarmshare.services.network.transport import Router, router_config
 
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -160,9 +160,12 @@ def _router(args: argparse.Namespace) -> int:
 
 
 def _vehicle_sim(args: argparse.Namespace) -> int:
-    from services import vehicle_sim
+    from swarmshare.services.extras import needed
 
-    options = vehicle_sim.EmulatorOptions(
+    with needed("px4", "swarmshare vehicle-sim"):
+        from swarmshare.services.vehicles import emulator
+
+    options = emulator.EmulatorOptions(
         instance=args.instance,
         start_m=(args.start[0], args.start[1]),
         host=args.host,
@@ -173,11 +176,11 @@ def _vehicle_sim(args: argparse.Namespace) -> int:
         refuse_arm=args.refuse_arm,
         reject_offboard=args.reject_offboard,
     )
-    return vehicle_sim.main(options)
+    return emulator.main(options)
 
 
 def _keygen(args: argparse.Namespace) -> int:
-    from services.keys import keygen, provisioned
+    from swarmshare.services.network.keys import keygen, provisioned
 
     if args.tls_host and not args.tls:
         raise ConfigError("--tls-host", "names the router's certificate hosts: it needs --tls")
@@ -200,7 +203,7 @@ def _keygen(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from services import bench, collusion, mpyc_compare, stress, teams
+    from swarmshare.services.bench import collusion, measure, mpyc_compare, stress, teams
 
     if args.target == "collusion":
         scenario = _one_scenario(args.scenario, collusion.PAPER)
@@ -233,20 +236,22 @@ def _bench(args: argparse.Namespace) -> int:
         )
         render = mpyc_compare.render
     elif args.target == "faults":
-        result, render = bench.fault_matrix(), bench.render_faults
+        result, render = measure.fault_matrix(), measure.render_faults
     elif args.target == "all":
-        result, render = bench.suite(), bench.render_missions
+        result, render = measure.suite(), measure.render_missions
         # MPyC is an optional extra: without it the suite says so instead of comparing
         available = mpyc_compare.available()
         result["mpyc"] = mpyc_compare.run() if available else mpyc_compare.INSTALL_HINT
-    elif args.target in bench.MISSION_TARGETS:
-        result, render = bench.MISSION_TARGETS[args.target](), bench.render_missions
+    elif args.target in measure.MISSION_TARGETS:
+        result, render = measure.MISSION_TARGETS[args.target](), measure.render_missions
     else:
-        result, render = bench.core(), bench.render
+        result, render = measure.core(), measure.render
     if args.out is not None and args.target in ("scaling", "all"):
         scaling = result["scaling"] if args.target == "all" else result
-        print(f"plot: {bench.plot_scaling(scaling, args.out.with_suffix('.png'))}", file=sys.stderr)
-    text = bench.dumps(result)
+        print(
+            f"plot: {measure.plot_scaling(scaling, args.out.with_suffix('.png'))}", file=sys.stderr
+        )
+    text = measure.dumps(result)
     if args.out is not None:
         args.out.write_text(text + "\n")
     print(text if args.json else render(result))
@@ -255,7 +260,7 @@ def _bench(args: argparse.Namespace) -> int:
     if args.target == "teams":
         teams.check(result)
     if args.target == "faults":
-        bench.check_faults(result)
+        measure.check_faults(result)
     if args.target == "collusion":
         collusion.check(result)
     return 0
@@ -526,7 +531,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     handler: Callable[[argparse.Namespace], int] = args.handler
-    from services.signals import Terminated
+    from swarmshare.services.signals import Terminated
 
     try:
         return handler(args)

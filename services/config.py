@@ -30,13 +30,13 @@ from functools import cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, TypeVar
 
-from protocol.arithmetic import Noise
-from protocol.control import Formation, Scales
-from protocol.errors import ConfigError
-from protocol.faults import Partition, Rule, key_expr_error
-from protocol.settings import MULT, PRIVACY, RICCATI, Mult, Privacy, Riccati, Settings
-from protocol.sharing import Scheme, default_points
-from services.topics import agent_name, server_name
+from swarmshare.protocol.arithmetic import Noise
+from swarmshare.protocol.control import Formation, Scales
+from swarmshare.protocol.errors import ConfigError
+from swarmshare.protocol.faults import Partition, Rule, key_expr_error
+from swarmshare.protocol.parties import agent_name, server_name
+from swarmshare.protocol.settings import MULT, PRIVACY, RICCATI, Mult, Privacy, Riccati, Settings
+from swarmshare.protocol.sharing import Scheme, default_points
 
 #: One of a setting's allowed strings (a mode).
 _Choice = TypeVar("_Choice", bound=str)

@@ -24,15 +24,16 @@ from typing import IO, Any
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-from protocol.errors import ConfigError, SwarmshareError
-from services import metrics, report, view
-from services.config import Config, check_endpoint
-from services.keys import keygen, provisioned
-from services.mission import check_fits, start_state
-from services.node import private_files
-from services.pilot import STATUSES, status_of
-from services.signals import raise_terminated
-from services.topics import agent_name, server_name
+from swarmshare.protocol.errors import ConfigError, SwarmshareError
+from swarmshare.protocol.parties import agent_name, server_name
+from swarmshare.services.analysis import metrics, report, view
+from swarmshare.services.config import Config, check_endpoint
+from swarmshare.services.extras import MissingExtra
+from swarmshare.services.mission import check_fits, start_state
+from swarmshare.services.network.keys import keygen, provisioned
+from swarmshare.services.nodes.node import private_files
+from swarmshare.services.nodes.pilot import STATUSES, status_of
+from swarmshare.services.signals import raise_terminated
 
 #: How long children get to exit after SIGINT before they are killed.
 STOP_GRACE_S = 10.0
@@ -69,7 +70,7 @@ class Children:
         log = open(self.logs / f"{name}.log", "wb")  # noqa: SIM115 - lives as long as the child
         self._files.append(log)
         self.procs[name] = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", *args],
+            [sys.executable, "-m", "swarmshare.services.cli", *args],
             stdout=log,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
@@ -307,5 +308,8 @@ def run(
     result = metrics.write(run_cfg, out)
     view.record(out)
     if with_report:
-        report.build(out)
+        try:
+            report.build(out)
+        except MissingExtra as error:
+            console.print(f"no report: {error}")
     return result

@@ -7,11 +7,11 @@ from dataclasses import replace
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.control import formation_model, plan_matrix
-from protocol.errors import ConfigError
-from protocol.mission import Circle, Fallback, Plan, Squeeze, Timeline, plan_path
-from protocol.separation import POSITION_SCALE_M, Separation
-from services.config import Config, auto_radius_m, formation_of, neighbour_floor
+from swarmshare.protocol.control import formation_model, plan_matrix
+from swarmshare.protocol.errors import ConfigError
+from swarmshare.protocol.mission import Circle, Fallback, Plan, Squeeze, Timeline, plan_path
+from swarmshare.protocol.separation import POSITION_SCALE_M, Separation
+from swarmshare.services.config import Config, auto_radius_m, formation_of, neighbour_floor
 
 #: How far inside the free space the formation circle keeps (the squeeze's margin).
 SQUEEZE_MARGIN_M = 0.5

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linprog
 
-from protocol.decoding import relations, residuals
-from protocol.exact import exact_zero_weights
+from swarmshare.protocol.decoding import relations, residuals
+from swarmshare.protocol.exact import exact_zero_weights
 
 
 def best_attack(

@@ -19,7 +19,7 @@ from typing import Any, TypeVar
 from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 
-from protocol.errors import RemoteError, WireError
+from swarmshare.protocol.errors import RemoteError, WireError
 
 FUZZ_ENV = "SWARMSHARE_FUZZ"
 #: How many times more examples the ``fuzz`` profile runs than ``fuzz-fast``.

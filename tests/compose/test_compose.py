@@ -230,7 +230,7 @@ def test_docker_compose_up_flies_the_paper_mission(
         [
             sys.executable,
             "-m",
-            "services.cli",
+            "swarmshare.services.cli",
             "report",
             str(results),
             "--config",

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from protocol.arithmetic import (
+from swarmshare.protocol.arithmetic import (
     ZERO_CHECKS,
     Context,
     Noise,
@@ -19,14 +19,14 @@ from protocol.arithmetic import (
     masked_solve,
     multiply,
 )
-from protocol.decoding import EXACT, ROUNDED, decode
-from protocol.errors import LocalError
-from protocol.exact import reconstruct_dd
-from protocol.faults import biased_zero_deal
-from protocol.rng import SeededGaussian
-from protocol.rounds import Exchange, Machine, Received
-from protocol.sharing import Scheme, default_points, reconstruct, share
-from protocol.simulation import Bus, Faults
+from swarmshare.protocol.decoding import EXACT, ROUNDED, decode
+from swarmshare.protocol.errors import LocalError
+from swarmshare.protocol.exact import reconstruct_dd
+from swarmshare.protocol.faults import biased_zero_deal
+from swarmshare.protocol.rng import SeededGaussian
+from swarmshare.protocol.rounds import Exchange, Machine, Received
+from swarmshare.protocol.sharing import Scheme, default_points, reconstruct, share
+from swarmshare.protocol.simulation import Bus, Faults
 
 N, T = 13, 4
 SCHEME = Scheme(default_points(N), T)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from protocol.control import (
+from swarmshare.protocol.control import (
     Condensed,
     Formation,
     Model,
@@ -16,10 +16,10 @@ from protocol.control import (
     plan_matrix,
     stack_inputs,
 )
-from protocol.errors import ReconstructionError
-from protocol.exact import reconstruct_dd
-from protocol.settings import Mult, Privacy, Riccati, Settings
-from protocol.simulation import EncryptedLQR, Faults
+from swarmshare.protocol.errors import ReconstructionError
+from swarmshare.protocol.exact import reconstruct_dd
+from swarmshare.protocol.settings import Mult, Privacy, Riccati, Settings
+from swarmshare.protocol.simulation import EncryptedLQR, Faults
 
 PAPER = Formation(agents=6, dt_s=0.1, horizon=10, position_weight=10.0, effort_weight=0.1)
 NMSE_MAX = 1e-12

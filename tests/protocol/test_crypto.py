@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.crypto import (
+from swarmshare.protocol.crypto import (
     Channel,
     NodeKeys,
     PublicKeys,
@@ -20,7 +20,7 @@ from protocol.crypto import (
     sign,
     verify,
 )
-from protocol.errors import (
+from swarmshare.protocol.errors import (
     AuthenticationError,
     ConfigError,
     LocalError,
@@ -30,7 +30,7 @@ from protocol.errors import (
     SequenceError,
     UnknownPeer,
 )
-from protocol.wire import BROADCAST, Envelope, envelope_header
+from swarmshare.protocol.wire import BROADCAST, Envelope, envelope_header
 
 MISSION = "paper"
 

@@ -19,20 +19,20 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from protocol.control import Formation
-from protocol.decoding import (
+from swarmshare.protocol.control import Formation
+from swarmshare.protocol.decoding import (
     EXACT,
     consistent,
     decode,
     decode_output,
 )
-from protocol.errors import ReconstructionError
-from protocol.exact import share_dd
-from protocol.mission import Fallback
-from protocol.rng import SeededGaussian
-from protocol.settings import Privacy, Settings
-from protocol.sharing import Scheme, default_points
-from protocol.simulation import EncryptedLQR
+from swarmshare.protocol.errors import ReconstructionError
+from swarmshare.protocol.exact import share_dd
+from swarmshare.protocol.mission import Fallback
+from swarmshare.protocol.rng import SeededGaussian
+from swarmshare.protocol.settings import Privacy, Settings
+from swarmshare.protocol.sharing import Scheme, default_points
+from swarmshare.protocol.simulation import EncryptedLQR
 from tests.attacks import best_attack
 from tests.fuzzing import cases
 
@@ -57,7 +57,7 @@ def _honest(privacy: Privacy) -> tuple[EncryptedLQR, Outputs]:
     centre = np.tile([3.0, 1.0, 3.0, 1.0], PAPER.agents)
     refs = centre[None, :] + gen.normal(0.0, 0.5, (PAPER.horizon + PAPER.plan_steps, centre.size))
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr("protocol.simulation.decode_output", spy)
+        patch.setattr("swarmshare.protocol.simulation.decode_output", spy)
         lqr.step(refs[0] + gen.normal(0.0, 0.3, centre.size), refs)
     return lqr, captured[0]
 

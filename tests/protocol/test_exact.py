@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.exact import (
+from swarmshare.protocol.exact import (
     affine_dd,
     exact_zero_weights,
     reconstruct_dd,
@@ -16,8 +16,8 @@ from protocol.exact import (
     sum_rows,
     two_prod,
 )
-from protocol.rng import SeededGaussian
-from protocol.sharing import Scheme, default_points
+from swarmshare.protocol.rng import SeededGaussian
+from swarmshare.protocol.sharing import Scheme, default_points
 
 # magnitudes whose products neither overflow nor underflow (TwoProduct's precondition)
 finite = st.one_of(

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.faults import (
+from swarmshare.protocol.faults import (
     FaultInjector,
     Partition,
     Rule,

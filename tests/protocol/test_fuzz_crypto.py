@@ -15,8 +15,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from protocol.crypto import Channel, NodeKeys, ReplayWindow, sign, verify
-from protocol.errors import AuthenticationError, ReplayError
+from swarmshare.protocol.crypto import Channel, NodeKeys, ReplayWindow, sign, verify
+from swarmshare.protocol.errors import AuthenticationError, ReplayError
 from tests.fuzzing import cases, check_message, mutated, only_remote_errors
 
 KEYS = {name: NodeKeys.generate(name) for name in ("server-0", "server-1", "agent-0")}

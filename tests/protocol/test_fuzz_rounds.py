@@ -16,8 +16,8 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from protocol.errors import QuorumLost
-from protocol.rounds import (
+from swarmshare.protocol.errors import QuorumLost
+from swarmshare.protocol.rounds import (
     Anomaly,
     Exchange,
     Failed,

@@ -21,8 +21,8 @@ import pytest
 from hypothesis import event, given
 from hypothesis import strategies as st
 
-from protocol.errors import OversizedMessage, TruncatedMessage, WireError, WrongType
-from protocol.wire import (
+from swarmshare.protocol.errors import OversizedMessage, TruncatedMessage, WireError, WrongType
+from swarmshare.protocol.wire import (
     DEFAULT_LIMITS,
     KINDS,
     WIRE_VERSION,

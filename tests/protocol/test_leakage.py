@@ -8,7 +8,7 @@ import itertools
 import numpy as np
 import pytest
 
-from protocol.leakage import (
+from swarmshare.protocol.leakage import (
     Ledger,
     bits,
     masked_opening_noise_var,
@@ -18,9 +18,9 @@ from protocol.leakage import (
     sigma_for,
     worst_coalition,
 )
-from protocol.rng import SeededGaussian
-from protocol.settings import Settings
-from protocol.sharing import Scheme, default_points, share
+from swarmshare.protocol.rng import SeededGaussian
+from swarmshare.protocol.settings import Settings
+from swarmshare.protocol.sharing import Scheme, default_points, share
 
 
 def _empirical_bits(

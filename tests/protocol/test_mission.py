@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from protocol.mission import Circle, Plan, Squeeze, Timeline, origins_of, plan_path
+from swarmshare.protocol.mission import Circle, Plan, Squeeze, Timeline, origins_of, plan_path
 
 DT_S = 0.1
 

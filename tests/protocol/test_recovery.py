@@ -9,12 +9,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from protocol.arithmetic import Context, Noise, deal_zero
-from protocol.crypto import NodeKeys, mask_seed, pairwise_key
-from protocol.decoding import EXACT, decode, relation_values, relations
-from protocol.errors import SchemeError
-from protocol.exact import share_dd, two_sum
-from protocol.recovery import (
+from swarmshare.protocol.arithmetic import Context, Noise, deal_zero
+from swarmshare.protocol.crypto import NodeKeys, mask_seed, pairwise_key
+from swarmshare.protocol.decoding import EXACT, decode, relation_values, relations
+from swarmshare.protocol.errors import SchemeError
+from swarmshare.protocol.exact import share_dd, two_sum
+from swarmshare.protocol.recovery import (
     COMPUTED,
     DEALT,
     MASK_RATIO,
@@ -30,9 +30,9 @@ from protocol.recovery import (
     mask_sigma,
     next_helpers,
 )
-from protocol.rng import ChaChaGaussian, SeededGaussian
-from protocol.rounds import Failed, Finished, Machine, Output
-from protocol.sharing import Scheme, default_points, reconstruct, share
+from swarmshare.protocol.rng import ChaChaGaussian, SeededGaussian
+from swarmshare.protocol.rounds import Failed, Finished, Machine, Output
+from swarmshare.protocol.sharing import Scheme, default_points, reconstruct, share
 
 N, T = 13, 4
 SCHEME = Scheme(default_points(N), T)
@@ -454,7 +454,7 @@ def _check(liar: int | None, lies: str, seed: int, candidates: int, size: int) -
     raise AssertionError(f"nothing confirmed in {CHECKED_SETS} sets: {tried}")
 
 
-#: services.rejoin.CHECKED_ATTEMPTS.
+#: services.nodes.rejoin.CHECKED_ATTEMPTS.
 CHECKED_SETS = 16
 
 

@@ -26,15 +26,15 @@ from typing import Any
 import numpy as np
 import pytest
 
-import protocol.arithmetic as arithmetic
-import protocol.control as control
-from protocol.arithmetic import RESHARE_TOLERANCE, Context, combiners_of, share_magnitude
-from protocol.control import Formation, plan_matrix, stack_inputs
-from protocol.decoding import ROUNDED, relations
-from protocol.errors import LocalError
-from protocol.exact import DoubleDouble, exact_zero_weights
-from protocol.settings import Mult, Settings
-from protocol.simulation import EncryptedLQR
+import swarmshare.protocol.arithmetic as arithmetic
+import swarmshare.protocol.control as control
+from swarmshare.protocol.arithmetic import RESHARE_TOLERANCE, Context, combiners_of, share_magnitude
+from swarmshare.protocol.control import Formation, plan_matrix, stack_inputs
+from swarmshare.protocol.decoding import ROUNDED, relations
+from swarmshare.protocol.errors import LocalError
+from swarmshare.protocol.exact import DoubleDouble, exact_zero_weights
+from swarmshare.protocol.settings import Mult, Settings
+from swarmshare.protocol.simulation import EncryptedLQR
 
 PAPER = Formation(agents=6, dt_s=0.1, horizon=10, position_weight=10.0, effort_weight=0.1)
 BUDGET = 1e-6

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from protocol.errors import SchemeError
-from protocol.rng import ChaChaGaussian, SeededGaussian
+from swarmshare.protocol.errors import SchemeError
+from swarmshare.protocol.rng import ChaChaGaussian, SeededGaussian
 
 
 def test_chacha_normal_has_standard_moments() -> None:

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.errors import LocalError, QuorumLost
-from protocol.rounds import (
+from swarmshare.protocol.errors import LocalError, QuorumLost
+from swarmshare.protocol.rounds import (
     Anomaly,
     Exchange,
     Failed,
@@ -21,7 +21,7 @@ from protocol.rounds import (
     Request,
     RoundMessage,
 )
-from protocol.simulation import Bus, Faults
+from swarmshare.protocol.simulation import Bus, Faults
 
 N = 5
 

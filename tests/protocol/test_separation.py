@@ -10,18 +10,18 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from protocol.decoding import EXACT, decode
-from protocol.errors import ReconstructionError, SchemeError
-from protocol.exact import share_dd
-from protocol.rng import SeededGaussian
-from protocol.separation import (
+from swarmshare.protocol.decoding import EXACT, decode
+from swarmshare.protocol.errors import ReconstructionError, SchemeError
+from swarmshare.protocol.exact import share_dd
+from swarmshare.protocol.rng import SeededGaussian
+from swarmshare.protocol.separation import (
     PairShares,
     Separation,
     contribution,
     read,
     server_outputs,
 )
-from protocol.sharing import Scheme, default_points
+from swarmshare.protocol.sharing import Scheme, default_points
 from tests.attacks import best_attack
 from tests.fuzzing import cases
 
@@ -144,7 +144,7 @@ def test_an_ungranted_bearing_decodes_to_nothing() -> None:
     )
     assert not reading.bearings.any()  # asking for it is not enough: j did not grant it
     parties = tuple(range(SERVERS))
-    from protocol.sharing import reconstruct
+    from swarmshare.protocol.sharing import reconstruct
 
     raw = reconstruct(
         np.stack([outputs[s][0].bearing for s in parties]), SCHEME, parties, degree=2 * T
@@ -162,7 +162,7 @@ def test_the_opening_masks_the_distance() -> None:
     """m = rho (s - R^2): same layout, fresh masks give values spread over orders of magnitude."""
     states = random_states(np.random.default_rng(2))
     parties = tuple(range(SERVERS))
-    from protocol.sharing import reconstruct
+    from swarmshare.protocol.sharing import reconstruct
 
     values = []
     for seed in range(30):

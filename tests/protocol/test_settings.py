@@ -5,8 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from protocol.control import Formation, Scales, agent_dynamics, formation_model, joint_model
-from protocol.settings import MASK_BLOCK, Items, Settings, mask_block, zero_mask_scale
+from swarmshare.protocol.control import (
+    Formation,
+    Scales,
+    agent_dynamics,
+    formation_model,
+    joint_model,
+)
+from swarmshare.protocol.settings import MASK_BLOCK, Items, Settings, mask_block, zero_mask_scale
 
 
 def test_items_are_the_plan_gain_of_degree_t_and_mask_blocks_of_degree_2t() -> None:

@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.decoding import ROUNDED, decode
-from protocol.errors import ReconstructionError, SchemeError
-from protocol.rng import SeededGaussian
-from protocol.sharing import Scheme, default_points, reconstruct, share
+from swarmshare.protocol.decoding import ROUNDED, decode
+from swarmshare.protocol.errors import ReconstructionError, SchemeError
+from swarmshare.protocol.rng import SeededGaussian
+from swarmshare.protocol.sharing import Scheme, default_points, reconstruct, share
 
 RTOL = 1e-9
 

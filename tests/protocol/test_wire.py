@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from protocol.errors import (
+from swarmshare.protocol.errors import (
     ConfigError,
     EncodeError,
     LocalError,
@@ -29,7 +29,7 @@ from protocol.errors import (
     WrongShape,
     WrongType,
 )
-from protocol.wire import (
+from swarmshare.protocol.wire import (
     BROADCAST,
     KINDS,
     WIRE_VERSION,

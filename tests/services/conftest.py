@@ -6,8 +6,8 @@ from collections.abc import Iterator
 
 import pytest
 
-from services.launcher import free_port
-from services.transport import Router, router_config
+from swarmshare.services.launcher import free_port
+from swarmshare.services.network.transport import Router, router_config
 
 
 @pytest.fixture

@@ -1,11 +1,12 @@
-"""What a restarted agent reads back of its earlier steps (services.agent.previous_records)."""
+"""What a restarted agent reads back of its earlier steps
+(services.nodes.agent.previous_records)."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-from services.agent import previous_records
+from swarmshare.services.nodes.agent import previous_records
 
 
 def test_a_line_cut_short_by_a_kill_ends_the_records(tmp_path: Path) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from services import bench
+from swarmshare.services.bench import measure
 
 OK = {
     "step_latency_ms": {"p50": 55.0, "p99": 70.0, "max": 90.0},
@@ -18,10 +18,10 @@ FAILED = {"error": "child processes failed: {'agent-0': 1} (see logs/)", "last_w
 
 def test_a_failed_mission_is_reported_and_left_out_of_the_plot(tmp_path: Path) -> None:
     result = {"agents": {"6": OK, "12": NO_SECURE_STEP, "25": FAILED}, "servers": {"13": OK}}
-    text = bench.render_missions(result)
+    text = measure.render_missions(result)
     assert "agents 25" in text and "failed: child processes failed" in text
     assert "agents 6" in text and "p50    55.0 ms" in text
-    path = bench.plot_scaling(result, tmp_path / "scaling.png")
+    path = measure.plot_scaling(result, tmp_path / "scaling.png")
     assert path.read_bytes().startswith(b"\x89PNG")
 
 
@@ -30,6 +30,6 @@ def test_last_words_are_the_error_lines_of_the_nodes_that_died(tmp_path: Path) -
         '{"event": "start"}\nswarmshare agent: timed out waiting for nodes to be ready\n'
     )
     (tmp_path / "server-0.log").write_text('{"event": "stopped"}\n')
-    assert bench.last_words(tmp_path) == {
+    assert measure.last_words(tmp_path) == {
         "agent-0": "swarmshare agent: timed out waiting for nodes to be ready"
     }

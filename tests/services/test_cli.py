@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from services.cli import main
+from swarmshare.services.cli import main
 
 
 def test_unknown_subcommand_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
@@ -20,7 +20,7 @@ def test_unknown_subcommand_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
 
 def test_bad_bench_target_exits_2() -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "services.cli", "bench", "everything"],
+        [sys.executable, "-m", "swarmshare.services.cli", "bench", "everything"],
         capture_output=True,
         text=True,
         check=False,
@@ -86,7 +86,7 @@ def test_a_team_that_cannot_pass_the_obstacles_exits_2_before_launching(
 
 
 def test_fault_matrix_rows_fail_on_each_regression() -> None:
-    from services.bench import failed_rows
+    from swarmshare.services.bench.measure import failed_rows
 
     good = {
         "collisions": 0,

@@ -1,8 +1,8 @@
-"""The colluding-servers analysis (services.collusion) on a run folder made offline.
+"""The colluding-servers analysis (services.bench.collusion) on a run folder made offline.
 
-The agents' real sharing code (:meth:`services.pilot.Pilot.inputs`) shares states near the
+The agents' real sharing code (:meth:`services.nodes.pilot.Pilot.inputs`) shares states near the
 references; the shares go through the codec and the server's own input validation and
-recorder (:meth:`protocol.messages.Input.parse`, :func:`services.node.write_inputs`). The
+recorder (:meth:`protocol.messages.Input.parse`, :func:`services.nodes.node.write_inputs`). The
 real-mission version is tests/system/test_collusion.py.
 """
 
@@ -15,19 +15,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.coalition import estimator
-from protocol.leakage import share_noise_var, worst_coalition
-from protocol.messages import Input
-from protocol.rng import SeededGaussian
-from protocol.sharing import Scheme, default_points, share
-from protocol.wire import Payload, decode_payload, encode_payload
-from services import collusion
-from services.config import Config, load_config
-from services.metrics import RunFolderError
-from services.mission import plan_of, separation_of
-from services.node import write_inputs
-from services.pilot import Pilot
-from services.topics import agent_name, server_name
+from swarmshare.protocol.coalition import estimator
+from swarmshare.protocol.leakage import share_noise_var, worst_coalition
+from swarmshare.protocol.messages import Input
+from swarmshare.protocol.parties import agent_name, server_name
+from swarmshare.protocol.rng import SeededGaussian
+from swarmshare.protocol.sharing import Scheme, default_points, share
+from swarmshare.protocol.wire import Payload, decode_payload, encode_payload
+from swarmshare.services.analysis.metrics import RunFolderError
+from swarmshare.services.bench import collusion
+from swarmshare.services.config import Config, load_config
+from swarmshare.services.mission import plan_of, separation_of
+from swarmshare.services.nodes.node import write_inputs
+from swarmshare.services.nodes.pilot import Pilot
 
 STEPS = 40
 

@@ -10,10 +10,10 @@ from typing import Any
 
 import pytest
 
-from protocol.control import Formation
-from protocol.errors import ConfigError
-from protocol.sharing import default_points
-from services.config import (
+from swarmshare.protocol.control import Formation
+from swarmshare.protocol.errors import ConfigError
+from swarmshare.protocol.sharing import default_points
+from swarmshare.services.config import (
     Config,
     ControlConfig,
     FilesConfig,
@@ -757,7 +757,7 @@ window_s = [10, 15.5]
 
 
 def test_faults_load_and_round_trip(tmp_path: Path) -> None:
-    from protocol.faults import Partition, Rule
+    from swarmshare.protocol.faults import Partition, Rule
 
     cfg = load_config(write(tmp_path, FAULTS_TOML))
     assert cfg.faults.seed == 9 and cfg.faults.epoch_unix_s is None
@@ -772,7 +772,7 @@ def test_faults_load_and_round_trip(tmp_path: Path) -> None:
 
 
 def test_faults_from_overrides_and_a_faults_file(tmp_path: Path) -> None:
-    from services.config import faults_overrides
+    from swarmshare.services.config import faults_overrides
 
     key, value = parse_override('faults.rules=[{keys = "swarmshare/**", drop = 0.05}]')
     assert parse({}, **{key: value}).faults.rules[0].drop == 0.05

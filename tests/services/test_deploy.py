@@ -3,7 +3,7 @@
 The compose file is checked for what it says: parsed with PyYAML, and validated by
 ``docker-compose config`` (a skip where docker-compose is not installed, a failure under
 CI). The mTLS and ACL router config from deploy/zenoh is run for real: a router from that file
-on loopback and client sessions through services.transport.
+on loopback and client sessions through services.network.transport.
 """
 
 from __future__ import annotations
@@ -29,10 +29,11 @@ from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 from cryptography.x509 import verification
 
-from protocol.errors import ConfigError
-from services.cli import build_parser, main
-from services.config import Config, NetworkConfig, TlsConfig, load_config, parse_config
-from services.keys import (
+from swarmshare.protocol.errors import ConfigError
+from swarmshare.services.cli import build_parser, main
+from swarmshare.services.config import Config, NetworkConfig, TlsConfig, load_config, parse_config
+from swarmshare.services.launcher import free_port
+from swarmshare.services.network.keys import (
     ROUTER,
     ROUTER_CONFIG_FILE,
     check_certificate,
@@ -44,9 +45,8 @@ from services.keys import (
     router_mtls_config,
     tls_paths,
 )
-from services.launcher import free_port
-from services.topics import Topics
-from services.transport import JoinError, Router, Transport, router_config
+from swarmshare.services.network.topics import Topics
+from swarmshare.services.network.transport import JoinError, Router, Transport, router_config
 from tests.tools import require
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -1,4 +1,4 @@
-"""The in-process closed loop (services.flight) and the stress benchmark's verdict."""
+"""The in-process closed loop (services.bench.flight) and the stress benchmark's verdict."""
 
 from __future__ import annotations
 
@@ -6,8 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from services import cli, flight, stress
-from services.config import load_config
+from swarmshare.services import cli
+from swarmshare.services.bench import flight, stress
+from swarmshare.services.config import load_config
 
 REPO = Path(__file__).resolve().parents[2]
 SWAP = REPO / "scenarios" / "stress" / "swap.toml"

@@ -1,7 +1,7 @@
 """Malformed-input fuzzing of the receive path of every node and of each handler's payload
 validation.
 
-- :meth:`services.messaging.Endpoint.open`, which every received sample goes through: raw
+- :meth:`services.network.messaging.Endpoint.open`, which every received sample goes through: raw
   bytes, mutated sealed batches, authenticated batches with hostile plaintexts, hostile batch
   bodies. It never raises, counts every rejection, and hands out only what the sender sealed.
 - The handlers' validation, on payloads that decoded fine but are wrong for the handler:
@@ -9,9 +9,9 @@ validation.
   :meth:`protocol.messages.Input.parse`, :func:`~protocol.messages.parse_model` and
   :func:`~protocol.messages.parse_round`. Each returns checked arrays or raises a
   :class:`~protocol.errors.WireError` naming the array.
-- What an agent makes of hostile but well-formed answers (:meth:`services.pilot.Pilot.decide`
+- What an agent makes of hostile but well-formed answers (:meth:`services.nodes.pilot.Pilot.decide`
   and the safety filter): never an exception, never a non-finite or out-of-limit command.
-- The parsers of names and liveliness keys in services.topics and services.node.
+- The parsers of names and liveliness keys in services.network.topics and services.nodes.node.
 """
 
 from __future__ import annotations
@@ -27,12 +27,13 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from protocol.crypto import Channel, NodeKeys, Roster
-from protocol.errors import WireError
-from protocol.messages import Answer, Input, parse_model, parse_round
-from protocol.rng import SeededGaussian
-from protocol.separation import PairShares
-from protocol.wire import (
+from swarmshare.protocol.crypto import Channel, NodeKeys, Roster
+from swarmshare.protocol.errors import WireError
+from swarmshare.protocol.messages import Answer, Input, parse_model, parse_round
+from swarmshare.protocol.parties import agent_name, node_of, party_of, server_name, server_party
+from swarmshare.protocol.rng import SeededGaussian
+from swarmshare.protocol.separation import PairShares
+from swarmshare.protocol.wire import (
     BROADCAST,
     Envelope,
     Payload,
@@ -41,11 +42,10 @@ from protocol.wire import (
     encode_payload,
     envelope_header,
 )
-from services.config import load_config
-from services.messaging import Endpoint, Received, Token
-from services.mission import separation_of
-from services.pilot import Pilot
-from services.topics import agent_name, node_of, party_of, server_name, server_party
+from swarmshare.services.config import load_config
+from swarmshare.services.mission import separation_of
+from swarmshare.services.network.messaging import Endpoint, Received, Token
+from swarmshare.services.nodes.pilot import Pilot
 from tests.fuzzing import cases, check_message, mutated, only_remote_errors
 
 PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"

@@ -1,4 +1,5 @@
-"""Tests of services.keys: keygen files and modes, refusing to overwrite, loading and checks."""
+"""Tests of services.network.keys: keygen files and modes, refusing to overwrite, loading and
+checks."""
 
 from __future__ import annotations
 
@@ -9,9 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from protocol.crypto import NodeKeys, Roster
-from protocol.errors import ConfigError, LocalError
-from services.keys import (
+from swarmshare.protocol.crypto import NodeKeys, Roster
+from swarmshare.protocol.errors import ConfigError, LocalError
+from swarmshare.protocol.parties import agent_name, server_name
+from swarmshare.services.network.keys import (
     check_roster,
     key_path,
     keygen,
@@ -20,7 +22,6 @@ from services.keys import (
     node_names,
     roster_path,
 )
-from services.topics import agent_name, server_name
 
 S, A = 3, 2
 SMALL_NODES = ("server-0", "server-1", "server-2", "agent-0", "agent-1")

@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.crypto import NodeKeys, Roster
-from protocol.errors import ConfigError
-from protocol.wire import Payload, decode_envelope
-from services import messaging
-from services.messaging import Endpoint, Tokens
+from swarmshare.protocol.crypto import NodeKeys, Roster
+from swarmshare.protocol.errors import ConfigError
+from swarmshare.protocol.wire import Payload, decode_envelope
+from swarmshare.services.network import messaging
+from swarmshare.services.network.messaging import Endpoint, Tokens
 
 MISSION = "paper"
 KEYS = {name: NodeKeys.generate(name) for name in ("server-0", "agent-0")}

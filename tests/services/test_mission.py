@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from protocol.errors import ConfigError
-from services.config import load_config
-from services.mission import check_fits, obstacle_incursion
-from services.stress import scenarios
+from swarmshare.protocol.errors import ConfigError
+from swarmshare.services.bench.stress import scenarios
+from swarmshare.services.config import load_config
+from swarmshare.services.mission import check_fits, obstacle_incursion
 
 PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
 

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.control import lqr_control
-from services import mpyc_compare
-from services.cli import main
-from services.launcher import LaunchError
+from swarmshare.protocol.control import lqr_control
+from swarmshare.services.bench import mpyc_compare
+from swarmshare.services.cli import main
+from swarmshare.services.launcher import LaunchError
 
 needs_mpyc = pytest.mark.skipif(
     not mpyc_compare.available(), reason="MPyC is not installed (pip install 'swarmshare[mpyc]')"

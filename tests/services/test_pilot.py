@@ -7,16 +7,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.control import INPUT, agent_dynamics, stack_inputs
-from protocol.decoding import CLEAR_LIAR, EXACT, consistent
-from protocol.messages import Answer, Input
-from protocol.rng import SeededGaussian
-from protocol.separation import Separation
-from protocol.wire import Payload, decode_payload, encode_payload
-from services.config import Config, load_config
-from services.mission import public_gain
-from services.pilot import Decision, Pilot, record
-from services.steps import Frame, step_outputs
+from swarmshare.protocol.control import INPUT, agent_dynamics, stack_inputs
+from swarmshare.protocol.decoding import CLEAR_LIAR, EXACT, consistent
+from swarmshare.protocol.messages import Answer, Input
+from swarmshare.protocol.rng import SeededGaussian
+from swarmshare.protocol.separation import Separation
+from swarmshare.protocol.wire import Payload, decode_payload, encode_payload
+from swarmshare.services.config import Config, load_config
+from swarmshare.services.mission import public_gain
+from swarmshare.services.nodes.pilot import Decision, Pilot, record
+from swarmshare.services.nodes.steps import Frame, step_outputs
 
 PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
 STEP = 40  # the step being flown

@@ -1,4 +1,5 @@
-"""The MAVSDK driver (services.px4) flying the MAVLink emulator (services.vehicle_sim).
+"""The MAVSDK driver (services.vehicles.px4) flying the MAVLink emulator
+(services.vehicles.emulator).
 
 Everything is real: MAVSDK-Python in this process, the emulator on a thread (or as the
 ``swarmshare vehicle-sim`` process), MAVLink 2 over UDP on loopback, a fresh port per test.
@@ -25,11 +26,12 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from protocol.errors import ConfigError
-from services.cli import main
-from services.config import ControlConfig, VehicleConfig, load_config
-from services.px4 import MavsdkVehicle
-from services.vehicle_sim import (
+from swarmshare.protocol.errors import ConfigError
+from swarmshare.services.cli import main
+from swarmshare.services.config import ControlConfig, VehicleConfig, load_config
+from swarmshare.services.vehicles import make_vehicle
+from swarmshare.services.vehicles.builtin import SimVehicle, VehicleError
+from swarmshare.services.vehicles.emulator import (
     HOLD,
     LAND,
     OFFBOARD,
@@ -38,7 +40,7 @@ from services.vehicle_sim import (
     EmulatorOptions,
     VehicleEmulator,
 )
-from services.vehicles import SimVehicle, VehicleError, make_vehicle
+from swarmshare.services.vehicles.px4 import MavsdkVehicle
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(60)]
 
@@ -329,8 +331,8 @@ AGENT_SCRIPT = textwrap.dedent(
     """
     import asyncio, sys
     import numpy as np
-    from services.config import ControlConfig, VehicleConfig
-    from services.px4 import MavsdkVehicle
+    from swarmshare.services.config import ControlConfig, VehicleConfig
+    from swarmshare.services.vehicles.px4 import MavsdkVehicle
 
     async def main():
         cfg = VehicleConfig(kind="mavsdk", base_port=int(sys.argv[1]), takeoff_altitude_m=0.5)
@@ -381,7 +383,7 @@ def test_vehicle_sim_process_serves_mavsdk_and_stops_on_sigint() -> None:
     flags = ["--instance", "2", "--start", "-2.0", "1.5", "--base-port", str(port - 2)]
     cfg = vehicle_config(port - 2, connect_timeout_s=30.0)  # the process may start slowly
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "vehicle-sim", *flags],
+        [sys.executable, "-m", "swarmshare.services.cli", "vehicle-sim", *flags],
         cwd=REPO,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

@@ -4,7 +4,7 @@ The run folder is synthetic but self-consistent: a fixture flies a 4-agent team 
 with the paper scenario's gain (the controller the servers evaluate on shares), writes each
 agent's per-step records as an agent does (a small known error on the "secure" controls, the
 local fallback inside the failure window), and computes ``metrics.json`` from them with
-:mod:`services.metrics`, as the launcher does at the end of a run.
+:mod:`services.analysis.metrics`, as the launcher does at the end of a run.
 """
 
 from __future__ import annotations
@@ -20,13 +20,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from protocol.control import INPUT, agent_dynamics, stack_inputs
-from services import metrics, report
-from services.cli import main
-from services.config import Config, load_config
-from services.launcher import prepare
-from services.mission import fallback_of, plan_of, public_gain
-from services.topics import agent_name, server_name
+from swarmshare.protocol.control import INPUT, agent_dynamics, stack_inputs
+from swarmshare.protocol.parties import agent_name, server_name
+from swarmshare.services.analysis import figures, metrics, report, runs
+from swarmshare.services.cli import main
+from swarmshare.services.config import Config, load_config
+from swarmshare.services.launcher import prepare
+from swarmshare.services.mission import fallback_of, plan_of, public_gain
 from tests.browser import open_page
 from tests.tools import require
 
@@ -126,9 +126,9 @@ def _write_nodes(cfg: Config, out: Path, records: list[list[dict[str, Any]]]) ->
         (nodes / f"{server_name(j)}.json").write_text(json.dumps(result))
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory: pytest.TempPathFactory) -> Synthetic:
-    out = tmp_path_factory.mktemp("report") / "run"
+def make_run_folder(folder: Path) -> Synthetic:
+    """A run folder of a short flight in ``folder``/run, made in this process."""
+    out = folder / "run"
     out.mkdir()
     cfg, _ = prepare(load_config(PAPER, OVERRIDES), out, None)  # keys, run.toml, run.json
     records, plain = _fly(cfg)
@@ -139,6 +139,11 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Synthetic:
     ]
     flown = [[np.array(r["u"]) for r in rs] for rs in records]
     return Synthetic(out, cfg, plain, secure, flown, summary)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> Synthetic:
+    return make_run_folder(tmp_path_factory.mktemp("report"))
 
 
 @pytest.fixture(scope="module")
@@ -231,7 +236,7 @@ def _png_size(path: Path) -> tuple[int, int]:
 
 def test_every_plot_is_a_png(run: Synthetic, built: Path) -> None:
     assert built == run.out / report.REPORT_NAME
-    names = [name for name, _, _ in report.FIGURES]
+    names = [name for name, _, _ in figures.FIGURES]
     assert len(names) == 7
     for name in names:
         path = run.out / report.PLOTS_DIR / name
@@ -242,7 +247,7 @@ def test_every_plot_is_a_png(run: Synthetic, built: Path) -> None:
 
 def test_html_shows_every_plot_and_metric(run: Synthetic, built: Path) -> None:
     page = built.read_text()
-    for name, caption, _ in report.FIGURES:
+    for name, caption, _ in figures.FIGURES:
         assert f"src='{report.PLOTS_DIR}/{name}'" in page
         assert caption in page
     m = run.metrics
@@ -271,7 +276,7 @@ def test_html_shows_every_plot_and_metric(run: Synthetic, built: Path) -> None:
 
 
 def test_metrics_added_later_are_shown(run: Synthetic) -> None:
-    loaded = report.load_run(run.out)
+    loaded = runs.load_run(run.out)
     summary = {**loaded.summary, "disclosures": {"agent-0": {"alerts": 3}}, "gap_m": 0.25}
     page = report.render_html(replace(loaded, summary=summary), [])
     assert "<td>disclosures › agent-0 › alerts</td><td class='num'>3</td><td></td>" in page
@@ -307,7 +312,7 @@ def test_cli_rebuilds_the_report(
     out = shutil.copytree(run.out, tmp_path / "run", ignore=_REPORT_FILES)
     assert main(["report", str(out)]) == 0
     assert capsys.readouterr().out.strip() == f"report: {out / report.REPORT_NAME}"
-    assert all((out / report.PLOTS_DIR / name).is_file() for name, _, _ in report.FIGURES)
+    assert all((out / report.PLOTS_DIR / name).is_file() for name, _, _ in figures.FIGURES)
 
 
 def _corrupt_steps(out: Path) -> str:
@@ -441,7 +446,7 @@ def test_the_report_renders_in_a_browser_with_every_figure_and_no_error(
     require("chromium")
     page = open_page(built)
     assert page.errors == []
-    assert len(page.images) == len(report.FIGURES)
+    assert len(page.images) == len(figures.FIGURES)
     for image in page.images:
         assert image["complete"] and image["naturalWidth"] > 300, image
     assert page.text.startswith(f"swarmshare mission “{run.cfg.mission.name}”")

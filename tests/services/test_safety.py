@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.safety import SHED, Limits, SafetyFilter
+from swarmshare.services.vehicles.safety import SHED, Limits, SafetyFilter
 
 OBSTACLE = ((8.0, 5.0), 3.0)
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from protocol.wire import Payload
-from services.gains import TRIPLE_CHUNK_COUNT, chunks
-from services.lifecycle import NEXT, Phase
-from services.round_link import split_payloads
+from swarmshare.protocol.wire import Payload
+from swarmshare.services.nodes.gains import TRIPLE_CHUNK_COUNT, chunks
+from swarmshare.services.nodes.lifecycle import NEXT, Phase
+from swarmshare.services.nodes.round_link import split_payloads
 
 
 def test_every_phase_is_reached_from_starting_and_every_path_ends_serving() -> None:

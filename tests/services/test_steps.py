@@ -1,4 +1,4 @@
-"""The server's step logic without I/O (:mod:`services.steps`): when a step is due, what is
+"""The server's step logic without I/O (:mod:`services.nodes.steps`): when a step is due, what is
 held, how a silent agent is predicted on its share, and what is answered."""
 
 from __future__ import annotations
@@ -8,13 +8,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.exact import reconstruct_dd
-from protocol.messages import Input
-from protocol.rng import SeededGaussian
-from services.config import Config, load_config
-from services.mission import public_gain
-from services.pilot import Pilot
-from services.steps import STEP_WINDOW, Arrival, Frame, Steps, StepWindow, step_outputs
+from swarmshare.protocol.exact import reconstruct_dd
+from swarmshare.protocol.messages import Input
+from swarmshare.protocol.rng import SeededGaussian
+from swarmshare.services.config import Config, load_config
+from swarmshare.services.mission import public_gain
+from swarmshare.services.nodes.pilot import Pilot
+from swarmshare.services.nodes.steps import (
+    STEP_WINDOW,
+    Arrival,
+    Frame,
+    Steps,
+    StepWindow,
+    step_outputs,
+)
 
 PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
 STEP = 40

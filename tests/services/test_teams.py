@@ -7,8 +7,8 @@ from typing import Any
 
 import pytest
 
-from protocol.errors import SchemeError
-from services import flight, teams
+from swarmshare.protocol.errors import SchemeError
+from swarmshare.services.bench import flight, teams
 
 
 def test_a_fast_subset_of_the_sweep_flies_safely_and_exactly() -> None:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from services.topics import server_party
+from swarmshare.protocol.parties import server_party
 
 
 def test_liveliness_names_from_outsiders_are_not_trusted() -> None:

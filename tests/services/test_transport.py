@@ -17,8 +17,8 @@ from typing import Any
 
 import zenoh
 
-from services.config import NetworkConfig
-from services.transport import Transport, zenoh_config
+from swarmshare.services.config import NetworkConfig
+from swarmshare.services.network.transport import Transport, zenoh_config
 
 TOKENS = "swarmshare/test/live/**"
 #: Generous bound for anything to happen on a loaded 2-core machine.

@@ -17,10 +17,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from protocol.faults import FaultInjector, Partition, Rule, key_expr_error, key_matches
-from services.config import NetworkConfig
-from services.launcher import free_port
-from services.transport import Router, Transport, router_config
+from swarmshare.protocol.faults import FaultInjector, Partition, Rule, key_expr_error, key_matches
+from swarmshare.services.config import NetworkConfig
+from swarmshare.services.launcher import free_port
+from swarmshare.services.network.transport import Router, Transport, router_config
 
 FAULTED = "swarmshare/test/round/server-0"
 PROBE = "swarmshare/test/status/server-0"

@@ -18,10 +18,10 @@ import foxglove
 import pytest
 from mcap.reader import make_reader
 
-from services import metrics, report, view
-from services.cli import main
-from services.pilot import status_of
-from services.topics import agent_name
+from swarmshare.protocol.parties import agent_name
+from swarmshare.services.analysis import figures, metrics, report, view
+from swarmshare.services.cli import main
+from swarmshare.services.nodes.pilot import status_of
 from tests.services.test_report import AGENTS, Synthetic, run
 
 __all__ = ["run"]
@@ -145,7 +145,7 @@ def test_the_report_is_rebuilt_from_the_recording_alone(
         assert [json.loads(line) for line in (folder / name).read_text().splitlines()] == [
             json.loads(line) for line in (run.out / name).read_text().splitlines()
         ]
-    assert all((folder / report.PLOTS_DIR / name).is_file() for name, _, _ in report.FIGURES)
+    assert all((folder / report.PLOTS_DIR / name).is_file() for name, _, _ in figures.FIGURES)
 
 
 @pytest.mark.parametrize("what", ["missing", "not-mcap", "no-attachments"])

@@ -38,7 +38,7 @@ T = TypeVar("T")
 
 def swarmshare(*args: str) -> list[str]:
     """The command line of ``swarmshare <args>`` with this interpreter."""
-    return [sys.executable, "-m", "services.cli", *args]
+    return [sys.executable, "-m", "swarmshare.services.cli", *args]
 
 
 def run_cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:

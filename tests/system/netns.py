@@ -165,7 +165,7 @@ class Namespaces:
         timeout_s: float = 30.0,
     ) -> subprocess.Popen[bytes]:
         """``swarmshare router`` in ``ns`` on the ``listen`` endpoints; returns once it listens."""
-        argv = [sys.executable, "-m", "services.cli", "router"]
+        argv = [sys.executable, "-m", "swarmshare.services.cli", "router"]
         argv += [arg for endpoint in listen for arg in ("--listen", endpoint)]
         if zenoh_config is not None:
             argv += ["--zenoh-config", str(zenoh_config)]

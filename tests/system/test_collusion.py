@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from services import collusion
+from swarmshare.services.bench import collusion
 from tests.system.helpers import AGENTS, DT_S, SERVERS
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(400)]

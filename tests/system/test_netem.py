@@ -18,9 +18,9 @@ from pathlib import Path
 
 import pytest
 
-from services import metrics
-from services.config import config_to_toml, load_config
-from services.launcher import prepare
+from swarmshare.services.analysis import metrics
+from swarmshare.services.config import config_to_toml, load_config
+from swarmshare.services.launcher import prepare
 from tests.system.helpers import (
     AGENTS,
     DT_S,
@@ -154,7 +154,15 @@ def test_paper_mission_with_impaired_agent_links(
     server_procs = [
         namespaces.start(
             servers,
-            [*PYTHON, "services.cli", "server", "--id", str(j), "--config", str(out / "run.toml")],
+            [
+                *PYTHON,
+                "swarmshare.services.cli",
+                "server",
+                "--id",
+                str(j),
+                "--config",
+                str(out / "run.toml"),
+            ],
             logs / f"server-{j}.log",
             cwd=REPO,
         )
@@ -163,7 +171,15 @@ def test_paper_mission_with_impaired_agent_links(
     agent_procs = [
         namespaces.start(
             agents,
-            [*PYTHON, "services.cli", "agent", "--id", str(i), "--config", str(agents_toml)],
+            [
+                *PYTHON,
+                "swarmshare.services.cli",
+                "agent",
+                "--id",
+                str(i),
+                "--config",
+                str(agents_toml),
+            ],
             logs / f"agent-{i}.log",
             cwd=REPO,
         )

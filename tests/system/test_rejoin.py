@@ -233,9 +233,9 @@ def test_killed_agent_resumes_at_the_current_step(tmp_path: Path) -> None:
     the others, rejoins at the step due, and keeps its earlier steps: steps.jsonl holds
     every step once (those it was down for are held on the fallback, flagged agent_down),
     and the metrics of the whole run are computed as usual."""
-    from services import metrics
-    from services.config import load_config
-    from services.launcher import prepare
+    from swarmshare.services.analysis import metrics
+    from swarmshare.services.config import load_config
+    from swarmshare.services.launcher import prepare
 
     duration_s = 20.0  # a restarted process may take 20 s to start on a loaded machine
     steps = round(duration_s / DT_S)

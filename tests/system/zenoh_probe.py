@@ -15,8 +15,8 @@ import struct
 import sys
 import time
 
-from services.config import NetworkConfig
-from services.transport import Transport
+from swarmshare.services.config import NetworkConfig
+from swarmshare.services.network.transport import Transport
 
 KEY = "probe/data"
 HELLO = "probe/hello"

@@ -1,0 +1,76 @@
+"""A Byzantine test server: the faults ``faults.byzantine`` names, for tests and benches.
+
+:class:`Byzantine` is the conduct (:class:`services.nodes.conduct.Conduct`) of a server that lies
+where ``faults.byzantine_in`` says, as ``faults.byzantine_mode`` says
+(:mod:`protocol.faults`):
+
+- ``"outputs"``: every float64 array of its answers to the agents, tampered;
+- ``"rounds"``: its gain computation's messages to the other servers, tampered;
+- ``"masks"``: as a zero-mask dealer, a sharing of :data:`protocol.faults.MASK_BIAS`;
+- ``"resharing"``: as a combiner of the gain computation's and the triples' re-sharings,
+  ``h +`` :data:`protocol.faults.RESHARE_SHIFT` instead of its share h;
+- ``"recovery"``: as a helper of a restarted server, its gain and mask shares tampered.
+
+It keeps lying when its own computation fails (zero gain shares, zero masks), so the tests
+see what an attacker that never stops does. Only ``swarmshare server`` picks it, for the ids
+the config names.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from swarmshare.protocol.errors import SwarmshareError
+from swarmshare.protocol.exact import DoubleDouble
+from swarmshare.protocol.faults import biased_zero_deal, shifted_resharing, tamper
+from swarmshare.services.config import Config
+from swarmshare.services.nodes.conduct import Conduct
+
+FloatArray = NDArray[np.float64]
+
+
+class Byzantine(Conduct):
+    """The conduct of a server that lies (see the module docstring)."""
+
+    def __init__(self, cfg: Config, index: int) -> None:
+        self.j = index
+        self.lies_in = frozenset(cfg.faults.byzantine_in)
+        self.mode = cfg.faults.byzantine_mode
+        self.rng = np.random.default_rng([cfg.faults.seed, index])
+
+    def helping(self, share: DoubleDouble) -> DoubleDouble:
+        if "recovery" not in self.lies_in:
+            return share
+        hi, lo = share
+        return tamper(hi, self.mode, self.rng), lo
+
+    def sending(
+        self, tag: str, recipient: int, arrays: dict[str, FloatArray]
+    ) -> dict[str, FloatArray]:
+        if "rounds" in self.lies_in and tag == "gains" and recipient != self.j:
+            arrays = {k: tamper(v, self.mode, self.rng) for k, v in arrays.items()}
+        if "masks" in self.lies_in and tag == "zero":
+            arrays = biased_zero_deal(arrays)
+        if "resharing" in self.lies_in and tag in ("gains", "triples"):
+            arrays = shifted_resharing(arrays)
+        return arrays
+
+    def answering(self, arrays: list[dict[str, NDArray[Any]]]) -> list[dict[str, NDArray[Any]]]:
+        if "outputs" not in self.lies_in:
+            return arrays
+        return [
+            {
+                k: tamper(v, self.mode, self.rng) if v.dtype == np.float64 else v
+                for k, v in a.items()
+            }
+            for a in arrays
+        ]
+
+    def without_gains(self, error: SwarmshareError, shape: tuple[int, ...]) -> DoubleDouble | None:
+        return np.zeros(shape), np.zeros(shape)
+
+    def without_mask(self, width: int) -> DoubleDouble | None:
+        return np.zeros(width), np.zeros(width)

@@ -1,0 +1,185 @@
+"""A server's share of the plan gain, computed on shares with the others (``model`` privacy).
+
+The computation is one round program (:func:`protocol.control.secure_plan_gains`) on the
+shares of the joint model; with ``mult = "beaver"`` it takes a batch of Beaver triples made
+before it (:func:`protocol.arithmetic.generate_triples`, in codec-sized chunks). With
+``riccati = "cached"`` it runs once, in the setup (:meth:`Gains.setup`, again without any
+server caught lying or gone down); with ``"per-step"`` every step, the next step's triples
+made while it runs.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from swarmshare.protocol.arithmetic import Context, Triple, generate_triples
+from swarmshare.protocol.control import Formation, Model, Scales, secure_plan_gains
+from swarmshare.protocol.errors import QuorumLost, SwarmshareError
+from swarmshare.protocol.exact import DoubleDouble
+from swarmshare.protocol.settings import Settings, gain_triple_shapes
+from swarmshare.services.nodes.liveness import LiveView
+from swarmshare.services.nodes.node import Node, too_few_servers
+from swarmshare.services.nodes.round_link import RoundLink
+
+#: Triples are made in batches of at most this many bytes of shares per recipient.
+TRIPLE_CHUNK_BYTES = 96 * 1024  # x2 for the double-double re-sharing round
+TRIPLE_CHUNK_COUNT = 30  # two arrays each, within the codec's 64 arrays a message
+#: How long a server lets the live view settle before it computes the gains again without
+#: the servers that went down during an attempt (crashes are seen a few ms apart).
+LIVE_SETTLE_S = 1.0
+
+Shapes = Sequence[tuple[tuple[int, ...], tuple[int, ...]]]
+
+
+class Gains:
+    """One server's gain computations (see the module docstring).
+
+    ``live`` is the view of the servers up, ``liars`` gives those caught lying in any program, and
+    ``instead`` what to serve with when the setup's computation failed (a Byzantine test
+    server's zeros; an honest server's None: the failure stands).
+    """
+
+    def __init__(
+        self,
+        node: Node,
+        link: RoundLink,
+        ctx: Context,
+        triple_ctx: Context,
+        *,
+        formation: Formation,
+        settings: Settings,
+        scales: Scales,
+        live: LiveView,
+        liars: Callable[[], set[int]],
+        instead: Callable[[SwarmshareError], DoubleDouble | None],
+    ) -> None:
+        self.node = node
+        self.link = link
+        self.ctx = ctx
+        self.triple_ctx = triple_ctx
+        self.formation = formation
+        self.settings = settings
+        self.scales = scales
+        self.live = live
+        self.liars = liars
+        self.instead = instead
+        protocol = node.cfg.protocol
+        self.mult = protocol.mult
+        self.per_step = protocol.riccati == "per-step"
+        self.n = protocol.servers
+        #: The fewest servers the gains can be computed by (2t + 1).
+        self.t = protocol.threshold
+        self.fewest = 2 * self.t + 1
+        #: The servers the gains were computed by, when too few (2t + 1) for the re-sharings
+        #: to be checked: such gains are never handed on to a restarted server, so outputs
+        #: made from them never gain the redundancy that would let agents fly them.
+        self.unchecked_by: frozenset[int] | None = None
+        self.triple_batches: dict[int, asyncio.Task[list[Triple]]] = {}
+
+    async def setup(self, model: Model) -> DoubleDouble:
+        """The cached gains, computed again without any server caught re-sharing a wrong
+        value (every server catches the same lie, so they all compute again without it) or
+        without the servers that went down during an attempt (after :data:`LIVE_SETTLE_S`,
+        for every server to see the same ones gone). An attempt needs 2t + 1 servers: at
+        most n - t attempts.
+
+        Raises
+        ------
+        StartupError
+            If fewer than 2t + 1 servers are up and honest before an attempt.
+        SwarmshareError
+            If an attempt failed without naming anybody new or losing a server, or the
+            last one failed.
+        """
+        attempts = self.n - self.t
+        for attempt in range(attempts):
+            caught = self.liars()
+            if len(self.live.servers - caught) < self.fewest:
+                raise too_few_servers(
+                    self.fewest, self.n, self.live.servers, "since the last attempt"
+                )
+            try:
+                return await self.compute(attempt, model, setup=True)
+            except SwarmshareError as error:
+                instead = self.instead(error)
+                if instead is not None:
+                    return instead
+                named = self.liars() - caught
+                down = self.ctx.available() - self.live.servers
+                lost = isinstance(error, QuorumLost) and bool(down)
+                if attempt == attempts - 1 or not (named or lost):
+                    raise
+                self.node.log(
+                    "gains_again", named=sorted(named), down=sorted(down), error=str(error)
+                )
+                if down:
+                    await asyncio.sleep(LIVE_SETTLE_S)
+        raise AssertionError("unreachable")
+
+    async def compute(self, step: int, model: Model, *, setup: bool = False) -> DoubleDouble:
+        """The gain and plan computation on shares of ``model``; returns this server's share
+        of the plan gain (G when ``control.plan_steps`` is 1).
+
+        The live view that picks canonical sets is frozen for the whole computation, so a
+        liveliness change noticed at slightly different moments cannot split the servers.
+        """
+        self.ctx.live = frozenset(self.live.servers) - self.liars()
+        available = self.ctx.available()
+        self.unchecked_by = available if len(available) <= self.fewest else None
+        if self.unchecked_by is not None:
+            self.node.log("gains_unchecked", servers=sorted(available))
+        if self.mult == "beaver":
+            batch = self.triple_batches.pop(step, None)
+            if batch is None:
+                batch = self.start_triples(step, setup=setup)
+            self.ctx.triples = await batch
+            if self.per_step:
+                # top up in the background for the next step while this one computes
+                self.triple_batches = {step + 1: self.start_triples(step + 1, setup=True)}
+        started = time.monotonic()
+        program = secure_plan_gains(
+            self.ctx,
+            self.mult,
+            model,
+            self.formation.horizon,
+            self.formation.plan_steps,
+            self.scales,
+        )
+        share: DoubleDouble = await self.link.run("gains", step, program, setup=setup)
+        self.node.log("gains", step=step, seconds=round(time.monotonic() - started, 3))
+        return share
+
+    def start_triples(self, batch: int, *, setup: bool) -> asyncio.Task[list[Triple]]:
+        """Start making the triples of gain computation ``batch`` (kept for it)."""
+        task = self.node.loop.create_task(self._make_triples(batch, setup))
+        self.triple_batches[batch] = task
+        return task
+
+    async def _make_triples(self, batch: int, setup: bool) -> list[Triple]:
+        """One gain computation's worth of triples, made in codec-sized chunks."""
+        shapes = gain_triple_shapes(self.formation, self.settings.noise, self.scales)
+        triples: list[Triple] = []
+        for k, chunk in enumerate(chunks(shapes, TRIPLE_CHUNK_BYTES)):
+            self.triple_ctx.live = frozenset(self.live.servers) - self.liars()
+            program = generate_triples(self.triple_ctx, chunk)
+            triples.extend(await self.link.run("triples", batch * 1000 + k, program, setup=setup))
+        return triples
+
+
+def chunks(shapes: Shapes, budget: int) -> list[list[tuple[tuple[int, ...], tuple[int, ...]]]]:
+    """Split triple shapes into batches that fit ``budget`` bytes per recipient and the
+    codec's array count."""
+    batches: list[list[tuple[tuple[int, ...], tuple[int, ...]]]] = [[]]
+    used = 0
+    for sa, sb in shapes:
+        size = 8 * (int(np.prod(sa)) + int(np.prod(sb)))
+        if batches[-1] and (used + size > budget or len(batches[-1]) >= TRIPLE_CHUNK_COUNT):
+            batches.append([])
+            used = 0
+        batches[-1].append((sa, sb))
+        used += size
+    return batches

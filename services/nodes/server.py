@@ -1,0 +1,294 @@
+"""``swarmshare server --id J``: one computing server.
+
+It never sees a plaintext state. Each step it collects the agents' encrypted state shares,
+predicts silent agents in the share domain and computes every agent's output share
+(:mod:`services.nodes.steps`, the step logic without I/O), and sends each agent its share
+encrypted for that agent alone. Interactive work runs as round programs with the other
+servers (:mod:`services.nodes.round_link`): the gain computation on shares
+(:mod:`services.nodes.gains`) and the zero masks (:mod:`services.nodes.masks`); which servers
+those wait for is the live view (:mod:`services.nodes.liveness`). How a server gets from
+starting to serving, and how a restarted one rejoins a running mission, is
+:mod:`services.nodes.lifecycle`.
+
+:class:`Server` is the I/O shell that wires these together: it routes what arrives, serves
+the steps the core lets through and writes the result file.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+
+import numpy as np
+from numpy.typing import NDArray
+
+from swarmshare.protocol.arithmetic import Context
+from swarmshare.protocol.control import Model, Scales, joint_model
+from swarmshare.protocol.errors import RemoteError, SwarmshareError
+from swarmshare.protocol.exact import DoubleDouble
+from swarmshare.protocol.messages import Input, parse_model
+from swarmshare.protocol.parties import AGENT_BASE, agent_name, node_of, server_name
+from swarmshare.protocol.rng import ChaChaGaussian
+from swarmshare.protocol.settings import Items
+from swarmshare.protocol.wire import Payload
+from swarmshare.services.config import Config
+from swarmshare.services.mission import public_gain
+from swarmshare.services.nodes.conduct import Conduct
+from swarmshare.services.nodes.gains import Gains
+from swarmshare.services.nodes.lifecycle import Lifecycle, Phase
+from swarmshare.services.nodes.liveness import HEARTBEAT, LiveView
+from swarmshare.services.nodes.masks import Masks
+from swarmshare.services.nodes.node import Node, private_files, write_inputs
+from swarmshare.services.nodes.rejoin import TAGS as RECOVERY_TAGS
+from swarmshare.services.nodes.round_link import RoundLink
+from swarmshare.services.nodes.steps import Arrival, Steps
+
+FloatArray = NDArray[np.float64]
+
+
+class Server:
+    """One server process (see the module docstring); ``conduct`` is honest but in tests."""
+
+    def __init__(self, cfg: Config, index: int, conduct: Conduct) -> None:
+        self.cfg = cfg
+        self.agents = cfg.mission.agents
+        self.conduct = conduct
+        self.node = node = Node(cfg, server_name(index))
+        self.steps = Steps(cfg, node.counters)
+        formation = self.steps.formation
+        scales = Scales.nominal(formation)
+        settings = cfg.protocol.settings(scales)
+        n = cfg.protocol.servers
+        # One context per kind of program: gains, triples and zero-mask deals run
+        # concurrently, and each kind's record of liars (which leaves them out of its
+        # canonical sets) must change only between its own rounds, alike on every server.
+        scheme, noise = cfg.protocol.scheme(), cfg.protocol.noise()
+        self.contexts = [
+            Context(index, scheme, ChaChaGaussian(os.urandom(32)), noise) for _ in range(3)
+        ]
+        gains_ctx, triple_ctx, mask_ctx = self.contexts
+        self.link = RoundLink(node, index, n, sending=conduct.sending)
+        self.live = LiveView(node, index, n, self.link.set_live)
+        items = Items.of(settings, formation, scales)
+        self.width = items.mask_width
+        self.gain_shape = items.gain_shape
+        self.masks = Masks(node, self.link, mask_ctx, items, live=self.live, liars=self.liars)
+        self.gains = Gains(
+            node,
+            self.link,
+            gains_ctx,
+            triple_ctx,
+            formation=formation,
+            settings=settings,
+            scales=scales,
+            live=self.live,
+            liars=self.liars,
+            instead=self.without_gains,
+        )
+        self.model_parts: dict[int, dict[str, FloatArray]] = {}
+        self.life = Lifecycle(
+            node,
+            index,
+            live=self.live,
+            gains=self.gains,
+            masks=self.masks,
+            conduct=conduct,
+            model=self.model,
+            latest_step=lambda: self.steps.latest_step,
+        )
+        self.public_gain = public_gain(cfg) if cfg.protocol.privacy == "state" else None
+        self.queue: asyncio.Queue[int] = asyncio.Queue()
+        self.steps_served = 0
+        self.setup_rounds = 0
+        # Analysis only (files.record_inputs): every input share received, by (agent, step).
+        self.recorded: dict[tuple[int, int], dict[str, FloatArray]] | None = (
+            {} if index in cfg.files.record_inputs else None
+        )
+
+    def liars(self) -> set[int]:
+        """Servers this one caught sending a wrong value, in any program."""
+        return set().union(*(ctx.flagged for ctx in self.contexts))
+
+    def model(self) -> Model:
+        """This server's shares of the joint model (once every agent's block is in)."""
+        return joint_model(self.model_parts, self.cfg.mission.owner)
+
+    def without_gains(self, error: SwarmshareError) -> DoubleDouble | None:
+        instead = self.conduct.without_gains(error, self.gain_shape)
+        if instead is not None:
+            self.node.log("serving_without_gains", error=str(error))
+        return instead
+
+    async def run(self) -> None:
+        """Set up, serve steps until asked to stop, write the result file."""
+        node, topics, life = self.node, self.node.topics, self.life
+        node.install_signal_handlers()
+        node.transport.subscribe(topics.all("in"), self.on_agent_sample)
+        node.transport.subscribe(topics.all("round"), self.on_round_sample)
+        node.greeted = self.live.on_heard
+        node.start_greeting()
+        node.watch_tokens(self.live.tokens, then=self.live.refresh)
+        node.watch_tokens(life.ready_tokens)
+        node.transport.declare(topics.outputs(node.name), block=False)
+        node.transport.declare(topics.rounds(node.name), block=True)
+        jobs = (self.link.poll_forever(), self.live.heartbeat_forever(), self.serve())
+        tasks = [asyncio.create_task(job) for job in jobs]
+        setup = asyncio.create_task(life.setup())
+        stopped = asyncio.create_task(node.stopping.wait())
+        try:
+            await asyncio.wait({setup, stopped}, return_when=asyncio.FIRST_COMPLETED)
+            if setup.done():
+                setup.result()  # raises what the setup raised
+                if life.phase is not Phase.SERVING:
+                    life.enter(Phase.SERVING)
+                node.mark_setup_done()
+                self.setup_rounds = self.link.rounds
+                node.transport.declare_token(node.token("ready"))
+                node.log("ready", privacy=self.cfg.protocol.privacy)
+                await stopped
+        finally:
+            for task in (*tasks, setup, stopped):
+                task.cancel()
+            if self.recorded is not None:
+                write_inputs(self.cfg.files.out_dir / "nodes", node.name, self.recorded)
+            unchecked = self.gains.unchecked_by
+            node.write_result(
+                {
+                    "steps_served": self.steps_served,
+                    "rounds": self.link.rounds,
+                    "setup_rounds": self.setup_rounds,
+                    "wrong_servers": sorted(self.liars()),
+                    "rejoined": life.rejoined,
+                    "gains_unchecked_by": None if unchecked is None else sorted(unchecked),
+                }
+            )
+            node.log("stopped", steps=self.steps_served)
+            node.close()
+
+    # -- what arrives ----------------------------------------------------------------------
+
+    def on_round_sample(self, key: str, data: bytes) -> None:
+        got = self.node.open(data)
+        if got is None:
+            return
+        env, payload = got.envelope, got.payload
+        if env.kind != "round" or env.sender >= AGENT_BASE:
+            self.node.counters["unexpected"] += 1
+            return
+        self.live.on_heard(env.sender)
+        tag = payload.meta.get("tag")
+        if tag == HEARTBEAT:
+            return
+        if isinstance(tag, str) and tag in RECOVERY_TAGS:
+            self.life.recovery.on_message(env.sender, env.step, tag, payload)
+        else:
+            self.link.receive(env.sender, env.step, env.round, payload)
+
+    def on_agent_sample(self, key: str, data: bytes) -> None:
+        got = self.node.open(data)
+        if got is None:
+            return
+        env = got.envelope
+        agent = env.sender - AGENT_BASE
+        if not 0 <= agent < self.agents or env.kind not in ("input", "model"):
+            self.node.counters["unexpected"] += 1
+            return
+        try:
+            if env.kind == "input":
+                self.on_input(agent, env.step, got.payload)
+            else:
+                self.on_model(agent, got.payload)
+        except RemoteError as error:
+            self.node.counters["invalid_input"] += 1
+            self.node.log("invalid_input", sender=node_of(env.sender), error=str(error))
+
+    def on_input(self, agent: int, step: int, payload: Payload) -> None:
+        """Hold one agent's input for ``step`` (:meth:`services.nodes.steps.Steps.receive`); serve
+        the step once every input is in, or when its input deadline passes."""
+        separation, steps = self.steps.separation, self.cfg.mission.steps
+        received = Input.parse(payload, separation, step=step, mission_steps=steps)
+        arrival = self.steps.receive(agent, step, received)
+        if self.recorded is not None and arrival is not Arrival.FAR:
+            self.recorded.setdefault((agent, step), received.arrays())
+        if arrival is Arrival.STARTED:
+            self.node.loop.call_later(self.steps.input_wait_s, self.step_due, step)
+        elif arrival is Arrival.COMPLETE:
+            self.step_due(step)
+
+    def step_due(self, step: int) -> None:
+        """All inputs are in, or the input deadline passed: queue the step once."""
+        if self.steps.close(step):
+            self.queue.put_nowait(step)
+
+    def on_model(self, agent: int, payload: Payload) -> None:
+        """Model shares of one agent (its A_i, B_i; the owner also Q, R, P_f)."""
+        owner = agent == self.cfg.mission.owner
+        parts = parse_model(payload, agents=self.agents, owner=owner)
+        if agent in self.model_parts:
+            return  # agents resend until every server is ready; a repeat is expected
+        self.model_parts[agent] = parts
+        if len(self.model_parts) == self.agents:
+            self.life.model_ready.set()
+
+    # -- serving steps ---------------------------------------------------------------------
+
+    async def serve(self) -> None:
+        """Serve queued steps in order."""
+        while True:
+            step = await self.queue.get()
+            if step <= self.steps.done_step:
+                continue
+            try:
+                if await self.serve_step(step):
+                    self.steps.served(step)
+            except Exception as error:  # one bad step must not stop the server
+                self.node.counters["step_failed"] += 1
+                self.node.log("step_failed", step=step, error=repr(error))
+
+    async def serve_step(self, step: int) -> bool:
+        """Compute and send every agent's output share for ``step``.
+
+        Returns False, leaving the step open for late inputs, while some agent has never
+        reported (there is nothing to predict it from).
+        """
+        life = self.life
+        if life.phase is not Phase.SERVING:
+            self.node.counters["steps_before_ready"] += 1
+            return True
+        basis = self.steps.basis(step)
+        if basis is None:
+            self.node.counters["step_without_inputs"] += 1
+            return False
+        mask = None
+        if self.cfg.protocol.privacy == "model":
+            if self.cfg.protocol.riccati == "per-step":
+                # servers reach a step up to an input deadline apart, and the gains
+                # take seconds anyway: its rounds wait like setup rounds
+                life.gain_share = await self.gains.compute(step, self.model(), setup=True)
+            mask = await self.masks.for_step(step) or self.conduct.without_mask(self.width)
+            if mask is None:  # never an output without its mask
+                self.node.counters["steps_without_mask"] += 1
+                return True
+        gain = self.public_gain if life.gain_share is None else life.gain_share
+        if gain is None:
+            raise RuntimeError("no gains: setup did not finish")
+        answers = self.steps.answers(step, basis, gain, mask)
+        arrays = self.conduct.answering([answer.arrays() for answer in answers])
+        payloads = {agent_name(i): Payload(arrays=arrays[i]) for i in range(self.agents)}
+        data = self.node.endpoint.seal("output", step=step, round=0, payloads=payloads)
+        self.node.send(self.node.topics.outputs(self.node.name), data)
+        self.steps_served += 1
+        if life.rejoined and self.steps_served == 1:
+            self.node.log("serving_again", step=step)
+        return True
+
+
+def main(cfg: Config, index: int, conduct: Conduct) -> int:
+    """Entry point of ``swarmshare server`` (``conduct``: honest, or a Byzantine test's)."""
+    private_files()
+
+    async def go() -> None:
+        await Server(cfg, index, conduct).run()
+
+    asyncio.run(go())
+    return 0
