@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo static check test test-slow compose-test fuzz bench clean
+.PHONY: demo static check test test-slow compose-test fuzz docs bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -56,6 +56,10 @@ fuzz: $(STAMP)
 	SWARMSHARE_FUZZ=1 $(BIN)/pytest -q --timeout 3600 --hypothesis-show-statistics \
 		tests/protocol/test_fuzz_wire.py tests/protocol/test_fuzz_crypto.py \
 		tests/protocol/test_fuzz_rounds.py tests/services/test_fuzz_handlers.py
+
+# The configuration reference in docs/configuration.md, from the settings' declarations.
+docs: $(STAMP)
+	$(BIN)/python -c 'from pathlib import Path; from swarmshare.services.config.writing import write_reference; write_reference(Path("docs/configuration.md"))'
 
 bench: $(STAMP)
 	$(BIN)/swarmshare run --scenario scenarios/paper.toml --out runs/paper --json

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from dataclasses import replace
@@ -29,8 +30,11 @@ from swarmshare.services.config import (
     parse_config,
     parse_override,
 )
+from swarmshare.services.config.tree import SECTION_TYPES, Setting, range_text
+from swarmshare.services.config.writing import BEGIN, END, reference
 
 PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
+DOCS = Path(__file__).resolve().parents[2] / "docs" / "configuration.md"
 
 
 def parse(data: dict[str, Any], **overrides: object) -> Config:
@@ -854,3 +858,67 @@ def test_bad_faults_name_the_key(table: dict[str, Any], key: str, reason: str) -
         parse({"faults": table})
     assert exc.value.key == key
     assert reason in exc.value.reason
+
+
+# -- one place for every setting ------------------------------------------------------------
+
+
+def _settings() -> list[tuple[str, str, Setting]]:
+    found = []
+    for section, cls in SECTION_TYPES.items():
+        for f in dataclasses.fields(cls):
+            found.append((section, f.name, f.metadata.get("setting")))
+    return found
+
+
+def test_every_setting_says_what_it_means() -> None:
+    missing = [f"{s}.{n}" for s, n, spec in _settings() if not isinstance(spec, Setting)]
+    assert missing == []
+    assert all(spec.doc.strip() for _, _, spec in _settings())
+
+
+@pytest.mark.parametrize(
+    ("key", "spec"),
+    [
+        (f"{s}.{n}", spec)
+        for s, n, spec in _settings()
+        if spec.low is not None or spec.high is not None
+    ],
+)
+def test_each_bound_the_tree_declares_is_the_one_the_reader_enforces(
+    key: str, spec: Setting
+) -> None:
+    """Just outside each declared bound is refused, naming the key and the bound; the bound
+    itself passes unless it is open. (A few keys need others set for their bound to be the
+    binding one: a smaller wait needs no faster speed, and so on.)"""
+    section, name = key.split(".")
+    integer = type(getattr(getattr(Config(), section), name)) is int
+    context = {"timing.speed": "max"} if section == "timing" else {}
+    context |= {"vehicle.kind": "sim"} if section == "vehicle" else {}
+    step = 1 if integer else 1e-6
+    for bound, outside in ((spec.low, -step), (spec.high, step)):
+        if bound is None:
+            continue
+        value = int(bound) + int(outside) if integer else bound + outside
+        if name == "formation_radius_m" and outside > 0:
+            continue
+        with pytest.raises(ConfigError) as refused:
+            parse_config({}, source="t", overrides={**context, key: value})
+        assert refused.value.key == key
+        assert range_text(spec.low, spec.high, spec.open_low).split()[-1] in str(refused.value)
+        if not (spec.open_low and bound == spec.low) and name not in _CROSS_CHECKED:
+            at = int(bound) if integer else bound
+            parse_config({}, source="t", overrides={**context, key: at})
+
+
+#: Keys whose bound alone may still be refused by a check against another setting.
+_CROSS_CHECKED = {"duration_s", "dt_s", "agents", "horizon", "servers", "formation_radius_m"}
+
+
+def test_the_reference_in_the_docs_is_the_one_the_tree_gives() -> None:
+    text = DOCS.read_text()
+    assert BEGIN in text and END in text, "make docs writes the reference between them"
+    block = text.split(BEGIN, 1)[1].split(END, 1)[0].strip()
+    assert block == reference().strip(), "run `make docs`"
+    for section, name, _ in _settings():
+        assert f"`{section}.{name}`" in block
