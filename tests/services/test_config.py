@@ -864,16 +864,17 @@ def test_bad_faults_name_the_key(table: dict[str, Any], key: str, reason: str) -
 
 
 def _settings() -> list[tuple[str, str, Setting]]:
+    """Every field of every section with its declaration (a test fails without one)."""
     found = []
     for section, cls in SECTION_TYPES.items():
         for f in dataclasses.fields(cls):
-            found.append((section, f.name, f.metadata.get("setting")))
+            spec = f.metadata.get("setting")
+            assert isinstance(spec, Setting), f"{section}.{f.name} is not declared a setting"
+            found.append((section, f.name, spec))
     return found
 
 
 def test_every_setting_says_what_it_means() -> None:
-    missing = [f"{s}.{n}" for s, n, spec in _settings() if not isinstance(spec, Setting)]
-    assert missing == []
     assert all(spec.doc.strip() for _, _, spec in _settings())
 
 
