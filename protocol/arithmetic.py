@@ -1,21 +1,15 @@
-"""Secure arithmetic on shares, written as round programs for :mod:`protocol.rounds`.
+"""The ground of secure arithmetic on shares: a server's context, openings, coins, and
+checked re-sharing, written as round programs for :mod:`protocol.rounds`.
 
 Every function here runs inside one server: it holds that server's shares, does the local
 linear algebra, and yields an :class:`~protocol.rounds.Exchange` whenever it needs the others.
 All servers run the same code, so the rounds line up by program counter.
 
-Multiplication of shared matrices, both protocols:
-
-* ``beaver``: a triple ``([A], [B], [C = AB])`` is consumed; ``D = X - A`` and ``E = Y - B``
-  are opened in one round and ``[XY] = DE + D[B] + [A]E + [C]`` is local. The openings are
-  noisy copies of X and Y, accounted in :mod:`protocol.leakage`.
-* ``reshare``: each server multiplies its shares (a degree-2t sharing of XY), re-shares that
-  product with a fresh degree-t polynomial, and everyone recombines the sub-shares with the
-  degree-2t Lagrange weights at zero (Gennaro–Rabin–Rabin degree reduction). Nothing is
-  opened; it needs 2t+1 responsive servers.
-
-Triples are made by the servers themselves (no dealer): t+1 dealers each share random
-matrices, the sums are the triple's A and B, and C = AB is computed by degree reduction.
+:func:`open_values` opens shared values robustly (wrong shares corrected and named);
+:func:`reshare_exact` re-shares each server's double-double share with a fresh polynomial and
+recombines, every combiner's re-sharing checked against the others'. The random sharings the
+servers deal are :mod:`protocol.dealing`; multiplication and the masked solve are
+:mod:`protocol.multiplication`.
 """
 
 from __future__ import annotations
@@ -31,14 +25,10 @@ from swarmshare.protocol.decoding import EXACT, ROUNDED, decode, relation_values
 from swarmshare.protocol.errors import ReconstructionError, SchemeError
 from swarmshare.protocol.exact import (
     DoubleDouble,
-    affine_dd,
     combine_dd,
-    dot_dd,
     exact_zero_weights,
     matmul_dd,
-    reconstruct_dd,
     share_dd,
-    sum_rows,
 )
 from swarmshare.protocol.rng import GaussianSource
 from swarmshare.protocol.rounds import Exchange, Received
@@ -108,21 +98,6 @@ class Context:
     def dealers(self) -> frozenset[int]:
         """The t+1 canonical dealers of random sharings: at least one of them is honest."""
         return self.canonical(self.t + 1)
-
-    def take_triple(
-        self, shape_a: tuple[int, ...], shape_b: tuple[int, ...]
-    ) -> Generator[Exchange, Received, Triple]:
-        """The first stored triple with these factor shapes, made on the spot if none is.
-
-        Every server runs the same program against the same store, so they all run out at
-        the same point and generate the missing triple together (four extra rounds).
-        """
-        self.consumed.append((shape_a, shape_b))
-        for k, triple in enumerate(self.triples):
-            if triple.a.shape == shape_a and triple.b.shape == shape_b:
-                return self.triples.pop(k)
-        made = yield from generate_triples(self, [(shape_a, shape_b)])
-        return made[0]
 
 
 @dataclass(frozen=True)
@@ -221,15 +196,8 @@ def open_values(
     return opened
 
 
-#: Random linear checks of each dealer's zero sharing per deal.
-ZERO_CHECKS = 8
-#: The blinding sharing of a check is this much larger than the combination it hides.
-CHECK_BLIND = 1e3
 #: Std of each dealer's part of the check's coin (the coin is their sum, rounded).
 COIN_STD = 1e9
-#: A check's opened value counts as zero up to this fraction of its shares' magnitude
-#: (honest rounding of the double-double combination is below 2^-90 of it).
-ZERO_TOLERANCE = 2.0**-80
 
 
 def coin_part(ctx: Context) -> FloatArray:
@@ -241,122 +209,6 @@ def coin_generator(coin: FloatArray) -> np.random.Generator:
     """The public generator an opened coin seeds (rounded, so servers whose openings
     differ in the last bits agree)."""
     return np.random.default_rng(int(abs(round(float(coin[0])))))
-
-
-def deal_zero(
-    ctx: Context, shape: tuple[int, ...], *, degree: int, scale: float
-) -> Generator[Exchange, Received, DoubleDouble]:
-    """A fresh sharing of zero of the given degree, summed over the canonical dealers whose
-    sharing checks out (three rounds).
-
-    Added to a degree-2t output share it re-randomises the output polynomial's higher
-    coefficients without changing its value. A dealer that shared ``c`` instead of zero would
-    add ``c`` to every control, consistently, so no agent could see it: each deal is checked.
-
-    1. Each dealer deals its zero sharing Z_d (a double-double, so it adds no rounding to the
-       outputs), a blinding sharing of :data:`ZERO_CHECKS` zeros K_d, and a degree-t sharing
-       of a random coin part.
-    2. Every server opens the coin (robustly: wrong openings are corrected and named). The
-       coin, unknown to any dealer when it dealt, seeds a public random matrix rho.
-    3. Every server opens ``rho Z_d + K_d`` for each dealer, in double-double; each must
-       decode to zero. K_d hides the combination it opens. A dealer whose check is not zero
-       is named (``ctx.flagged``) and left out of the sum; at least one of the t + 1 dealers is
-       honest, so the rest is still a sharing of zero no coalition of t knows. With only
-       ``degree + 1`` servers up the checks still show that each deal is of zero, but a
-       wrong one cannot be pinned on anybody: the program fails.
-
-    Each dealer names the dealer set it picked; a server whose own pick differs (its live view
-    disagreed, e.g. around a server's restart) fails the program rather than sum
-    contributions that do not form one sharing.
-
-    Raises
-    ------
-    SchemeError
-        If a dealer picked another dealer set than this server, sent an incomplete deal, or
-        the checks could not be decoded (too few servers answered, or too many lied).
-    """
-    dealers = ctx.dealers()
-    order = sorted(dealers)
-    picked = np.array(order, dtype=np.float64)
-    size = int(np.prod(shape))
-    n = ctx.scheme.n
-    outgoing: dict[int, dict[str, FloatArray]] = {p: {} for p in range(n)}
-    if ctx.party in dealers:
-        z_hi, z_lo = share_dd(np.zeros(size), ctx.scheme, ctx.rng, sigma=scale, degree=degree)
-        blind = scale * np.sqrt(size) * CHECK_BLIND
-        k_hi, k_lo = share_dd(
-            np.zeros(ZERO_CHECKS), ctx.scheme, ctx.rng, sigma=blind, degree=degree
-        )
-        coin = coin_part(ctx)
-        outgoing = {
-            p: {
-                "z": z_hi[p].reshape(shape),
-                "z.lo": z_lo[p].reshape(shape),
-                "k": k_hi[p],
-                "k.lo": k_lo[p],
-                "coin": coin[p],
-                "dealers": picked,
-            }
-            for p in range(n)
-        }
-    dealt = yield Exchange(outgoing, quorum=len(dealers), senders=dealers)
-    for d in order:
-        theirs = dealt[d].get("dealers")
-        if theirs is None or not np.array_equal(theirs, picked):
-            named = None if theirs is None else [int(v) for v in np.ravel(theirs)]
-            raise SchemeError(
-                f"server {d} dealt zero masks for dealers {named}, "
-                f"this server picked {sorted(dealers)}"
-            )
-        missing = {"z", "z.lo", "k", "k.lo", "coin"} - set(dealt[d])
-        if missing:
-            raise SchemeError(f"server {d}'s zero-mask deal lacks {sorted(missing)}")
-    coin_share = np.sum([np.asarray(dealt[d]["coin"]) for d in order], axis=0)
-    opened = yield from open_values(ctx, {"coin": coin_share})
-    rho = coin_generator(opened["coin"]).standard_normal((ZERO_CHECKS, size))
-    checks: dict[str, FloatArray] = {}
-    for d in order:
-        z_hi, z_lo = (np.asarray(dealt[d][k]).reshape(-1) for k in ("z", "z.lo"))
-        v_hi, v_lo = affine_dd(rho, z_hi, z_lo, np.asarray(dealt[d]["k"]), dealt[d]["k.lo"])
-        checks[f"{d}"], checks[f"{d}.lo"] = v_hi, v_lo
-    heard = ctx.available()
-    # With only degree + 1 servers up, the checks are read without redundancy: a check that
-    # is not zero then shows that somebody lied but not who, and the deal fails as a whole.
-    quorum = min(degree + 2, max(len(heard), degree + 1))
-    answers = yield Exchange(broadcast(ctx, checks), quorum=quorum, senders=heard)
-    parties = tuple(sorted(answers))
-    honest = []
-    for d in order:
-        try:
-            his = np.stack([np.asarray(answers[p][f"{d}"]) for p in parties])
-            los = np.stack([np.asarray(answers[p][f"{d}.lo"]) for p in parties])
-            if len(parties) > degree + 1:
-                decoded = decode(his, los, ctx.scheme, parties, degree=degree, bound=EXACT)
-                ctx.flagged.update(decoded.wrong)
-                value = decoded.value
-            else:
-                value = reconstruct_dd(his, los, ctx.scheme, parties, degree=degree)
-        except (KeyError, ValueError, ReconstructionError) as error:
-            raise SchemeError(
-                f"the zero-mask checks of dealer {d} cannot be read: {error}"
-            ) from error
-        if np.all(np.abs(value) <= ZERO_TOLERANCE * np.abs(his).max()):
-            honest.append(d)
-        elif len(parties) > degree + 1:
-            ctx.flagged.add(d)
-        else:
-            raise SchemeError(
-                f"the zero-mask check of dealer {d} is not zero, and with {len(parties)} "
-                f"servers (degree {degree}) there is no redundancy to tell who lied"
-            )
-    if not honest:
-        raise SchemeError(f"no dealer's zero mask passed its check (dealers {order})")
-    ones = (np.ones(len(honest)), np.zeros(len(honest)))
-    return combine_dd(
-        ones,
-        np.stack([np.asarray(dealt[d]["z"]) for d in honest]),
-        np.stack([np.asarray(dealt[d]["z.lo"]) for d in honest]),
-    )
 
 
 #: A combiner's re-shared value may be off the others' polynomial by this fraction of the
@@ -660,311 +512,3 @@ def _verify(ctx: Context, check: ReshareCheck, opened: FloatArray) -> None:
         )
     ctx.flagged.update(located.wrong)
     raise SchemeError(f"servers {list(located.wrong)} re-shared values off the others' polynomial")
-
-
-def reshare_many(
-    ctx: Context,
-    products: Mapping[str, DoubleDouble],
-    scales: Mapping[str, float],
-) -> Generator[Exchange, Received, dict[str, FloatArray]]:
-    """Reduce degree-2t shares of several products to degree t in one round.
-
-    The local products of large shares are far larger than the product itself, so they are
-    formed, re-shared and recombined as double-doubles (:func:`reshare_exact`); the new
-    degree-t shares are rounded to float64 once.
-
-    Parameters
-    ----------
-    products:
-        This server's degree-2t shares (local products of degree-t shares), by name, as
-        double-doubles (hi, lo).
-    scales:
-        Public magnitude of each product's entries.
-    """
-    out = yield from reshare_exact(ctx, products, scales, degree=2 * ctx.t)
-    return {name: hi for name, (hi, _) in out.items()}
-
-
-def mul_reshare(
-    ctx: Context, pairs: Mapping[str, tuple[FloatArray, FloatArray]], scales: Mapping[str, float]
-) -> Generator[Exchange, Received, dict[str, FloatArray]]:
-    """``[X @ Y]`` for several pairs at once by degree reduction (one round, opens nothing)."""
-    products = {name: matmul_dd(x, y) for name, (x, y) in pairs.items()}
-    return (yield from reshare_many(ctx, products, scales))
-
-
-def mul_beaver(
-    ctx: Context,
-    pairs: Mapping[str, tuple[FloatArray, FloatArray]],
-    scales: Mapping[str, tuple[float, float]],
-) -> Generator[Exchange, Received, dict[str, FloatArray]]:
-    """``[X @ Y]`` for several pairs at once with Beaver triples (one opening round).
-
-    Parameters
-    ----------
-    pairs:
-        This server's shares of X and Y, by name.
-    scales:
-        Public magnitudes of X's and Y's entries; the unit triple is scaled by
-        ``mask_ratio`` times them so the opened ``X - A`` and ``Y - B`` hide X and Y.
-    """
-    used: dict[str, tuple[FloatArray, FloatArray, FloatArray]] = {}
-    masked: dict[str, FloatArray] = {}
-    terms: dict[str, float] = {}
-    for name, (x, y) in pairs.items():
-        triple = yield from ctx.take_triple(x.shape, y.shape)
-        alpha = ctx.noise.mask_ratio * scales[name][0]
-        beta = ctx.noise.mask_ratio * scales[name][1]
-        a, b, c = alpha * triple.a, beta * triple.b, alpha * beta * triple.c
-        used[name] = (a, b, c)
-        masked[name + ".d"] = x - a
-        masked[name + ".e"] = y - b
-        terms[name + ".d"] = (1.0 + ctx.noise.mask_ratio) * scales[name][0]
-        terms[name + ".e"] = (1.0 + ctx.noise.mask_ratio) * scales[name][1]
-    opened = yield from open_values(ctx, masked, scales=terms)
-    out = {}
-    for name, (a, b, c) in used.items():
-        d, e = opened[name + ".d"], opened[name + ".e"]
-        # The share-dependent products error-free, so every server's share carries one
-        # rounding of its own size: the shares stay on one polynomial to ~eps, which the
-        # checks of later re-sharings can then be held to (float64 products left them off
-        # by ~sqrt(k) eps of their terms). D E is public, the same on every server.
-        hi, lo = sum_rows(np.stack([*matmul_dd(d, b), *matmul_dd(a, e), c], axis=-1))
-        out[name] = hi + (lo + d @ e)
-    return out
-
-
-def deal_random(
-    ctx: Context, shapes: Mapping[str, tuple[int, ...]], dealers: frozenset[int]
-) -> Generator[Exchange, Received, dict[str, FloatArray]]:
-    """Shares of secret random matrices with unit-variance N(0, 1) entries, by name, summed
-    over the dealers whose sharings check out (three rounds).
-
-    1. Each of ``dealers`` shares its own N(0, 1 / d) matrices (d dealers, sharing noise
-       ``share_ratio / sqrt(d)``), a blinding sharing of :data:`ZERO_CHECKS` random values
-       :data:`CHECK_BLIND` times larger, and a part of a coin.
-    2. The coin is opened; unknown to any dealer when it dealt, it seeds a public matrix rho.
-    3. Every server opens ``rho S_d + K_d`` for each dealer d, decoded with redundancy. A
-       dealer's sharing that is not one degree-t polynomial shows as wrong openings; so does
-       a server that lies about its opening. Which of the two cannot be told for one dealer,
-       but a liar lies about honest dealers too: a server wrong in the checks of t + 1 or
-       more dealers (one of them honest) is named, and a dealer whose check still shows
-       anything wrong, or cannot be decoded, is left out (not named). At least t + 1 of
-       2t + 1 dealers are honest, so what is summed is still random to any coalition of t.
-
-    A coalition that holds some kept dealers knows their parts; the rest stays hidden as long
-    as one kept dealer is outside it.
-
-    Raises
-    ------
-    SchemeError
-        If a deal is incomplete, the coin cannot be opened, or no dealer's sharing checked
-        out.
-    """
-    order = sorted(dealers)
-    unit = 1.0 / np.sqrt(len(order))
-    n = ctx.scheme.n
-    size = sum(int(np.prod(shape)) for shape in shapes.values())
-    outgoing: dict[int, dict[str, FloatArray]] = {p: {} for p in range(n)}
-    if ctx.party in dealers:
-        blind = CHECK_BLIND * ctx.noise.share_ratio * unit * np.sqrt(size)
-        parts = {
-            name: share(
-                unit * ctx.rng.normal(shape),
-                ctx.scheme,
-                ctx.rng,
-                sigma=ctx.noise.share_ratio * unit,
-            )
-            for name, shape in shapes.items()
-        }
-        parts["k"] = share(blind * ctx.rng.normal((ZERO_CHECKS,)), ctx.scheme, ctx.rng, sigma=blind)
-        parts["coin"] = coin_part(ctx)
-        for p in range(n):
-            outgoing[p] = {name: part[p] for name, part in parts.items()}
-    dealt = yield Exchange(outgoing, quorum=len(order), senders=dealers)
-    try:
-        mine = {
-            d: {
-                name: np.asarray(dealt[d][name], dtype=np.float64).reshape(shape)
-                for name, shape in {**shapes, "k": (ZERO_CHECKS,), "coin": (1,)}.items()
-            }
-            for d in order
-        }
-    except (KeyError, ValueError) as error:
-        raise SchemeError(f"a random deal is incomplete: {error!r}") from error
-    opened = yield from open_values(ctx, {"coin": np.sum([mine[d]["coin"] for d in order], axis=0)})
-    rho = coin_generator(opened["coin"]).standard_normal((ZERO_CHECKS, size))
-    checks = {
-        str(d): rho @ np.concatenate([mine[d][name].reshape(-1) for name in shapes]) + mine[d]["k"]
-        for d in order
-    }
-    heard = ctx.available()
-    answers = yield Exchange(
-        broadcast(ctx, checks), quorum=min(ctx.t + 2, len(heard)), senders=heard
-    )
-    parties = tuple(sorted(answers))
-    wrong: dict[int, set[int] | None] = {}
-    for d in order:
-        if len(parties) <= ctx.t + 1:  # nothing to check with (a single server's dry run)
-            wrong[d] = set()
-            continue
-        try:
-            values = np.stack([np.asarray(answers[p][str(d)], dtype=np.float64) for p in parties])
-            wrong[d] = set(
-                decode(values, None, ctx.scheme, parties, degree=ctx.t, bound=ROUNDED).wrong
-            )
-        except (KeyError, ValueError, ReconstructionError):
-            wrong[d] = None
-    liars = {
-        p for p in parties if sum(1 for w in wrong.values() if w is not None and p in w) > ctx.t
-    }
-    ctx.flagged.update(liars)
-    kept = [d for d in order if (w := wrong[d]) is not None and not w - liars]
-    if not kept:
-        raise SchemeError(f"no dealer's random sharing checked out (dealers {order})")
-    rescale = np.sqrt(len(order) / len(kept))  # public: unit variance with fewer dealers
-    return {name: rescale * np.sum([mine[d][name] for d in kept], axis=0) for name in shapes}
-
-
-def generate_triples(
-    ctx: Context, shapes: list[tuple[tuple[int, ...], tuple[int, ...]]]
-) -> Generator[Exchange, Received, list[Triple]]:
-    """Make unit-scale triples for the given factor shapes, with no dealer (four rounds).
-
-    Rounds 1-3: the t+1 canonical dealers deal random A and B, checked (:func:`deal_random`).
-    Round 4: ``C = A @ B`` by degree reduction. No coalition of t servers knows A or B, since
-    at least one dealer is outside it.
-    """
-    ctx.checks = []  # a failed program's checks are no longer anybody's
-    factors: dict[str, tuple[int, ...]] = {}
-    for k, (sa, sb) in enumerate(shapes):
-        factors[f"{k}.a"], factors[f"{k}.b"] = sa, sb
-    sums = yield from deal_random(ctx, factors, ctx.dealers())
-    inner = [sa[-1] for sa, _ in shapes]
-    c = yield from mul_reshare(
-        ctx,
-        {str(k): (sums[f"{k}.a"], sums[f"{k}.b"]) for k in range(len(shapes))},
-        {str(k): float(np.sqrt(inner[k])) for k in range(len(shapes))},
-    )
-    yield from flush_checks(ctx)
-    return [Triple(sums[f"{k}.a"], sums[f"{k}.b"], c[str(k)]) for k in range(len(shapes))]
-
-
-def multiply(
-    ctx: Context,
-    protocol: str,
-    pairs: Mapping[str, tuple[FloatArray, FloatArray]],
-    scales: Mapping[str, tuple[float, float]],
-) -> Generator[Exchange, Received, dict[str, FloatArray]]:
-    """``[X @ Y]`` for several pairs with the configured protocol (``beaver`` or ``reshare``).
-
-    ``scales`` gives the public magnitude of X's and Y's entries; reshare uses their product
-    times the inner dimension as the scale of the result.
-    """
-    if protocol == "beaver":
-        return (yield from mul_beaver(ctx, pairs, scales))
-    if protocol == "reshare":
-        product_scales = {
-            name: sx * sy * np.sqrt(pairs[name][0].shape[-1]) for name, (sx, sy) in scales.items()
-        }
-        return (yield from mul_reshare(ctx, pairs, product_scales))
-    raise SchemeError(f"unknown multiplication protocol {protocol!r}; use beaver or reshare")
-
-
-#: An opened ``S1 M S2`` this ill-conditioned is taken as singular: its float64 inverse is
-#: then off by ~1e-4, which the Newton step squares to ~1e-8, and M is singular to working
-#: precision (its shares' rounding) or the random factors nearly so (a regular M of
-#: condition 1e4 opens at 1e7-1e9 with two random 120 x 120 factors).
-SINGULAR = 1e12
-
-
-def masked_solve(
-    ctx: Context,
-    protocol: str,
-    m: FloatArray,
-    rhs: FloatArray,
-    *,
-    rows: int,
-    matrix_scale: float,
-    rhs_scale: float,
-    inverse_scale: float,
-) -> Generator[Exchange, Received, FloatArray]:
-    """Shares of the first ``rows`` rows of ``M^-1 @ rhs`` for a shared invertible M, in ten
-    rounds whatever M's size or condition.
-
-    1-3. Two secret random matrices S1, S2 with N(0, 1) entries are dealt and checked
-       (:func:`deal_random`, by 2t + 1 dealers).
-    4-6. ``O = S1 M S2`` is computed (two products) and opened; every server inverts it in
-       the clear.
-    7. ``X0 = S2 O^-1 S1`` (one product): a share of M^-1. These three products are degree
-       reductions in double-double whatever ``protocol`` says: O's inverse magnifies any
-       inconsistency between O, S1 and S2 by O's condition.
-    8-10. One Newton–Schulz step on the rows wanted, ``X1 = X0 (2I - M X0)``: ``T = X0[:rows]
-       M``, then ``X1[:rows] = 2 X0[:rows] - T X0``, then times ``rhs``: only the first
-       product is of full size.
-
-    The opening replaces the ~``2 log2(cond M)`` rounds of a Newton iteration from a cold
-    start; over the reals O is not independent of M, but Gaussian factors are rotation
-    invariant, so with both unknown O depends on M only through its singular values (counted
-    by :func:`protocol.leakage.masked_opening_noise_var`). The Newton step squares the error
-    of X0, which the random factors' condition multiplies (cond(O) reaches 1e5-1e7 for
-    M of size 120), so the result is as exact as the products that form it.
-
-    Parameters
-    ----------
-    m:
-        This server's share of M, shape (k, k).
-    rhs:
-        This server's share of the right-hand side, shape (k, c).
-    matrix_scale, rhs_scale, inverse_scale:
-        Public magnitudes (RMS of the entries) of M, of ``rhs`` and of M^-1; they set masks
-        and re-sharing noise.
-
-    Raises
-    ------
-    SchemeError
-        If the opened O is singular to working precision (:data:`SINGULAR`: M is, or, with
-        probability near zero, the random factors are), or as the rounds it runs.
-    """
-    k = m.shape[0]
-    root = float(np.sqrt(k))
-    dealers = ctx.canonical(min(2 * ctx.t + 1, len(ctx.available())))
-    masks = yield from deal_random(ctx, {"s1": (k, k), "s2": (k, k)}, dealers)
-    s1, s2 = masks["s1"], masks["s2"]
-    # O in double-double whatever the protocol: its inverse is multiplied by the factors'
-    # condition, so O must be consistent with S1, M and S2 to more than float64 shares give
-    ms = yield from reshare_exact(
-        ctx, {"ms": matmul_dd(m, s2)}, {"ms": matrix_scale * root}, degree=2 * ctx.t
-    )
-    o = yield from reshare_exact(
-        ctx, {"o": dot_dd(s1, ms["ms"])}, {"o": matrix_scale * k}, degree=2 * ctx.t
-    )
-    opened = yield from open_values(ctx, o)
-    condition = np.linalg.cond(opened["o"])
-    if not condition < SINGULAR:
-        raise SchemeError(f"the masked matrix is singular (condition {condition:.1e})")
-    inverse = np.linalg.inv(opened["o"])
-    # S2 O^-1 is public times shares, so local. Its factors are as large as O^-1 is (S1^-1
-    # and S2^-1 are in it) and cancel to M^-1: reduced with noise of M^-1's size, its check
-    # sized by the factors'.
-    s2p = s2 @ inverse
-    factor_scale = float(np.sqrt(np.mean(inverse**2))) * root
-    x0 = yield from reshare_exact(
-        ctx,
-        {"x0": matmul_dd(s2p, s1)},
-        {"x0": inverse_scale},
-        degree=2 * ctx.t,
-        magnitudes={"x0": factor_scale * root},
-    )
-    x = x0["x0"][0]
-    near = yield from multiply(
-        ctx, protocol, {"t": (x[:rows], m)}, {"t": (inverse_scale, matrix_scale)}
-    )
-    rows_x = yield from multiply(
-        ctx, protocol, {"tx": (near["t"], x)}, {"tx": (1.0 / root, inverse_scale)}
-    )
-    refined = 2.0 * x[:rows] - rows_x["tx"]
-    out = yield from multiply(
-        ctx, protocol, {"z": (refined, rhs)}, {"z": (inverse_scale, rhs_scale)}
-    )
-    return out["z"]

@@ -33,16 +33,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from swarmshare.protocol.arithmetic import (
-    SUMMED_TOLERANCE,
-    Context,
-    flush_checks,
-    masked_solve,
-    multiply,
-    reshare_exact,
-)
+from swarmshare.protocol.arithmetic import SUMMED_TOLERANCE, Context, flush_checks, reshare_exact
 from swarmshare.protocol.errors import SchemeError
 from swarmshare.protocol.exact import DoubleDouble, affine_dd
+from swarmshare.protocol.multiplication import masked_solve, multiply
 from swarmshare.protocol.rounds import Exchange, Received
 
 FloatArray = NDArray[np.float64]
@@ -403,7 +397,7 @@ def secure_gains(
 
     The powers ``A^k`` and ``A^m B`` come by repeated doubling (each round multiplies the
     highest power so far by all the lower ones); one round weights them by Q and P_f; one
-    forms H and F; :func:`protocol.arithmetic.masked_solve` gives the first block row of
+    forms H and F; :func:`protocol.multiplication.masked_solve` gives the first block row of
     ``H^-1 [-F | Y']``. ``model`` holds this server's *shares*.
     """
     s = scales

@@ -79,7 +79,7 @@ def opening_noise_var(scheme: Scheme, mask_var: float) -> float:
 
 def masked_opening_noise_var(scheme: Scheme, dealers: int) -> float:
     """Noise variance, relative to an entry's prior variance, of what an opened ``S1 M S2``
-    (:func:`protocol.arithmetic.masked_solve`) says about an entry of M, for the worst
+    (:func:`protocol.multiplication.masked_solve`) says about an entry of M, for the worst
     coalition.
 
     Each S is the sum of ``dealers`` parts; a coalition holding t of the dealers knows

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from swarmshare.protocol.arithmetic import Context, deal_zero, generate_triples
+from swarmshare.protocol.arithmetic import Context
 from swarmshare.protocol.control import (
     INPUT,
     Formation,
@@ -27,9 +27,11 @@ from swarmshare.protocol.control import (
     plan_matrix,
     secure_plan_gains,
 )
+from swarmshare.protocol.dealing import deal_zero
 from swarmshare.protocol.decoding import EXACT, decode_output
 from swarmshare.protocol.errors import LocalError, SchemeError
 from swarmshare.protocol.exact import DoubleDouble, share_dd
+from swarmshare.protocol.multiplication import generate_triples
 from swarmshare.protocol.rng import SeededGaussian
 from swarmshare.protocol.rounds import (
     Failed,

@@ -21,10 +21,11 @@ from typing import Any
 import numpy as np
 from rich.console import Console
 
-from swarmshare.protocol.arithmetic import Context, Noise, generate_triples, masked_solve, multiply
+from swarmshare.protocol.arithmetic import Context, Noise
 from swarmshare.protocol.control import Formation, lqr_control
 from swarmshare.protocol.decoding import ROUNDED, decode
 from swarmshare.protocol.errors import SwarmshareError
+from swarmshare.protocol.multiplication import generate_triples, masked_solve, multiply
 from swarmshare.protocol.rng import ChaChaGaussian, SeededGaussian
 from swarmshare.protocol.rounds import Exchange, Machine, Received
 from swarmshare.protocol.settings import Settings
@@ -118,7 +119,7 @@ def _mul(
 
 
 def _solve(scheme: Scheme, protocol: str, size: int = 120) -> dict[str, Any]:
-    """One :func:`~protocol.arithmetic.masked_solve` of the gain computation's size (the
+    """One :func:`~protocol.multiplication.masked_solve` of the gain computation's size (the
     condensed 6-agent Hessian is 120 x 120, condition ~30), 12 rows of 264 columns."""
     gen = np.random.default_rng(4)
     root = gen.normal(0, 1, (size, size))

@@ -2,7 +2,7 @@
 
 The computation is one round program (:func:`protocol.control.secure_plan_gains`) on the
 shares of the joint model; with ``mult = "beaver"`` it takes a batch of Beaver triples made
-before it (:func:`protocol.arithmetic.generate_triples`, in codec-sized chunks). With
+before it (:func:`protocol.multiplication.generate_triples`, in codec-sized chunks). With
 ``riccati = "cached"`` it runs once, in the setup (:meth:`Gains.setup`, again without any
 server caught lying or gone down); with ``"per-step"`` every step, the next step's triples
 made while it runs.
@@ -16,10 +16,11 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from swarmshare.protocol.arithmetic import Context, Triple, generate_triples
+from swarmshare.protocol.arithmetic import Context, Triple
 from swarmshare.protocol.control import Formation, Model, Scales, secure_plan_gains
 from swarmshare.protocol.errors import QuorumLost, SwarmshareError
 from swarmshare.protocol.exact import DoubleDouble
+from swarmshare.protocol.multiplication import generate_triples
 from swarmshare.protocol.settings import Settings, gain_triple_shapes
 from swarmshare.services.nodes.liveness import LiveView
 from swarmshare.services.nodes.node import Node, too_few_servers

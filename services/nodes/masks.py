@@ -3,7 +3,7 @@
 In ``model`` privacy every output share carries this server's share of a fresh sharing of
 zero (degree 2t), so an agent's t + 1 answers reveal nothing beyond its control. The
 servers deal :data:`MASK_BLOCK` steps of masks in one round program
-(:func:`protocol.arithmetic.deal_zero`) and the next block while the current one is used.
+(:func:`protocol.dealing.deal_zero`) and the next block while the current one is used.
 A server that rejoined recovers the blocks dealt without it (:mod:`services.nodes.rejoin`) and
 deals again from :attr:`Masks.first_dealt_block`.
 """
@@ -13,7 +13,8 @@ from __future__ import annotations
 import asyncio
 from collections.abc import Callable
 
-from swarmshare.protocol.arithmetic import Context, deal_zero
+from swarmshare.protocol.arithmetic import Context
+from swarmshare.protocol.dealing import deal_zero
 from swarmshare.protocol.errors import SwarmshareError
 from swarmshare.protocol.exact import DoubleDouble
 from swarmshare.protocol.settings import MASK_BLOCK, Items

@@ -8,21 +8,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from swarmshare.protocol.arithmetic import (
-    ZERO_CHECKS,
-    Context,
-    Noise,
-    deal_random,
-    deal_zero,
-    flush_checks,
-    generate_triples,
-    masked_solve,
-    multiply,
-)
+from swarmshare.protocol.arithmetic import Context, Noise, flush_checks
+from swarmshare.protocol.dealing import ZERO_CHECKS, deal_random, deal_zero
 from swarmshare.protocol.decoding import EXACT, ROUNDED, decode
 from swarmshare.protocol.errors import LocalError
 from swarmshare.protocol.exact import reconstruct_dd
 from swarmshare.protocol.faults import biased_zero_deal
+from swarmshare.protocol.multiplication import generate_triples, masked_solve, multiply
 from swarmshare.protocol.rng import SeededGaussian
 from swarmshare.protocol.rounds import Exchange, Machine, Received
 from swarmshare.protocol.sharing import Scheme, default_points, reconstruct, share

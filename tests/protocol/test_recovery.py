@@ -9,8 +9,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from swarmshare.protocol.arithmetic import Context, Noise, deal_zero
+from swarmshare.protocol.arithmetic import Context, Noise
 from swarmshare.protocol.crypto import NodeKeys, mask_seed, pairwise_key
+from swarmshare.protocol.dealing import deal_zero
 from swarmshare.protocol.decoding import EXACT, decode, relation_values, relations
 from swarmshare.protocol.errors import SchemeError
 from swarmshare.protocol.exact import share_dd, two_sum

@@ -26,8 +26,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-import swarmshare.protocol.arithmetic as arithmetic
 import swarmshare.protocol.control as control
+import swarmshare.protocol.dealing as dealing
+import swarmshare.protocol.multiplication as multiplication
 from swarmshare.protocol.arithmetic import RESHARE_TOLERANCE, Context, combiners_of, share_magnitude
 from swarmshare.protocol.control import Formation, plan_matrix, stack_inputs
 from swarmshare.protocol.decoding import ROUNDED, relations
@@ -71,7 +72,7 @@ def lying_combiner(liar: int, factor: float, only: str | None = None) -> Iterato
     """Make ``liar`` re-share ``h + factor * (largest hidden shift) * scale`` in every
     re-sharing (the same sign everywhere: the most coherent lie), or only in those of the
     value named ``only``. Yields the count."""
-    honest = arithmetic.reshare_exact
+    honest = multiplication.reshare_exact  # an outer liar's, when nested
     lies: list[int] = []
 
     def reshare(
@@ -98,8 +99,8 @@ def lying_combiner(liar: int, factor: float, only: str | None = None) -> Iterato
         )
 
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(arithmetic, "reshare_exact", reshare)
-        patch.setattr(control, "reshare_exact", reshare)
+        for caller in (multiplication, control):  # every module that re-shares
+            patch.setattr(caller, "reshare_exact", reshare)
         yield lies
 
 
@@ -190,7 +191,7 @@ def lying_opener(liar: int, factor: float, to: int | None = None) -> Iterator[li
     public magnitude of the terms, as the check is) to its shares of every Beaver opening
     (the same sign everywhere): in what it sends everyone, or only server ``to`` (an
     equivocator: the others get its true shares). Yields the count."""
-    honest = arithmetic.open_values
+    honest = multiplication.open_values  # an outer liar's, when nested
     lies: list[int] = []
 
     def open_values(
@@ -229,7 +230,8 @@ def lying_opener(liar: int, factor: float, to: int | None = None) -> Iterator[li
             return done.value  # type: ignore[no-any-return]
 
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(arithmetic, "open_values", open_values)
+        for caller in (dealing, multiplication):  # every module that opens values
+            patch.setattr(caller, "open_values", open_values)
         yield lies
 
 

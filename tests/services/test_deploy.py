@@ -713,3 +713,17 @@ def test_the_acl_is_what_stops_it(
         assert asyncio.run(_deliveries(endpoint, mission_keys, "agent-0", "elsewhere/x"))
         assert asyncio.run(_deliveries(endpoint, mission_keys, ROUTER, TOPICS.inputs("agent-0")))
         assert asyncio.run(_deliveries(endpoint, mission_keys, "agent-2", TOPICS.inputs("agent-1")))
+
+
+def test_every_package_of_the_code_is_in_the_distribution() -> None:
+    """pyproject.toml lists the packages (the folders map onto swarmshare.*): a new folder
+    left out would be missing from every install but the editable one."""
+    listed = set(
+        tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    )
+    found = {
+        "swarmshare." + ".".join(init.parent.relative_to(ROOT).parts)
+        for top in ("protocol", "services")
+        for init in (ROOT / top).rglob("__init__.py")
+    }
+    assert found <= listed, sorted(found - listed)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -28,7 +29,15 @@ def test_a_fresh_install_is_one_package_and_flies_a_mission_without_extras(
     venv = tmp_path / "venv"
     made = _run([sys.executable, "-m", "venv", str(venv)], tmp_path, 120)
     assert made.returncode == 0, made.stderr
-    pip = _run([str(venv / "bin" / "pip"), "install", "--quiet", str(REPO)], tmp_path, 600)
+    # What the package is built from (as the image's Dockerfile copies it): a copy, so the
+    # build leaves nothing in the checkout.
+    source = tmp_path / "source"
+    source.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(REPO / name, source / name)
+    for name in ("protocol", "services", "scenarios"):
+        shutil.copytree(REPO / name, source / name, ignore=shutil.ignore_patterns("__pycache__"))
+    pip = _run([str(venv / "bin" / "pip"), "install", "--quiet", str(source)], tmp_path, 600)
     assert pip.returncode == 0, pip.stderr[-3000:]
 
     # Every file of the distribution is under swarmshare/ (or its metadata, or the script).

@@ -1,0 +1,250 @@
+"""Random sharings the servers deal among themselves, each checked before it is used: zero
+masks (:func:`deal_zero`) and random matrices (:func:`deal_random`, the factors of Beaver
+triples and of the masked solve). No dealer is trusted: t + 1 canonical dealers each deal,
+and a sum over them is one no coalition of t knows.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Generator, Mapping
+
+import numpy as np
+from numpy.typing import NDArray
+
+from swarmshare.protocol.arithmetic import (
+    Context,
+    broadcast,
+    coin_generator,
+    coin_part,
+    open_values,
+)
+from swarmshare.protocol.decoding import EXACT, ROUNDED, decode
+from swarmshare.protocol.errors import ReconstructionError, SchemeError
+from swarmshare.protocol.exact import (
+    DoubleDouble,
+    affine_dd,
+    combine_dd,
+    reconstruct_dd,
+    share_dd,
+)
+from swarmshare.protocol.rounds import Exchange, Received
+from swarmshare.protocol.sharing import share
+
+FloatArray = NDArray[np.float64]
+
+
+#: Random linear checks of each dealer's zero sharing per deal.
+ZERO_CHECKS = 8
+#: The blinding sharing of a check is this much larger than the combination it hides.
+CHECK_BLIND = 1e3
+#: A check's opened value counts as zero up to this fraction of its shares' magnitude
+#: (honest rounding of the double-double combination is below 2^-90 of it).
+ZERO_TOLERANCE = 2.0**-80
+
+
+def deal_zero(
+    ctx: Context, shape: tuple[int, ...], *, degree: int, scale: float
+) -> Generator[Exchange, Received, DoubleDouble]:
+    """A fresh sharing of zero of the given degree, summed over the canonical dealers whose
+    sharing checks out (three rounds).
+
+    Added to a degree-2t output share it re-randomises the output polynomial's higher
+    coefficients without changing its value. A dealer that shared ``c`` instead of zero would
+    add ``c`` to every control, consistently, so no agent could see it: each deal is checked.
+
+    1. Each dealer deals its zero sharing Z_d (a double-double, so it adds no rounding to the
+       outputs), a blinding sharing of :data:`ZERO_CHECKS` zeros K_d, and a degree-t sharing
+       of a random coin part.
+    2. Every server opens the coin (robustly: wrong openings are corrected and named). The
+       coin, unknown to any dealer when it dealt, seeds a public random matrix rho.
+    3. Every server opens ``rho Z_d + K_d`` for each dealer, in double-double; each must
+       decode to zero. K_d hides the combination it opens. A dealer whose check is not zero
+       is named (``ctx.flagged``) and left out of the sum; at least one of the t + 1 dealers is
+       honest, so the rest is still a sharing of zero no coalition of t knows. With only
+       ``degree + 1`` servers up the checks still show that each deal is of zero, but a
+       wrong one cannot be pinned on anybody: the program fails.
+
+    Each dealer names the dealer set it picked; a server whose own pick differs (its live view
+    disagreed, e.g. around a server's restart) fails the program rather than sum
+    contributions that do not form one sharing.
+
+    Raises
+    ------
+    SchemeError
+        If a dealer picked another dealer set than this server, sent an incomplete deal, or
+        the checks could not be decoded (too few servers answered, or too many lied).
+    """
+    dealers = ctx.dealers()
+    order = sorted(dealers)
+    picked = np.array(order, dtype=np.float64)
+    size = int(np.prod(shape))
+    n = ctx.scheme.n
+    outgoing: dict[int, dict[str, FloatArray]] = {p: {} for p in range(n)}
+    if ctx.party in dealers:
+        z_hi, z_lo = share_dd(np.zeros(size), ctx.scheme, ctx.rng, sigma=scale, degree=degree)
+        blind = scale * np.sqrt(size) * CHECK_BLIND
+        k_hi, k_lo = share_dd(
+            np.zeros(ZERO_CHECKS), ctx.scheme, ctx.rng, sigma=blind, degree=degree
+        )
+        coin = coin_part(ctx)
+        outgoing = {
+            p: {
+                "z": z_hi[p].reshape(shape),
+                "z.lo": z_lo[p].reshape(shape),
+                "k": k_hi[p],
+                "k.lo": k_lo[p],
+                "coin": coin[p],
+                "dealers": picked,
+            }
+            for p in range(n)
+        }
+    dealt = yield Exchange(outgoing, quorum=len(dealers), senders=dealers)
+    for d in order:
+        theirs = dealt[d].get("dealers")
+        if theirs is None or not np.array_equal(theirs, picked):
+            named = None if theirs is None else [int(v) for v in np.ravel(theirs)]
+            raise SchemeError(
+                f"server {d} dealt zero masks for dealers {named}, "
+                f"this server picked {sorted(dealers)}"
+            )
+        missing = {"z", "z.lo", "k", "k.lo", "coin"} - set(dealt[d])
+        if missing:
+            raise SchemeError(f"server {d}'s zero-mask deal lacks {sorted(missing)}")
+    coin_share = np.sum([np.asarray(dealt[d]["coin"]) for d in order], axis=0)
+    opened = yield from open_values(ctx, {"coin": coin_share})
+    rho = coin_generator(opened["coin"]).standard_normal((ZERO_CHECKS, size))
+    checks: dict[str, FloatArray] = {}
+    for d in order:
+        z_hi, z_lo = (np.asarray(dealt[d][k]).reshape(-1) for k in ("z", "z.lo"))
+        v_hi, v_lo = affine_dd(rho, z_hi, z_lo, np.asarray(dealt[d]["k"]), dealt[d]["k.lo"])
+        checks[f"{d}"], checks[f"{d}.lo"] = v_hi, v_lo
+    heard = ctx.available()
+    # With only degree + 1 servers up, the checks are read without redundancy: a check that
+    # is not zero then shows that somebody lied but not who, and the deal fails as a whole.
+    quorum = min(degree + 2, max(len(heard), degree + 1))
+    answers = yield Exchange(broadcast(ctx, checks), quorum=quorum, senders=heard)
+    parties = tuple(sorted(answers))
+    honest = []
+    for d in order:
+        try:
+            his = np.stack([np.asarray(answers[p][f"{d}"]) for p in parties])
+            los = np.stack([np.asarray(answers[p][f"{d}.lo"]) for p in parties])
+            if len(parties) > degree + 1:
+                decoded = decode(his, los, ctx.scheme, parties, degree=degree, bound=EXACT)
+                ctx.flagged.update(decoded.wrong)
+                value = decoded.value
+            else:
+                value = reconstruct_dd(his, los, ctx.scheme, parties, degree=degree)
+        except (KeyError, ValueError, ReconstructionError) as error:
+            raise SchemeError(
+                f"the zero-mask checks of dealer {d} cannot be read: {error}"
+            ) from error
+        if np.all(np.abs(value) <= ZERO_TOLERANCE * np.abs(his).max()):
+            honest.append(d)
+        elif len(parties) > degree + 1:
+            ctx.flagged.add(d)
+        else:
+            raise SchemeError(
+                f"the zero-mask check of dealer {d} is not zero, and with {len(parties)} "
+                f"servers (degree {degree}) there is no redundancy to tell who lied"
+            )
+    if not honest:
+        raise SchemeError(f"no dealer's zero mask passed its check (dealers {order})")
+    ones = (np.ones(len(honest)), np.zeros(len(honest)))
+    return combine_dd(
+        ones,
+        np.stack([np.asarray(dealt[d]["z"]) for d in honest]),
+        np.stack([np.asarray(dealt[d]["z.lo"]) for d in honest]),
+    )
+
+
+def deal_random(
+    ctx: Context, shapes: Mapping[str, tuple[int, ...]], dealers: frozenset[int]
+) -> Generator[Exchange, Received, dict[str, FloatArray]]:
+    """Shares of secret random matrices with unit-variance N(0, 1) entries, by name, summed
+    over the dealers whose sharings check out (three rounds).
+
+    1. Each of ``dealers`` shares its own N(0, 1 / d) matrices (d dealers, sharing noise
+       ``share_ratio / sqrt(d)``), a blinding sharing of :data:`ZERO_CHECKS` random values
+       :data:`CHECK_BLIND` times larger, and a part of a coin.
+    2. The coin is opened; unknown to any dealer when it dealt, it seeds a public matrix rho.
+    3. Every server opens ``rho S_d + K_d`` for each dealer d, decoded with redundancy. A
+       dealer's sharing that is not one degree-t polynomial shows as wrong openings; so does
+       a server that lies about its opening. Which of the two cannot be told for one dealer,
+       but a liar lies about honest dealers too: a server wrong in the checks of t + 1 or
+       more dealers (one of them honest) is named, and a dealer whose check still shows
+       anything wrong, or cannot be decoded, is left out (not named). At least t + 1 of
+       2t + 1 dealers are honest, so what is summed is still random to any coalition of t.
+
+    A coalition that holds some kept dealers knows their parts; the rest stays hidden as long
+    as one kept dealer is outside it.
+
+    Raises
+    ------
+    SchemeError
+        If a deal is incomplete, the coin cannot be opened, or no dealer's sharing checked
+        out.
+    """
+    order = sorted(dealers)
+    unit = 1.0 / np.sqrt(len(order))
+    n = ctx.scheme.n
+    size = sum(int(np.prod(shape)) for shape in shapes.values())
+    outgoing: dict[int, dict[str, FloatArray]] = {p: {} for p in range(n)}
+    if ctx.party in dealers:
+        blind = CHECK_BLIND * ctx.noise.share_ratio * unit * np.sqrt(size)
+        parts = {
+            name: share(
+                unit * ctx.rng.normal(shape),
+                ctx.scheme,
+                ctx.rng,
+                sigma=ctx.noise.share_ratio * unit,
+            )
+            for name, shape in shapes.items()
+        }
+        parts["k"] = share(blind * ctx.rng.normal((ZERO_CHECKS,)), ctx.scheme, ctx.rng, sigma=blind)
+        parts["coin"] = coin_part(ctx)
+        for p in range(n):
+            outgoing[p] = {name: part[p] for name, part in parts.items()}
+    dealt = yield Exchange(outgoing, quorum=len(order), senders=dealers)
+    try:
+        mine = {
+            d: {
+                name: np.asarray(dealt[d][name], dtype=np.float64).reshape(shape)
+                for name, shape in {**shapes, "k": (ZERO_CHECKS,), "coin": (1,)}.items()
+            }
+            for d in order
+        }
+    except (KeyError, ValueError) as error:
+        raise SchemeError(f"a random deal is incomplete: {error!r}") from error
+    opened = yield from open_values(ctx, {"coin": np.sum([mine[d]["coin"] for d in order], axis=0)})
+    rho = coin_generator(opened["coin"]).standard_normal((ZERO_CHECKS, size))
+    checks = {
+        str(d): rho @ np.concatenate([mine[d][name].reshape(-1) for name in shapes]) + mine[d]["k"]
+        for d in order
+    }
+    heard = ctx.available()
+    answers = yield Exchange(
+        broadcast(ctx, checks), quorum=min(ctx.t + 2, len(heard)), senders=heard
+    )
+    parties = tuple(sorted(answers))
+    wrong: dict[int, set[int] | None] = {}
+    for d in order:
+        if len(parties) <= ctx.t + 1:  # nothing to check with (a single server's dry run)
+            wrong[d] = set()
+            continue
+        try:
+            values = np.stack([np.asarray(answers[p][str(d)], dtype=np.float64) for p in parties])
+            wrong[d] = set(
+                decode(values, None, ctx.scheme, parties, degree=ctx.t, bound=ROUNDED).wrong
+            )
+        except (KeyError, ValueError, ReconstructionError):
+            wrong[d] = None
+    liars = {
+        p for p in parties if sum(1 for w in wrong.values() if w is not None and p in w) > ctx.t
+    }
+    ctx.flagged.update(liars)
+    kept = [d for d in order if (w := wrong[d]) is not None and not w - liars]
+    if not kept:
+        raise SchemeError(f"no dealer's random sharing checked out (dealers {order})")
+    rescale = np.sqrt(len(order) / len(kept))  # public: unit variance with fewer dealers
+    return {name: rescale * np.sum([mine[d][name] for d in kept], axis=0) for name in shapes}

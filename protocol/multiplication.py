@@ -1,0 +1,274 @@
+"""Multiplication of shared matrices, and what is built on it, as round programs.
+
+Both protocols:
+
+* ``beaver``: a triple ``([A], [B], [C = AB])`` is consumed; ``D = X - A`` and ``E = Y - B``
+  are opened in one round and ``[XY] = DE + D[B] + [A]E + [C]`` is local. The openings are
+  noisy copies of X and Y, accounted in :mod:`protocol.leakage`.
+* ``reshare``: each server multiplies its shares (a degree-2t sharing of XY), re-shares that
+  product with a fresh degree-t polynomial, and everyone recombines the sub-shares with the
+  degree-2t Lagrange weights at zero (Gennaro–Rabin–Rabin degree reduction). Nothing is
+  opened; it needs 2t+1 responsive servers.
+
+Triples are made by the servers themselves (no dealer): t+1 dealers each share random
+matrices, the sums are the triple's A and B, and C = AB is computed by degree reduction.
+:func:`masked_solve` solves a shared linear system with one masked opening.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Generator, Mapping
+
+import numpy as np
+from numpy.typing import NDArray
+
+from swarmshare.protocol.arithmetic import (
+    Context,
+    Triple,
+    flush_checks,
+    open_values,
+    reshare_exact,
+)
+from swarmshare.protocol.dealing import deal_random
+from swarmshare.protocol.errors import SchemeError
+from swarmshare.protocol.exact import (
+    DoubleDouble,
+    dot_dd,
+    matmul_dd,
+    sum_rows,
+)
+from swarmshare.protocol.rounds import Exchange, Received
+
+FloatArray = NDArray[np.float64]
+
+
+def reshare_many(
+    ctx: Context,
+    products: Mapping[str, DoubleDouble],
+    scales: Mapping[str, float],
+) -> Generator[Exchange, Received, dict[str, FloatArray]]:
+    """Reduce degree-2t shares of several products to degree t in one round.
+
+    The local products of large shares are far larger than the product itself, so they are
+    formed, re-shared and recombined as double-doubles (:func:`reshare_exact`); the new
+    degree-t shares are rounded to float64 once.
+
+    Parameters
+    ----------
+    products:
+        This server's degree-2t shares (local products of degree-t shares), by name, as
+        double-doubles (hi, lo).
+    scales:
+        Public magnitude of each product's entries.
+    """
+    out = yield from reshare_exact(ctx, products, scales, degree=2 * ctx.t)
+    return {name: hi for name, (hi, _) in out.items()}
+
+
+def mul_reshare(
+    ctx: Context, pairs: Mapping[str, tuple[FloatArray, FloatArray]], scales: Mapping[str, float]
+) -> Generator[Exchange, Received, dict[str, FloatArray]]:
+    """``[X @ Y]`` for several pairs at once by degree reduction (one round, opens nothing)."""
+    products = {name: matmul_dd(x, y) for name, (x, y) in pairs.items()}
+    return (yield from reshare_many(ctx, products, scales))
+
+
+def mul_beaver(
+    ctx: Context,
+    pairs: Mapping[str, tuple[FloatArray, FloatArray]],
+    scales: Mapping[str, tuple[float, float]],
+) -> Generator[Exchange, Received, dict[str, FloatArray]]:
+    """``[X @ Y]`` for several pairs at once with Beaver triples (one opening round).
+
+    Parameters
+    ----------
+    pairs:
+        This server's shares of X and Y, by name.
+    scales:
+        Public magnitudes of X's and Y's entries; the unit triple is scaled by
+        ``mask_ratio`` times them so the opened ``X - A`` and ``Y - B`` hide X and Y.
+    """
+    used: dict[str, tuple[FloatArray, FloatArray, FloatArray]] = {}
+    masked: dict[str, FloatArray] = {}
+    terms: dict[str, float] = {}
+    for name, (x, y) in pairs.items():
+        triple = yield from take_triple(ctx, x.shape, y.shape)
+        alpha = ctx.noise.mask_ratio * scales[name][0]
+        beta = ctx.noise.mask_ratio * scales[name][1]
+        a, b, c = alpha * triple.a, beta * triple.b, alpha * beta * triple.c
+        used[name] = (a, b, c)
+        masked[name + ".d"] = x - a
+        masked[name + ".e"] = y - b
+        terms[name + ".d"] = (1.0 + ctx.noise.mask_ratio) * scales[name][0]
+        terms[name + ".e"] = (1.0 + ctx.noise.mask_ratio) * scales[name][1]
+    opened = yield from open_values(ctx, masked, scales=terms)
+    out = {}
+    for name, (a, b, c) in used.items():
+        d, e = opened[name + ".d"], opened[name + ".e"]
+        # The share-dependent products error-free, so every server's share carries one
+        # rounding of its own size: the shares stay on one polynomial to ~eps, which the
+        # checks of later re-sharings can then be held to (float64 products left them off
+        # by ~sqrt(k) eps of their terms). D E is public, the same on every server.
+        hi, lo = sum_rows(np.stack([*matmul_dd(d, b), *matmul_dd(a, e), c], axis=-1))
+        out[name] = hi + (lo + d @ e)
+    return out
+
+
+def take_triple(
+    ctx: Context, shape_a: tuple[int, ...], shape_b: tuple[int, ...]
+) -> Generator[Exchange, Received, Triple]:
+    """``ctx``'s first stored triple with these factor shapes, made on the spot if none is.
+
+    Every server runs the same program against the same store, so they all run out at
+    the same point and generate the missing triple together (four extra rounds).
+    """
+    ctx.consumed.append((shape_a, shape_b))
+    for k, triple in enumerate(ctx.triples):
+        if triple.a.shape == shape_a and triple.b.shape == shape_b:
+            return ctx.triples.pop(k)
+    made = yield from generate_triples(ctx, [(shape_a, shape_b)])
+    return made[0]
+
+
+def generate_triples(
+    ctx: Context, shapes: list[tuple[tuple[int, ...], tuple[int, ...]]]
+) -> Generator[Exchange, Received, list[Triple]]:
+    """Make unit-scale triples for the given factor shapes, with no dealer (four rounds).
+
+    Rounds 1-3: the t+1 canonical dealers deal random A and B, checked (:func:`deal_random`).
+    Round 4: ``C = A @ B`` by degree reduction. No coalition of t servers knows A or B, since
+    at least one dealer is outside it.
+    """
+    ctx.checks = []  # a failed program's checks are no longer anybody's
+    factors: dict[str, tuple[int, ...]] = {}
+    for k, (sa, sb) in enumerate(shapes):
+        factors[f"{k}.a"], factors[f"{k}.b"] = sa, sb
+    sums = yield from deal_random(ctx, factors, ctx.dealers())
+    inner = [sa[-1] for sa, _ in shapes]
+    c = yield from mul_reshare(
+        ctx,
+        {str(k): (sums[f"{k}.a"], sums[f"{k}.b"]) for k in range(len(shapes))},
+        {str(k): float(np.sqrt(inner[k])) for k in range(len(shapes))},
+    )
+    yield from flush_checks(ctx)
+    return [Triple(sums[f"{k}.a"], sums[f"{k}.b"], c[str(k)]) for k in range(len(shapes))]
+
+
+def multiply(
+    ctx: Context,
+    protocol: str,
+    pairs: Mapping[str, tuple[FloatArray, FloatArray]],
+    scales: Mapping[str, tuple[float, float]],
+) -> Generator[Exchange, Received, dict[str, FloatArray]]:
+    """``[X @ Y]`` for several pairs with the configured protocol (``beaver`` or ``reshare``).
+
+    ``scales`` gives the public magnitude of X's and Y's entries; reshare uses their product
+    times the inner dimension as the scale of the result.
+    """
+    if protocol == "beaver":
+        return (yield from mul_beaver(ctx, pairs, scales))
+    if protocol == "reshare":
+        product_scales = {
+            name: sx * sy * np.sqrt(pairs[name][0].shape[-1]) for name, (sx, sy) in scales.items()
+        }
+        return (yield from mul_reshare(ctx, pairs, product_scales))
+    raise SchemeError(f"unknown multiplication protocol {protocol!r}; use beaver or reshare")
+
+
+#: An opened ``S1 M S2`` this ill-conditioned is taken as singular: its float64 inverse is
+#: then off by ~1e-4, which the Newton step squares to ~1e-8, and M is singular to working
+#: precision (its shares' rounding) or the random factors nearly so (a regular M of
+#: condition 1e4 opens at 1e7-1e9 with two random 120 x 120 factors).
+SINGULAR = 1e12
+
+
+def masked_solve(
+    ctx: Context,
+    protocol: str,
+    m: FloatArray,
+    rhs: FloatArray,
+    *,
+    rows: int,
+    matrix_scale: float,
+    rhs_scale: float,
+    inverse_scale: float,
+) -> Generator[Exchange, Received, FloatArray]:
+    """Shares of the first ``rows`` rows of ``M^-1 @ rhs`` for a shared invertible M, in ten
+    rounds whatever M's size or condition.
+
+    1-3. Two secret random matrices S1, S2 with N(0, 1) entries are dealt and checked
+       (:func:`deal_random`, by 2t + 1 dealers).
+    4-6. ``O = S1 M S2`` is computed (two products) and opened; every server inverts it in
+       the clear.
+    7. ``X0 = S2 O^-1 S1`` (one product): a share of M^-1. These three products are degree
+       reductions in double-double whatever ``protocol`` says: O's inverse magnifies any
+       inconsistency between O, S1 and S2 by O's condition.
+    8-10. One Newton–Schulz step on the rows wanted, ``X1 = X0 (2I - M X0)``: ``T = X0[:rows]
+       M``, then ``X1[:rows] = 2 X0[:rows] - T X0``, then times ``rhs``: only the first
+       product is of full size.
+
+    The opening replaces the ~``2 log2(cond M)`` rounds of a Newton iteration from a cold
+    start; over the reals O is not independent of M, but Gaussian factors are rotation
+    invariant, so with both unknown O depends on M only through its singular values (counted
+    by :func:`protocol.leakage.masked_opening_noise_var`). The Newton step squares the error
+    of X0, which the random factors' condition multiplies (cond(O) reaches 1e5-1e7 for
+    M of size 120), so the result is as exact as the products that form it.
+
+    Parameters
+    ----------
+    m:
+        This server's share of M, shape (k, k).
+    rhs:
+        This server's share of the right-hand side, shape (k, c).
+    matrix_scale, rhs_scale, inverse_scale:
+        Public magnitudes (RMS of the entries) of M, of ``rhs`` and of M^-1; they set masks
+        and re-sharing noise.
+
+    Raises
+    ------
+    SchemeError
+        If the opened O is singular to working precision (:data:`SINGULAR`: M is, or, with
+        probability near zero, the random factors are), or as the rounds it runs.
+    """
+    k = m.shape[0]
+    root = float(np.sqrt(k))
+    dealers = ctx.canonical(min(2 * ctx.t + 1, len(ctx.available())))
+    masks = yield from deal_random(ctx, {"s1": (k, k), "s2": (k, k)}, dealers)
+    s1, s2 = masks["s1"], masks["s2"]
+    # O in double-double whatever the protocol: its inverse is multiplied by the factors'
+    # condition, so O must be consistent with S1, M and S2 to more than float64 shares give
+    ms = yield from reshare_exact(
+        ctx, {"ms": matmul_dd(m, s2)}, {"ms": matrix_scale * root}, degree=2 * ctx.t
+    )
+    o = yield from reshare_exact(
+        ctx, {"o": dot_dd(s1, ms["ms"])}, {"o": matrix_scale * k}, degree=2 * ctx.t
+    )
+    opened = yield from open_values(ctx, o)
+    condition = np.linalg.cond(opened["o"])
+    if not condition < SINGULAR:
+        raise SchemeError(f"the masked matrix is singular (condition {condition:.1e})")
+    inverse = np.linalg.inv(opened["o"])
+    # S2 O^-1 is public times shares, so local. Its factors are as large as O^-1 is (S1^-1
+    # and S2^-1 are in it) and cancel to M^-1: reduced with noise of M^-1's size, its check
+    # sized by the factors'.
+    s2p = s2 @ inverse
+    factor_scale = float(np.sqrt(np.mean(inverse**2))) * root
+    x0 = yield from reshare_exact(
+        ctx,
+        {"x0": matmul_dd(s2p, s1)},
+        {"x0": inverse_scale},
+        degree=2 * ctx.t,
+        magnitudes={"x0": factor_scale * root},
+    )
+    x = x0["x0"][0]
+    near = yield from multiply(
+        ctx, protocol, {"t": (x[:rows], m)}, {"t": (inverse_scale, matrix_scale)}
+    )
+    rows_x = yield from multiply(
+        ctx, protocol, {"tx": (near["t"], x)}, {"tx": (1.0 / root, inverse_scale)}
+    )
+    refined = 2.0 * x[:rows] - rows_x["tx"]
+    out = yield from multiply(
+        ctx, protocol, {"z": (refined, rhs)}, {"z": (inverse_scale, rhs_scale)}
+    )
+    return out["z"]
