@@ -18,10 +18,10 @@ by 2e-6 and 1e-5.
 
 from __future__ import annotations
 
-from collections.abc import Generator, Iterator, Mapping
+from collections.abc import Callable, Generator, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import replace
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pytest
@@ -72,7 +72,10 @@ def lying_combiner(liar: int, factor: float, only: str | None = None) -> Iterato
     """Make ``liar`` re-share ``h + factor * (largest hidden shift) * scale`` in every
     re-sharing (the same sign everywhere: the most coherent lie), or only in those of the
     value named ``only``. Yields the count."""
-    honest = multiplication.reshare_exact  # an outer liar's, when nested
+    honest = cast(  # an outer liar's, when nested
+        Callable[..., Generator[Any, Any, dict[str, DoubleDouble]]],
+        vars(multiplication)["reshare_exact"],
+    )
     lies: list[int] = []
 
     def reshare(
@@ -191,7 +194,10 @@ def lying_opener(liar: int, factor: float, to: int | None = None) -> Iterator[li
     public magnitude of the terms, as the check is) to its shares of every Beaver opening
     (the same sign everywhere): in what it sends everyone, or only server ``to`` (an
     equivocator: the others get its true shares). Yields the count."""
-    honest = multiplication.open_values  # an outer liar's, when nested
+    honest = cast(  # an outer liar's, when nested
+        Callable[..., Generator[Any, Any, dict[str, np.ndarray]]],
+        vars(multiplication)["open_values"],
+    )
     lies: list[int] = []
 
     def open_values(
