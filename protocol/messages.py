@@ -11,7 +11,9 @@ the test on, its shares of the agent's separation outputs (``sep_m``, ``sep_m_lo
 
 Before the mission an agent also sends each server its shares of its model block
 (kind ``model``, :func:`parse_model`), and the servers' round programs exchange
-float64 arrays tagged with their program (kind ``round``, :func:`parse_round`).
+float64 arrays tagged with their program (kind ``round``, :func:`parse_round`). A restarted
+server's recovery travels on the round topics too: a :class:`RecoveryRequest`, answered by a
+:class:`RecoveryAnswer` or a :class:`RecoveryRefusal`.
 
 ``arrays()`` writes a message's payload arrays; ``parse`` reads a received payload,
 checking every array's presence, dtype and shape (the codec has checked finiteness and
@@ -20,6 +22,7 @@ sizes), and returns writable copies.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -168,3 +171,77 @@ def parse_round(payload: Payload) -> tuple[str, dict[str, FloatArray]]:
         if array.dtype != np.float64:
             raise WrongType(f"arrays.{name}.dtype", f"round arrays are <f8, got {array.dtype.str}")
     return tag, dict(payload.arrays)
+
+
+#: The round tags of the recovery messages.
+RECOVERY_REQUEST, RECOVERY_ANSWER, RECOVERY_REFUSED = (
+    "recover_request",
+    "recover_answer",
+    "recover_refused",
+)
+RECOVERY_TAGS = frozenset({RECOVERY_REQUEST, RECOVERY_ANSWER, RECOVERY_REFUSED})
+_WORDS = ("hi", "mid", "lo")
+
+
+@dataclass(frozen=True)
+class RecoveryRequest:
+    """A restarted server asks ``helpers`` for its shares of ``items`` (the envelope's step
+    is the request's nonce)."""
+
+    helpers: tuple[int, ...]
+    items: tuple[str, ...]
+
+    def payload(self) -> Payload:
+        return Payload(
+            arrays={"helpers": np.array(self.helpers, dtype=np.int64)},
+            meta={"tag": RECOVERY_REQUEST, "items": " ".join(self.items)},
+        )
+
+    @classmethod
+    def parse(cls, payload: Payload) -> RecoveryRequest:
+        """Raises WireError if the helpers or the items are missing or malformed."""
+        helpers = expect_array(payload, "helpers", shape=(None,), dtype=np.int64)
+        items = expect_meta(payload, "items", str).split(" ")
+        return cls(tuple(int(h) for h in helpers), tuple(items))
+
+
+@dataclass(frozen=True)
+class RecoveryAnswer:
+    """A helper's answer: each item's masked share in three words (hi, mid, lo)."""
+
+    shares: dict[str, tuple[FloatArray, FloatArray, FloatArray]]
+
+    def payload(self) -> Payload:
+        arrays = {
+            f"{item}.{name}": word
+            for item, words in self.shares.items()
+            for name, word in zip(_WORDS, words, strict=True)
+        }
+        return Payload(arrays=arrays, meta={"tag": RECOVERY_ANSWER})
+
+    @classmethod
+    def parse(cls, payload: Payload, shapes: Mapping[str, tuple[int, ...]]) -> RecoveryAnswer:
+        """The answer for the items of ``shapes``. Raises WireError naming a missing or
+        misshapen word."""
+
+        def word(item: str, name: str) -> FloatArray:
+            return np.array(expect_array(payload, f"{item}.{name}", shape=shapes[item]))
+
+        return cls(
+            {item: (word(item, "hi"), word(item, "mid"), word(item, "lo")) for item in shapes}
+        )
+
+
+@dataclass(frozen=True)
+class RecoveryRefusal:
+    """A helper cannot give a share, and says why."""
+
+    reason: str
+
+    def payload(self) -> Payload:
+        return Payload(meta={"tag": RECOVERY_REFUSED, "reason": self.reason})
+
+    @classmethod
+    def parse(cls, payload: Payload) -> RecoveryRefusal:
+        reason = payload.meta.get("reason")
+        return cls(reason if isinstance(reason, str) else "?")

@@ -35,17 +35,22 @@ from swarmshare.protocol import recovery
 from swarmshare.protocol.crypto import mask_seed
 from swarmshare.protocol.errors import RemoteError, SchemeError, SwarmshareError, WrongType
 from swarmshare.protocol.exact import DoubleDouble
+from swarmshare.protocol.messages import (
+    RECOVERY_REFUSED,
+    RECOVERY_REQUEST,
+    RecoveryAnswer,
+    RecoveryRefusal,
+    RecoveryRequest,
+)
 from swarmshare.protocol.parties import server_name
 from swarmshare.protocol.settings import MASK_BLOCK, Items, mask_block
 from swarmshare.protocol.sharing import Scheme
-from swarmshare.protocol.wire import Payload, expect_array, expect_meta
+from swarmshare.protocol.wire import Payload
 from swarmshare.services.nodes.masks import Masks
 from swarmshare.services.nodes.node import Node
 
 FloatArray = NDArray[np.float64]
 
-REQUEST, ANSWER, REFUSED = "recover_request", "recover_answer", "recover_refused"
-TAGS = frozenset({REQUEST, ANSWER, REFUSED})
 #: How long the requester waits for every helper of one attempt.
 ANSWER_TIMEOUT_S = 5.0
 #: Attempts (each with a new nonce and helper set) before giving up.
@@ -289,10 +294,7 @@ class Recovery:
         return degree
 
     def _send_request(self, pending: Pending) -> None:
-        payload = Payload(
-            arrays={"helpers": np.array(pending.helpers, dtype=np.int64)},
-            meta={"tag": REQUEST, "items": " ".join(pending.items)},
-        )
+        payload = RecoveryRequest(pending.helpers, pending.items).payload()
         payloads = {server_name(h): payload for h in pending.helpers}
         data = self.node.endpoint.seal("round", step=pending.nonce, round=0, payloads=payloads)
         self.node.send(self.node.topics.rounds(self.node.name), data)
@@ -305,19 +307,12 @@ class Recovery:
         if sender in pending.answers or sender in pending.refused:
             self.node.counters["recovery_duplicate"] += 1
             return
-        if tag == REFUSED:
-            reason = payload.meta.get("reason")
-            pending.refused[sender] = reason if isinstance(reason, str) else "?"
+        if tag == RECOVERY_REFUSED:
+            pending.refused[sender] = RecoveryRefusal.parse(payload).reason
             pending.done.set()  # no complete set this time: try others at once
             return
-        pending.answers[sender] = {
-            item: (
-                np.array(expect_array(payload, f"{item}.hi", shape=self.items.shape(item))),
-                np.array(expect_array(payload, f"{item}.mid", shape=self.items.shape(item))),
-                np.array(expect_array(payload, f"{item}.lo", shape=self.items.shape(item))),
-            )
-            for item in pending.items
-        }
+        shapes = {item: self.items.shape(item) for item in pending.items}
+        pending.answers[sender] = RecoveryAnswer.parse(payload, shapes).shares
         if len(pending.answers) == len(pending.helpers):
             pending.done.set()
 
@@ -326,7 +321,7 @@ class Recovery:
     def on_message(self, sender: int, nonce: int, tag: str, payload: Payload) -> None:
         """A recovery message from server ``sender`` (authenticated by the endpoint)."""
         try:
-            if tag == REQUEST:
+            if tag == RECOVERY_REQUEST:
                 self._on_request(sender, nonce, payload)
             else:
                 self._on_reply(sender, nonce, tag, payload)
@@ -335,10 +330,8 @@ class Recovery:
             self.node.log("recovery_invalid", sender=server_name(sender), error=str(error))
 
     def _on_request(self, sender: int, nonce: int, payload: Payload) -> None:
-        helpers = tuple(
-            int(h) for h in expect_array(payload, "helpers", shape=(None,), dtype=np.int64)
-        )
-        items = tuple(expect_meta(payload, "items", str).split(" "))
+        request = RecoveryRequest.parse(payload)
+        helpers, items = request.helpers, request.items
         if len(set(items)) != len(items) or any(self.items.degree(i) is None for i in items):
             raise WrongType("meta.items", f"unknown or repeated items {list(items)}")
         degree = max(self._degree(item) for item in items)
@@ -369,7 +362,7 @@ class Recovery:
         for item in items:
             held = await self.holding(item)
             if isinstance(held, str):
-                self._reply(sender, nonce, Payload(meta={"tag": REFUSED, "reason": held}))
+                self._reply(sender, nonce, RecoveryRefusal(held).payload())
                 self.node.log("recovery_refused", requester=server_name(sender), reason=held)
                 return
             shares[item] = held
@@ -396,11 +389,7 @@ class Recovery:
             seeds=seeds,
             sigmas=sigmas,
         )
-        arrays = {}
-        for item, words in answered.items():
-            for name, word in zip(("hi", "mid", "lo"), words, strict=True):
-                arrays[f"{item}.{name}"] = word
-        self._reply(sender, nonce, Payload(arrays=arrays, meta={"tag": ANSWER}))
+        self._reply(sender, nonce, RecoveryAnswer(answered).payload())
         self.node.log("recovery_helped", requester=server_name(sender), items=list(items))
 
     def _reply(self, requester: int, nonce: int, payload: Payload) -> None:

@@ -26,7 +26,7 @@ from swarmshare.protocol.arithmetic import Context
 from swarmshare.protocol.control import Model, Scales, joint_model
 from swarmshare.protocol.errors import RemoteError, SwarmshareError
 from swarmshare.protocol.exact import DoubleDouble
-from swarmshare.protocol.messages import Input, parse_model
+from swarmshare.protocol.messages import RECOVERY_TAGS, Input, parse_model
 from swarmshare.protocol.parties import AGENT_BASE, agent_name, node_of, server_name
 from swarmshare.protocol.rng import ChaChaGaussian
 from swarmshare.protocol.settings import Items
@@ -39,7 +39,6 @@ from swarmshare.services.nodes.lifecycle import Lifecycle, Phase
 from swarmshare.services.nodes.liveness import HEARTBEAT, LiveView
 from swarmshare.services.nodes.masks import Masks
 from swarmshare.services.nodes.node import Node, private_files, write_inputs
-from swarmshare.services.nodes.rejoin import TAGS as RECOVERY_TAGS
 from swarmshare.services.nodes.round_link import RoundLink
 from swarmshare.services.nodes.steps import Arrival, Steps
 

@@ -1,0 +1,55 @@
+"""The recovery messages: what a helper sends is what the requester reads, and a malformed
+one is refused naming what is wrong."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from swarmshare.protocol.errors import WireError
+from swarmshare.protocol.messages import (
+    RECOVERY_TAGS,
+    RecoveryAnswer,
+    RecoveryRefusal,
+    RecoveryRequest,
+)
+from swarmshare.protocol.wire import Payload, decode_payload, encode_payload
+
+
+def through_the_wire(payload: Payload) -> Payload:
+    return decode_payload(encode_payload(payload))
+
+
+def test_each_recovery_message_reads_back_as_sent() -> None:
+    request = RecoveryRequest((1, 4, 9), ("gain", "zero.3"))
+    assert RecoveryRequest.parse(through_the_wire(request.payload())) == request
+    gen = np.random.default_rng(0)
+    words = {
+        "gain": tuple(gen.normal(size=(8, 6)) for _ in range(3)),
+        "zero.3": tuple(gen.normal(size=(64, 8)) for _ in range(3)),
+    }
+    answer = RecoveryAnswer(words)  # type: ignore[arg-type]
+    back = RecoveryAnswer.parse(
+        through_the_wire(answer.payload()), {"gain": (8, 6), "zero.3": (64, 8)}
+    )
+    for item, sent in words.items():
+        for got, want in zip(back.shares[item], sent, strict=True):
+            np.testing.assert_array_equal(got, want)
+    refusal = RecoveryRefusal("not serving yet")
+    assert RecoveryRefusal.parse(through_the_wire(refusal.payload())) == refusal
+    tags = {m.payload().meta["tag"] for m in (request, answer, refusal)}
+    assert tags == RECOVERY_TAGS
+
+
+def test_a_malformed_recovery_message_names_what_is_wrong() -> None:
+    answer = RecoveryAnswer({"gain": (np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((2, 2)))})
+    with pytest.raises(WireError, match=r"gain\.hi"):
+        RecoveryAnswer.parse(answer.payload(), {"gain": (3, 2)})
+    with pytest.raises(WireError, match=r"zero\.1\.hi"):
+        RecoveryAnswer.parse(answer.payload(), {"gain": (2, 2), "zero.1": (2, 2)})
+    bad = Payload(arrays={"helpers": np.array([1.0, 2.0])}, meta={"items": "gain"})
+    with pytest.raises(WireError, match="helpers"):
+        RecoveryRequest.parse(bad)
+    with pytest.raises(WireError, match="items"):
+        RecoveryRequest.parse(Payload(arrays={"helpers": np.array([1, 2])}))
+    assert RecoveryRefusal.parse(Payload(meta={"reason": 3})).reason == "?"
