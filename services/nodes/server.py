@@ -68,9 +68,7 @@ class Server:
         gains_ctx, triple_ctx, mask_ctx = self.contexts
         self.link = RoundLink(node, index, n, sending=conduct.sending)
         self.live = LiveView(node, index, n, self.link.set_live)
-        items = Items.of(settings, formation, scales)
-        self.width = items.mask_width
-        self.gain_shape = items.gain_shape
+        self.items = items = Items.of(settings, formation, scales)
         self.masks = Masks(node, self.link, mask_ctx, items, live=self.live, liars=self.liars)
         self.gains = Gains(
             node,
@@ -113,7 +111,7 @@ class Server:
         return joint_model(self.model_parts, self.cfg.mission.owner)
 
     def without_gains(self, error: SwarmshareError) -> DoubleDouble | None:
-        instead = self.conduct.without_gains(error, self.gain_shape)
+        instead = self.conduct.without_gains(error, self.items.gain_shape)
         if instead is not None:
             self.node.log("serving_without_gains", error=str(error))
         return instead
@@ -264,7 +262,8 @@ class Server:
                 # servers reach a step up to an input deadline apart, and the gains
                 # take seconds anyway: its rounds wait like setup rounds
                 life.gain_share = await self.gains.compute(step, self.model(), setup=True)
-            mask = await self.masks.for_step(step) or self.conduct.without_mask(self.width)
+            mask = await self.masks.for_step(step)
+            mask = mask or self.conduct.without_mask(self.items.mask_width)
             if mask is None:  # never an output without its mask
                 self.node.counters["steps_without_mask"] += 1
                 return True
