@@ -22,7 +22,7 @@ _Choice = TypeVar("_Choice", bound=str)
 
 class Table:
     """One TOML table being read (of section class ``cls``): its dotted name and its values
-    over the defaults. A bound or choice not passed is the field's :class:`Setting`'s."""
+    over the defaults. A bound not passed is the field's :class:`Setting`'s."""
 
     def __init__(
         self,
@@ -32,12 +32,13 @@ class Table:
         defaults: Mapping[str, object] | None = None,
     ) -> None:
         table = as_table(prefix, value)
-        fields = dataclasses.fields(cls)
-        reject_unknown(prefix, table, tuple(f.name for f in fields))
+        reject_unknown(prefix, table, names(cls))
         self.prefix = prefix
         self.values: dict[str, object] = {**(defaults or {}), **table}
         self.settings: dict[str, Setting] = {
-            f.name: f.metadata["setting"] for f in fields if "setting" in f.metadata
+            f.name: f.metadata["setting"]
+            for f in dataclasses.fields(cls)
+            if "setting" in f.metadata
         }
 
     def key(self, name: str) -> str:

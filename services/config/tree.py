@@ -108,15 +108,6 @@ def positive(default: Any, doc: str, high: float | None = None, **more: Any) -> 
     return setting(default, doc, low=0.0, high=high, open_low=True, **more)
 
 
-def setting_of(cls: type[Any], name: str) -> Setting | None:
-    """The :class:`Setting` of field ``name`` of section ``cls``, if it has one."""
-    for f in dataclasses.fields(cls):
-        if f.name == name:
-            found = f.metadata.get("setting")
-            return found if isinstance(found, Setting) else None
-    raise KeyError(name)
-
-
 @dataclass(frozen=True)
 class Obstacle:
     """A circular no-fly zone (``[[mission.obstacles]]``)."""
