@@ -56,6 +56,21 @@ class Input:
         return out
 
     @classmethod
+    def from_arrays(cls, arrays: Mapping[str, FloatArray]) -> Input:
+        """The input whose :meth:`arrays` these are, unchecked (a local record: K inputs
+        stacked along a first axis read as one); its contribution if it is there.
+
+        Raises
+        ------
+        KeyError
+            Naming the array that is missing.
+        """
+        x = (arrays["x"], arrays["x_lo"])
+        if f"sep_{CONTRIBUTION[0]}" not in arrays:
+            return cls(x)
+        return cls(x, {k: arrays[f"sep_{k}"] for k in CONTRIBUTION})
+
+    @classmethod
     def parse(
         cls, payload: Payload, separation: Separation | None, *, step: int, mission_steps: int
     ) -> Input:

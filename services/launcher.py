@@ -32,7 +32,7 @@ from swarmshare.services.extras import MissingExtra
 from swarmshare.services.mission import check_fits, start_state
 from swarmshare.services.network.keys import keygen, provisioned
 from swarmshare.services.nodes.node import private_files
-from swarmshare.services.nodes.pilot import STATUSES, status_of
+from swarmshare.services.nodes.records import STATUSES, StepRecord
 from swarmshare.services.signals import raise_terminated
 
 #: How long children get to exit after SIGINT before they are killed.
@@ -210,16 +210,16 @@ async def _watch(
         task = progress.add_task("flying", total=cfg.mission.steps, summary="starting")
         reported: set[str] = set()
 
-        def show(steps: list[dict[str, dict[str, Any]]]) -> None:
+        def show(steps: list[dict[str, StepRecord]]) -> None:
             for step in steps:
                 for rec in step.values():
-                    counts[status_of(rec)] += 1
-                    named.update(int(s) for s in rec.get("wrong", []))
-                    if rec["secure"] is not None:
-                        latency.append(float(rec["latency_ms"]))
+                    counts[rec.status] += 1
+                    named.update(rec.wrong)
+                    if rec.secure is not None:
+                        latency.append(rec.latency_ms)
                 if live is not None:
                     live.publish_step(step, time.time_ns())
-                progress.update(task, completed=int(next(iter(step.values()))["step"]) + 1)
+                progress.update(task, completed=next(iter(step.values())).step + 1)
             progress.update(task, summary=_progress_summary(counts, named, latency[-60:]))
 
         while any(children.procs[a].poll() is None for a in agents):

@@ -184,7 +184,7 @@ def fig_accelerations(run: Run) -> Figure:
     axes = fig.subplots(n, 2, sharex=True, sharey=True, squeeze=False)
     fl = run.flight
     for i in range(n):
-        adjusted = np.array([rec["safety"] != "secure" for rec in run.steps[i]], dtype=bool)
+        adjusted = np.array([rec.safety != "secure" for rec in run.steps[i]], dtype=bool)
         for j, (name, colour) in enumerate((("a_x", "tab:blue"), ("a_y", "tab:red"))):
             ax = axes[i, j]
             _shade_links(ax, run, label=i == 0 and j == 0)
@@ -299,10 +299,7 @@ def fig_formation(run: Run) -> Figure:
     mid.set_ylabel("shape error around\nthe centroid [mm] (log)")
     mid.legend(fontsize=8, loc="upper right")
     up = np.array(
-        [
-            sum(bool(recs[k]["link_up"]) for recs in run.steps if k < len(recs))
-            for k in range(len(fl.t_s))
-        ]
+        [sum(recs[k].link_up for recs in run.steps if k < len(recs)) for k in range(len(fl.t_s))]
     )
     bottom.step(fl.t_s, up, where="post", color=_LINK_COLOUR)
     bottom.set_ylim(-0.3, n + 0.3)
@@ -416,7 +413,7 @@ def fig_latency(run: Run) -> Figure:
     fig = _figure(11, 4.5, Margins(right=1.7, top=0.7, wspace=0.25))
     hist, line = fig.subplots(1, 2, width_ratios=[1, 1.5])
     per_agent = [
-        np.array([(r["t_s"], r["latency_ms"]) for r in recs if r["secure"] is not None])
+        np.array([(r.t_s, r.latency_ms) for r in recs if r.secure is not None])
         for recs in run.steps
     ]
     values = np.concatenate([pts[:, 1] for pts in per_agent if pts.size] or [np.zeros(0)])

@@ -27,11 +27,10 @@ from swarmshare.protocol.separation import BEARING_LOG_STD
 from swarmshare.services.config import Config, config_to_toml, formation_of
 from swarmshare.services.mission import fallback_of, plan_of, public_gain
 from swarmshare.services.network.topics import Topics
+from swarmshare.services.nodes.records import StepRecord
 
 FloatArray = NDArray[np.float64]
 TRAJECTORY_HEADER = ("t_s", "agent", "px_m", "py_m", "vx_m_s", "vy_m_s", "ax_m_s2", "ay_m_s2")
-#: Fields every per-step record of an agent carries.
-STEP_FIELDS = ("step", "t_s", "x", "u", "secure", "basis", "latency_ms", "link_up")
 #: Pre-failure shape-error level never counts as less than this (numerical noise).
 RECOVERY_FLOOR_M = 0.01
 #: The pre-failure level is the largest shape error over this long before the window.
@@ -91,14 +90,14 @@ def read_json(path: Path) -> dict[str, Any]:
     return data
 
 
-def load_steps(out: Path, agents: int) -> list[list[dict[str, Any]]]:
-    """Each agent's per-step records (``nodes/agent-I.steps.jsonl``).
+def load_steps(out: Path, agents: int) -> list[list[StepRecord]]:
+    """Each agent's step records (``nodes/agent-I.steps.jsonl``).
 
     Raises
     ------
     RunFolderError
-        Naming the file (and line) if one is missing, not JSON lines, or a record lacks one of
-        :data:`STEP_FIELDS`.
+        Naming the file (and line) if one is missing, not JSON lines, or a record is not a
+        step record (:meth:`StepRecord.parse`).
     """
     steps = []
     for i in range(agents):
@@ -112,60 +111,34 @@ def load_steps(out: Path, agents: int) -> list[list[dict[str, Any]]]:
         records = []
         for n, line in enumerate(lines, start=1):
             try:
-                rec = json.loads(line)
+                obj = json.loads(line)
             except ValueError as error:
                 raise RunFolderError(path, f"line {n} is not JSON ({error})") from None
-            problem = _record_problem(rec, agents)
-            if problem:
-                raise RunFolderError(path, f"line {n}: {problem}")
-            records.append(rec)
+            try:
+                records.append(StepRecord.parse(obj, agents))
+            except ValueError as error:
+                raise RunFolderError(path, f"line {n}: {error}") from None
         steps.append(records)
     return steps
 
 
-def _record_problem(rec: object, agents: int) -> str | None:
-    """What is wrong with one per-step record, or None."""
-    if not isinstance(rec, dict):
-        return "not a JSON object"
-    missing = [f for f in STEP_FIELDS if f not in rec]
-    if missing:
-        return f"lacks {', '.join(missing)}"
-    sizes = {"x": 4, "u": 2, "secure": 2, "basis": agents}
-    for name, size in sizes.items():
-        value = rec[name]
-        if value is None and name in ("secure", "basis"):
-            continue
-        if not (
-            isinstance(value, list)
-            and len(value) == size
-            and all(isinstance(v, int | float) for v in value)
-        ):
-            return f"{name} is not a list of {size} numbers"
-    if rec["secure"] is not None and rec["basis"] is None:
-        return "a secure control needs the basis it was computed from"
-    ahead = rec.get("ahead", 0)  # absent from runs made before plans
-    if not isinstance(ahead, int) or isinstance(ahead, bool) or not 0 <= ahead <= rec["step"]:
-        return f"ahead is not a step count in [0, step], got {ahead!r}"
-    return None
-
-
-def write_trajectories(out: Path, steps: list[list[dict[str, Any]]]) -> Path:
+def write_trajectories(out: Path, steps: list[list[StepRecord]]) -> Path:
     """Merge the agents' true states into ``trajectories.csv``."""
     path = out / "trajectories.csv"
     with open(path, "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(TRAJECTORY_HEADER)
         rows = [
-            (rec["t_s"], i, *rec["x"], *rec["u"]) for i, recs in enumerate(steps) for rec in recs
+            (rec.t_s, i, *rec.x.tolist(), *rec.u.tolist())
+            for i, recs in enumerate(steps)
+            for rec in recs
         ]
         for row in sorted(rows, key=lambda r: (r[0], r[1])):
             writer.writerow([f"{row[0]:.4f}", row[1], *(f"{v:.6f}" for v in row[2:])])
     return path
 
 
-def plaintext_controls(
-    cfg: Config, steps: list[list[dict[str, Any]]]
-) -> list[dict[int, FloatArray]]:
+def plaintext_controls(cfg: Config, steps: list[list[StepRecord]]) -> list[dict[int, FloatArray]]:
     """The plaintext controller on exactly the inputs the servers used, per secure step.
 
     Returns
@@ -179,41 +152,39 @@ def plaintext_controls(
     plan, fallback = plan_of(cfg), fallback_of(cfg)
     dt, n = cfg.mission.dt_s, cfg.mission.agents
     refs_length = formation.horizon + formation.plan_steps - 1
-    states = [{rec["step"]: np.array(rec["x"]) for rec in recs} for recs in steps]
+    states = [{rec.step: rec.x for rec in recs} for recs in steps]
     refs_at: dict[int, FloatArray] = {}  # the same for every agent at a step
     plain: list[dict[int, FloatArray]] = []
     for i, recs in enumerate(steps):
         wants = {}
         for rec in recs:
-            if rec["secure"] is None:
+            if rec.secure is None or rec.basis is None:
                 continue
-            ahead = rec.get("ahead", 0)
-            since = rec["step"] - ahead  # the step the servers answered
+            ahead = rec.ahead
+            since = rec.step - ahead  # the step the servers answered
             joint = np.concatenate(
                 [
                     _used_state(states[m], m, since, b, plan, fallback, cfg)
-                    for m, b in enumerate(rec["basis"])
+                    for m, b in enumerate(rec.basis)
                 ]
             )
             if since not in refs_at:
                 refs_at[since] = plan.horizon_refs(since, dt, refs_length)
             row = INPUT * (ahead * n + i)
-            wants[rec["step"]] = (gain @ stack_inputs(joint, refs_at[since]))[row : row + INPUT]
+            wants[rec.step] = (gain @ stack_inputs(joint, refs_at[since]))[row : row + INPUT]
         plain.append(wants)
     return plain
 
 
-def control_nmse(
-    steps: list[list[dict[str, Any]]], plain: list[dict[int, FloatArray]]
-) -> float | None:
+def control_nmse(steps: list[list[StepRecord]], plain: list[dict[int, FloatArray]]) -> float | None:
     """NMSE of the applied secure controls against :func:`plaintext_controls`."""
     err = ref = 0.0
     for recs, wants in zip(steps, plain, strict=True):
         for rec in recs:
-            if rec["secure"] is None:
+            if rec.secure is None:
                 continue
-            want = wants[rec["step"]]
-            err += float(np.sum((np.array(rec["secure"]) - want) ** 2))
+            want = wants[rec.step]
+            err += float(np.sum((rec.secure - want) ** 2))
             ref += float(np.sum(want**2))
     return err / ref if ref > 0 else None
 
@@ -249,7 +220,7 @@ class Effort:
 
 
 def efforts(
-    cfg: Config, steps: list[list[dict[str, Any]]], plain: list[dict[int, FloatArray]]
+    cfg: Config, steps: list[list[StepRecord]], plain: list[dict[int, FloatArray]]
 ) -> list[Effort]:
     """Per-step control effort of every agent: encrypted, plaintext and flown."""
     dt = cfg.mission.dt_s
@@ -261,10 +232,10 @@ def efforts(
     for recs, wants in zip(steps, plain, strict=True):
         out.append(
             Effort(
-                t_s=np.array([rec["t_s"] for rec in recs], dtype=np.float64),
-                encrypted=np.array([power(rec["secure"]) for rec in recs]),
-                plaintext=np.array([power(wants.get(rec["step"])) for rec in recs]),
-                flown=np.array([power(rec["u"]) for rec in recs]),
+                t_s=np.array([rec.t_s for rec in recs], dtype=np.float64),
+                encrypted=np.array([power(rec.secure) for rec in recs]),
+                plaintext=np.array([power(wants.get(rec.step)) for rec in recs]),
+                flown=np.array([power(rec.u) for rec in recs]),
             )
         )
     return out
@@ -323,7 +294,7 @@ def processes(nodes: dict[str, dict[str, Any]], steps: int) -> dict[str, dict[st
     return out
 
 
-def disclosures(cfg: Config, steps: list[list[dict[str, Any]]]) -> dict[str, Any]:
+def disclosures(cfg: Config, steps: list[list[StepRecord]]) -> dict[str, Any]:
     """What the separation test told each agent on purpose, and what its masked
     openings leak to that agent about its partners' distances.
 
@@ -337,11 +308,11 @@ def disclosures(cfg: Config, steps: list[list[dict[str, Any]]]) -> dict[str, Any
     taus, partners = len(cfg.control.lookahead_s), cfg.mission.agents - 1
     per_agent = {}
     for i, recs in enumerate(steps):
-        read = sum(1 for r in recs if r.get("separation_read"))
+        read = sum(1 for r in recs if r.separation_read)
         per_agent[agent_name(i)] = {
             "alert_openings": read * partners * taus,
-            "alerts": sum(len(r.get("alerts", [])) for r in recs),
-            "bearings": sum(len(r.get("bearings", [])) for r in recs),
+            "alerts": sum(len(r.alerts) for r in recs),
+            "bearings": sum(len(r.bearings) for r in recs),
         }
     n_steps = max((len(recs) for recs in steps), default=0)
     log_std = cfg.protocol.separation_mask_log_std
@@ -521,8 +492,8 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
     trajectory_csv = write_trajectories(out, steps)
     plain = plaintext_controls(cfg, steps)
     nodes = {p.stem: read_json(p) for p in (out / "nodes").glob("*.json")}
-    latencies = [r["latency_ms"] for recs in steps for r in recs if r["secure"] is not None]
-    misses = sum(1 for recs in steps for r in recs if r["link_up"] and r["secure"] is None)
+    latencies = [r.latency_ms for recs in steps for r in recs if r.secure is not None]
+    misses = sum(1 for recs in steps for r in recs if r.link_up and r.secure is None)
     n_steps = max((len(recs) for recs in steps), default=0)
     servers = [v for k, v in nodes.items() if k.startswith("server-")]
     mission_bytes = sum(v["bytes_sent"] - v.get("setup_bytes", 0) for v in nodes.values())
@@ -532,17 +503,15 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
         for key, count in v.get("faults", {}).items():
             faults[key] = faults.get(key, 0) + int(count)
     wrong = sorted({s for v in nodes.values() for s in v.get("wrong_servers", [])})
-    reasons = Counter(
-        r.get("why") or "unknown" for recs in steps for r in recs if r["secure"] is None
-    )
+    reasons = Counter(r.why or "unknown" for recs in steps for r in recs if r.secure is None)
     first_named: dict[str, int] = {}
     left_out: Counter[str] = Counter()
     for recs in steps:
         for r in recs:
-            for server in r.get("wrong", []):
-                name = server_name(int(server))
-                first_named[name] = min(first_named.get(name, r["step"]), r["step"])
-            left_out.update(server_name(int(s)) for s in r.get("left_out", []))
+            for server in r.wrong:
+                name = server_name(server)
+                first_named[name] = min(first_named.get(name, r.step), r.step)
+            left_out.update(server_name(s) for s in r.left_out)
     return {
         "steps": n_steps,
         "agents": cfg.mission.agents,
@@ -560,9 +529,7 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
             "max": max(latencies) if latencies else None,
         },
         "secure_steps": len(latencies),
-        "secure_steps_from_plan": sum(
-            1 for recs in steps for r in recs if r["secure"] is not None and r.get("ahead", 0)
-        ),
+        "secure_steps_from_plan": sum(1 for recs in steps for r in recs if r.status == "plan"),
         "deadline_misses": misses,
         "rounds_per_step": (
             float(np.mean(mission_rounds)) / n_steps if mission_rounds and n_steps else 0.0

@@ -15,6 +15,7 @@ from typing import Any
 from swarmshare.services.analysis import metrics
 from swarmshare.services.analysis.metrics import Effort, Flight, RunFolderError
 from swarmshare.services.config import Config, load_config
+from swarmshare.services.nodes.records import StepRecord
 
 
 @dataclass(frozen=True)
@@ -44,7 +45,7 @@ class Run:
     info: dict[str, Any]
     summary: dict[str, Any]
     flight: Flight
-    steps: list[list[dict[str, Any]]]
+    steps: list[list[StepRecord]]
     efforts: list[Effort]
 
     @property
@@ -55,7 +56,7 @@ class Run:
     def link_down_spans(self) -> list[tuple[float, float]]:
         """Time spans (s) in which at least one agent's link to the servers was cut."""
         dt = self.cfg.mission.dt_s
-        down = sorted({rec["t_s"] for recs in self.steps for rec in recs if not rec["link_up"]})
+        down = sorted({rec.t_s for recs in self.steps for rec in recs if not rec.link_up})
         spans: list[tuple[float, float]] = []
         for t in down:
             if spans and t <= spans[-1][1] + 1e-9:

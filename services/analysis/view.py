@@ -63,14 +63,14 @@ from swarmshare.services.config import Config, check_endpoint, load_config
 from swarmshare.services.mission import plan_of
 from swarmshare.services.network.topics import Topics
 from swarmshare.services.network.transport import Transport
-from swarmshare.services.nodes.pilot import STATUSES, status_of
+from swarmshare.services.nodes.records import STATUSES, StepRecord
 
 RECORDING = "run.mcap"
 FRAME = "mission"
 #: What a run folder holds besides the step records, attached to the recording.
 ATTACHED = {"run.toml": "application/toml", "run.json": "application/json",
             "metrics.json": "application/json"}  # fmt: skip
-#: Status colours (r, g, b) of :data:`services.nodes.pilot.STATUSES`: secure green, plan blue,
+#: Status colours (r, g, b) of :data:`services.nodes.records.STATUSES`: secure green, plan blue,
 #: fallback orange, offline grey.
 COLOURS = {
     "secure": (0.18, 0.63, 0.17),
@@ -105,18 +105,18 @@ STEP_SCHEMA = {
 }
 
 
-def public_status(agent: str, rec: dict[str, Any]) -> dict[str, Any]:
+def public_status(agent: str, rec: StepRecord) -> dict[str, Any]:
     """An agent's status at one step, without its state."""
     return {
         "agent": agent,
-        "step": rec["step"],
-        "t_s": rec["t_s"],
-        "status": status_of(rec),
-        "latency_ms": rec["latency_ms"] if rec["secure"] is not None else None,
-        "shares": int(rec.get("shares", 0)),
-        "named": [int(s) for s in rec.get("wrong", [])],
-        "safety": str(rec.get("safety", "")),
-        "link_up": bool(rec["link_up"]),
+        "step": rec.step,
+        "t_s": rec.t_s,
+        "status": rec.status,
+        "latency_ms": rec.latency_ms if rec.secure is not None else None,
+        "shares": rec.shares,
+        "named": list(rec.wrong),
+        "safety": rec.safety,
+        "link_up": rec.link_up,
     }
 
 
@@ -217,29 +217,30 @@ class Feed:
             log = Log(timestamp=_stamp(log_time_ns), level=level, message=message, name=agent)
             self.channels.log.log(log, log_time=log_time_ns)
 
-    def publish_step(self, step_records: dict[str, dict[str, Any]], log_time_ns: int) -> None:
+    def publish_step(self, step_records: dict[str, StepRecord], log_time_ns: int) -> None:
         """Every channel for one step, from the agents' records of it."""
         if not step_records:
             return
-        t_s = float(next(iter(step_records.values()))["t_s"])
+        t_s = next(iter(step_records.values())).t_s
         self.publish_scene(t_s, log_time_ns)
         for agent, rec in sorted(step_records.items()):
             self.publish_status(public_status(agent, rec), log_time_ns)
             if self.channels.steps is not None:
-                self.channels.steps.log({"agent": agent, "record": rec}, log_time=log_time_ns)
+                item = {"agent": agent, "record": rec.to_json()}
+                self.channels.steps.log(item, log_time=log_time_ns)
         if self.channels.agents is not None:
             entities = [_agent_entity(agent, rec) for agent, rec in sorted(step_records.items())]
             self.channels.agents.log(SceneUpdate(entities=entities), log_time=log_time_ns)
 
 
-def _agent_entity(agent: str, rec: dict[str, Any]) -> SceneEntity:
+def _agent_entity(agent: str, rec: StepRecord) -> SceneEntity:
     """An agent where it truly is (evaluation only), coloured by its status, labelled."""
-    x, y = float(rec["x"][0]), float(rec["x"][1])
+    x, y = float(rec.x[0]), float(rec.x[1])
     size = 2 * AGENT_RADIUS_M
     body = SpherePrimitive(
         pose=_pose(x, y, AGENT_RADIUS_M),
         size=Vector3(x=size, y=size, z=size),
-        color=_colour(status_of(rec)),
+        color=_colour(rec.status),
     )
     label = TextPrimitive(
         pose=_pose(x, y, 3 * AGENT_RADIUS_M),
@@ -282,12 +283,12 @@ def serve(cfg: Config, port: int, *, evaluation: bool) -> tuple[Any, Feed]:
     return server, Feed(cfg, Channels(context, evaluation=evaluation))
 
 
-def by_step(steps: Sequence[Sequence[dict[str, Any]]]) -> list[dict[str, dict[str, Any]]]:
+def by_step(steps: Sequence[Sequence[StepRecord]]) -> list[dict[str, StepRecord]]:
     """Records grouped per step: ``[{agent: record}, ...]`` in step order."""
-    grouped: dict[int, dict[str, dict[str, Any]]] = {}
+    grouped: dict[int, dict[str, StepRecord]] = {}
     for i, recs in enumerate(steps):
         for rec in recs:
-            grouped.setdefault(int(rec["step"]), {})[agent_name(i)] = rec
+            grouped.setdefault(rec.step, {})[agent_name(i)] = rec
     return [grouped[k] for k in sorted(grouped)]
 
 
@@ -311,7 +312,7 @@ def record(out: Path) -> Path:
     try:
         feed = Feed(cfg, Channels(context, evaluation=True))
         for step in by_step(steps):
-            t_s = float(next(iter(step.values()))["t_s"])
+            t_s = next(iter(step.values())).t_s
             feed.publish_step(step, t0_ns + round(t_s * 1e9))
         for name, media_type in ATTACHED.items():
             writer.attach(
@@ -336,7 +337,7 @@ def unpack(recording: Path, folder: Path) -> Path:
     from mcap.reader import make_reader
 
     attached: dict[str, bytes] = {}
-    records: dict[str, list[dict[str, Any]]] = {}
+    items: dict[str, list[object]] = {}
     try:
         with recording.open("rb") as f:
             reader = make_reader(f)
@@ -344,7 +345,7 @@ def unpack(recording: Path, folder: Path) -> Path:
                 attached[attachment.name] = attachment.data
             for _, _, message in reader.iter_messages(topics=["/eval/steps"]):
                 item = json.loads(message.data)
-                records.setdefault(str(item["agent"]), []).append(item["record"])
+                items.setdefault(str(item["agent"]), []).append(item["record"])
     except FileNotFoundError:
         raise RunFolderError(recording, "missing") from None
     except (OSError, McapError, ValueError, KeyError, TypeError) as error:
@@ -355,11 +356,17 @@ def unpack(recording: Path, folder: Path) -> Path:
     (folder / "nodes").mkdir(parents=True, exist_ok=True)
     for name in ATTACHED:
         (folder / name).write_bytes(attached[name])
-    for agent, recs in records.items():
-        recs.sort(key=lambda r: int(r["step"]))
-        lines = "".join(json.dumps(r) + "\n" for r in recs)
-        (folder / "nodes" / f"{agent}.steps.jsonl").write_text(lines)
     cfg = load_config(folder / "run.toml")
+    names = {agent_name(i) for i in range(cfg.mission.agents)}
+    for agent, objs in items.items():
+        if agent not in names:
+            raise RunFolderError(recording, f"step records of {agent!r}, not an agent of the run")
+        try:
+            recs = [StepRecord.parse(obj, cfg.mission.agents) for obj in objs]
+        except ValueError as error:
+            raise RunFolderError(recording, f"a step record of {agent}: {error}") from None
+        lines = "".join(rec.line() for rec in sorted(recs, key=lambda r: r.step))
+        (folder / "nodes" / f"{agent}.steps.jsonl").write_text(lines)
     metrics.write_trajectories(folder, metrics.load_steps(folder, cfg.mission.agents))
     return folder
 
@@ -374,21 +381,21 @@ class StepTail:
     def __init__(self, out: Path, agents: int) -> None:
         self.paths = {agent_name(i): out / "nodes" / f"{agent_name(i)}.steps.jsonl"
                       for i in range(agents)}  # fmt: skip
+        self.agents = agents
         self.offsets = dict.fromkeys(self.paths, 0)
-        self.pending: dict[int, dict[str, dict[str, Any]]] = {}
+        self.pending: dict[int, dict[str, StepRecord]] = {}
         self.first_seen: dict[int, float] = {}
         self.done = -1  # the last step handed on
 
-    def poll(self, now: float, *, final: bool = False) -> list[dict[str, dict[str, Any]]]:
+    def poll(self, now: float, *, final: bool = False) -> list[dict[str, StepRecord]]:
         """Steps every agent has now recorded, in order (``now``: a monotonic clock, s); a
         step some agent has not recorded is handed on once it has waited :attr:`HOLD_S`,
         or at once when ``final`` (the agents have exited)."""
         for agent, path in self.paths.items():
             for rec in self._read(agent, path):
-                step = int(rec["step"])
-                if step > self.done:
-                    self.pending.setdefault(step, {})[agent] = rec
-                    self.first_seen.setdefault(step, now)
+                if rec.step > self.done:
+                    self.pending.setdefault(rec.step, {})[agent] = rec
+                    self.first_seen.setdefault(rec.step, now)
         ready = []
         for step in sorted(self.pending):
             whole = len(self.pending[step]) == len(self.paths)
@@ -399,7 +406,7 @@ class StepTail:
             self.done = step
         return ready
 
-    def _read(self, agent: str, path: Path) -> list[dict[str, Any]]:
+    def _read(self, agent: str, path: Path) -> list[StepRecord]:
         try:
             with path.open("rb") as f:
                 if f.seek(0, 2) < self.offsets[agent]:
@@ -413,11 +420,9 @@ class StepTail:
         out = []
         for line in data[:end].splitlines():
             try:
-                rec = json.loads(line)
+                out.append(StepRecord.parse(json.loads(line), self.agents))
             except ValueError:
                 continue
-            if isinstance(rec, dict) and isinstance(rec.get("step"), int) and "x" in rec:
-                out.append(rec)
         return out
 
 

@@ -32,6 +32,7 @@ from rich.console import Console
 from swarmshare.protocol.coalition import Estimator, estimator
 from swarmshare.protocol.errors import SwarmshareError
 from swarmshare.protocol.leakage import bits, share_bits, share_noise_var, worst_coalition
+from swarmshare.protocol.messages import Input
 from swarmshare.protocol.parties import server_name
 from swarmshare.protocol.separation import POSITION_SCALE_M
 from swarmshare.services import launcher
@@ -39,6 +40,7 @@ from swarmshare.services.analysis.metrics import RunFolderError, load_steps
 from swarmshare.services.bench import SCENARIOS
 from swarmshare.services.config import Config, load_config
 from swarmshare.services.mission import plan_of, separation_of
+from swarmshare.services.nodes.records import read_inputs
 
 FloatArray = NDArray[np.float64]
 
@@ -73,42 +75,38 @@ def recorders(cfg: Config) -> tuple[tuple[int, ...], int]:
     return coalition, extra
 
 
-def load_inputs(out: Path, server: int) -> dict[str, NDArray[Any]]:
-    """What ``files.record_inputs`` made server ``server`` save (see
-    :func:`services.nodes.node.write_inputs`)."""
+def load_inputs(out: Path, server: int) -> tuple[list[tuple[int, int]], Input]:
+    """What ``files.record_inputs`` made server ``server`` save
+    (:func:`services.nodes.records.write_inputs`): each input's (agent, step), and the inputs
+    stacked."""
     path = out / "nodes" / f"{server_name(server)}.inputs.npz"
     try:
-        with np.load(path, allow_pickle=False) as data:
-            return {name: data[name] for name in data.files}
+        return read_inputs(path)
     except FileNotFoundError:
         raise RunFolderError(path, "missing: was the server in files.record_inputs?") from None
-    except (OSError, ValueError) as error:
-        raise RunFolderError(path, f"not a readable .npz ({error})") from None
+    except ValueError as error:
+        raise RunFolderError(path, str(error)) from None
 
 
 def pooled(
     out: Path, parties: Sequence[int]
 ) -> tuple[list[tuple[int, int]], dict[str, FloatArray]]:
-    """The (agent, step) inputs every party received, and each input array's shares stacked
-    ``(|parties|, K, ...)`` in party order (``x`` as hi + lo)."""
+    """The (agent, step) inputs every party received, and each shared secret's shares stacked
+    ``(|parties|, K, ...)`` in party order, hi + lo: ``x`` and, with the separation test on,
+    ``sep_sq``."""
     records = [load_inputs(out, j) for j in parties]
-    keyed = [
-        {(int(a), int(s)): k for k, (a, s) in enumerate(zip(r["agent"], r["step"], strict=True))}
-        for r in records
-    ]
+    keyed = [{key: k for k, key in enumerate(keys)} for keys, _ in records]
     keys = sorted(set.intersection(*(set(k) for k in keyed)))
     if not keys:
         raise RunFolderError(out / "nodes", f"servers {list(parties)} received no input in common")
-    names = [n for n in ("x", "sep_sq") if n in records[0]]
-    stacked: dict[str, FloatArray] = {}
-    for name in names:
-        rows = []
-        for record, index in zip(records, keyed, strict=True):
-            picked = [index[key] for key in keys]
-            values = record[name][picked]
-            rows.append(values + record["x_lo"][picked] if name == "x" else values)
-        stacked[name] = np.stack(rows).astype(np.float64)
-    return keys, stacked
+    rows: dict[str, list[FloatArray]] = {}
+    for (_, inputs), index in zip(records, keyed, strict=True):
+        picked = [index[key] for key in keys]
+        rows.setdefault("x", []).append(inputs.x[0][picked] + inputs.x[1][picked])
+        if inputs.contribution is not None:
+            sq, sq_lo = inputs.contribution["sq"], inputs.contribution["sq_lo"]
+            rows.setdefault("sep_sq", []).append(sq[picked] + sq_lo[picked])
+    return keys, {name: np.stack(values).astype(np.float64) for name, values in rows.items()}
 
 
 def secrets(
@@ -122,12 +120,12 @@ def secrets(
     reference state.
     """
     steps = load_steps(out, cfg.mission.agents)
-    by_key = {(i, int(r["step"])): r for i, recs in enumerate(steps) for r in recs}
+    by_key = {(i, r.step): r for i, recs in enumerate(steps) for r in recs}
     missing = [key for key in keys if key not in by_key]
     if missing:
         raise RunFolderError(out / "nodes", f"no agent record of (agent, step) {missing[:3]}")
     plan, dt = plan_of(cfg), cfg.mission.dt_s
-    states = np.array([by_key[key]["x"] for key in keys], dtype=np.float64).reshape(-1, 4)
+    states = np.array([by_key[key].x for key in keys], dtype=np.float64).reshape(-1, 4)
     refs = np.array([plan.agent_refs(s * dt)[0, a] for a, s in keys]).reshape(-1, 4)
     origins = np.array([plan.origins(s, dt)[a] for a, s in keys]).reshape(-1, 4)
     found = {"x": (states - origins, refs - origins)}

@@ -17,7 +17,6 @@ gain. Randomness is seeded, so a flight is reproducible.
 
 from __future__ import annotations
 
-import json
 import tempfile
 from collections.abc import Mapping
 from dataclasses import replace
@@ -40,6 +39,7 @@ from swarmshare.services.analysis import metrics
 from swarmshare.services.config import Config, formation_of
 from swarmshare.services.mission import public_gain
 from swarmshare.services.nodes.pilot import Pilot, record
+from swarmshare.services.nodes.records import StepRecord
 from swarmshare.services.nodes.steps import Steps
 from swarmshare.services.vehicles.builtin import sim_vehicle
 
@@ -59,7 +59,7 @@ def model_gains(cfg: Config, *, seed: int = 0) -> dict[int, DoubleDouble]:
 
 def fly(
     cfg: Config, *, seed: int = 0, gains: dict[int, DoubleDouble] | None = None
-) -> list[list[dict[str, Any]]]:
+) -> list[list[StepRecord]]:
     """Fly ``cfg``'s mission; returns every agent's step records (as in ``steps.jsonl``).
 
     ``gains``: in ``model`` privacy, the servers' gain shares (:func:`model_gains`, computed
@@ -79,7 +79,7 @@ def fly(
     masks = _Masks(cfg, seed) if model else None
     cores = [Steps(cfg) for _ in range(cfg.protocol.servers)]
     states = [v.state.copy() for v in vehicles]
-    records: list[list[dict[str, Any]]] = [[] for _ in pilots]
+    records: list[list[StepRecord]] = [[] for _ in pilots]
     for step in range(cfg.mission.steps):
         t_s = step * dt
         up = pilots[0].link_up(t_s)  # the failure window cuts every agent
@@ -126,13 +126,13 @@ class _Masks:
         return share_dd(np.zeros(self.size), self.scheme, self.rng, sigma=self.scale)
 
 
-def flight_metrics(cfg: Config, records: list[list[dict[str, Any]]]) -> dict[str, Any]:
+def flight_metrics(cfg: Config, records: list[list[StepRecord]]) -> dict[str, Any]:
     """:func:`write_run`'s metrics, the files written to a temporary folder."""
     with tempfile.TemporaryDirectory() as tmp:
         return write_run(cfg, Path(tmp), records)
 
 
-def write_run(cfg: Config, out: Path, records: list[list[dict[str, Any]]]) -> dict[str, Any]:
+def write_run(cfg: Config, out: Path, records: list[list[StepRecord]]) -> dict[str, Any]:
     """Write the records like a run folder's and return the flight metrics.
 
     ``out/nodes/agent-I.steps.jsonl`` and ``out/trajectories.csv``; the metrics are the
@@ -143,11 +143,11 @@ def write_run(cfg: Config, out: Path, records: list[list[dict[str, Any]]]) -> di
     for i, recs in enumerate(records):
         with open(nodes / f"{agent_name(i)}.steps.jsonl", "w") as f:
             for rec in recs:
-                f.write(json.dumps(rec) + "\n")
+                f.write(rec.line())
     csv_path = metrics.write_trajectories(out, records)
     result = metrics.flight(cfg, csv_path)
     result["disclosures"] = metrics.disclosures(cfg, records)
-    result["fallback_steps"] = sum(1 for recs in records for r in recs if r["secure"] is None)
+    result["fallback_steps"] = sum(1 for recs in records for r in recs if r.secure is None)
     return result
 
 

@@ -21,8 +21,9 @@ import math
 import statistics
 import time
 from collections import Counter, defaultdict
+from dataclasses import replace
 from pathlib import Path
-from typing import IO, Any
+from typing import IO
 
 import numpy as np
 from numpy.typing import NDArray
@@ -43,7 +44,8 @@ from swarmshare.services.nodes.node import (
     private_files,
     too_few_servers,
 )
-from swarmshare.services.nodes.pilot import STATUSES, Decision, Pilot, record, status_of
+from swarmshare.services.nodes.pilot import Decision, Pilot, record
+from swarmshare.services.nodes.records import STATUSES, StepRecord
 from swarmshare.services.vehicles import make_vehicle
 from swarmshare.services.vehicles.builtin import SimVehicle, Vehicle, sim_vehicle
 
@@ -90,7 +92,7 @@ class Agent:
             self.node.endpoint, "ready", (servers | agents).__contains__, keep=True
         )
         self.start_tokens = Tokens(self.node.endpoint, "start", agents.__contains__, keep=True)
-        self.records: list[dict[str, Any]] = []
+        self.records: list[StepRecord] = []
         self.model_payloads: dict[str, Payload] | None = None
         self.rejoining = False
         self.steps_file: IO[str] | None = None
@@ -237,7 +239,7 @@ class Agent:
             raise StartupError("an agent cannot rejoin a mission flown at speed 'max'")
         if cfg.vehicle.kind != "sim":
             raise StartupError(f"an agent cannot rejoin with vehicle.kind = {cfg.vehicle.kind!r}")
-        self.records = previous_records(self.steps_path())
+        self.records = previous_records(self.steps_path(), cfg.mission.agents)
         due = math.floor((time.time() - t0) * speed / dt) + 1
         first = min(max(due, len(self.records)), self.steps)
         vehicle = self.replay()
@@ -254,14 +256,14 @@ class Agent:
                 False,
                 "agent_down",
             )
-            self.records.append({**rec, "agent_down": True})
+            self.records.append(replace(rec, agent_down=True))
             vehicle.step(brake, dt)
         self.vehicle = vehicle
         self.node.log(
             "rejoin",
             first_step=first,
-            recorded=sum(1 for r in self.records if not r.get("agent_down")),
-            held_steps=sum(1 for r in self.records if r.get("agent_down")),
+            recorded=sum(1 for r in self.records if not r.agent_down),
+            held_steps=sum(1 for r in self.records if r.agent_down),
         )
         return first, await self.vehicle.start()
 
@@ -276,11 +278,11 @@ class Agent:
         """
         vehicle = sim_vehicle(self.cfg, self.i, self.initial_state())
         for k, rec in enumerate(self.records):
-            if rec.get("step") != k or not np.allclose(vehicle.state, rec["x"], rtol=0, atol=1e-9):
+            if rec.step != k or not np.allclose(vehicle.state, rec.x, rtol=0, atol=1e-9):
                 raise StartupError(
                     f"{self.steps_path()}: step {k} does not replay; it is not this mission's"
                 )
-            vehicle.step(np.array(rec["u"]), self.cfg.mission.dt_s)
+            vehicle.step(rec.u, self.cfg.mission.dt_s)
         return vehicle
 
     def steps_path(self) -> Path:
@@ -432,15 +434,15 @@ class Agent:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.steps_file = open(path, "w")  # noqa: SIM115 - closed in write_outputs
         for rec in self.records:
-            self.steps_file.write(json.dumps(rec) + "\n")
+            self.steps_file.write(rec.line())
         self.steps_file.flush()
         return self.steps_file
 
-    def keep(self, rec: dict[str, Any]) -> None:
+    def keep(self, rec: StepRecord) -> None:
         """Record one flown step (and append it to ``steps.jsonl``)."""
         self.records.append(rec)
         if self.steps_file is not None:
-            self.steps_file.write(json.dumps(rec) + "\n")
+            self.steps_file.write(rec.line())
             self.steps_file.flush()
 
     def send_input(self, step: int, x: FloatArray) -> None:
@@ -456,14 +458,14 @@ class Agent:
     def publish_status(self, step: int, latency_ms: float) -> None:
         """Public progress: step, latency, what flew and how often, servers named (no
         state: ``swarmshare view`` shows it)."""
-        counts = Counter(status_of(r) for r in self.records)
+        counts = Counter(r.status for r in self.records)
         status = json.dumps(
             {
                 "node": self.node.name,
                 "step": step,
                 "steps": self.steps,
                 "latency_ms": round(latency_ms, 2),
-                "status": status_of(self.records[-1]),
+                "status": self.records[-1].status,
                 "counts": {name: counts[name] for name in STATUSES},
                 "named": sorted(self.pilot.wrong_servers),
             }
@@ -481,8 +483,8 @@ class Agent:
         with open(folder / f"{self.node.name}.trajectory.csv", "w", newline="") as out:
             writer = csv.writer(out)
             for rec in self.records:
-                writer.writerow([f"{rec['t_s']:.4f}", self.i, *rec["x"], *rec["u"]])
-        latencies = [r["latency_ms"] for r in self.records if r["secure"] is not None]
+                writer.writerow([f"{rec.t_s:.4f}", self.i, *rec.x.tolist(), *rec.u.tolist()])
+        latencies = [r.latency_ms for r in self.records if r.secure is not None]
         self.node.write_result(
             {
                 "steps": len(self.records),
@@ -493,8 +495,8 @@ class Agent:
         )
 
 
-def previous_records(path: Path) -> list[dict[str, Any]]:
-    """The per-step records an earlier run of this agent left in ``path`` (none if it is
+def previous_records(path: Path, agents: int) -> list[StepRecord]:
+    """The step records an earlier run of this agent left in ``path`` (none if it is
     missing), up to a last line cut short by a kill."""
     try:
         lines = path.read_text().splitlines()
@@ -503,12 +505,9 @@ def previous_records(path: Path) -> list[dict[str, Any]]:
     records = []
     for line in lines:
         try:
-            rec = json.loads(line)
+            records.append(StepRecord.parse(json.loads(line), agents))
         except ValueError:
             break
-        if not isinstance(rec, dict):
-            break
-        records.append(rec)
     return records
 
 

@@ -11,12 +11,9 @@ import resource
 import signal
 import time
 from collections import Counter
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
-
-import numpy as np
-from numpy.typing import NDArray
 
 from swarmshare.protocol.errors import SwarmshareError
 from swarmshare.protocol.faults import FaultInjector, node_rng
@@ -223,22 +220,3 @@ class Node:
         if self._greeter is not None:
             self._greeter.cancel()
         self.transport.close()
-
-
-def write_inputs(
-    folder: Path, node: str, recorded: Mapping[tuple[int, int], Mapping[str, NDArray[Any]]]
-) -> Path:
-    """Save a server's recorded input shares (``files.record_inputs``, for the collusion
-    analysis) as ``folder/<node>.inputs.npz``: ``agent`` and ``step`` (K,) int64, and each
-    input array stacked over the K records (``x`` (K, 4), ...)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    keys = sorted(recorded)
-    arrays: dict[str, Any] = {
-        "agent": np.array([a for a, _ in keys], dtype=np.int64),
-        "step": np.array([k for _, k in keys], dtype=np.int64),
-    }
-    for name in recorded[keys[0]] if keys else ():
-        arrays[name] = np.stack([recorded[key][name] for key in keys])
-    path = folder / f"{node}.inputs.npz"
-    np.savez(path, **arrays)
-    return path

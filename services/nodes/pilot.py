@@ -11,7 +11,6 @@ import os
 from collections import defaultdict
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,6 +32,7 @@ from swarmshare.services.mission import (
     start_state,
     timeline_of,
 )
+from swarmshare.services.nodes.records import StepRecord
 from swarmshare.services.vehicles.safety import Filtered, safety_of
 
 FloatArray = NDArray[np.float64]
@@ -327,18 +327,6 @@ class Pilot:
         return filtered
 
 
-#: What an agent flew at a step (:func:`status_of`).
-STATUSES = ("secure", "plan", "fallback", "offline")
-
-
-def status_of(rec: dict[str, Any]) -> str:
-    """What a step record says flew: this step's secure control, a secure plan made for it
-    earlier, the local fallback with the link up (no answer in time), or offline."""
-    if rec["secure"] is not None:
-        return "plan" if rec.get("ahead", 0) else "secure"
-    return "fallback" if rec["link_up"] else "offline"
-
-
 def record(
     step: int,
     t_s: float,
@@ -348,30 +336,32 @@ def record(
     latency_ms: float,
     up: bool,
     safety: str,
-) -> dict[str, Any]:
-    """One line of an agent's ``steps.jsonl``: its true state and what it flew and why."""
+) -> StepRecord:
+    """What the agent flew at ``step`` from true state ``x`` (acceleration ``u``) and why."""
     reading = d.reading
-    return {
-        "step": step,
-        "t_s": t_s,
-        "x": x.tolist(),
-        "u": u.tolist(),
-        "secure": None if d.secure is None else d.secure.tolist(),
-        "basis": None if d.basis is None else list(d.basis),
-        "wrong": list(d.wrong),
-        "left_out": list(d.unnamed),
-        "shares": d.shares,
-        "alerts": [] if reading is None else np.flatnonzero(reading.alerts).tolist(),
-        "bearings": []
-        if reading is None
-        else np.flatnonzero(np.linalg.norm(reading.bearings, axis=1) > 0).tolist(),
-        "separation_read": reading is not None,
-        "held_bearings": np.flatnonzero(np.linalg.norm(d.bearings, axis=1) > 0).tolist()
+    return StepRecord(
+        step=step,
+        t_s=t_s,
+        x=np.array(x, dtype=np.float64),
+        u=np.array(u, dtype=np.float64),
+        secure=None if d.secure is None else np.array(d.secure, dtype=np.float64),
+        basis=d.basis,
+        wrong=tuple(d.wrong),
+        left_out=tuple(d.unnamed),
+        shares=d.shares,
+        alerts=() if reading is None else _rows(reading.alerts),
+        bearings=() if reading is None else _rows(np.linalg.norm(reading.bearings, axis=1) > 0),
+        separation_read=reading is not None,
+        held_bearings=_rows(np.linalg.norm(d.bearings, axis=1) > 0)
         if d.held and d.bearings is not None
-        else [],
-        "ahead": d.ahead,
-        "why": d.why,
-        "latency_ms": latency_ms,
-        "link_up": up,
-        "safety": safety,
-    }
+        else (),
+        ahead=d.ahead,
+        why=d.why,
+        latency_ms=latency_ms,
+        link_up=up,
+        safety=safety,
+    )
+
+
+def _rows(mask: NDArray[np.bool_]) -> tuple[int, ...]:
+    return tuple(int(k) for k in np.flatnonzero(mask))

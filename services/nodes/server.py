@@ -38,7 +38,8 @@ from swarmshare.services.nodes.gains import Gains
 from swarmshare.services.nodes.lifecycle import Lifecycle, Phase
 from swarmshare.services.nodes.liveness import HEARTBEAT, LiveView
 from swarmshare.services.nodes.masks import Masks
-from swarmshare.services.nodes.node import Node, private_files, write_inputs
+from swarmshare.services.nodes.node import Node, private_files
+from swarmshare.services.nodes.records import write_inputs
 from swarmshare.services.nodes.round_link import RoundLink
 from swarmshare.services.nodes.steps import Arrival, Steps
 
@@ -98,7 +99,7 @@ class Server:
         self.steps_served = 0
         self.setup_rounds = 0
         # Analysis only (files.record_inputs): every input share received, by (agent, step).
-        self.recorded: dict[tuple[int, int], dict[str, FloatArray]] | None = (
+        self.recorded: dict[tuple[int, int], Input] | None = (
             {} if index in cfg.files.record_inputs else None
         )
 
@@ -147,7 +148,8 @@ class Server:
             for task in (*tasks, setup, stopped):
                 task.cancel()
             if self.recorded is not None:
-                write_inputs(self.cfg.files.out_dir / "nodes", node.name, self.recorded)
+                path = self.cfg.files.out_dir / "nodes" / f"{node.name}.inputs.npz"
+                write_inputs(path, self.recorded)
             unchecked = self.gains.unchecked_by
             node.write_result(
                 {
@@ -206,7 +208,7 @@ class Server:
         received = Input.parse(payload, separation, step=step, mission_steps=steps)
         arrival = self.steps.receive(agent, step, received)
         if self.recorded is not None and arrival is not Arrival.FAR:
-            self.recorded.setdefault((agent, step), received.arrays())
+            self.recorded.setdefault((agent, step), received)
         if arrival is Arrival.STARTED:
             self.node.loop.call_later(self.steps.input_wait_s, self.step_due, step)
         elif arrival is Arrival.COMPLETE:

@@ -2,13 +2,12 @@
 
 The agents' real sharing code (:meth:`services.nodes.pilot.Pilot.inputs`) shares states near the
 references; the shares go through the codec and the server's own input validation and
-recorder (:meth:`protocol.messages.Input.parse`, :func:`services.nodes.node.write_inputs`). The
+recorder (:meth:`protocol.messages.Input.parse`, :func:`services.nodes.records.write_inputs`). The
 real-mission version is tests/system/test_collusion.py.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -26,8 +25,8 @@ from swarmshare.services.analysis.metrics import RunFolderError
 from swarmshare.services.bench import collusion
 from swarmshare.services.config import Config, load_config
 from swarmshare.services.mission import plan_of, separation_of
-from swarmshare.services.nodes.node import write_inputs
 from swarmshare.services.nodes.pilot import Pilot
+from swarmshare.services.nodes.records import StepRecord, write_inputs
 
 STEPS = 40
 
@@ -53,7 +52,7 @@ def fake_run(out: Path, cfg: Config, recorders: tuple[int, ...], *, seed: int = 
     what they would receive; the agents' true states go to steps.jsonl."""
     plan, dt = plan_of(cfg), cfg.mission.dt_s
     gen = np.random.default_rng(seed)
-    recorded: dict[int, dict[tuple[int, int], dict[str, np.ndarray]]] = {j: {} for j in recorders}
+    recorded: dict[int, dict[tuple[int, int], Input]] = {j: {} for j in recorders}
     sep = separation_of(cfg)
     (out / "nodes").mkdir(parents=True)
     for i in range(cfg.mission.agents):
@@ -66,13 +65,12 @@ def fake_run(out: Path, cfg: Config, recorders: tuple[int, ...], *, seed: int = 
                 payload = decode_payload(encode_payload(Payload(arrays=sent[j].arrays())))
                 recorded[j][(i, step)] = Input.parse(
                     payload, sep, step=step, mission_steps=cfg.mission.steps
-                ).arrays()
-            record = {"step": step, "t_s": step * dt, "x": x.tolist(), "u": [0.0, 0.0]}
-            record |= {"secure": None, "basis": None, "latency_ms": 1.0, "link_up": True}
-            lines.append(json.dumps(record))
-        (out / "nodes" / f"{agent_name(i)}.steps.jsonl").write_text("\n".join(lines) + "\n")
+                )
+            record = StepRecord(step, step * dt, x, np.zeros(2), None, None, 1.0, True)
+            lines.append(record.line())
+        (out / "nodes" / f"{agent_name(i)}.steps.jsonl").write_text("".join(lines))
     for j in recorders:
-        write_inputs(out / "nodes", server_name(j), recorded[j])
+        write_inputs(out / "nodes" / f"{server_name(j)}.inputs.npz", recorded[j])
 
 
 @pytest.fixture(scope="module")

@@ -36,10 +36,10 @@ def test_the_separation_test_keeps_swapping_agents_apart(tmp_path: Path) -> None
     assert result["min_pair_distance_m"] >= cfg.control.min_separation_m
     assert result["alerts"] > 0 and result["bearings"] > 0
     # every agent read the test every step (no failure window here)
-    assert all(r["separation_read"] for recs in records for r in recs)
+    assert all(r.separation_read for recs in records for r in recs)
     # a flight is reproducible from its seed
     again = flight.fly(cfg, seed=3)
-    assert [r["x"] for r in again[0]] == [r["x"] for r in records[0]]
+    assert [r.x.tolist() for r in again[0]] == [r.x.tolist() for r in records[0]]
 
 
 def test_stress_bench_fails_on_an_unsafe_flight(
@@ -86,8 +86,8 @@ def test_bearings_are_held_while_the_separation_test_cannot_be_read(tmp_path: Pa
     assert result["collisions"] == 0
     assert result["min_pair_distance_m"] >= cfg.control.min_separation_m
     for recs in records:
-        cut = [r for r in recs if not r["link_up"]]
-        last_read = next(r for r in reversed(recs) if r["link_up"] and r["t_s"] < 5.0)
-        assert last_read["bearings"]  # alerted when the links went down
-        assert all(r["held_bearings"] == last_read["bearings"] for r in cut)
-        assert all(r["held_bearings"] == [] for r in recs if r["link_up"])
+        cut = [r for r in recs if not r.link_up]
+        last_read = next(r for r in reversed(recs) if r.link_up and r.t_s < 5.0)
+        assert last_read.bearings  # alerted when the links went down
+        assert all(r.held_bearings == last_read.bearings for r in cut)
+        assert all(r.held_bearings == () for r in recs if r.link_up)

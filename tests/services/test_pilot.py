@@ -201,9 +201,8 @@ def test_a_share_left_out_too_near_the_tolerance_to_name_anyone_is_reported(
     decision = pilot.decide(STEP, _states(cfg, STEP)[0], {STEP: answers})
     assert decision.secure is not None and decision.wrong == () and decision.unnamed == (6,)
     assert pilot.wrong_servers == set()
-    assert record(STEP, 0.0, np.zeros(4), decision.u, decision, 1.0, True, "secure")[
-        "left_out"
-    ] == [6]
+    rec = record(STEP, 0.0, np.zeros(4), decision.u, decision, 1.0, True, "secure")
+    assert rec.left_out == (6,)
 
 
 def _separation_answers(cfg: Config, step: int, states: np.ndarray) -> dict[int, Answer]:

@@ -27,6 +27,7 @@ from swarmshare.services.cli import main
 from swarmshare.services.config import Config, load_config
 from swarmshare.services.launcher import prepare
 from swarmshare.services.mission import fallback_of, plan_of, public_gain
+from swarmshare.services.nodes.records import StepRecord
 from tests.browser import open_page
 from tests.tools import require
 
@@ -57,13 +58,13 @@ class Synthetic:
     metrics: dict[str, Any]
 
 
-def _fly(cfg: Config) -> tuple[list[list[dict[str, Any]]], list[list[np.ndarray | None]]]:
+def _fly(cfg: Config) -> tuple[list[list[StepRecord]], list[list[np.ndarray | None]]]:
     """Per-agent records of a plaintext flight, and the plaintext controls of secure steps."""
     plan, fallback, gain = plan_of(cfg), fallback_of(cfg), public_gain(cfg)
     a, b = agent_dynamics(cfg.mission.dt_s)
     dt, horizon, limit = cfg.mission.dt_s, cfg.mission.horizon, cfg.control.accel_limit_m_s2
     x = [np.concatenate([plan.agent_refs(0.0)[0, i, :2], [0.0, 0.0]]) for i in range(AGENTS)]
-    records: list[list[dict[str, Any]]] = [[] for _ in range(AGENTS)]
+    records: list[list[StepRecord]] = [[] for _ in range(AGENTS)]
     plain: list[list[np.ndarray | None]] = [[] for _ in range(AGENTS)]
     length = horizon + cfg.control.plan_steps - 1
     before: np.ndarray | None = None  # last step's plans
@@ -84,34 +85,31 @@ def _fly(cfg: Config) -> tuple[list[list[dict[str, Any]]], list[list[np.ndarray 
                 secure if secure is not None else fallback.control(x[i], own[:, i]), -limit, limit
             )
             records[i].append(
-                {
-                    "step": k,
-                    "t_s": t,
-                    "x": x[i].tolist(),
-                    "u": u.tolist(),
-                    "secure": None if secure is None else secure.tolist(),
-                    "basis": [k - ahead] * AGENTS if up else None,
-                    "ahead": ahead if up else 0,
-                    "wrong": [],
-                    "shares": 13 if up else 0,
-                    "latency_ms": 40.0 + 10.0 * np.sin(k) if up else 0.0,
-                    "link_up": up,
-                    "safety": "secure" if k % 17 else "adjusted",
-                }
+                StepRecord(
+                    step=k,
+                    t_s=t,
+                    x=x[i],
+                    u=u,
+                    secure=secure,
+                    basis=(k - ahead,) * AGENTS if up else None,
+                    ahead=ahead if up else 0,
+                    shares=13 if up else 0,
+                    latency_ms=40.0 + 10.0 * np.sin(k) if up else 0.0,
+                    link_up=up,
+                    safety="secure" if k % 17 else "adjusted",
+                )
             )
             plain[i].append(want if up else None)
         before = u_all if up else None
-        x = [a @ x[i] + b @ np.array(records[i][-1]["u"]) for i in range(AGENTS)]
+        x = [a @ x[i] + b @ records[i][-1].u for i in range(AGENTS)]
     return records, plain
 
 
-def _write_nodes(cfg: Config, out: Path, records: list[list[dict[str, Any]]]) -> None:
+def _write_nodes(cfg: Config, out: Path, records: list[list[StepRecord]]) -> None:
     nodes = out / "nodes"
     nodes.mkdir()
     for i, recs in enumerate(records):
-        (nodes / f"{agent_name(i)}.steps.jsonl").write_text(
-            "".join(json.dumps(r) + "\n" for r in recs)
-        )
+        (nodes / f"{agent_name(i)}.steps.jsonl").write_text("".join(r.line() for r in recs))
         result = {"node": agent_name(i), "bytes_sent": 5000, "setup_bytes": 1000, "faults": {}}
         (nodes / f"{agent_name(i)}.json").write_text(json.dumps(result))
     for j in range(cfg.protocol.servers):
@@ -134,10 +132,8 @@ def make_run_folder(folder: Path) -> Synthetic:
     records, plain = _fly(cfg)
     _write_nodes(cfg, out, records)
     summary = metrics.write(cfg, out)
-    secure = [
-        [None if r["secure"] is None else np.array(r["secure"]) for r in rs] for rs in records
-    ]
-    flown = [[np.array(r["u"]) for r in rs] for rs in records]
+    secure = [[r.secure for r in rs] for rs in records]
+    flown = [[r.u for r in rs] for rs in records]
     return Synthetic(out, cfg, plain, secure, flown, summary)
 
 

@@ -15,13 +15,14 @@ from pathlib import Path
 from typing import Any
 
 import foxglove
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
 from swarmshare.protocol.parties import agent_name
 from swarmshare.services.analysis import figures, metrics, report, view
 from swarmshare.services.cli import main
-from swarmshare.services.nodes.pilot import status_of
+from swarmshare.services.nodes.records import StepRecord
 from tests.services.test_report import AGENTS, Synthetic, run
 
 __all__ = ["run"]
@@ -101,8 +102,11 @@ def test_every_channel_has_its_schema_count_and_time_range(
     assert all("x" not in s and "u" not in s for s in statuses)
     records = [json.loads(data) for _, data in messages["/eval/steps"]]
     assert sorted((r["agent"], r["record"]["step"]) for r in records) == sorted(
-        (agent_name(i), rec["step"]) for i, recs in enumerate(steps) for rec in recs
+        (agent_name(i), rec.step) for i, recs in enumerate(steps) for rec in recs
     )
+    assert [r["record"] for r in records if r["agent"] == agent_name(0)] == [
+        rec.to_json() for rec in steps[0]
+    ]
     # the failure window cuts and restores every agent's link: a log line each; the others
     # say when the safety filter changed a control
     logs = [data for _, data in messages["/log"]]
@@ -112,7 +116,7 @@ def test_every_channel_has_its_schema_count_and_time_range(
         1
         for recs in steps
         for before, rec in itertools.pairwise(recs)
-        if rec["safety"] != before["safety"] and rec["safety"] != "secure"
+        if rec.safety != before.safety and rec.safety != "secure"
     )
     assert sum(b"safety filter" in d for d in logs) == adjusted == len(logs) - 2 * AGENTS
     for name in ("run.toml", "run.json", "metrics.json"):
@@ -121,10 +125,10 @@ def test_every_channel_has_its_schema_count_and_time_range(
 
 def test_statuses_name_what_flew(run: Synthetic) -> None:
     recs = [r for recs in metrics.load_steps(run.out, AGENTS) for r in recs]
-    seen = {status_of(r) for r in recs}
+    seen = {r.status for r in recs}
     assert seen == {"secure", "plan", "offline"}  # the synthetic run has no deadline miss
-    window = [r for r in recs if not r["link_up"]]
-    assert window and all(status_of(r) == "offline" for r in window)
+    window = [r for r in recs if not r.link_up]
+    assert window and all(r.status == "offline" for r in window)
 
 
 def test_the_report_is_rebuilt_from_the_recording_alone(
@@ -176,11 +180,11 @@ def _append(path: Path, recs: list[dict[str, Any]], partial: str = "") -> None:
 
 
 def _rec(step: int) -> dict[str, Any]:
-    return {"step": step, "t_s": step / 10, "x": [0, 0, 0, 0], "secure": None, "link_up": True}
+    return StepRecord(step, step / 10, np.zeros(4), np.zeros(2), None, None, 1.0, True).to_json()
 
 
-def _steps(got: list[dict[str, dict[str, Any]]]) -> list[tuple[int, list[str]]]:
-    return [(next(iter(s.values()))["step"], sorted(s)) for s in got]
+def _steps(got: list[dict[str, StepRecord]]) -> list[tuple[int, list[str]]]:
+    return [(next(iter(s.values())).step, sorted(s)) for s in got]
 
 
 def test_the_step_tail_hands_on_whole_steps_in_order(tmp_path: Path) -> None:
@@ -192,7 +196,7 @@ def test_the_step_tail_hands_on_whole_steps_in_order(tmp_path: Path) -> None:
     _append(paths[0], [_rec(0), _rec(1)], partial='{"step": 2, "t_')
     _append(paths[1], [_rec(0)])
     assert _steps(tail.poll(0.0)) == [(0, ["agent-0", "agent-1"])]  # step 0 only
-    _append(paths[0], [], partial='s": 0.2, "x": [0, 0, 0, 0], "secure": null, "link_up": true}\n')
+    _append(paths[0], [], partial=json.dumps(_rec(2)).removeprefix('{"step": 2, "t_') + "\n")
     _append(paths[1], [_rec(1)])
     assert _steps(tail.poll(0.1)) == [(1, ["agent-0", "agent-1"])]
     # agent 1 is busy: however far agent 0 runs ahead, step 2 waits for it ...

@@ -23,6 +23,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from swarmshare.services.analysis import metrics
+from swarmshare.services.nodes.records import StepRecord
+
 REPO = Path(__file__).resolve().parents[2]
 SCENARIO = REPO / "scenarios" / "paper.toml"
 #: scenarios/paper.toml: 6 agents, 13 servers, dt 0.1 s.
@@ -233,13 +236,9 @@ def recovery_from_trajectories(
     return level, None
 
 
-def agent_steps(out: Path, agents: int = AGENTS) -> list[list[dict[str, Any]]]:
-    """Each agent's per-step records (exact float64 states, for evaluation only)."""
-    steps = []
-    for i in range(agents):
-        path = out / "nodes" / f"agent-{i}.steps.jsonl"
-        steps.append([json.loads(line) for line in path.read_text().splitlines() if line])
-    return steps
+def agent_steps(out: Path, agents: int = AGENTS) -> list[list[StepRecord]]:
+    """Each agent's step records (exact float64 states, for evaluation only)."""
+    return metrics.load_steps(out, agents)
 
 
 # -- a launched run ------------------------------------------------------------------------

@@ -38,7 +38,7 @@ def test_two_byzantine_servers_are_corrected_and_named(tmp_path: Path) -> None:
     assert flagged_in_rounds == {3, 7}  # caught in the Riccati's openings too
     steps = agent_steps(run.out)
     # after the first step nobody decodes with their shares any more
-    assert all(not r["wrong"] for recs in steps for r in recs[1:])
+    assert all(not r.wrong for recs in steps for r in recs[1:])
 
 
 @pytest.mark.slow
@@ -62,7 +62,7 @@ def test_too_many_byzantine_servers_make_agents_fall_back(tmp_path: Path) -> Non
     }
     assert m["collisions"] == 0
     steps = agent_steps(run.out)
-    assert all(r["secure"] is None and r["shares"] > 0 for recs in steps for r in recs)
+    assert all(r.secure is None and r.shares > 0 for recs in steps for r in recs)
 
 
 def test_subtle_liars_are_named_at_once_and_a_biased_dealer_is_left_out(tmp_path: Path) -> None:

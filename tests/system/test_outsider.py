@@ -260,8 +260,8 @@ def test_a_copied_genuine_token_does_not_keep_a_crashed_server_live(tmp_path: Pa
     records = [r for recs in agent_steps(out) for r in recs]
 
     def secure(low: int, high: int) -> float:
-        chosen = [r for r in records if low <= r["step"] < high]
-        return sum(r["secure"] is not None for r in chosen) / len(chosen)
+        chosen = [r for r in records if low <= r.step < high]
+        return sum(r.secure is not None for r in chosen) / len(chosen)
 
     # Paced flight on a loaded 2-core machine misses deadlines in every block alike; with the
     # dead dealer still in the live view, block 3 on would have no secure step at all.

@@ -10,7 +10,6 @@ one system test at a time on a small machine.
 from __future__ import annotations
 
 import contextlib
-import json
 import socket
 import subprocess
 import time
@@ -19,6 +18,7 @@ from typing import Any
 
 import pytest
 
+from swarmshare.services.nodes.records import StepRecord
 from tests.system.helpers import (
     AGENTS,
     DT_S,
@@ -104,7 +104,7 @@ def _check_mission(got: dict[str, Any], steps: int) -> dict[str, Any]:
     # Nobody is named: the restarted server's recovered shares are as exact as the others'
     # (recovered masks once kept only 2^-72 of their size, the agents' tolerance itself,
     # and under load an honest helper was at times named for one share of that block).
-    named_steps = [s for recs in agent_steps(got["log"].parent.parent) for s in recs if s["wrong"]]
+    named_steps = [s for recs in agent_steps(got["log"].parent.parent) for s in recs if s.wrong]
     if m["servers_flagged"] or named_steps:
         problems.append(f"servers_flagged {m['servers_flagged']} in {len(named_steps)} steps")
     if m["collisions"] != 0:
@@ -156,10 +156,10 @@ def test_killed_server_recovers_its_shares_and_serves_again(tmp_path: Path) -> N
     assert served >= 0.8 * (round(duration_s / DT_S) - back), got["result"]
     # ...and agents took its answers: steps decoded from all 13 servers after it was back.
     full = [
-        r["step"]
+        r.step
         for records in agent_steps(got["log"].parent.parent)
         for r in records
-        if r["step"] > back and r["shares"] == SERVERS
+        if r.step > back and r.shares == SERVERS
     ]
     assert full, "no agent step after the rejoin had all 13 servers' answers"
     # ...also in the first mask block dealt with it again (as one of the t + 1 dealers).
@@ -287,11 +287,11 @@ def test_killed_agent_resumes_at_the_current_step(tmp_path: Path) -> None:
     first = rejoin["first_step"]
     assert killed_step < first < steps
 
-    records = [json.loads(line) for line in (out / "nodes" / f"{victim}.steps.jsonl").open()]
-    assert [r["step"] for r in records] == list(range(steps))
-    down = [r["step"] for r in records if r.get("agent_down")]
+    records = agent_steps(out)[AGENT_VICTIM]
+    assert [r.step for r in records] == list(range(steps))
+    down = [r.step for r in records if r.agent_down]
     assert down == list(range(down[0], first)) and down[0] <= killed_step + 1, down
-    assert all(r["secure"] is None and not r["link_up"] for r in records if r.get("agent_down"))
+    assert all(r.secure is None and not r.link_up for r in records if r.agent_down)
     secure_after = _secure_share(records, first)
     others = [_secure_share(r, first) for i, r in enumerate(agent_steps(out)) if i != AGENT_VICTIM]
     assert secure_after >= min(others) - SECURE_SHORTFALL_MAX, (secure_after, others)
@@ -309,10 +309,10 @@ def test_killed_agent_resumes_at_the_current_step(tmp_path: Path) -> None:
     )
 
 
-def _secure_share(records: list[dict[str, Any]], first: int) -> float:
+def _secure_share(records: list[StepRecord], first: int) -> float:
     """Fraction of the steps from ``first`` on flown with a secure control."""
-    after = [r for r in records if r["step"] >= first]
-    return sum(r["secure"] is not None for r in after) / len(after)
+    after = [r for r in records if r.step >= first]
+    return sum(r.secure is not None for r in after) / len(after)
 
 
 def _listening(host: str, port: int) -> bool:

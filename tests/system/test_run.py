@@ -18,6 +18,7 @@ from typing import Any
 
 import pytest
 
+from swarmshare.services.nodes.records import StepRecord
 from tests.system.helpers import (
     AGENTS,
     DT_S,
@@ -176,10 +177,10 @@ def test_failure_window_flies_on_the_fallback(tmp_path: Path) -> None:
     _assert_recovery_agrees(run.out, m, (1.0, 2.0))
     assert m["recovery_time_s"] is not None
     for records in agent_steps(run.out):
-        down = [r["step"] for r in records if not r["link_up"]]
+        down = [r.step for r in records if not r.link_up]
         assert down == list(cut)
-        assert all(r["secure"] is None for r in records if r["step"] in cut)
-        assert all(r["secure"] is not None for r in records if r["step"] not in cut)
+        assert all(r.secure is None for r in records if r.step in cut)
+        assert all(r.secure is not None for r in records if r.step not in cut)
 
 
 # -- 3: Ctrl-C and SIGTERM -------------------------------------------------------------------
@@ -229,7 +230,7 @@ def test_signal_stops_every_child(tmp_path: Path, how: str) -> None:
 # -- 4: an eavesdropper on the router sees no state -----------------------------------------
 
 
-def _state_needles(steps: list[list[dict[str, Any]]]) -> dict[bytes, str]:
+def _state_needles(steps: list[list[StepRecord]]) -> dict[bytes, str]:
     """Byte patterns of every true state value, each with a description.
 
     Step 0 is skipped: agents start at rest on their public formation slots.
@@ -237,10 +238,10 @@ def _state_needles(steps: list[list[dict[str, Any]]]) -> dict[bytes, str]:
     needles: dict[bytes, str] = {}
     for i, records in enumerate(steps):
         for rec in records:
-            if rec["step"] == 0:
+            if rec.step == 0:
                 continue
-            x = [float(v) for v in rec["x"]]
-            where = f"agent {i} step {rec['step']}"
+            x = rec.x.tolist()
+            where = f"agent {i} step {rec.step}"
             for name, v in zip(("px", "py", "vx", "vy"), x, strict=True):
                 needles[struct.pack("<d", v)] = f"{where} {name}={v!r} as float64 LE"
                 needles[struct.pack(">d", v)] = f"{where} {name}={v!r} as float64 BE"
@@ -303,7 +304,7 @@ def test_eavesdropper_sees_no_state(tmp_path: Path) -> None:
     _, rows = read_trajectories(out)
     assert len(rows) == SHORT_STEPS * AGENTS
     row = next(r for r in rows if r[0] == "1.0000" and r[1] == "0")
-    assert [float(v) for v in row[2:6]] == pytest.approx(steps[0][10]["x"], abs=1e-6)
+    assert [float(v) for v in row[2:6]] == pytest.approx(steps[0][10].x.tolist(), abs=1e-6)
 
 
 # -- 5: servers crash down to the quorum ------------------------------------------------------

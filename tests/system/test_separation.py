@@ -32,9 +32,9 @@ def test_swapping_agents_keep_apart_through_the_runtime(tmp_path: Path) -> None:
     assert sum(a["bearings"] for a in per_agent.values()) > 0
     steps = agent_steps(tmp_path / "swap", AGENTS)
     # the agents read the test on (nearly) every step: the servers computed it each time
-    read = sum(r["separation_read"] for recs in steps for r in recs)
+    read = sum(r.separation_read for recs in steps for r in recs)
     assert read >= 0.95 * sum(len(recs) for recs in steps)
     # a bearing only ever comes with an alert of the step before (the partner's grant)
     for recs in steps:
         for before, now in itertools.pairwise(recs):
-            assert set(now["bearings"]) <= set(before["alerts"])
+            assert set(now.bearings) <= set(before.alerts)
