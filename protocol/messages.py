@@ -11,9 +11,11 @@ the test on, its shares of the agent's separation outputs (``sep_m``, ``sep_m_lo
 
 Before the mission an agent also sends each server its shares of its model block
 (kind ``model``, :func:`parse_model`), and the servers' round programs exchange
-float64 arrays tagged with their program (kind ``round``, :func:`parse_round`). A restarted
-server's recovery travels on the round topics too: a :class:`RecoveryRequest`, answered by a
-:class:`RecoveryAnswer` or a :class:`RecoveryRefusal`.
+float64 arrays tagged with their program (kind ``round``, a :class:`RoundPart`). The round
+topics also carry the servers' heartbeats (:func:`heartbeat`) and a restarted server's
+recovery: a :class:`RecoveryRequest`, answered by a :class:`RecoveryAnswer` or a
+:class:`RecoveryRefusal`; :func:`round_tag` says which a message is. Nodes greet each other
+with a :class:`Greeting` (kind ``hello``).
 
 ``arrays()`` writes a message's payload arrays; ``parse`` reads a received payload,
 checking every array's presence, dtype and shape (the codec has checked finiteness and
@@ -173,19 +175,72 @@ def parse_model(payload: Payload, *, agents: int, owner: bool) -> dict[str, Floa
     return {k: np.array(expect_array(payload, k, shape=shapes[k])) for k in names}
 
 
-def parse_round(payload: Payload) -> tuple[str, dict[str, FloatArray]]:
-    """The tag and arrays of a server's round message (every array float64).
+#: The tag of a server's heartbeat on the round topics: a sealed message with nothing in it.
+HEARTBEAT = "heartbeat"
 
-    Raises
-    ------
-    WireError
-        If the tag is missing or not text, or an array is not float64.
-    """
-    tag = expect_meta(payload, "tag", str)
-    for name, array in payload.arrays.items():
-        if array.dtype != np.float64:
-            raise WrongType(f"arrays.{name}.dtype", f"round arrays are <f8, got {array.dtype.str}")
-    return tag, dict(payload.arrays)
+
+@dataclass(frozen=True)
+class RoundPart:
+    """What one server sends another in one round of a round program (tagged with the
+    program: ``protocol.rounds``), or, with ``request``, its request that the other send its
+    part of that round again (no arrays)."""
+
+    tag: str
+    arrays: dict[str, FloatArray]
+    request: bool = False
+
+    def payload(self) -> Payload:
+        """The payload."""
+        meta: dict[str, Any] = {"tag": self.tag}
+        if self.request:
+            meta["request"] = True
+        return Payload(arrays=dict(self.arrays), meta=meta)
+
+    @classmethod
+    def parse(cls, payload: Payload) -> RoundPart:
+        """A received round part (every array float64).
+
+        Raises
+        ------
+        WireError
+            If the tag is missing or not text, or an array is not float64.
+        """
+        tag = expect_meta(payload, "tag", str)
+        for name, array in payload.arrays.items():
+            if array.dtype != np.float64:
+                raise WrongType(
+                    f"arrays.{name}.dtype", f"round arrays are <f8, got {array.dtype.str}"
+                )
+        return cls(tag, dict(payload.arrays), payload.meta.get("request") is True)
+
+
+def heartbeat() -> Payload:
+    """A server's heartbeat (:data:`HEARTBEAT`)."""
+    return Payload(meta={"tag": HEARTBEAT})
+
+
+def round_tag(payload: Payload) -> str | None:
+    """The tag of a message on the round topics, which says how to read it (a round part,
+    a heartbeat, a recovery message), or None if it has none."""
+    tag = payload.meta.get("tag")
+    return tag if isinstance(tag, str) else None
+
+
+@dataclass(frozen=True)
+class Greeting:
+    """A node's greeting (envelope kind ``hello``): opening it confirms its sender's session;
+    one that asks is answered with one that does not, which confirms the other way."""
+
+    ask: bool
+
+    def payload(self) -> Payload:
+        """The payload."""
+        return Payload(meta={"ask": self.ask})
+
+    @classmethod
+    def parse(cls, payload: Payload) -> Greeting:
+        """A received greeting (anything but ``ask = true`` asks for nothing)."""
+        return cls(payload.meta.get("ask") is True)
 
 
 #: The round tags of the recovery messages.

@@ -63,7 +63,7 @@ from swarmshare.services.config import Config, check_endpoint, load_config
 from swarmshare.services.mission import plan_of
 from swarmshare.services.network.topics import Topics
 from swarmshare.services.network.transport import Transport
-from swarmshare.services.nodes.records import STATUSES, StepRecord
+from swarmshare.services.nodes.records import STATUSES, Progress, StepRecord
 
 RECORDING = "run.mcap"
 FRAME = "mission"
@@ -430,28 +430,19 @@ def parse_status(data: bytes, agents: int) -> dict[str, Any] | None:
     """An agent's public status from the status topic, or ``None`` if it is not one (the
     topic is public: anyone who reaches the router may write to it)."""
     try:
-        raw = json.loads(data)
-        node, step = str(raw["node"]), raw["step"]
-        index = int(node.removeprefix("agent-")) if node.startswith("agent-") else -1
-        status = str(raw.get("status", "offline"))
-        latency = raw.get("latency_ms")
-        named = [int(s) for s in raw.get("named", [])]
-    except (ValueError, KeyError, TypeError, AttributeError):
-        return None
-    if not 0 <= index < agents or type(step) is not int or step < 0 or status not in STATUSES:
-        return None
-    if latency is not None and not isinstance(latency, int | float):
+        progress = Progress.parse(data, agents)
+    except ValueError:
         return None
     return {
-        "agent": agent_name(index),
-        "step": step,
+        "agent": agent_name(progress.agent),
+        "step": progress.step,
         "t_s": None,
-        "status": status,
-        "latency_ms": latency,
+        "status": progress.status,
+        "latency_ms": progress.latency_ms,
         "shares": 0,
-        "named": named,
+        "named": list(progress.named),
         "safety": "",
-        "link_up": status != "offline",
+        "link_up": progress.status != "offline",
     }
 
 

@@ -45,7 +45,7 @@ from swarmshare.services.nodes.node import (
     too_few_servers,
 )
 from swarmshare.services.nodes.pilot import Decision, Pilot, record
-from swarmshare.services.nodes.records import STATUSES, StepRecord
+from swarmshare.services.nodes.records import Progress, StepRecord
 from swarmshare.services.vehicles import make_vehicle
 from swarmshare.services.vehicles.builtin import SimVehicle, Vehicle, sim_vehicle
 
@@ -458,19 +458,16 @@ class Agent:
     def publish_status(self, step: int, latency_ms: float) -> None:
         """Public progress: step, latency, what flew and how often, servers named (no
         state: ``swarmshare view`` shows it)."""
-        counts = Counter(r.status for r in self.records)
-        status = json.dumps(
-            {
-                "node": self.node.name,
-                "step": step,
-                "steps": self.steps,
-                "latency_ms": round(latency_ms, 2),
-                "status": self.records[-1].status,
-                "counts": {name: counts[name] for name in STATUSES},
-                "named": sorted(self.pilot.wrong_servers),
-            }
+        progress = Progress(
+            agent=self.i,
+            step=step,
+            steps=self.steps,
+            status=self.records[-1].status,
+            latency_ms=latency_ms,
+            counts=dict(Counter(r.status for r in self.records)),
+            named=tuple(sorted(self.pilot.wrong_servers)),
         )
-        self.node.transport.put(self.node.topics.status(self.node.name), status.encode())
+        self.node.transport.put(self.node.topics.status(self.node.name), progress.encode())
 
     def write_outputs(self) -> None:
         """Trajectory CSV, per-step log and the result summary."""

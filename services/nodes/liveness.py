@@ -4,7 +4,7 @@ A server is live when it declares a live token in its current session *and* was 
 (a genuine round message, heartbeat or greeting) within ``timing.silence_s``. A token alone
 counts for nothing: a copy of a genuine one (anyone on a plain-TCP router can declare it)
 outlives its crashed server. Servers tell each other they are up with a sealed, empty round
-message (:data:`HEARTBEAT`) a few times per silence interval.
+message (:func:`protocol.messages.heartbeat`) a few times per silence interval.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ import math
 import time
 from collections.abc import Callable
 
+from swarmshare.protocol.messages import heartbeat
 from swarmshare.protocol.parties import AGENT_BASE, server_name, server_party
-from swarmshare.protocol.wire import Payload
 from swarmshare.services.network.messaging import Tokens
 from swarmshare.services.nodes.node import Node
 
@@ -23,8 +23,6 @@ from swarmshare.services.nodes.node import Node
 #: message to every other server: at 1 per second they cost a 13-server real-time mission
 #: a third of its secure steps in two runs here, at 1 per 5 s nothing measurable).
 HEARTBEATS_PER_SILENCE = 4
-#: The round tag of that message.
-HEARTBEAT = "heartbeat"
 
 
 def parties(tokens: Tokens, n: int) -> set[int]:
@@ -91,7 +89,7 @@ class LiveView:
         attempt after attempt). Not in a pass that comes late: this loop was busy, what
         arrived meanwhile may not be read yet."""
         others = [server_name(k) for k in range(self.n) if k != self.j]
-        payloads = dict.fromkeys(others, Payload(meta={"tag": HEARTBEAT}))
+        payloads = dict.fromkeys(others, heartbeat())
         topic = self.node.topics.rounds(self.node.name)
         every = self.node.cfg.timing.silence_s / HEARTBEATS_PER_SILENCE
         due = time.monotonic()

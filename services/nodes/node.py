@@ -17,8 +17,8 @@ from typing import Any
 
 from swarmshare.protocol.errors import SwarmshareError
 from swarmshare.protocol.faults import FaultInjector, node_rng
+from swarmshare.protocol.messages import Greeting
 from swarmshare.protocol.parties import server_name
-from swarmshare.protocol.wire import Payload
 from swarmshare.services.config import Config
 from swarmshare.services.log import Log
 from swarmshare.services.network.keys import (
@@ -166,7 +166,7 @@ class Node:
         """Send ``peers`` a greeting (asking for one back if ``ask``)."""
         if not peers:
             return
-        payloads = dict.fromkeys(peers, Payload(meta={"ask": ask}))
+        payloads = dict.fromkeys(peers, Greeting(ask).payload())
         data = self.endpoint.seal("hello", step=0, round=0, payloads=payloads)
         self.send(self.topics.hello(self.name), data)
 
@@ -178,7 +178,7 @@ class Node:
         self.greeted(got.envelope.sender)
         if got.envelope.kind != "hello":
             self.counters["unexpected"] += 1
-        elif got.payload.meta.get("ask") is True:
+        elif Greeting.parse(got.payload).ask:
             self.greet([got.sender], ask=False)
 
     def send(self, key: str, data: bytes) -> None:

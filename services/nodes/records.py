@@ -1,11 +1,14 @@
-"""What nodes record for evaluation: an agent's steps, and a server's input shares.
+"""What nodes tell about themselves besides the protocol: an agent's step records and its
+public progress, and a server's recorded input shares.
 
 An agent writes a :class:`StepRecord` for every step it flies, one JSON line of
 ``nodes/<agent>.steps.jsonl`` (its true state among them, for evaluation only: nothing here is
 sent to a server); the evaluation, the report, the live view and a rejoining agent read them
-back with :meth:`StepRecord.parse`, the one reader of the format. A server in
-``files.record_inputs`` saves every input share it received (:func:`write_inputs`), which the
-collusion analysis reads back (:func:`read_inputs`).
+back with :meth:`StepRecord.parse`, the one reader of the format. Every step it also publishes
+its :class:`Progress` on its public status topic (no state: what flew, how often, who was
+named), which ``swarmshare view`` shows. A server in ``files.record_inputs`` saves every
+input share it received (:func:`write_inputs`), which the collusion analysis reads back
+(:func:`read_inputs`).
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from numpy.typing import NDArray
 
 from swarmshare.protocol.control import INPUT, STATE
 from swarmshare.protocol.messages import Input
+from swarmshare.protocol.parties import AGENT_BASE, agent_name, party_of
 
 FloatArray = NDArray[np.float64]
 
@@ -173,6 +177,90 @@ class StepRecord:
             why=why,
             safety=_text(obj, "safety"),
             agent_down=_flag(obj, "agent_down", False),
+        )
+
+
+@dataclass(frozen=True)
+class Progress:
+    """An agent's public progress after a step (its status topic: anyone who reaches the
+    router may read it, or write to it, so a reader trusts nothing in it).
+
+    Attributes
+    ----------
+    agent, step, steps:
+        The agent's index, the step just flown, and the mission's steps.
+    status:
+        What flew at that step.
+    latency_ms:
+        That step's latency (None when not known).
+    counts:
+        Steps flown so far, by status.
+    named:
+        Servers the agent has named for inconsistent shares so far.
+    """
+
+    agent: int
+    step: int
+    steps: int
+    status: Status
+    latency_ms: float | None
+    counts: dict[Status, int]
+    named: tuple[int, ...]
+
+    def encode(self) -> bytes:
+        """The status topic's JSON."""
+        return json.dumps(
+            {
+                "node": agent_name(self.agent),
+                "step": self.step,
+                "steps": self.steps,
+                "latency_ms": None if self.latency_ms is None else round(self.latency_ms, 2),
+                "status": self.status,
+                "counts": {name: self.counts.get(name, 0) for name in STATUSES},
+                "named": list(self.named),
+            }
+        ).encode()
+
+    @classmethod
+    def parse(cls, data: bytes, agents: int) -> Progress:
+        """An agent's progress read from its status topic, for a team of ``agents``.
+
+        Raises
+        ------
+        ValueError
+            Naming what is wrong: not JSON, not an agent of the team, a field of the wrong
+            kind.
+        """
+        try:
+            obj = json.loads(data)
+        except (ValueError, UnicodeDecodeError) as error:
+            raise ValueError(f"not JSON ({error})") from None
+        if not isinstance(obj, dict):
+            raise ValueError("not a JSON object")
+        node = obj.get("node")
+        try:
+            party = party_of(node) if isinstance(node, str) else -1
+        except ValueError:
+            party = -1
+        if not AGENT_BASE <= party < AGENT_BASE + agents:
+            raise ValueError(f"node is not an agent of the team, got {node!r}")
+        status = obj.get("status", "offline")
+        if status not in STATUSES:
+            raise ValueError(f"status is not one of {', '.join(STATUSES)}, got {status!r}")
+        latency = obj.get("latency_ms")
+        counts = obj.get("counts", {})
+        if not isinstance(counts, dict) or not all(
+            name in STATUSES and type(v) is int and v >= 0 for name, v in counts.items()
+        ):
+            raise ValueError("counts is not a count per status")
+        return cls(
+            agent=party - AGENT_BASE,
+            step=_count(obj, "step"),
+            steps=_count(obj, "steps", 0),
+            status=status,
+            latency_ms=None if latency is None else _number(obj, "latency_ms"),
+            counts=counts,
+            named=_indices(obj, "named"),
         )
 
 

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from swarmshare.protocol.errors import RemoteError
-from swarmshare.protocol.messages import parse_round
+from swarmshare.protocol.messages import RoundPart
 from swarmshare.protocol.parties import server_name
 from swarmshare.protocol.rounds import (
     Anomaly,
@@ -73,16 +73,16 @@ class RoundLink:
     def receive(self, sender: int, step: int, rnd: int, payload: Payload) -> None:
         """A round message or a retransmission request from server ``sender``."""
         try:
-            tag, arrays = parse_round(payload)
+            part = RoundPart.parse(payload)
         except RemoteError:
             self.node.counters["invalid_round"] += 1
             return
-        if payload.meta.get("request") is True:  # a retransmission request: no arrays
-            resent = self.machine.resend(Request(tag, step, rnd, sender, self.j))
+        if part.request:
+            resent = self.machine.resend(Request(part.tag, step, rnd, sender, self.j))
             self.node.counters["round_resent"] += len(resent.messages)
             self.emit(resent)
             return
-        msg = RoundMessage(tag, step, rnd, sender, self.j, arrays)
+        msg = RoundMessage(part.tag, step, rnd, sender, self.j, part.arrays)
         self.emit(self.machine.receive(msg, now=time.monotonic()))
 
     def set_live(self, live: set[int]) -> None:
@@ -97,11 +97,11 @@ class RoundLink:
             group = groups.setdefault((msg.tag, msg.step, msg.round), {})
             arrays = {k: np.asarray(v, dtype=np.float64) for k, v in msg.arrays.items()}
             arrays = self.sending(msg.tag, msg.recipient, arrays)
-            group[server_name(msg.recipient)] = Payload(arrays=arrays, meta={"tag": msg.tag})
+            group[server_name(msg.recipient)] = RoundPart(msg.tag, arrays).payload()
         requests: dict[tuple[str, int, int], dict[str, Payload]] = {}
         for req in out.requests:
             requests.setdefault((req.tag, req.step, req.round), {})[server_name(req.recipient)] = (
-                Payload(arrays={}, meta={"tag": req.tag, "request": True})
+                RoundPart(req.tag, {}, request=True).payload()
             )
             self.node.counters["round_requests"] += 1
         topic = self.node.topics.rounds(self.node.name)

@@ -26,7 +26,7 @@ from swarmshare.protocol.arithmetic import Context
 from swarmshare.protocol.control import Model, Scales, joint_model
 from swarmshare.protocol.errors import RemoteError, SwarmshareError
 from swarmshare.protocol.exact import DoubleDouble
-from swarmshare.protocol.messages import RECOVERY_TAGS, Input, parse_model
+from swarmshare.protocol.messages import HEARTBEAT, RECOVERY_TAGS, Input, parse_model, round_tag
 from swarmshare.protocol.parties import AGENT_BASE, agent_name, node_of, server_name
 from swarmshare.protocol.rng import ChaChaGaussian
 from swarmshare.protocol.settings import Items
@@ -36,7 +36,7 @@ from swarmshare.services.mission import public_gain
 from swarmshare.services.nodes.conduct import Conduct
 from swarmshare.services.nodes.gains import Gains
 from swarmshare.services.nodes.lifecycle import Lifecycle, Phase
-from swarmshare.services.nodes.liveness import HEARTBEAT, LiveView
+from swarmshare.services.nodes.liveness import LiveView
 from swarmshare.services.nodes.masks import Masks
 from swarmshare.services.nodes.node import Node, private_files
 from swarmshare.services.nodes.records import write_inputs
@@ -175,10 +175,10 @@ class Server:
             self.node.counters["unexpected"] += 1
             return
         self.live.on_heard(env.sender)
-        tag = payload.meta.get("tag")
+        tag = round_tag(payload)
         if tag == HEARTBEAT:
             return
-        if isinstance(tag, str) and tag in RECOVERY_TAGS:
+        if tag in RECOVERY_TAGS:
             self.life.recovery.on_message(env.sender, env.step, tag, payload)
         else:
             self.link.receive(env.sender, env.step, env.round, payload)

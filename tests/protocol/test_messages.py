@@ -1,5 +1,5 @@
-"""The recovery messages: what a helper sends is what the requester reads, and a malformed
-one is refused naming what is wrong."""
+"""The messages on the round topics and the greetings: what one server sends is what the
+other reads, and a malformed one is refused naming what is wrong."""
 
 from __future__ import annotations
 
@@ -8,10 +8,15 @@ import pytest
 
 from swarmshare.protocol.errors import WireError
 from swarmshare.protocol.messages import (
+    HEARTBEAT,
     RECOVERY_TAGS,
+    Greeting,
     RecoveryAnswer,
     RecoveryRefusal,
     RecoveryRequest,
+    RoundPart,
+    heartbeat,
+    round_tag,
 )
 from swarmshare.protocol.wire import Payload, decode_payload, encode_payload
 
@@ -53,3 +58,32 @@ def test_a_malformed_recovery_message_names_what_is_wrong() -> None:
     with pytest.raises(WireError, match="items"):
         RecoveryRequest.parse(Payload(arrays={"helpers": np.array([1, 2])}))
     assert RecoveryRefusal.parse(Payload(meta={"reason": 3})).reason == "?"
+
+
+def test_round_parts_requests_and_heartbeats_read_back_as_sent() -> None:
+    part = RoundPart("gains", {"d": np.arange(6.0).reshape(2, 3)})
+    back = RoundPart.parse(through_the_wire(part.payload()))
+    assert (back.tag, back.request, list(back.arrays)) == ("gains", False, ["d"])
+    np.testing.assert_array_equal(back.arrays["d"], part.arrays["d"])
+    request = RoundPart.parse(through_the_wire(RoundPart("gains", {}, request=True).payload()))
+    assert (request.tag, request.arrays, request.request) == ("gains", {}, True)
+    assert round_tag(through_the_wire(part.payload())) == "gains"
+    assert round_tag(through_the_wire(heartbeat())) == HEARTBEAT
+    assert round_tag(Payload(meta={"tag": 3})) is None
+    assert HEARTBEAT not in RECOVERY_TAGS
+
+
+def test_a_round_part_of_the_wrong_kind_is_refused() -> None:
+    with pytest.raises(WireError, match="tag"):
+        RoundPart.parse(Payload(arrays={"d": np.zeros(2)}))
+    with pytest.raises(WireError, match=r"arrays\.d\.dtype"):
+        RoundPart.parse(Payload(arrays={"d": np.zeros(2, dtype=np.int64)}, meta={"tag": "x"}))
+    # a request is only ever a literal true: anything else is a round part
+    odd = RoundPart.parse(Payload(meta={"tag": "x", "request": 1}))
+    assert not odd.request
+
+
+def test_a_greeting_asks_only_when_it_says_so() -> None:
+    assert Greeting.parse(through_the_wire(Greeting(True).payload())) == Greeting(True)
+    assert Greeting.parse(through_the_wire(Greeting(False).payload())) == Greeting(False)
+    assert Greeting.parse(Payload(meta={"ask": "yes"})) == Greeting(False)

@@ -1,5 +1,5 @@
-"""The agents' step records (services.nodes.records) and what a restarted agent reads back of
-its earlier steps (services.nodes.agent.previous_records)."""
+"""The agents' step records and public progress (services.nodes.records), and what a
+restarted agent reads back of its earlier steps (services.nodes.agent.previous_records)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from swarmshare.services.nodes.agent import previous_records
-from swarmshare.services.nodes.records import StepRecord
+from swarmshare.services.nodes.records import Progress, Status, StepRecord
 
 AGENTS = 3
 
@@ -104,3 +104,25 @@ def test_a_line_that_is_not_a_record_ends_the_records(tmp_path: Path) -> None:
     path = tmp_path / "agent-0.steps.jsonl"
     path.write_text(_rec(0).line() + "[1, 2]\n" + _rec(2).line())
     assert [r.step for r in previous_records(path, AGENTS)] == [0]
+
+
+def test_an_agent_s_progress_reads_back_as_published() -> None:
+    progress = Progress(2, 30, 400, "plan", 41.257, {"secure": 20, "plan": 3}, (4,))
+    back = Progress.parse(progress.encode(), AGENTS)
+    everything: dict[Status, int] = {"secure": 20, "plan": 3, "fallback": 0, "offline": 0}
+    assert back == replace(progress, latency_ms=41.26, counts=everything)
+
+
+@pytest.mark.parametrize(
+    ("data", "reason"),
+    [
+        (b"\xff", "not JSON"),
+        (b'{"node": "agent-3", "step": 1}', "node is not an agent of the team"),
+        (b'{"node": "agent-01", "step": 1}', "node is not an agent of the team"),
+        (b'{"node": "agent-1", "step": 1, "counts": {"won": 3}}', "counts is not a count"),
+        (b'{"node": "agent-1", "step": 1, "latency_ms": true}', "latency_ms is not a number"),
+    ],
+)
+def test_a_progress_that_is_not_one_is_refused_naming_why(data: bytes, reason: str) -> None:
+    with pytest.raises(ValueError, match=reason):
+        Progress.parse(data, AGENTS)

@@ -7,7 +7,7 @@ validation.
 - The handlers' validation, on payloads that decoded fine but are wrong for the handler:
   the agent's :meth:`protocol.messages.Answer.parse`, the server's
   :meth:`protocol.messages.Input.parse`, :func:`~protocol.messages.parse_model` and
-  :func:`~protocol.messages.parse_round`. Each returns checked arrays or raises a
+  :meth:`~protocol.messages.RoundPart.parse`. Each returns checked arrays or raises a
   :class:`~protocol.errors.WireError` naming the array.
 - What an agent makes of hostile but well-formed answers (:meth:`services.nodes.pilot.Pilot.decide`
   and the safety filter): never an exception, never a non-finite or out-of-limit command.
@@ -29,7 +29,7 @@ from hypothesis import strategies as st
 
 from swarmshare.protocol.crypto import Channel, NodeKeys, Roster
 from swarmshare.protocol.errors import WireError
-from swarmshare.protocol.messages import Answer, Input, parse_model, parse_round
+from swarmshare.protocol.messages import Answer, Input, RoundPart, parse_model
 from swarmshare.protocol.parties import agent_name, node_of, party_of, server_name, server_party
 from swarmshare.protocol.rng import SeededGaussian
 from swarmshare.protocol.separation import PairShares
@@ -329,10 +329,10 @@ def test_fuzz_server_model_validation(payload: Payload, agent: int) -> None:
 @cases(200)
 @given(wrong_payloads("round"))
 def test_fuzz_server_round_validation(payload: Payload) -> None:
-    parsed = expect_checked(parse_round, payload)
-    if parsed is not None:
-        tag, arrays = parsed
-        assert type(tag) is str and all(a.dtype == np.float64 for a in arrays.values())
+    part = expect_checked(RoundPart.parse, payload)
+    if part is not None:
+        assert type(part.tag) is str and all(a.dtype == np.float64 for a in part.arrays.values())
+        assert type(part.request) is bool
 
 
 # --- what an agent flies on hostile answers ---------------------------------------------------
