@@ -152,7 +152,7 @@ def test_the_report_is_rebuilt_from_the_recording_alone(
     assert all((folder / report.PLOTS_DIR / name).is_file() for name, _, _ in figures.FIGURES)
 
 
-@pytest.mark.parametrize("what", ["missing", "not-mcap", "no-attachments"])
+@pytest.mark.parametrize("what", ["missing", "not-mcap", "no-attachments", "foreign", "bad-record"])
 def test_report_names_what_is_wrong_with_a_recording(
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
@@ -169,6 +169,20 @@ def test_report_names_what_is_wrong_with_a_recording(
         with foxglove.open_mcap(path, context=context):
             pass
         reason = "not a recording of a run (no run.toml, run.json, metrics.json)"
+    elif what in ("foreign", "bad-record"):
+        # a genuine run's attachments, and one step record a crafted file adds: for an agent
+        # name that would put its log outside the folder, or a record that is not one
+        rec = metrics.load_steps(run.out, AGENTS)[0][0].to_json()
+        agent, reason = "../../evil", "step records of '../../evil', not an agent of the run"
+        if what == "bad-record":
+            agent, rec, reason = "agent-1", rec | {"x": [0.0]}, "a step record of agent-1: x is"
+        context = foxglove.Context()
+        with foxglove.open_mcap(path, context=context) as writer:
+            for name in view.ATTACHED:
+                data = (run.out / name).read_bytes()
+                writer.attach(log_time=0, create_time=0, name=name, media_type="x", data=data)
+            channel = foxglove.Channel("/eval/steps", message_encoding="json", context=context)
+            channel.log({"agent": agent, "record": rec}, log_time=0)
     assert main(["report", str(path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"swarmshare report: {path}: {reason}"), err
