@@ -33,17 +33,17 @@ static: $(STAMP) .pkg/swarmshare
 # The everyday loop: static checks and every test that starts no process network, on every
 # core (about 6 minutes on 2 cores).
 check: static
-	$(BIN)/pytest -q -n auto -m "not system and not compose"
+	$(BIN)/pytest -q -n auto -m "not system and not compose and not slow"
 
 # `check`, then the system tests one at a time (they time real missions), but those marked
 # slow (about 9 minutes more here).
 test: check
 	$(BIN)/pytest -q -m "system and not slow"
 
-# The slow system tests: crashes in the setup, restarts, replays, floods, loss on every key
-# (about 15 minutes here). `.ci/run` runs them after `make test`.
+# The slow tests: crashes in the setup, restarts, replays, floods, loss on every key, and the
+# costliest in-memory runs (about 20 minutes here). `.ci/run` runs them after `make test`.
 test-slow: $(STAMP)
-	$(BIN)/pytest -q -m "system and slow"
+	$(BIN)/pytest -q -m "slow and not compose"
 
 # The paper mission from docker-compose.yml on a Docker engine (started here if none runs):
 # installs Docker, docker-compose and debootstrap if missing, builds the image, flies, tears down.

@@ -74,7 +74,7 @@ def test_the_condensed_problem_has_the_recursions_gain() -> None:
         np.testing.assert_allclose(first_rows, gain_matrix(model, horizon), atol=1e-12)
 
 
-@pytest.mark.parametrize("mult", ["beaver", "reshare"])
+@pytest.mark.parametrize("mult", [pytest.param("beaver", marks=pytest.mark.slow), "reshare"])
 def test_the_gains_take_tens_of_rounds_and_are_exact(mult: Mult) -> None:
     """The paper problem (6 agents, horizon 10, plans of 4 steps): 24 rounds with its
     checks, where the recursion with Newton inversions took 199; the plan gain as exact as
@@ -128,7 +128,8 @@ def test_shape_term_couples_agents() -> None:
         ("state", "cached", "beaver"),
         ("model", "cached", "beaver"),
         ("model", "cached", "reshare"),
-        ("model", "per-step", "beaver"),
+        # a minute in memory: the per-step gains with triples (cached beaver is above)
+        pytest.param("model", "per-step", "beaver", marks=pytest.mark.slow),
         ("model", "per-step", "reshare"),
     ],
 )

@@ -258,6 +258,7 @@ def test_a_lie_in_every_beaver_opening_is_named_or_moves_no_control_by_the_budge
     assert controls_error(lqr, 2) < BUDGET
 
 
+@pytest.mark.slow  # a known gap, shown to stay one: make test-slow
 @pytest.mark.xfail(
     strict=True,
     raises=AssertionError,

@@ -67,6 +67,7 @@ def test_both_sides_compute_the_oracle_control() -> None:
 
 
 @needs_mpyc
+@pytest.mark.slow
 def test_cli_writes_the_side_by_side_json(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

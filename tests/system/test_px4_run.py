@@ -118,6 +118,7 @@ def test_mission_flies_through_mavsdk(tmp_path: Path) -> None:
             assert name in seen, f"vehicle {i} never logged {name!r}: {seen}"
 
 
+@pytest.mark.slow
 def test_ctrl_c_lands_every_vehicle(tmp_path: Path) -> None:
     """A terminal's Ctrl-C (SIGINT to the launcher's process group) mid-flight: the agents
     land and disarm their vehicles before the launcher stops the emulators."""

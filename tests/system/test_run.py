@@ -194,7 +194,11 @@ STOPS = {
 }
 
 
-@pytest.mark.parametrize("how", list(STOPS))
+@pytest.mark.parametrize(
+    "how",
+    # SIGINT to the launcher alone is the group's case less the children's own signal
+    [pytest.param("SIGINT", marks=pytest.mark.slow), "SIGTERM", "ctrl-c-group"],
+)
 def test_signal_stops_every_child(tmp_path: Path, how: str) -> None:
     sig, group = STOPS[how]
     out = tmp_path / "run"
