@@ -31,17 +31,17 @@ static: $(STAMP) .pkg/swarmshare
 	ln -sfn ../../services $@/services
 
 # The everyday loop: static checks and every test that starts no process network, on every
-# core (about 6 minutes on 2 cores).
+# core (about 5.5 minutes on 2 cores).
 check: static
 	$(BIN)/pytest -q -n auto -m "not system and not compose and not slow"
 
 # `check`, then the system tests one at a time (they time real missions), but those marked
-# slow (about 9 minutes more here).
+# slow (about 8.5 minutes more here: with the install, under 15 on a fresh clone).
 test: check
 	$(BIN)/pytest -q -m "system and not slow"
 
 # The slow tests: crashes in the setup, restarts, replays, floods, loss on every key, and the
-# costliest in-memory runs (about 20 minutes here). `.ci/run` runs them after `make test`.
+# costliest in-memory runs (about 18 minutes here). `.ci/run` runs them after `make test`.
 test-slow: $(STAMP)
 	$(BIN)/pytest -q -m "slow and not compose"
 
