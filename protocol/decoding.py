@@ -33,7 +33,8 @@ consistent polynomial of that size).
 from __future__ import annotations
 
 import itertools
-from collections.abc import Mapping
+import math
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from fractions import Fraction
 from functools import lru_cache
@@ -42,7 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from swarmshare.protocol.errors import ReconstructionError
-from swarmshare.protocol.exact import dot_dd, reconstruct_dd
+from swarmshare.protocol.exact import reconstruct_dd, weighted_sums_dd
 from swarmshare.protocol.sharing import Decoded, Scheme
 
 FloatArray = NDArray[np.float64]
@@ -77,27 +78,32 @@ class Relations:
 
 @lru_cache(maxsize=4096)
 def relations(points: tuple[float, ...], parties: tuple[int, ...], degree: int) -> Relations:
-    """The ``m - degree - 1`` exact relations between the shares of ``parties``."""
-    xs = [Fraction(points[p]) for p in parties]
+    """The ``m - degree - 1`` exact relations between the shares of ``parties``.
+
+    In integers: the points are dyadic, so a common power of two makes them integers ``a``
+    and the weight of share ``j`` is proportional to ``1 / P_j``, ``P_j = prod_l (a_j -
+    a_l)`` over the relation's other members. Scaled by the smallest ``|P|`` (largest
+    weight 1), each is the ratio of two integers, whose quotient Python rounds correctly;
+    the low word is the rounded remainder.
+    """
+    ratios = [Fraction(points[p]) for p in parties]
+    common = math.lcm(*(r.denominator for r in ratios))
+    ints = [int(r * common) for r in ratios]
     m = len(parties)
     rows = max(m - degree - 1, 0)
     hi = np.zeros((rows, m))
     lo = np.zeros((rows, m))
-    base = list(range(degree + 1))
+    base = range(degree + 1)
+    within = [math.prod(ints[j] - ints[k] for k in base if k != j) for j in base]
     for r in range(rows):
-        members = [*base, degree + 1 + r]
-        weights = {}
-        for j in members:
-            prod = Fraction(1)
-            for other in members:
-                if other != j:
-                    prod *= xs[j] - xs[other]
-            weights[j] = 1 / prod
-        top = max(abs(w) for w in weights.values())
-        for j, w in weights.items():
-            scaled = w / top
-            hi[r, j] = float(scaled)
-            lo[r, j] = float(scaled - Fraction(hi[r, j]))
+        extra = degree + 1 + r
+        products = {j: within[j] * (ints[j] - ints[extra]) for j in base}
+        products[extra] = math.prod(ints[extra] - ints[k] for k in base)
+        top = min(abs(p) for p in products.values())
+        for j, p in products.items():
+            hi[r, j] = top / p
+            num, den = hi[r, j].as_integer_ratio()
+            lo[r, j] = (top * den - num * p) / (p * den)
     hi.setflags(write=False)
     lo.setflags(write=False)
     return Relations(hi, lo)
@@ -105,8 +111,8 @@ def relations(points: tuple[float, ...], parties: tuple[int, ...], degree: int) 
 
 def relation_values(hi: FloatArray, lo: FloatArray, rel: Relations) -> FloatArray:
     """Each relation's value ``sum_j c_j (hi_j + lo_j)`` on double-double shares ``(m, k)``,
-    ``(r, k)``, to ~2^-90 of its terms (:func:`protocol.exact.dot_dd`)."""
-    value, _ = dot_dd((rel.hi, rel.lo), (hi, lo))
+    ``(r, k)``, to ~``(m eps)^2 sum_j |c_j| |y_j|`` (:func:`protocol.exact.weighted_sums_dd`)."""
+    value, _ = weighted_sums_dd((rel.hi, rel.lo), (hi, lo))
     return value
 
 
@@ -121,13 +127,7 @@ def residuals(
     in float64, to ~``m eps`` of the scale: enough for shares that carry float64 rounding
     anyway (checked at :data:`ROUNDED`).
     """
-    value = rel.hi @ hi if lo is None else relation_values(hi, lo, rel)
-    size = (
-        np.abs(hi)
-        if magnitude is None
-        else np.broadcast_to(magnitude.reshape(len(magnitude), -1), hi.shape)
-    )
-    scale = np.abs(rel.hi) @ size
+    value, scale = _signed_residuals(hi, lo, rel, magnitude)
     return np.abs(value), scale
 
 
@@ -149,6 +149,23 @@ def consistent(
     return bool(np.all(value <= bound * scale))
 
 
+#: When every drop set of up to the correctable size is at most this many (1 092 at 13
+#: servers and degree 4), :func:`decode` checks them all exactly, smallest first.
+EXHAUSTIVE = 1100
+#: Beyond, it checks exactly at most this many: a peeling locator's set (:func:`_peel`),
+#: then sets screened on the relations of all the shares (the misfit fitted to the dropped
+#: senders' columns in float64, :func:`_fits`), smallest sizes first, at most
+#: :data:`SCREENED` of them. So no set of answers can make a decode cost more than a
+#: bounded amount of work.
+CHECKS = 64
+SCREENED = 4096
+#: A screened drop set passes when what is left of the misfit is below this fraction of it
+#: (float64 rounding of a true fit is ~1e-16 of it times the fit's condition) or within a
+#: margin of the tolerance; the exact check decides.
+SCREEN_FIT = 2.0**-26
+SCREEN_MARGIN = 2.0**8
+
+
 def decode(
     hi: FloatArray,
     lo: FloatArray | None,
@@ -167,11 +184,18 @@ def decode(
     inconsistency is too close to the tolerance to tell who is off, and the value (which the
     rest hold to ``bound``) comes with nobody named: ``used`` shows who was left out.
 
+    Who to leave out is searched in bounded time (:func:`_drop_sets`): with few senders
+    every set up to the correctable size, smallest first; with many, a peeling locator's
+    set, then every set a budget reaches. Whatever set is found is checked exactly, and the
+    redundancy rule makes its polynomial the only one (two consistent sets of ``m - e``
+    shares share ``degree + 1``), so the search can miss but not mislead.
+
     Raises
     ------
     ReconstructionError
         Fewer than ``degree + 2`` shares (nothing to check them with), or an inconsistency
-        that ``e = (m - degree - 1) // 2`` wrong senders cannot explain.
+        that ``e = (m - degree - 1) // 2`` wrong senders cannot explain (or that the
+        bounded search did not locate).
     """
     m = len(parties)
     correctable = max((m - degree - 1) // 2, 0)
@@ -179,27 +203,132 @@ def decode(
         raise ReconstructionError(
             "no redundancy to check the shares", received=m, degree=degree, correctable=0
         )
-    for size in range(correctable + 1):
-        for drop in itertools.combinations(range(m), size):
-            keep = [k for k in range(m) if k not in drop]
+    answers = _Answers(hi, lo, magnitude, scheme, parties, degree)
+    for drop in itertools.chain([()], _drop_sets(answers, correctable, bound)):
+        if answers.holds(drop, bound):
+            keep = answers.keep(drop)
+            low = np.zeros_like(hi[keep]) if lo is None else lo[keep]
             kept = tuple(parties[k] for k in keep)
-            known = None if magnitude is None else magnitude[keep]
-            low = None if lo is None else lo[keep]
-            if consistent(hi[keep], low, scheme, kept, degree, bound, known):
-                zeros = np.zeros_like(hi[keep]) if low is None else low
-                value = reconstruct_dd(hi[keep], zeros, scheme, kept, degree=degree)
-                named = tuple(sorted(parties[k] for k in drop))
-                if named and not consistent(
-                    hi[keep], low, scheme, kept, degree, bound / CLEAR_LIAR, known
-                ):
-                    named = ()  # too near the tolerance to tell who is off
-                return Decoded(value, named, kept)
+            value = reconstruct_dd(hi[keep], low, scheme, kept, degree=degree)
+            named = tuple(sorted(parties[k] for k in drop))
+            if named and not answers.holds(drop, bound / CLEAR_LIAR):
+                named = ()  # too near the tolerance to tell who is off
+            return Decoded(value, named, kept)
     raise ReconstructionError(
         "shares are inconsistent beyond what can be corrected",
         received=m,
         degree=degree,
         correctable=correctable,
     )
+
+
+@dataclass(frozen=True)
+class _Answers:
+    """The shares :func:`decode` reads, and the relations of those left after a drop set."""
+
+    hi: FloatArray
+    lo: FloatArray | None
+    magnitude: FloatArray | None
+    scheme: Scheme
+    parties: tuple[int, ...]
+    degree: int
+
+    def keep(self, drop: tuple[int, ...]) -> list[int]:
+        """Indices of the shares left after leaving out ``drop`` (indices)."""
+        return [k for k in range(len(self.parties)) if k not in drop]
+
+    def misfit(self, drop: tuple[int, ...]) -> tuple[Relations, FloatArray, FloatArray]:
+        """The relations of the shares left, their signed values and their scales."""
+        keep = self.keep(drop)
+        rel = relations(self.scheme.points, tuple(self.parties[k] for k in keep), self.degree)
+        low = None if self.lo is None else self.lo[keep]
+        known = None if self.magnitude is None else self.magnitude[keep]
+        value, scale = _signed_residuals(self.hi[keep], low, rel, known)
+        return rel, value, scale
+
+    def holds(self, drop: tuple[int, ...], bound: float) -> bool:
+        """Whether the shares left lie on one polynomial, to ``bound``."""
+        _, value, scale = self.misfit(drop)
+        return bool(np.all(np.abs(value) <= bound * scale))
+
+
+def _signed_residuals(
+    hi: FloatArray, lo: FloatArray | None, rel: Relations, magnitude: FloatArray | None
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`residuals` with their signs: the misfit a drop set must explain."""
+    value = rel.hi @ hi if lo is None else relation_values(hi, lo, rel)
+    size = (
+        np.abs(hi)
+        if magnitude is None
+        else np.broadcast_to(magnitude.reshape(len(magnitude), -1), hi.shape)
+    )
+    return value, np.abs(rel.hi) @ size
+
+
+def _drop_sets(answers: _Answers, correctable: int, bound: float) -> Iterator[tuple[int, ...]]:
+    """Sets of senders (indices) to leave out, for :func:`decode` to check exactly."""
+    m = len(answers.parties)
+    sizes = range(1, correctable + 1)
+    if sum(math.comb(m, e) for e in sizes) <= EXHAUSTIVE:
+        for e in sizes:
+            yield from itertools.combinations(range(m), e)
+        return
+    peeled = _peel(answers, correctable, bound)
+    if peeled is not None:
+        yield peeled
+    rel, misfit, scale = answers.misfit(())
+    columns, target = _in_units(rel, misfit, scale)
+    screened = (
+        drop
+        for e in itertools.takewhile(
+            lambda e: sum(math.comb(m, f) for f in range(1, e + 1)) <= SCREENED, sizes
+        )
+        for drop in itertools.combinations(range(m), e)
+        if drop != peeled and _fits(columns[:, drop], target, bound)
+    )
+    yield from itertools.islice(screened, CHECKS - 1)
+
+
+def _peel(answers: _Answers, correctable: int, bound: float) -> tuple[int, ...] | None:
+    """A drop set found by peeling: the sender whose relation column explains most of the
+    misfit of the shares left is left out too, and the misfit recomputed exactly, until the
+    rest hold (then whoever the rest hold with is taken back) or ``correctable`` are out.
+
+    Recomputing exactly after each sender matters: a share off by 1e-12 of its size is far
+    outside the tolerance but invisible in float64 next to one off by its whole size.
+    """
+    drop: tuple[int, ...] = ()
+    for _ in range(correctable):
+        rel, misfit, scale = answers.misfit(drop)
+        columns, target = _in_units(rel, misfit, scale)
+        norms = np.linalg.norm(columns, axis=0)
+        score = np.linalg.norm(columns.T @ target, axis=1) / np.where(norms > 0, norms, 1.0)
+        drop = tuple(sorted((*drop, answers.keep(drop)[int(np.argmax(score))])))
+        if answers.holds(drop, bound):
+            for j in drop:
+                fewer = tuple(k for k in drop if k != j)
+                if answers.holds(fewer, bound):
+                    drop = fewer
+            return drop
+    return None
+
+
+def _in_units(
+    rel: Relations, misfit: FloatArray, scale: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Relation weights and misfits with each relation in units of its own scale (where
+    honest misfits are ~``bound`` everywhere)."""
+    unit = np.max(scale, axis=1)
+    unit = np.where(unit > 0, unit, 1.0)
+    return rel.hi / unit[:, None], misfit / unit[:, None]
+
+
+def _fits(columns: FloatArray, target: FloatArray, bound: float) -> bool:
+    """Whether the misfit is (nearly) a combination of these senders' columns alone."""
+    fit, *_ = np.linalg.lstsq(columns, target, rcond=None)
+    rest = np.abs(target - columns @ fit)
+    limit = SCREEN_FIT * np.max(np.abs(target), axis=0) + SCREEN_MARGIN * bound
+    return bool(np.all(rest <= limit))
 
 
 def decode_output(

@@ -239,14 +239,37 @@ def affine_dd(
     return sum_rows(np.concatenate(parts, axis=1))
 
 
+def weighted_sums_dd(weights: DoubleDouble, values: DoubleDouble) -> DoubleDouble:
+    """``weights @ values`` for double-double weights ``(r, m)`` and values ``(m, k)``, as a
+    double-double ``(r, k)``, to ~``(m eps)^2 sum_j |w_j| |v_j|`` per entry whatever the
+    spread of the weights and the values.
+
+    Every leading product is exact (TwoProduct) and their sum compensated (Sum2); the
+    products' errors and those with the low parts (~eps of a term) are summed in float64.
+    This is what weights over many servers need: :func:`dot_dd`'s error is a fraction of
+    ``max_j |w_j| max_j |v_j|``, and with many evaluation points the largest weights sit
+    on the points nearest zero while the largest shares sit on the farthest (at 64 servers
+    and degree 31 the two differ by 2^120).
+    """
+    w_hi, w_lo = weights[0][:, :, None], weights[1][:, :, None]
+    v_hi, v_lo = values
+    products, errors = two_prod(w_hi, v_hi[None, :, :])  # (r, m, k)
+    small = (errors + w_hi * v_lo[None, :, :] + w_lo * v_hi[None, :, :]).sum(axis=1)
+    total, carry = sum_rows(np.moveaxis(products, 1, -1))
+    lo = carry + small
+    hi = total + lo
+    return hi, lo - (hi - total)
+
+
 def combine_dd(
     weights: tuple[FloatArray, FloatArray], hi: FloatArray, lo: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
-    """``sum_k w_k (hi_k + lo_k)`` over the first axis as a double-double (weights hi + lo)."""
+    """``sum_k w_k (hi_k + lo_k)`` over the first axis as a double-double (weights hi + lo),
+    see :func:`weighted_sums_dd`."""
     shape = hi.shape[1:]
     flat = (hi.reshape(hi.shape[0], -1), lo.reshape(lo.shape[0], -1))
     w_hi, w_lo = weights
-    out_hi, out_lo = dot_dd((w_hi[None, :], w_lo[None, :]), flat)
+    out_hi, out_lo = weighted_sums_dd((w_hi[None, :], w_lo[None, :]), flat)
     return out_hi.reshape(shape), out_lo.reshape(shape)
 
 

@@ -13,12 +13,15 @@ caught and named.
 from __future__ import annotations
 
 import functools
+from fractions import Fraction
+from typing import Any
 
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from swarmshare.protocol import decoding
 from swarmshare.protocol.control import Formation
 from swarmshare.protocol.decoding import (
     EXACT,
@@ -199,3 +202,146 @@ def test_a_corruption_near_the_tolerance_is_never_pinned_on_an_honest_sender(
             assert np.max(np.abs(got.value - expected)) < BUDGET
             named.add(got.wrong)
     assert len(named) > 1  # some pushes are named: the check still names clear liars
+
+
+# Many servers: the relations and the reconstruction stay exact whatever the spread of the
+# points, and the search for wrong senders is bounded.
+
+
+def _shared(
+    n: int, degree: int, seed: int = 1
+) -> tuple[Scheme, np.ndarray, np.ndarray, np.ndarray]:
+    """A secret (12 entries) shared as double-doubles over ``n`` default points, as the
+    agents share their state (coefficient std 1000)."""
+    scheme = Scheme(default_points(n), degree)
+    secret = np.random.default_rng(seed).normal(size=12)
+    hi, lo = share_dd(secret, scheme, SeededGaussian(seed), sigma=1000.0)
+    return scheme, secret, hi, lo
+
+
+def _lie(hi: np.ndarray, liars: list[int], seed: int) -> np.ndarray:
+    """Shares of ``liars`` off by 1, 1e-6 or 1e-12 of their size (mixed: a small lie must
+    be found next to a large one)."""
+    gen = np.random.default_rng(seed)
+    out = hi.copy()
+    for k, j in enumerate(liars):
+        out[j] = hi[j] * (1.0 + (1.0, 1e-6, 1e-12)[k % 3] * gen.normal(size=hi.shape[1]))
+    return out
+
+
+@pytest.mark.parametrize(("n", "degree"), [(25, 12), (40, 19), (64, 8), (64, 15)])
+def test_honest_shares_over_many_servers_are_consistent_and_decode_within_the_budget(
+    n: int, degree: int
+) -> None:
+    """At 64 servers the points reach ±16: the largest relation weights sit on the points
+    nearest zero and the largest shares on the farthest. Relations and reconstruction sum
+    exact products, so honest shares hold at the exact tolerance and decode to the secret
+    (a sliced product, off by a fraction of max weight × max share, flagged them all). What
+    is left is the shares' own precision: 2^-106 of shares up to 2^66 times the secret
+    here (see :func:`protocol.settings.precision_margin`)."""
+    scheme, secret, hi, lo = _shared(n, degree)
+    got = decode(hi, lo, scheme, tuple(range(n)), degree=degree, bound=EXACT)
+    assert got.wrong == () and len(got.used) == n
+    np.testing.assert_allclose(got.value, secret, rtol=0, atol=BUDGET / 10)
+
+
+@pytest.mark.parametrize(("n", "degree", "most"), [(25, 12, 6), (64, 8, 27), (64, 15, 16)])
+def test_many_liars_among_many_servers_are_named(n: int, degree: int, most: int) -> None:
+    """Past what every subset can be tried for, the peeling locator finds the liars, large
+    and small lies mixed: up to the correctable number ``(n - degree - 1) // 2`` at 25 and
+    at 64 servers with degree 8; at degree 15 up to 16 of the 24 (5 of 5 draws; from 20 on
+    some draws are refused rather than corrected, which the agents fly as a fallback)."""
+    scheme, secret, hi, lo = _shared(n, degree)
+    gen = np.random.default_rng(7)
+    for e in sorted({1, 2, 5, most}):
+        liars = sorted(gen.choice(n, e, replace=False).tolist())
+        got = decode(_lie(hi, liars, e), lo, scheme, tuple(range(n)), degree=degree)
+        assert list(got.wrong) == liars, e
+        np.testing.assert_allclose(got.value, secret, rtol=0, atol=BUDGET / 10)
+
+
+def test_no_set_of_answers_makes_a_decode_work_without_bound() -> None:
+    """One more liar than can be corrected at 64 servers, one lie large and the rest tiny
+    (every drop set with the large liar passes the float64 screen): the decode refuses
+    after at most CHECKS exact checks besides the peel's, and SCREENED screens."""
+    n, degree = 64, 8
+    scheme, _, hi, lo = _shared(n, degree)
+    liars = list(range(0, 2 * ((n - degree - 1) // 2 + 1), 2))
+    lied = hi.copy()
+    lied[liars] *= 1.0 + 1e-12
+    lied[liars[0]] *= 2.0
+    exact: list[tuple[int, ...]] = []
+    screens: list[int] = []
+    misfit, fits = decoding._Answers.misfit, decoding._fits
+
+    def counted_misfit(answers: decoding._Answers, drop: tuple[int, ...]) -> Any:
+        exact.append(drop)
+        return misfit(answers, drop)
+
+    def counted_fits(*args: Any) -> bool:
+        screens.append(1)
+        return fits(*args)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(decoding._Answers, "misfit", counted_misfit)
+        patch.setattr(decoding, "_fits", counted_fits)
+        with pytest.raises(ReconstructionError, match="beyond what can be corrected"):
+            decode(lied, lo, scheme, tuple(range(n)), degree=degree)
+    peel = 2 * ((n - degree - 1) // 2) + 1  # a misfit and a check per sender peeled
+    assert len(exact) <= 1 + peel + decoding.CHECKS
+    assert len(screens) <= decoding.SCREENED
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_liars_that_steer_the_locator_onto_an_honest_sender_frame_nobody(seed: int) -> None:
+    """The strongest lie against the peel: the liars' errors are the projection, onto their
+    own relation columns, of an honest sender's column, so the misfit looks as much like
+    that sender's as e liars can make it. The decode then names exactly the liars or
+    refuses; it never names the honest sender or returns a wrong value."""
+    n, degree, e = 64, 8, 6
+    scheme, secret, hi, lo = _shared(n, degree, seed)
+    gen = np.random.default_rng(seed)
+    framed = int(gen.integers(degree + 1))  # a base sender: its column spans every relation
+    others = [j for j in range(n) if j != framed]
+    liars = sorted(gen.choice(others, e, replace=False).tolist())
+    rel = decoding.relations(scheme.points, tuple(range(n)), degree)
+    _, scale = decoding.residuals(hi, lo, rel)
+    columns = rel.hi / np.max(scale, axis=1)[:, None]
+    errors, *_ = np.linalg.lstsq(columns[:, liars], columns[:, framed], rcond=None)
+    lied = lo.copy()  # the misfit a million times the tolerance, in the low words
+    lied[liars] += errors[:, None] * 1e6 * EXACT / np.max(np.abs(columns[:, framed]))
+    try:
+        got = decode(hi, lied, scheme, tuple(range(n)), degree=degree)
+    except ReconstructionError:
+        return
+    assert list(got.wrong) == liars
+    np.testing.assert_allclose(got.value, secret, rtol=0, atol=BUDGET / 10)
+
+
+@cases(40)
+@given(
+    numerators=st.lists(
+        st.integers(-4000, 4000).filter(bool), min_size=5, max_size=24, unique=True
+    ),
+    shift=st.integers(0, 12),
+    degree=st.integers(1, 10),
+)
+def test_relations_are_exact_for_any_dyadic_points(
+    numerators: list[int], shift: int, degree: int
+) -> None:
+    """The relations are computed in integers (points scaled by a power of two): on the
+    exact values of any polynomial of the degree they vanish to double-double rounding."""
+    points = tuple(k / 2.0**shift for k in numerators)
+    if len(points) < degree + 2:
+        return
+    rel = decoding.relations(points, tuple(range(len(points))), degree)
+    coeffs = [
+        Fraction(int(c)) for c in np.random.default_rng(len(points)).integers(-9, 9, degree + 1)
+    ]
+    values = [sum(c * Fraction(x) ** k for k, c in enumerate(coeffs)) for x in points]
+    for r in range(rel.hi.shape[0]):
+        weights = [Fraction(h) + Fraction(w) for h, w in zip(rel.hi[r], rel.lo[r], strict=True)]
+        terms = [w * v for w, v in zip(weights, values, strict=True)]
+        total: Fraction = sum(terms, Fraction(0))
+        size: Fraction = sum((abs(x) for x in terms), Fraction(0))
+        assert abs(total) <= size / 2**100

@@ -159,13 +159,13 @@ def test_the_largest_shift_the_check_lets_through_moves_no_control_by_the_budget
 
 def test_the_strongest_lie_in_the_inverse_alone_moves_no_control_by_the_budget() -> None:
     """X0 = S2 O^-1 S1 is re-shared with a check sized by its factors, which cancel: the
-    most room any one re-sharing leaves. The largest lie there that passes (0.75 of the
-    room; 0.85 is caught) moves the controls by ~4e-7 m/s^2, through the Newton step."""
+    most room any one re-sharing leaves. The largest lie there that passes (0.7 of the
+    room; 0.75 is caught) moves the controls by ~4e-7 m/s^2, through the Newton step."""
     lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult="beaver"), seed=4)
     lqr.pregenerate_triples()
     ctx = lqr.contexts[0]
     liar = strongest_liar(ctx, tuple(sorted(combiners_of(ctx, 2 * ctx.t))), 2 * ctx.t)
-    with lying_combiner(liar, 0.75, only="x0") as lies:
+    with lying_combiner(liar, 0.7, only="x0") as lies:
         lqr.compute_gains()
     assert len(lies) == 1 and all(not c.flagged for c in lqr.contexts)
     assert controls_error(lqr, 2) < BUDGET
