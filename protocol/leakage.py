@@ -18,6 +18,7 @@ leakage in this sense; it is counted as a disclosure by the services layer.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -33,28 +34,50 @@ def bits(prior_var: float, precision: float) -> float:
     return 0.5 * float(np.log2(1.0 + prior_var * precision))
 
 
+#: Up to this many coalitions of t servers, :func:`worst_coalition` tries them all (715 at
+#: 13 servers and t = 4); beyond, it bounds the gain from above.
+COALITIONS = 20_000
+
+
 @lru_cache(maxsize=256)
 def worst_coalition(scheme: Scheme) -> tuple[tuple[int, ...], float]:
     """The t servers whose shares say most about a secret, and that amount.
+
+    ``V_T^{-1} 1`` are the coefficients of the degree-t polynomial ``q`` with ``q(0) = 0``
+    and ``q = 1`` on the coalition's points, so ``1 - q(x) = prod_j (1 - x / x_j)`` and the
+    gain is ``sum_l e_l(1 / x_T)^2`` (elementary symmetric polynomials). With more
+    coalitions than :data:`COALITIONS`, the t points nearest zero with their signs dropped
+    give an upper bound (each ``|e_l|`` is at most ``e_l`` of the largest ``|1 / x_j|``),
+    so the ledger may overstate what a coalition learns but never understates it.
 
     Returns
     -------
     (parties, gain):
         ``gain = ||V_T^{-1} 1||^2``; the coalition's estimate of a secret shared with
-        coefficient std sigma has noise variance ``sigma^2 / gain``. Zero when t = 0.
+        coefficient std sigma has noise variance ``sigma^2 / gain``. Zero when t = 0. Past
+        the enumeration, ``parties`` are the t points nearest zero and ``gain`` the bound.
     """
     t = scheme.threshold
     if t == 0:
         return (), 0.0
     pts = scheme.point_array()
+    if math.comb(scheme.n, t) > COALITIONS:
+        nearest = tuple(sorted(np.argsort(np.abs(pts), kind="stable")[:t].tolist()))
+        return nearest, _gain(np.abs(1.0 / pts[list(nearest)]))
     best: tuple[tuple[int, ...], float] = ((), -1.0)
     for coalition in itertools.combinations(range(scheme.n), t):
-        vander = pts[list(coalition), None] ** np.arange(1, t + 1)[None, :]
-        c = np.linalg.solve(vander, np.ones(t))
-        gain = float(c @ c)
+        gain = _gain(1.0 / pts[list(coalition)])
         if gain > best[1]:
             best = (coalition, gain)
     return best
+
+
+def _gain(inverse_points: np.ndarray) -> float:
+    """``sum_l e_l(z)^2`` for l = 1..t: the coefficients of ``prod_j (1 + z_j w)``."""
+    poly = np.array([1.0])
+    for z in inverse_points:
+        poly = np.convolve(poly, [1.0, float(z)])
+    return float(np.sum(poly[1:] ** 2))
 
 
 def share_noise_var(scheme: Scheme, sigma: float) -> float:
