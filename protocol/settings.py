@@ -20,6 +20,7 @@ from swarmshare.protocol.control import (
     secure_plan_gains,
 )
 from swarmshare.protocol.errors import LocalError, SchemeError
+from swarmshare.protocol.exact import exact_zero_weights
 from swarmshare.protocol.rng import SeededGaussian
 from swarmshare.protocol.rounds import Finished, Machine
 from swarmshare.protocol.sharing import Scheme
@@ -62,6 +63,37 @@ class Settings:
         for name, value, allowed in choices:
             if value not in allowed:
                 raise SchemeError(f"{name} must be one of {allowed}, got {value!r}")
+
+
+#: The most, in bits, that the shares of an output may outsize the value they carry
+#: (:func:`precision_margin`). Double-double shares hold ~2^-106 of themselves and the value
+#: is what is left after they cancel. Measured on the controls (state privacy, state noise
+#: 1000): NMSE 1.5e-18 at a margin of 66 bits (64 servers, t = 15), 8e-17 at 68, 1e-5 at
+#: 85, about 2^(2 margin - 187), so 70 keeps them near 1e-14 against the 1e-12 budget. The
+#: separation test's degree-2t outputs: every alert and bearing right at 70 (64 servers,
+#: t = 8), alerts wrong at 85 (t = 10).
+PRECISION_BITS = 70.0
+#: Model privacy computes the gains on shares, in float64 products of degree 2t, and loses
+#: more with t than the margin says. Controls' NMSE measured in memory: 8e-20 at t = 4
+#: (13, 25 and 40 servers), 1e-17 to 2e-17 at t = 5 (16 and 25 servers, both
+#: multiplications), 5e-16 to 6e-13 at t = 6 and 7 with re-sharing, 2e-10 at t = 6 with
+#: Beaver triples, 9e2 at t = 8.
+MODEL_THRESHOLD = 5
+
+
+def precision_margin(points: tuple[float, ...], degree: int, sigma: float) -> float:
+    """How far, in bits (log2), shares of a degree-``degree`` output outsize the value: the
+    zero weights over every point times each share's size, ``sigma sqrt(sum_l x^2l)``
+    (coefficients of std ``sigma``), summed.
+
+    The points the zero weights lean on most are the ones nearest zero, the largest shares
+    sit on the farthest; with many points and a high degree the two grow apart, and the
+    value is lost in the shares' rounding (see :data:`PRECISION_BITS`).
+    """
+    weights, _ = exact_zero_weights(points, tuple(range(len(points))), degree)
+    x = np.abs(np.asarray(points, dtype=np.float64))
+    sizes = np.sqrt(np.sum(x[:, None] ** (2 * np.arange(degree + 1))[None, :], axis=1))
+    return float(np.log2(sigma * np.sum(np.abs(weights) * sizes)))
 
 
 def zero_mask_scale(settings: Settings, scales: Scales) -> float:

@@ -15,7 +15,14 @@ from typing import Final
 from swarmshare.protocol.errors import ConfigError
 from swarmshare.protocol.faults import Partition, Rule, key_expr_error
 from swarmshare.protocol.parties import agent_name, server_name
-from swarmshare.protocol.settings import MULT, PRIVACY, RICCATI
+from swarmshare.protocol.settings import (
+    MODEL_THRESHOLD,
+    MULT,
+    PRECISION_BITS,
+    PRIVACY,
+    RICCATI,
+    precision_margin,
+)
 from swarmshare.services.config.table import (
     Table,
     as_float,
@@ -61,6 +68,7 @@ def read_sections(raw: Mapping[str, object], source: str, base_dir: Path | None)
     _check_cruise(mission, control)
     protocol = _protocol(_section(raw, "protocol"))
     _check_separation(control, protocol)
+    _check_precision(control, protocol)
     timing = _timing(_section(raw, "timing"), mission.dt_s)
     return Config(
         mission=mission,
@@ -234,6 +242,42 @@ def _check_separation(control: ControlConfig, protocol: ProtocolConfig) -> None:
             f"checked with a share to spare), got {protocol.servers}; set it to false or use "
             "more servers",
         )
+
+
+def _check_precision(control: ControlConfig, protocol: ProtocolConfig) -> None:
+    """Refuse a team whose outputs would come back less exact than the accuracy budget: the
+    shares of a degree-d output outsize the value by more than double-double keeps
+    (:data:`protocol.settings.PRECISION_BITS`), or model privacy above the threshold its
+    gain computation stays exact at."""
+    key, t, n = "protocol.threshold", protocol.threshold, protocol.servers
+    if protocol.privacy == "model" and t > MODEL_THRESHOLD:
+        raise ConfigError(
+            key,
+            f'protocol.privacy = "model" computes the gains on shares, exact to the 1e-12 '
+            f"budget only up to t = {MODEL_THRESHOLD}, got {t}",
+        )
+    doubled = control.separation or protocol.privacy == "model"
+    points = protocol.scheme().points
+
+    def fits(degree: int) -> bool:
+        return precision_margin(points, degree, protocol.state_sigma) <= PRECISION_BITS
+
+    for degree, what in ((t, "controls"), (2 * t, "degree-2t outputs")):
+        if degree == 2 * t and not doubled:
+            continue
+        if not fits(degree):
+            most = max(
+                (s for s in range(1, t) if fits(s) and (not doubled or fits(2 * s))), default=0
+            )
+            margin = precision_margin(points, degree, protocol.state_sigma)
+            raise ConfigError(
+                key,
+                f"t = {t} over {n} servers makes the {what} (degree {degree}) shares "
+                f"2^{margin:.0f} times their value, past the 2^{PRECISION_BITS:.0f} that keeps "
+                f"them within the accuracy budget: at most t = {most} here (or fewer servers, "
+                "a smaller protocol.state_sigma"
+                + (", control.separation = false)" if control.separation else ")"),
+            )
 
 
 def _check_cruise(mission: MissionConfig, control: ControlConfig) -> None:

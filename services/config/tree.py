@@ -255,8 +255,9 @@ class ProtocolConfig:
         4,
         "Sharing degree t: any t servers together learn nothing.",
         low=1,
-        rule="below protocol.servers; model privacy needs servers >= 2t + 2, reshare "
-        "multiplication servers >= 2t + 1",
+        rule="below protocol.servers; model privacy needs servers >= 2t + 2 and t <= 5, "
+        "reshare multiplication servers >= 2t + 1; every output's shares within 2^70 of its "
+        "value (see the notes above)",
     )
     points: tuple[float, ...] | None = setting(
         None,

@@ -391,6 +391,34 @@ BAD: list[tuple[str, dict[str, Any], str, str]] = [
         'mult = "reshare"',
     ),
     ("threshold-few-servers", {"protocol": {"servers": 4}}, "protocol.threshold", "[1, 3]"),
+    (
+        "precision-separation",
+        {"protocol": {"servers": 64, "threshold": 10, "privacy": "state"}},
+        "protocol.threshold",
+        "degree-2t outputs (degree 20) shares 2^85 times their value, past the 2^70 that keeps "
+        "them within the accuracy budget: at most t = 8 here",
+    ),
+    (
+        "precision-controls",
+        {
+            "protocol": {"servers": 64, "threshold": 20, "privacy": "state"},
+            "control": {"separation": False},
+        },
+        "protocol.threshold",
+        "controls (degree 20)",
+    ),
+    (
+        "precision-sigma",
+        {"protocol": {"servers": 64, "threshold": 8, "privacy": "state", "state_sigma": 1e4}},
+        "protocol.threshold",
+        "at most t = 7 here",
+    ),
+    (
+        "precision-model",
+        {"protocol": {"servers": 25, "threshold": 6}},
+        "protocol.threshold",
+        "exact to the 1e-12 budget only up to t = 5, got 6",
+    ),
     ("points-count", {"protocol": {"points": [1, 2, 3]}}, "protocol.points", "expected 13"),
     (
         "points-zero",
@@ -554,6 +582,12 @@ def test_type_error_message_reads_well() -> None:
     [
         {"protocol": {"threshold": 5}, "control": {"separation": False}},
         {"protocol": {"threshold": 12, "privacy": "state"}, "control": {"separation": False}},
+        {"protocol": {"servers": 64, "threshold": 8, "privacy": "state"}},
+        {
+            "protocol": {"servers": 64, "threshold": 15, "privacy": "state"},
+            "control": {"separation": False},
+        },
+        {"protocol": {"servers": 25, "threshold": 5}},
         {"protocol": {"servers": 4, "threshold": 1}},
         {"timing": {"speed": "max", "input_wait_s": 5.0, "output_wait_s": 5.0}},
         {"mission": {"failure_window_s": []}},
