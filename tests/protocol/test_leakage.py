@@ -8,6 +8,7 @@ import itertools
 import numpy as np
 import pytest
 
+from swarmshare.protocol import leakage
 from swarmshare.protocol.leakage import (
     Ledger,
     bits,
@@ -110,3 +111,22 @@ def test_a_masked_opening_hides_more_the_more_dealers_the_coalition_misses() -> 
     )
     assert ledger.report()["hessian_entry"]["bits"] == pytest.approx(0.159, abs=1e-3)
     assert masked_opening_noise_var(scheme, 13) > masked_opening_noise_var(scheme, 9)
+
+
+@pytest.mark.parametrize(("n", "t"), [(7, 2), (13, 4), (13, 6), (16, 5)])
+def test_past_the_enumeration_the_worst_coalition_is_bounded_from_above(
+    n: int, t: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The gain of every coalition is ``||V_T^{-1} 1||^2``; with too many coalitions to try,
+    the t points nearest zero with their signs dropped bound it from above (the ledger
+    overstates what a coalition learns, by 2-12 times here, never understates it)."""
+    scheme = Scheme(default_points(n), t)
+    pts = scheme.point_array()
+    exact = max(
+        float(np.sum(np.linalg.solve(pts[list(c), None] ** np.arange(1, t + 1), np.ones(t)) ** 2))
+        for c in itertools.combinations(range(n), t)
+    )
+    assert worst_coalition.__wrapped__(scheme)[1] == pytest.approx(exact, rel=1e-9)
+    monkeypatch.setattr(leakage, "COALITIONS", 0)
+    _, bound = worst_coalition.__wrapped__(scheme)
+    assert exact <= bound <= 12 * exact
