@@ -35,7 +35,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from fractions import Fraction
 from functools import lru_cache
 
@@ -224,7 +224,8 @@ def decode(
 
 @dataclass(frozen=True)
 class _Answers:
-    """The shares :func:`decode` reads, and the relations of those left after a drop set."""
+    """The shares :func:`decode` reads, and the relations of those left after a drop set
+    (each drop set's computed once: the search, the check and the naming share them)."""
 
     hi: FloatArray
     lo: FloatArray | None
@@ -232,6 +233,9 @@ class _Answers:
     scheme: Scheme
     parties: tuple[int, ...]
     degree: int
+    seen: dict[tuple[int, ...], tuple[Relations, FloatArray, FloatArray]] = field(
+        default_factory=dict, compare=False
+    )
 
     def keep(self, drop: tuple[int, ...]) -> list[int]:
         """Indices of the shares left after leaving out ``drop`` (indices)."""
@@ -239,11 +243,14 @@ class _Answers:
 
     def misfit(self, drop: tuple[int, ...]) -> tuple[Relations, FloatArray, FloatArray]:
         """The relations of the shares left, their signed values and their scales."""
+        if drop in self.seen:
+            return self.seen[drop]
         keep = self.keep(drop)
         rel = relations(self.scheme.points, tuple(self.parties[k] for k in keep), self.degree)
         low = None if self.lo is None else self.lo[keep]
         known = None if self.magnitude is None else self.magnitude[keep]
         value, scale = _signed_residuals(self.hi[keep], low, rel, known)
+        self.seen[drop] = rel, value, scale
         return rel, value, scale
 
     def holds(self, drop: tuple[int, ...], bound: float) -> bool:
