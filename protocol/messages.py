@@ -1,13 +1,14 @@
 """What an agent and a server send each other every step: the one home of both schemas.
 
 An agent sends each server an :class:`Input` (envelope kind ``input``): its share of its
-state relative to the step's origin, a double-double (arrays ``x`` and ``x_lo``), and, with
-the separation test on, its share of its contribution (``sep_<name>`` for every name of
-:data:`protocol.separation.CONTRIBUTION`). Each server answers each agent with an
-:class:`Answer` (kind ``output``): its share of the agent's plan, D inputs as a double-double
-(``u``, ``u_lo``), the step each agent's state it used is from (``basis``, int64), and, with
-the test on, its shares of the agent's separation outputs (``sep_m``, ``sep_m_lo``,
-``sep_b``, ``sep_b_lo``) and the partners they cover (``sep_valid``, bool).
+state relative to the step's origin, a double-double (array ``x``, (2, 4): the high words,
+then the low ones), and, with the separation test on, its share of its contribution (``sep``,
+(2, size), laid out as :attr:`protocol.separation.Separation.layout` says). Each server
+answers each agent with an :class:`Answer` (kind ``output``): its share of the agent's plan,
+D inputs as a double-double (``u``, (2, 2 D)), the step each agent's state it used is from
+(``basis``, int64), and, with the test on, its shares of the agent's separation outputs
+(``sep``, (2, N T + 2 N): ``m`` then the bearings) and the partners they cover
+(``sep_valid``, bool). Few arrays per message: each costs its own checks on both sides.
 
 Before the mission an agent also sends each server its shares of its model block
 (kind ``model``, :func:`parse_model`), and the servers' round programs exchange
@@ -34,13 +35,11 @@ from numpy.typing import NDArray
 from swarmshare.protocol.control import INPUT, STATE
 from swarmshare.protocol.errors import WrongType
 from swarmshare.protocol.exact import DoubleDouble
-from swarmshare.protocol.separation import CONTRIBUTION, PairShares, Separation
+from swarmshare.protocol.separation import PairShares, Separation
 from swarmshare.protocol.wire import Payload, expect_array, expect_meta
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
-
-_PAIRS = ("sep_m", "sep_m_lo", "sep_b", "sep_b_lo")
 
 
 @dataclass(frozen=True)
@@ -48,13 +47,13 @@ class Input:
     """One agent's input to one server for one step."""
 
     x: DoubleDouble  # the state share, relative to the step's origin, (4,) each
-    contribution: dict[str, FloatArray] | None = None  # by CONTRIBUTION name
+    contribution: DoubleDouble | None = None  # flat, (size,) each (Separation.layout)
 
     def arrays(self) -> dict[str, FloatArray]:
         """The payload arrays."""
-        out = {"x": self.x[0], "x_lo": self.x[1]}
-        for name, value in (self.contribution or {}).items():
-            out[f"sep_{name}"] = value
+        out = {"x": np.stack(self.x)}
+        if self.contribution is not None:
+            out["sep"] = np.stack(self.contribution)
         return out
 
     @classmethod
@@ -67,10 +66,11 @@ class Input:
         KeyError
             Naming the array that is missing.
         """
-        x = (arrays["x"], arrays["x_lo"])
-        if f"sep_{CONTRIBUTION[0]}" not in arrays:
-            return cls(x)
-        return cls(x, {k: arrays[f"sep_{k}"] for k in CONTRIBUTION})
+        x = arrays["x"]
+        sep = arrays.get("sep")
+        return cls(
+            (x[..., 0, :], x[..., 1, :]), None if sep is None else (sep[..., 0, :], sep[..., 1, :])
+        )
 
     @classmethod
     def parse(
@@ -86,15 +86,11 @@ class Input:
         """
         if step >= mission_steps:
             raise WrongType("step", f"{step} is past the mission's last step {mission_steps - 1}")
-        x = np.array(expect_array(payload, "x", shape=(STATE,)))
-        x_lo = np.array(expect_array(payload, "x_lo", shape=(STATE,)))
+        x = np.array(expect_array(payload, "x", shape=(2, STATE)))
         if separation is None:
-            return cls((x, x_lo))
-        shapes = separation.shapes()
-        parts = {
-            k: np.array(expect_array(payload, f"sep_{k}", shape=shapes[k])) for k in CONTRIBUTION
-        }
-        return cls((x, x_lo), parts)
+            return cls((x[0], x[1]))
+        sep = np.array(expect_array(payload, "sep", shape=(2, separation.size)))
+        return cls((x[0], x[1]), (sep[0], sep[1]))
 
 
 @dataclass(frozen=True)
@@ -109,13 +105,17 @@ class Answer:
     def arrays(self) -> dict[str, NDArray[Any]]:
         """The payload arrays."""
         out: dict[str, NDArray[Any]] = {
-            "u": self.u[0],
-            "u_lo": self.u[1],
+            "u": np.stack(self.u),
             "basis": np.array(self.basis, dtype=np.int64),
         }
         if self.pairs is not None and self.valid is not None:
             p = self.pairs
-            out.update(zip(_PAIRS, (p.m, p.m_lo, p.bearing, p.bearing_lo), strict=True))
+            out["sep"] = np.stack(
+                [
+                    np.concatenate([p.m.ravel(), p.bearing.ravel()]),
+                    np.concatenate([p.m_lo.ravel(), p.bearing_lo.ravel()]),
+                ]
+            )
             out["sep_valid"] = self.valid
         return out
 
@@ -132,20 +132,21 @@ class Answer:
             Naming the array that is missing or has the wrong dtype or shape.
         """
         n = agents
-        u = np.array(expect_array(payload, "u", shape=(INPUT * plan_steps,)))
-        u_lo = np.array(expect_array(payload, "u_lo", shape=(INPUT * plan_steps,)))
+        u = np.array(expect_array(payload, "u", shape=(2, INPUT * plan_steps)))
         basis = expect_array(payload, "basis", shape=(n,), dtype=np.int64)
         pairs = valid = None
-        if separation is not None and "sep_m" in payload.arrays:
-            shapes = ((n, separation.taus), (n, separation.taus), (n, 2), (n, 2))
+        if separation is not None and "sep" in payload.arrays:
+            sep = np.array(expect_array(payload, "sep", shape=(2, separation.output_size)))
+            m, bearing = sep[:, : n * separation.taus], sep[:, n * separation.taus :]
+            shape = (n, separation.taus)
             pairs = PairShares(
-                *(
-                    np.array(expect_array(payload, name, shape=shape))
-                    for name, shape in zip(_PAIRS, shapes, strict=True)
-                )
+                m[0].reshape(shape),
+                m[1].reshape(shape),
+                bearing[0].reshape(n, 2),
+                bearing[1].reshape(n, 2),
             )
             valid = np.array(expect_array(payload, "sep_valid", shape=(n,), dtype=np.bool_))
-        return cls((u, u_lo), tuple(int(b) for b in basis), pairs, valid)
+        return cls((u[0], u[1]), tuple(basis.tolist()), pairs, valid)
 
 
 #: The model arrays every agent sends (its block of the joint dynamics), and those the

@@ -29,8 +29,10 @@ Everything here is pure: shares in, shares out, randomness injected.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -53,13 +55,10 @@ MASK_CLIP = 3.0
 #: which a reader discards a decoded bearing (an ungranted one decodes to ~0).
 BEARING_LOG_STD = 1.0
 BEARING_FLOOR = 1e-3
-#: Names of an agent's contribution arrays, in wire order: each a double-double, its low
-#: part under the name with ``_lo`` appended.
-CONTRIBUTION = tuple(
-    name + part
-    for name in ("sq", "rho", "rho_q", "rho_c", "zero_m", "grant", "zero_b")
-    for part in ("", "_lo")
-)
+#: An agent's contribution, in wire order: its parts shared at degree t, then the zero
+#: sharings of degree 2t (one flat double-double; :attr:`Separation.layout`).
+SHARED = ("sq", "rho", "rho_q", "rho_c", "grant")
+ZEROS = ("zero_m", "zero_b")
 
 
 @dataclass(frozen=True)
@@ -101,18 +100,43 @@ class Separation:
         return len(self.lookahead_s)
 
     def shapes(self) -> dict[str, tuple[int, ...]]:
-        """Shape of one share of each contribution array."""
+        """Shape of one share of each contribution part, in wire order."""
         n, t = self.agents, self.taus
-        high = {
+        return {
             "sq": (t,),
             "rho": (n, t),
             "rho_q": (n, t, 2),
             "rho_c": (n, t),
-            "zero_m": (n, t),
             "grant": (n,),
+            "zero_m": (n, t),
             "zero_b": (n, 2),
         }
-        return {name + part: shape for name, shape in high.items() for part in ("", "_lo")}
+
+    @cached_property
+    def layout(self) -> dict[str, tuple[slice, tuple[int, ...]]]:
+        """Where each part sits in a flat contribution share: (slice, shape)."""
+        out, at = {}, 0
+        for name, shape in self.shapes().items():
+            size = math.prod(shape)
+            out[name] = (slice(at, at + size), shape)
+            at += size
+        return out
+
+    @cached_property
+    def size(self) -> int:
+        """Scalars in one share of a contribution (each word of the double-double)."""
+        return sum(math.prod(shape) for shape in self.shapes().values())
+
+    def part(self, flat: FloatArray, name: str) -> FloatArray:
+        """The view of part ``name`` in flat contribution shares ``(..., size)``:
+        ``(..., *shape)``."""
+        where, shape = self.layout[name]
+        return flat[..., where].reshape(*flat.shape[:-1], *shape)
+
+    @cached_property
+    def output_size(self) -> int:
+        """Scalars in one agent's separation outputs: ``m`` (N, T) then bearings (N, 2)."""
+        return self.agents * (self.taus + 2)
 
     def predicted(self, x: FloatArray, anchor_m: FloatArray) -> FloatArray:
         """(..., T, 2) positions ``p + tau v - anchor`` of state(s) ``x`` (..., 4)."""
@@ -149,7 +173,7 @@ def contribution(
     scheme: Scheme,
     rng: GaussianSource,
     radius_m: float | None = None,
-) -> dict[str, FloatArray]:
+) -> DoubleDouble:
     """Agent ``index``'s separation shares for one step.
 
     Parameters
@@ -168,8 +192,8 @@ def contribution(
 
     Returns
     -------
-    Name -> shares of shape ``(n, *shape)`` (see :meth:`Separation.shapes`); the entries for
-    the agent itself are zero sharings, computed but never used.
+    The shares, ``(n, size)`` each word, laid out as :attr:`Separation.layout` says; the
+    entries for the agent itself are zero sharings, computed but never used.
     """
     n, t, ratio = sep.agents, sep.taus, sep.noise_ratio
     radius = sep.alert_radius_m if radius_m is None else radius_m
@@ -183,47 +207,27 @@ def contribution(
     grant[index] = 0.0
     pos2 = POSITION_SCALE_M**2
     product = ratio**2 * pos2  # coefficient scale of [noise-ratio share] x [noise-ratio share]
-    # (secret, sigma) of every array; one sharing per degree, split back afterwards
-    plain = {
-        "sq": (sq, np.full(t, ratio * pos2)),
-        "rho": (rho, ratio * rho),
-        "rho_q": (rho[..., None] * q, ratio * POSITION_SCALE_M * rho[..., None] * np.ones(2)),
-        "rho_c": (rho * (sq - radius**2), ratio * pos2 * rho),
-        "grant": (grant, ratio * bearing_scale),
-    }
-    zeros = {
-        "zero_m": sep.mask_ratio * product * rho,
-        "zero_b": sep.mask_ratio
-        * ratio**2
-        * POSITION_SCALE_M
-        * bearing_scale[:, None]
-        * np.ones(2),
-    }
-    values = np.concatenate([v.ravel() for v, _ in plain.values()])
-    sigmas = np.concatenate([s.ravel() for _, s in plain.values()])
-    out = _split(
-        share_dd(values, scheme, rng, sigma=sigmas), {k: v.shape for k, (v, _) in plain.items()}
+    # (secret, sigma) of every part shared at degree t, in wire order
+    plain = (
+        (sq, np.full(t, ratio * pos2)),
+        (rho, ratio * rho),
+        (rho[..., None] * q, ratio * POSITION_SCALE_M * rho[..., None] * np.ones(2)),
+        (rho * (sq - radius**2), ratio * pos2 * rho),
+        (grant, ratio * bearing_scale),
     )
-    masks = np.concatenate([z.ravel() for z in zeros.values()])
-    out.update(
-        _split(
-            share_dd(np.zeros(masks.size), scheme, rng, sigma=masks, degree=2 * scheme.threshold),
-            {k: z.shape for k, z in zeros.items()},
-        )
+    zeros = (
+        sep.mask_ratio * product * rho,
+        sep.mask_ratio * ratio**2 * POSITION_SCALE_M * bearing_scale[:, None] * np.ones(2),
     )
-    return out
-
-
-def _split(shares: DoubleDouble, shapes: dict[str, tuple[int, ...]]) -> dict[str, FloatArray]:
-    """(n, L) double-double shares of a concatenation back into named (n, *shape) arrays,
-    each low part under its name with ``_lo`` appended."""
-    out, at = {}, 0
-    for name, shape in shapes.items():
-        size = int(np.prod(shape))
-        for part, values in zip(("", "_lo"), shares, strict=True):
-            out[name + part] = values[:, at : at + size].reshape(values.shape[0], *shape)
-        at += size
-    return out
+    values = np.concatenate([v.ravel() for v, _ in plain])
+    sigmas = np.concatenate([s.ravel() for _, s in plain])
+    shared = share_dd(values, scheme, rng, sigma=sigmas)
+    masks = np.concatenate([z.ravel() for z in zeros])
+    hidden = share_dd(np.zeros(masks.size), scheme, rng, sigma=masks, degree=2 * scheme.threshold)
+    return (
+        np.concatenate([shared[0], hidden[0]], axis=1),
+        np.concatenate([shared[1], hidden[1]], axis=1),
+    )
 
 
 def _product(a: DoubleDouble, b: DoubleDouble) -> list[FloatArray]:
@@ -253,7 +257,7 @@ def server_outputs(
     sep: Separation,
     states: DoubleDouble,
     origins: FloatArray,
-    parts: Mapping[int, Mapping[str, FloatArray]],
+    parts: Mapping[int, DoubleDouble],
     anchor_m: FloatArray,
 ) -> dict[int, PairShares]:
     """This server's separation output shares, for every agent with a fresh contribution.
@@ -270,32 +274,26 @@ def server_outputs(
     origins:
         (N, 4) the step's public origins.
     parts:
-        Agent -> this server's shares of its contribution (one share each, shapes of
-        :meth:`Separation.shapes`). Only these agents take part; pairs with an absent agent
-        get zeros and are marked invalid by the caller.
+        Agent -> this server's share of its contribution (flat, :attr:`Separation.layout`).
+        Only these agents take part; pairs with an absent agent get zeros and are marked
+        invalid by the caller.
     anchor_m:
         The public anchor (2,).
     """
-    n, shapes = sep.agents, sep.shapes()
+    n = sep.agents
     present = np.zeros(n, dtype=bool)
     present[list(parts)] = True
+    every = np.zeros((2, n, sep.size))  # [word, j, :]: agent j's share, zeros if absent
+    for j, (hi, lo) in parts.items():
+        every[0, j], every[1, j] = hi, lo
 
-    def stacked(name: str) -> DoubleDouble:  # every agent's array, [j, ...], zeros if absent
-        hi, lo = (
-            np.stack(
-                [np.asarray(parts[j][k]) if present[j] else np.zeros(shapes[k]) for j in range(n)]
-            )
-            for k in (name, name + "_lo")
-        )
+    def about(name: str) -> DoubleDouble:  # [i, j, ...]: partner j's part about agent i
+        hi, lo = sep.part(every, name).swapaxes(1, 2)
         return hi, lo
 
-    def about(name: str) -> DoubleDouble:  # [i, j, ...]: partner j's arrays about agent i
-        hi, lo = stacked(name)
-        return hi.swapaxes(0, 1), lo.swapaxes(0, 1)
-
-    def own(name: str) -> DoubleDouble:  # agent i's array, as [i, 1, ...]
-        hi, lo = stacked(name)
-        return hi[:, None], lo[:, None]
+    def own(name: str) -> DoubleDouble:  # agent i's part, as [i, 1, ...]
+        hi, lo = sep.part(every, name)[:, :, None]
+        return hi, lo
 
     q_hi, q_lo = sep.predicted_shares(*states, origins, anchor_m)  # (N, T, 2)
     rho_q = about("rho_q")  # (i, j, T, 2)

@@ -89,7 +89,7 @@ def load_inputs(out: Path, server: int) -> tuple[list[tuple[int, int]], Input]:
 
 
 def pooled(
-    out: Path, parties: Sequence[int]
+    cfg: Config, out: Path, parties: Sequence[int]
 ) -> tuple[list[tuple[int, int]], dict[str, FloatArray]]:
     """The (agent, step) inputs every party received, and each shared secret's shares stacked
     ``(|parties|, K, ...)`` in party order, hi + lo: ``x`` and, with the separation test on,
@@ -103,8 +103,9 @@ def pooled(
     for (_, inputs), index in zip(records, keyed, strict=True):
         picked = [index[key] for key in keys]
         rows.setdefault("x", []).append(inputs.x[0][picked] + inputs.x[1][picked])
-        if inputs.contribution is not None:
-            sq, sq_lo = inputs.contribution["sq"], inputs.contribution["sq_lo"]
+        sep = separation_of(cfg)
+        if inputs.contribution is not None and sep is not None:
+            sq, sq_lo = (sep.part(word, "sq") for word in inputs.contribution)
             rows.setdefault("sep_sq", []).append(sq[picked] + sq_lo[picked])
     return keys, {name: np.stack(values).astype(np.float64) for name, values in rows.items()}
 
@@ -189,7 +190,7 @@ def analyse(cfg: Config, out: Path, parties: Sequence[int]) -> dict[str, Any]:
     """What coalition ``parties`` learns from its recorded shares in the run folder ``out``."""
     scheme = cfg.protocol.scheme()
     est: Estimator = estimator(scheme, tuple(parties))
-    keys, shares = pooled(out, parties)
+    keys, shares = pooled(cfg, out, parties)
     truth = secrets(cfg, out, keys)
     sigma = cfg.protocol.state_sigma
     bound = share_noise_var(scheme, 1.0)  # per unit coefficient variance

@@ -160,9 +160,7 @@ class Pilot:
                 x, self.separation.alert_radius_m, self.cfg.control.min_separation_m
             ),
         )
-        return [
-            Input((hi[j], lo[j]), {k: v[j] for k, v in parts.items()}) for j in range(self.scheme.n)
-        ]
+        return [Input((hi[j], lo[j]), (parts[0][j], parts[1][j])) for j in range(self.scheme.n)]
 
     def offline(self, step: int, x: FloatArray) -> Decision:
         """The local fallback (no answer from the servers); separation is unknown, so the

@@ -43,7 +43,7 @@ class AgentInputs:
     """The state shares this server holds of one agent, by step."""
 
     shares: dict[int, DoubleDouble] = field(default_factory=dict)
-    separation: dict[int, dict[str, FloatArray]] = field(default_factory=dict)
+    separation: dict[int, DoubleDouble] = field(default_factory=dict)
 
     def basis_for(self, step: int) -> int | None:
         """The step whose share stands in for ``step``: itself, else the latest earlier."""
@@ -267,7 +267,7 @@ def step_outputs(
     *,
     mask: DoubleDouble | None,
     separation: Separation | None,
-    contributions: Mapping[int, Mapping[str, FloatArray]],
+    contributions: Mapping[int, DoubleDouble],
 ) -> list[Answer]:
     """One server's answer to every agent at ``step`` (pure: shares in, shares out).
 

@@ -76,12 +76,10 @@ def output_arrays() -> dict[str, np.ndarray]:
     assert SEP is not None
     gen = np.random.default_rng(0)
     return {
-        "u": gen.normal(0, 1e5, 2),
-        "u_lo": gen.normal(0, 1e-11, 2),
+        "u": np.stack([gen.normal(0, 1e5, 2), gen.normal(0, 1e-11, 2)]),
         "basis": np.arange(N_AGENTS, dtype=np.int64),
         "sep_valid": np.ones(N_AGENTS, dtype=np.bool_),
-        "sep_m": gen.normal(0, 1e3, (N_AGENTS, SEP.taus)),
-        "sep_b": gen.normal(0, 1e3, (N_AGENTS, 2)),
+        "sep": gen.normal(0, 1e3, (2, SEP.output_size)) * np.array([[1.0], [1e-16]]),
     }
 
 
@@ -312,7 +310,7 @@ def test_fuzz_server_input_validation(payload: Payload, step: int) -> None:
         (x, x_lo), parts = parsed.x, parsed.contribution
         assert x.shape == x_lo.shape == (4,) and x.flags.writeable
         assert SEP is not None and parts is not None
-        assert {k: v.shape for k, v in parts.items()} == SEP.shapes()
+        assert parts[0].shape == parts[1].shape == (SEP.size,) and parts[0].flags.writeable
 
 
 @cases(200)
