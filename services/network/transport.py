@@ -1,8 +1,11 @@
 """The Zenoh adapter: the only module that imports zenoh, and a thin one.
 
 Sessions use explicit endpoints with multicast scouting off by default. Zenoh runs callbacks
-on its own threads; ours do no work there: they copy the payload and hand it to the asyncio
-loop with ``call_soon_threadsafe`` (zenoh-python: never block or call Zenoh in a callback).
+on its own threads; ours do no work there: they copy the payload and queue it for the asyncio
+loop (zenoh-python: never block or call Zenoh in a callback). Only a sample that finds the
+queue empty wakes the loop (``call_soon_threadsafe``); the loop then takes in everything
+queued by the time it runs, so a burst of samples (a step's answers from every server) costs
+one wake-up, not one each.
 
 With a :class:`~protocol.faults.FaultInjector`, received samples are dropped, delayed,
 reordered or duplicated on the loop (``call_later``) as it decides, and a node inside a
@@ -12,6 +15,7 @@ partition neither sends nor receives. Liveliness is never faulted.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import json
 import threading
@@ -121,6 +125,10 @@ class Transport:
         self.faults = faults if faults is not None and faults.active else None
         self._epoch_unix_s = time.time() if epoch_unix_s is None else epoch_unix_s
         self._closed = False
+        self._queue: collections.deque[tuple[Callable[..., None], tuple[object, ...]]] = (
+            collections.deque()
+        )
+        self._queue_lock = threading.Lock()
         self.bytes_sent = 0
         self.messages_sent = 0
         self.dropped = 0  # samples refused because their subscription's backlog was full
@@ -219,8 +227,27 @@ class Transport:
         self._keep.append(subscriber)
 
     def _hand_over(self, handler: Callable[..., None], *args: object) -> None:
+        """Queue ``handler(*args)`` for the loop (from a Zenoh thread); wake the loop only
+        if nothing was queued yet."""
+        with self._queue_lock:
+            self._queue.append((handler, args))
+            if len(self._queue) > 1:
+                return
         with contextlib.suppress(RuntimeError):  # the loop is closing: shutting down
-            self._loop.call_soon_threadsafe(self._deliver, handler, *args)
+            self._loop.call_soon_threadsafe(self._drain)
+
+    def _drain(self) -> None:
+        """Run everything queued for the loop, in arrival order, as one batch."""
+        with self._queue_lock:
+            batch = list(self._queue)
+            self._queue.clear()
+        for handler, args in batch:
+            try:
+                self._deliver(handler, *args)
+            except Exception as error:  # as the loop treats a failed callback: say, go on
+                self._loop.call_exception_handler(
+                    {"message": f"handler {handler!r} failed", "exception": error}
+                )
 
     def close(self) -> None:
         """Undeclare everything, drop samples still held back, and close the session."""

@@ -80,3 +80,39 @@ def test_publishing_after_close_is_a_no_op(endpoint: str) -> None:
         assert node.messages_sent == 1
 
     asyncio.run(go())
+
+
+def test_a_burst_is_handed_over_whole_and_in_order(endpoint: str) -> None:
+    """Samples that arrive while the loop is busy wait for it together and run in arrival
+    order when it is free; a handler that raises is reported and the rest still run."""
+    net = NetworkConfig(mode="client", connect=(endpoint,))
+    count = 200
+    got: list[int] = []
+    failures: list[BaseException] = []
+
+    async def go() -> None:
+        loop = asyncio.get_running_loop()
+        loop.set_exception_handler(lambda _, context: failures.append(context["exception"]))
+        node = Transport(net, loop)
+        sender = Transport(net, loop)
+
+        def handle(key: str, data: bytes) -> None:
+            number = int(data)
+            got.append(number)
+            if number == 7:
+                raise RuntimeError("a handler's own bug")
+
+        node.subscribe("swarmshare/test/burst", handle)
+        await asyncio.sleep(0.5)  # the subscription reaches the router
+        for k in range(count):
+            sender.put("swarmshare/test/burst", str(k).encode())
+        time.sleep(2.0)  # the loop is busy while the burst arrives
+        deadline = time.monotonic() + WAIT_S
+        while len(got) < count and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+        node.close()
+        sender.close()
+
+    asyncio.run(go())
+    assert got == list(range(count))
+    assert [str(f) for f in failures] == ["a handler's own bug"]
