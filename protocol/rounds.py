@@ -233,8 +233,14 @@ class Machine:
         self._latest: dict[str, int] = {}
         self._finished: set[tuple[str, int]] = set()
         self._timeouts: dict[tuple[str, int], float] = {}
+        self._resend_after: dict[tuple[str, int], float] = {}
 
     # -- inputs -------------------------------------------------------------------------
+
+    @property
+    def running(self) -> bool:
+        """Whether any program is running (has a round with a deadline)."""
+        return bool(self._running)
 
     def set_live(self, parties: Iterable[int]) -> Output:
         """Update which parties are up (from liveliness); may complete waiting rounds."""
@@ -245,12 +251,21 @@ class Machine:
         return out
 
     def start(
-        self, tag: str, step: int, program: Program, *, now: float, timeout_s: float | None = None
+        self,
+        tag: str,
+        step: int,
+        program: Program,
+        *,
+        now: float,
+        timeout_s: float | None = None,
+        resend_after_s: float | None = None,
     ) -> Output:
         """Start ``program`` as ``(tag, step)`` and run it to its first exchange.
 
         ``timeout_s`` overrides the machine's round timeout for this program's rounds (setup
-        work, where peers may start seconds apart, waits longer than a control step).
+        work, where peers may start seconds apart, waits longer than a control step), and
+        ``resend_after_s`` its silence before asking again (work in the background, whose
+        peers reach it steps apart, asks later than a step's round).
 
         Programs of the same tag more than ``window_steps`` behind are abandoned (reported as
         :class:`Failed` with :class:`Superseded`), which bounds memory.
@@ -260,6 +275,7 @@ class Machine:
             raise ValueError(f"program {key} already started")
         self._latest[tag] = max(step, self._latest.get(tag, step))
         self._timeouts[key] = self.round_timeout_s if timeout_s is None else timeout_s
+        self._resend_after[key] = self.resend_after_s if resend_after_s is None else resend_after_s
         out = self._forget_old(tag)
         out.extend(self._advance(key, program, None, round_no=0, now=now))
         return out
@@ -362,7 +378,7 @@ class Machine:
                 return out
             # every sender sends about what this one does, through the same links
             moved = sum(_size(a) for r, a in exchange.outgoing.items() if r != self.party)
-            patience = self.resend_after_s + moved * self.n / ARRIVAL_BYTES_PER_S
+            patience = self._resend_after[key] + moved * self.n / ARRIVAL_BYTES_PER_S
             run = _Running(program, round_no, exchange, now + self._timeouts[key], now, patience)
             self._running[key] = run
             sent: dict[int, Arrays] = {}
@@ -424,6 +440,7 @@ class Machine:
     def _close(self, key: tuple[str, int], *, failed: bool = False) -> None:
         run = self._running.pop(key, None)
         self._timeouts.pop(key, None)
+        self._resend_after.pop(key, None)
         if run is not None:
             run.phase = Phase.FAILED if failed else Phase.DONE
         self._finished.add(key)

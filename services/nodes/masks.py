@@ -27,6 +27,10 @@ from swarmshare.services.nodes.round_link import RoundLink
 #: busy machine start the deal up to several steps apart (with the step deadline of 0.5 s,
 #: early starters gave up on the check round before late ones reached it).
 MASK_ROUND_TIMEOUT_S = 2.0
+#: How long a round of a zero-mask deal waits for a server's message before asking it again:
+#: the servers reach a deal steps apart, and a busy one reads its messages late, so asking
+#: at a step round's pace only sends every message twice.
+MASK_RESEND_S = MASK_ROUND_TIMEOUT_S / 4
 #: How long a helper waits for a block still being dealt before it refuses to hand it on.
 HELD_WAIT_S = 1.5
 
@@ -133,7 +137,12 @@ class Masks:
         shape, degree = (MASK_BLOCK, items.mask_width), 2 * items.threshold
         program = deal_zero(self.ctx, shape, degree=degree, scale=items.deal_scale)
         masks: DoubleDouble = await self.link.run(
-            "zero", block, program, setup=setup, timeout_s=MASK_ROUND_TIMEOUT_S
+            "zero",
+            block,
+            program,
+            setup=setup,
+            timeout_s=MASK_ROUND_TIMEOUT_S,
+            resend_after_s=None if setup else MASK_RESEND_S,
         )
         return masks
 

@@ -69,6 +69,7 @@ class RoundLink:
         self.sending = sending
         self.futures: dict[tuple[str, int], asyncio.Future[Any]] = {}
         self.rounds = 0  # rounds this server sent messages in
+        self._started = asyncio.Event()  # a program started since the poller last idled
 
     def receive(self, sender: int, step: int, rnd: int, payload: Payload) -> None:
         """A round message or a retransmission request from server ``sender``."""
@@ -130,18 +131,34 @@ class RoundLink:
         *,
         setup: bool = False,
         timeout_s: float | None = None,
+        resend_after_s: float | None = None,
     ) -> Any:
         """Run one round program to completion (``setup``: peers may start seconds apart;
-        else each round waits ``timeout_s``, by default ``timing.round_timeout_s``)."""
+        else each round waits ``timeout_s``, by default ``timing.round_timeout_s``, and asks
+        a silent peer again after ``resend_after_s``, by default :data:`ROUND_RESEND_S`)."""
         future: asyncio.Future[Any] = self.node.loop.create_future()
         self.futures[(tag, step)] = future
         timeout = SETUP_ROUND_TIMEOUT_S if setup else timeout_s
-        self.emit(self.machine.start(tag, step, program, now=time.monotonic(), timeout_s=timeout))
+        self.emit(
+            self.machine.start(
+                tag,
+                step,
+                program,
+                now=time.monotonic(),
+                timeout_s=timeout,
+                resend_after_s=resend_after_s,
+            )
+        )
+        self._started.set()
         return await future
 
     async def poll_forever(self) -> None:
-        """Let round deadlines pass."""
+        """Let round deadlines pass, while a round program runs (idle, it waits for one to
+        start instead of waking the process every :data:`POLL_S`)."""
         while True:
+            if not self.machine.running:
+                self._started.clear()
+                await self._started.wait()
             await asyncio.sleep(POLL_S)
             self.emit(self.machine.poll(now=time.monotonic()))
 

@@ -230,3 +230,26 @@ def test_a_request_is_answered_with_the_same_contribution_only_for_its_recipient
     assert len(m.poll(now=wait * 3).requests) == 4
     assert len(m.poll(now=wait * 7).requests) == 4
     assert len(m.poll(now=wait * 11).requests) == 4  # the wait stops growing
+
+
+def test_a_program_asks_again_after_its_own_patience() -> None:
+    """Work in the background (zero-mask deals) waits longer before asking than a step's
+    rounds: its peers reach it steps apart, and asking sooner only has them send twice."""
+    m = Machine(0, N, round_timeout_s=10.0, resend_after_s=0.05)
+    m.start("step", 0, sum_rounds(0), now=0.0)
+    m.start("deal", 0, sum_rounds(0), now=0.0, resend_after_s=0.5)
+    asked = {r.tag for r in m.poll(now=0.1).requests}
+    assert asked == {"step"}
+    assert {r.tag for r in m.poll(now=0.6).requests} == {"step", "deal"}
+
+
+def test_a_machine_says_whether_a_program_runs() -> None:
+    """What lets a node's poller sleep while nothing waits on a deadline."""
+    machines = [Machine(p, N, round_timeout_s=1.0) for p in range(N)]
+    assert not any(m.running for m in machines)
+    out = [m.start("t", 0, sum_rounds(p, rounds=1), now=0.0) for p, m in enumerate(machines)]
+    assert all(m.running for m in machines)
+    for sent in out:
+        for msg in sent.messages:
+            machines[msg.recipient].receive(msg, now=0.0)
+    assert not any(m.running for m in machines)
