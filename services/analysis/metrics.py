@@ -278,19 +278,29 @@ def leakage(cfg: Config, steps: int) -> dict[str, dict[str, float]]:
 
 
 def processes(nodes: dict[str, dict[str, Any]], steps: int) -> dict[str, dict[str, float]]:
-    """CPU (whole run, setup included) and peak memory per process, by role."""
+    """CPU and peak memory per process, by role: the whole run's CPU (``cpu_s_mean``), the
+    setup's (``setup_cpu_s_mean``, before the first step), and the mission's per step
+    (``cpu_ms_per_step_mean``: the run's less the setup's, over the steps); ``all`` sums the
+    mission's CPU per step over every server and agent process."""
     out: dict[str, dict[str, float]] = {}
+    total = 0.0
     for role in ("server", "agent"):
         found = [v for k, v in nodes.items() if k.startswith(f"{role}-") and "cpu_s" in v]
         if not found:
             continue
-        cpu = [float(v["cpu_s"]) for v in found]
+        cpu = np.array([float(v["cpu_s"]) for v in found])
+        setup = np.array([float(v.get("setup_cpu_s", 0.0)) for v in found])
+        per_step = (cpu - setup) * 1e3 / steps if steps else np.zeros_like(cpu)
+        total += float(per_step.sum())
         out[role] = {
             "count": len(found),
-            "cpu_s_mean": float(np.mean(cpu)),
-            "cpu_ms_per_step_mean": float(np.mean(cpu)) * 1e3 / steps if steps else 0.0,
+            "cpu_s_mean": float(cpu.mean()),
+            "setup_cpu_s_mean": float(setup.mean()),
+            "cpu_ms_per_step_mean": float(per_step.mean()),
             "max_rss_mb": max(float(v.get("max_rss_mb", 0.0)) for v in found),
         }
+    if out:
+        out["all"] = {"cpu_ms_per_step": total}
     return out
 
 

@@ -200,6 +200,8 @@ class Endpoint:
         #: Each peer's session confirmed by a message sealed for this node's session.
         self.confirmed: dict[str, int] = {}
         self.rejected: Counter[str] = Counter()
+        #: The first sample refused for each reason, and why (what the node logs).
+        self.first_rejected: dict[str, str] = {}
 
     def _reserve(self) -> None:
         """Persist a high-water mark past the next :data:`SEQ_RESERVE` numbers."""
@@ -258,11 +260,15 @@ class Endpoint:
         try:
             return self._open(data)
         except RemoteError as error:
-            self.rejected[_reason(error)] += 1
+            self._reject(_reason(error), str(error))
             return None
-        except UnknownPeer:
-            self.rejected["unknown_sender"] += 1
+        except UnknownPeer as error:
+            self._reject("unknown_sender", str(error))
             return None
+
+    def _reject(self, reason: str, why: str) -> None:
+        self.rejected[reason] += 1
+        self.first_rejected.setdefault(reason, why)
 
     def _open(self, data: bytes) -> Received | None:
         env = decode_envelope(data)

@@ -95,10 +95,13 @@ class Node:
             cfg.network, self.loop, faults=faults, epoch_unix_s=cfg.faults.epoch_unix_s
         )
         self.setup_bytes = 0
+        self.setup_cpu_s = 0.0
 
     def mark_setup_done(self) -> None:
-        """Remember what setup cost, so the mission's per-step figures exclude it."""
+        """Remember what setup cost (bytes sent, CPU), so the mission's per-step figures
+        exclude it."""
         self.setup_bytes = self.transport.bytes_sent
+        self.setup_cpu_s = time.process_time()
 
     def install_signal_handlers(self) -> None:
         """SIGINT and SIGTERM ask the node to finish cleanly."""
@@ -106,8 +109,14 @@ class Node:
             self.loop.add_signal_handler(sig, self.stopping.set)
 
     def open(self, data: bytes) -> Received | None:
-        """Decode and authenticate a sample; bad ones are counted (never raised)."""
-        return self.endpoint.open(data)
+        """Decode and authenticate a sample; bad ones are counted (never raised), and the
+        first refused for each reason is logged with why."""
+        reasons = len(self.endpoint.first_rejected)
+        got = self.endpoint.open(data)
+        if got is None and len(self.endpoint.first_rejected) > reasons:
+            reason, why = next(reversed(self.endpoint.first_rejected.items()))
+            self.log("rejected", reason=reason, error=why)
+        return got
 
     def token(self, kind: str, ms: int | None = None) -> str:
         """This node's signed token of ``kind`` (``live``, ``ready``, ``start``) at ``ms``
@@ -206,6 +215,7 @@ class Node:
             "messages_sent": self.transport.messages_sent,
             "setup_bytes": self.setup_bytes,
             "cpu_s": round(time.process_time(), 3),
+            "setup_cpu_s": round(self.setup_cpu_s, 3),
             "max_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             "faults": self.fault_counters(),
             **result,

@@ -103,6 +103,9 @@ def test_a_batch_sealed_before_its_recipient_restarted_is_refused(tmp_path: Path
     again = _restart("server-0", tmp_path / "server-0.seq", T0)  # same clock reading
     assert [again.open(d) for d in recorded] == [None] * 3
     assert again.rejected == {"stale": 3}
+    # what the node logs: the first refused for each reason, and why
+    assert list(again.first_rejected) == ["stale"]
+    assert "not this one" in again.first_rejected["stale"]
     agent.learn("server-0", again.session)
     assert again.open(_send(agent, 3)) is not None
 

@@ -450,3 +450,18 @@ def test_the_report_renders_in_a_browser_with_every_figure_and_no_error(
     assert page.text.index(first) < page.text.index("Appendix: every metric")
     assert "formation error rms m" in page.text
     assert page.screenshot_png.startswith(PNG_SIGNATURE)
+
+
+def test_cpu_per_step_leaves_the_setup_out() -> None:
+    """A server that spent 6 s setting up and 4 s flying 400 steps costs 10 ms a step, not
+    25; ``all`` sums the mission's CPU per step over every process."""
+    nodes = {
+        "server-0": {"cpu_s": 10.0, "setup_cpu_s": 6.0, "max_rss_mb": 600.0},
+        "server-1": {"cpu_s": 12.0, "setup_cpu_s": 6.0, "max_rss_mb": 640.0},
+        "agent-0": {"cpu_s": 5.0, "setup_cpu_s": 1.0, "max_rss_mb": 300.0},
+    }
+    got = metrics.processes(nodes, steps=400)
+    assert got["server"]["cpu_ms_per_step_mean"] == pytest.approx(12.5)
+    assert got["server"]["setup_cpu_s_mean"] == pytest.approx(6.0)
+    assert got["agent"]["cpu_ms_per_step_mean"] == pytest.approx(10.0)
+    assert got["all"]["cpu_ms_per_step"] == pytest.approx(10.0 + 15.0 + 10.0)
