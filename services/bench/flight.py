@@ -76,7 +76,7 @@ def fly(
         shared = dict.fromkeys(range(cfg.protocol.servers), public_gain(cfg))
     else:
         shared = model_gains(cfg, seed=seed) if gains is None else gains
-    masks = _Masks(cfg, seed) if model else None
+    masks = ZeroMasks(cfg, seed) if model else None
     cores = [Steps(cfg) for _ in range(cfg.protocol.servers)]
     states = [v.state.copy() for v in vehicles]
     records: list[list[StepRecord]] = [[] for _ in pilots]
@@ -108,7 +108,7 @@ def fly(
     return records
 
 
-class _Masks:
+class ZeroMasks:
     """Each step's degree-2t zero sharing of the outputs, as large as the servers' dealt
     ones: the sum of t + 1 dealers' sharings of :func:`protocol.settings.zero_mask_scale`."""
 

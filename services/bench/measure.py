@@ -3,7 +3,9 @@
 ``core`` times the protocol core on 13 in-memory servers (no network): sharing, plain and
 robust reconstruction, one multiplication of each protocol at the sizes the controller uses,
 the masked solve at the gain computation's size, and a whole encrypted LQR step in every mode,
-each next to its error against plaintext.
+each next to its error against plaintext; and what one step of the paper mission costs each
+process, phase by phase, messages sealed and opened as on the wire
+(:mod:`services.bench.step_cost`).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from swarmshare.protocol.rounds import Exchange, Machine, Received
 from swarmshare.protocol.settings import Settings
 from swarmshare.protocol.sharing import Scheme, default_points, reconstruct, share
 from swarmshare.protocol.simulation import Bus, EncryptedLQR
-from swarmshare.services.bench import SCENARIOS
+from swarmshare.services.bench import SCENARIOS, step_cost
 from swarmshare.services.config import NetworkConfig, load_config
 from swarmshare.services.extras import needed
 from swarmshare.services.network.transport import sample_cost
@@ -197,6 +199,7 @@ def core() -> dict[str, Any]:
         },
         "masked_solve_120": {p: _solve(scheme, p) for p in ("beaver", "reshare")},
         "zenoh_sample": sample_cost(NetworkConfig(mode="client"), free_port()),
+        "step_cost": {privacy: step_cost.paper(privacy) for privacy in ("state", "model")},
         "lqr_step": {
             f"{s.privacy}_{s.riccati}_{s.mult}": _lqr_step(s)
             for s in (
@@ -221,6 +224,13 @@ def render(result: dict[str, Any]) -> str:
         f"{z['ping_pong_cpu_us_per_sample']:.0f} us CPU and "
         f"{z['ping_pong_wall_us_per_sample']:.0f} us wall one at a time",
     ]
+    for privacy, r in result["step_cost"].items():
+        phases = ", ".join(f"{k} {v:.2f}" for k, v in r["ms_per_process_step"].items())
+        lines.append(
+            f"  one paper-mission step, {privacy} privacy, CPU ms per process: {phases}; "
+            f"an agent {r['agent_ms']:.2f}, a server {r['server_ms']:.2f}, "
+            f"all {r['agents']} + {r['servers']} processes {r['all_processes_ms']:.1f}"
+        )
     for name, r in result["lqr_step"].items():
         lines.append(
             f"  encrypted LQR {name:28s} first step {r['first_step_ms']:8.1f} ms, "
@@ -445,12 +455,14 @@ def render_missions(result: dict[str, Any], prefix: str = "") -> str:
             lines.append(f"  {prefix}{name:24s} failed: {value['error']}")
         elif "step_latency_ms" in value:
             lat = value["step_latency_ms"]
-            cpu = value.get("processes", {}).get("server", {}).get("cpu_ms_per_step_mean")
+            cpu = {k: v.get("cpu_ms_per_step_mean") for k, v in value.get("processes", {}).items()}
+            total = value.get("processes", {}).get("all", {}).get("cpu_ms_per_step")
             lines.append(
                 f"  {prefix}{name:24s} p50 {lat['p50'] or 0:7.1f} ms  p99 {lat['p99'] or 0:7.1f} ms"
                 f"  misses {value['deadline_misses']:4d}"
                 f"  {value['bytes_per_step'] / 1e3:7.1f} kB/step"
-                f"  server CPU {cpu or 0:5.1f} ms/step"
+                f"  CPU/step {cpu.get('server') or 0:5.1f} ms a server,"
+                f" {cpu.get('agent') or 0:5.1f} an agent, {total or 0:6.1f} all"
             )
         elif name == "core":
             lines.append(render(value))

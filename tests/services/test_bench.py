@@ -33,3 +33,15 @@ def test_last_words_are_the_error_lines_of_the_nodes_that_died(tmp_path: Path) -
     assert measure.last_words(tmp_path) == {
         "agent-0": "swarmshare agent: timed out waiting for nodes to be ready"
     }
+
+
+def test_a_step_costs_every_phase_something() -> None:
+    """The per-process step cost flies the paper mission's first steps through the
+    runtime's own sealing, opening and step code; a phase that did nothing (a message not
+    opened, a step not served) would cost nothing."""
+    from swarmshare.services.bench import step_cost
+
+    result = step_cost.paper("state", steps=3)
+    phases = result["ms_per_process_step"]
+    assert set(phases) == set(step_cost.PHASES)
+    assert all(ms > 0 for ms in phases.values()), phases
