@@ -44,16 +44,21 @@ BoolArray = NDArray[np.bool_]
 
 @dataclass(frozen=True)
 class Input:
-    """One agent's input to one server for one step."""
+    """One agent's input to one server for one step, double-doubles as their two words."""
 
-    x: DoubleDouble  # the state share, relative to the step's origin, (4,) each
-    contribution: DoubleDouble | None = None  # flat, (size,) each (Separation.layout)
+    x: FloatArray  # the state share relative to the step's origin: (2, 4), high then low
+    contribution: FloatArray | None = None  # (2, size), laid out as Separation.layout says
+
+    @property
+    def state(self) -> DoubleDouble:
+        """The state share as (high, low)."""
+        return self.x[..., 0, :], self.x[..., 1, :]
 
     def arrays(self) -> dict[str, FloatArray]:
         """The payload arrays."""
-        out = {"x": np.stack(self.x)}
+        out = {"x": self.x}
         if self.contribution is not None:
-            out["sep"] = np.stack(self.contribution)
+            out["sep"] = self.contribution
         return out
 
     @classmethod
@@ -66,11 +71,7 @@ class Input:
         KeyError
             Naming the array that is missing.
         """
-        x = arrays["x"]
-        sep = arrays.get("sep")
-        return cls(
-            (x[..., 0, :], x[..., 1, :]), None if sep is None else (sep[..., 0, :], sep[..., 1, :])
-        )
+        return cls(arrays["x"], arrays.get("sep"))
 
     @classmethod
     def parse(
@@ -88,9 +89,8 @@ class Input:
             raise WrongType("step", f"{step} is past the mission's last step {mission_steps - 1}")
         x = np.array(expect_array(payload, "x", shape=(2, STATE)))
         if separation is None:
-            return cls((x[0], x[1]))
-        sep = np.array(expect_array(payload, "sep", shape=(2, separation.size)))
-        return cls((x[0], x[1]), (sep[0], sep[1]))
+            return cls(x)
+        return cls(x, np.array(expect_array(payload, "sep", shape=(2, separation.size))))
 
 
 @dataclass(frozen=True)

@@ -257,7 +257,7 @@ def server_outputs(
     sep: Separation,
     states: DoubleDouble,
     origins: FloatArray,
-    parts: Mapping[int, DoubleDouble],
+    parts: Mapping[int, FloatArray],
     anchor_m: FloatArray,
 ) -> dict[int, PairShares]:
     """This server's separation output shares, for every agent with a fresh contribution.
@@ -274,7 +274,8 @@ def server_outputs(
     origins:
         (N, 4) the step's public origins.
     parts:
-        Agent -> this server's share of its contribution (flat, :attr:`Separation.layout`).
+        Agent -> this server's share of its contribution: (2, size), its high words then
+        its low ones, laid out as :attr:`Separation.layout` says.
         Only these agents take part; pairs with an absent agent get zeros and are marked
         invalid by the caller.
     anchor_m:
@@ -284,8 +285,8 @@ def server_outputs(
     present = np.zeros(n, dtype=bool)
     present[list(parts)] = True
     every = np.zeros((2, n, sep.size))  # [word, j, :]: agent j's share, zeros if absent
-    for j, (hi, lo) in parts.items():
-        every[0, j], every[1, j] = hi, lo
+    for j, words in parts.items():
+        every[:, j] = words
 
     def about(name: str) -> DoubleDouble:  # [i, j, ...]: partner j's part about agent i
         hi, lo = sep.part(every, name).swapaxes(1, 2)

@@ -102,11 +102,12 @@ def pooled(
     rows: dict[str, list[FloatArray]] = {}
     for (_, inputs), index in zip(records, keyed, strict=True):
         picked = [index[key] for key in keys]
-        rows.setdefault("x", []).append(inputs.x[0][picked] + inputs.x[1][picked])
+        hi, lo = inputs.state
+        rows.setdefault("x", []).append(hi[picked] + lo[picked])
         sep = separation_of(cfg)
         if inputs.contribution is not None and sep is not None:
-            sq, sq_lo = (sep.part(word, "sq") for word in inputs.contribution)
-            rows.setdefault("sep_sq", []).append(sq[picked] + sq_lo[picked])
+            sq = sep.part(inputs.contribution, "sq")  # (K, 2, T): both words of each input
+            rows.setdefault("sep_sq", []).append(sq[picked, 0] + sq[picked, 1])
     return keys, {name: np.stack(values).astype(np.float64) for name, values in rows.items()}
 
 

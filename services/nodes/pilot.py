@@ -147,7 +147,7 @@ class Pilot:
         relative = x - origins_of(refs)[self.i]
         hi, lo = share_dd(relative, self.scheme, self.rng, sigma=self.cfg.protocol.state_sigma)
         if self.separation is None:
-            return [Input((hi[j], lo[j])) for j in range(self.scheme.n)]
+            return [Input(words) for words in np.stack([hi, lo], axis=1)]
         parts = contribution(
             self.separation,
             self.i,
@@ -160,7 +160,8 @@ class Pilot:
                 x, self.separation.alert_radius_m, self.cfg.control.min_separation_m
             ),
         )
-        return [Input((hi[j], lo[j]), (parts[0][j], parts[1][j])) for j in range(self.scheme.n)]
+        words = zip(np.stack([hi, lo], axis=1), np.stack(parts, axis=1), strict=True)
+        return [Input(x, contribution) for x, contribution in words]
 
     def offline(self, step: int, x: FloatArray) -> Decision:
         """The local fallback (no answer from the servers); separation is unknown, so the

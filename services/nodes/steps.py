@@ -43,7 +43,7 @@ class AgentInputs:
     """The state shares this server holds of one agent, by step."""
 
     shares: dict[int, DoubleDouble] = field(default_factory=dict)
-    separation: dict[int, DoubleDouble] = field(default_factory=dict)
+    separation: dict[int, FloatArray] = field(default_factory=dict)  # (2, size) words
 
     def basis_for(self, step: int) -> int | None:
         """The step whose share stands in for ``step``: itself, else the latest earlier."""
@@ -166,7 +166,7 @@ class Steps:
         self.latest_step = max(self.latest_step, step)
         if step in held.shares:
             return self._count(Arrival.DUPLICATE)
-        held.shares[step] = got.x
+        held.shares[step] = got.state
         if step <= self.done_step:
             return self._count(Arrival.LATE)
         if got.contribution is not None:
@@ -267,7 +267,7 @@ def step_outputs(
     *,
     mask: DoubleDouble | None,
     separation: Separation | None,
-    contributions: Mapping[int, DoubleDouble],
+    contributions: Mapping[int, FloatArray],
 ) -> list[Answer]:
     """One server's answer to every agent at ``step`` (pure: shares in, shares out).
 

@@ -58,7 +58,7 @@ def run_step(
             SEP,
             (hi[s], lo[s]),
             origins,
-            {i: (parts[i][0][s], parts[i][1][s]) for i in parts},
+            {i: np.stack([parts[i][0][s], parts[i][1][s]]) for i in parts},
             ANCHOR,
         )
         for s in range(SERVERS)

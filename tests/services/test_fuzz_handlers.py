@@ -307,10 +307,10 @@ def test_fuzz_server_input_validation(payload: Payload, step: int) -> None:
     )
     if parsed is not None:
         assert step < CFG.mission.steps
-        (x, x_lo), parts = parsed.x, parsed.contribution
+        (x, x_lo), parts = parsed.state, parsed.contribution
         assert x.shape == x_lo.shape == (4,) and x.flags.writeable
         assert SEP is not None and parts is not None
-        assert parts[0].shape == parts[1].shape == (SEP.size,) and parts[0].flags.writeable
+        assert parts.shape == (2, SEP.size) and parts.flags.writeable
 
 
 @cases(200)

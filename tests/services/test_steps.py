@@ -63,7 +63,7 @@ def test_a_step_is_due_once_every_input_is_in_and_answered_as_computed_directly(
         cfg,
         frame,
         public_gain(cfg),
-        [s[0].x for s in sent],
+        [s[0].state for s in sent],
         basis,
         mask=None,
         separation=core.separation,
