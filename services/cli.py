@@ -82,6 +82,7 @@ def _run(args: argparse.Namespace) -> int:
         keys_dir=args.keys,
         with_report=not args.no_report,
         live_port=args.live,
+        agents_per_process=args.agents_per_process,
     )
     _summary(result, out, with_report=not args.no_report)
     return 0
@@ -140,6 +141,9 @@ def _agent(args: argparse.Namespace) -> int:
     from swarmshare.services.config import load_config
     from swarmshare.services.nodes import agent
 
+    repeated = sorted({i for i in args.id if args.id.count(i) > 1})
+    if repeated:
+        raise ConfigError("--id", f"agent {repeated[0]} is named twice: each runs once")
     return agent.main(load_config(args.config), args.id)
 
 
@@ -304,6 +308,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="real-time factor, or 'max' to step as soon as controls arrive",
     )
+    run.add_argument(
+        "--agents-per-process",
+        type=_positive_int,
+        default=1,
+        metavar="K",
+        help="simulate K agents in each agent process (each keeps its own keys, Zenoh session, "
+        "pilot and vehicle; built-in vehicles only): a large team on a small machine",
+    )
     run.add_argument("--seed", type=int, default=None, help="scenario randomisation seed")
     run.add_argument("--duration", type=float, default=None, help="mission length in seconds")
     run.add_argument(
@@ -349,11 +361,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.set_defaults(handler=_run)
 
-    for role, handler in (("server", _server), ("agent", _agent)):
-        p = sub.add_parser(role, help=f"run one {role} process")
-        p.add_argument("--id", type=int, required=True, help=f"{role} index")
-        p.add_argument("--config", type=Path, required=True, help="config TOML file")
-        p.set_defaults(handler=handler)
+    server = sub.add_parser("server", help="run one server process")
+    server.add_argument("--id", type=int, required=True, help="server index")
+    server.add_argument("--config", type=Path, required=True, help="config TOML file")
+    server.set_defaults(handler=_server)
+    agent = sub.add_parser("agent", help="run an agent process")
+    agent.add_argument(
+        "--id",
+        type=int,
+        action="append",
+        required=True,
+        help="agent index (repeat it to run several agents in this process, in simulation)",
+    )
+    agent.add_argument("--config", type=Path, required=True, help="config TOML file")
+    agent.set_defaults(handler=_agent)
 
     router = sub.add_parser("router", help="host a Zenoh router in this process")
     router.add_argument(

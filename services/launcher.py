@@ -165,6 +165,33 @@ def check_vehicles(cfg: Config) -> None:
         )
 
 
+def agent_groups(cfg: Config, per_process: int) -> dict[str, list[int]]:
+    """The agent processes to start, by name, and the agents each runs: one each
+    (``agent-3``), or ``per_process`` K in each (``agents-0-3``, ...) to simulate a large team
+    on a small machine. Agents sharing a process still have their own keys, Zenoh sessions,
+    pilots and vehicles, so what crosses the network is the same.
+
+    Raises
+    ------
+    ConfigError
+        Keyed ``--agents-per-process`` with MAVSDK vehicles (each drone is its own process).
+    """
+    n = cfg.mission.agents
+    if per_process == 1:
+        return {agent_name(i): [i] for i in range(n)}
+    if cfg.vehicle.kind != "sim":
+        raise ConfigError(
+            "--agents-per-process",
+            f"{per_process} agents per process need the built-in vehicles (vehicle.kind = "
+            f"'sim'), not {cfg.vehicle.kind!r}: each drone runs its own agent",
+        )
+    starts = range(0, n, per_process)
+    return {
+        f"agents-{a}-{min(a + per_process, n) - 1}": list(range(a, min(a + per_process, n)))
+        for a in starts
+    }
+
+
 def start_vehicles(cfg: Config, children: Children) -> None:
     """One ``vehicle-sim`` per agent at its start slot, with the mission's limits. They get a
     session of their own: on Ctrl-C the agents land them before they are stopped."""
@@ -190,12 +217,16 @@ def _wait_for_port(endpoint: str, timeout_s: float = 20.0) -> None:
 
 
 async def _watch(
-    cfg: Config, out: Path, children: Children, console: Console, live: view.Feed | None
+    cfg: Config,
+    out: Path,
+    children: Children,
+    agents: list[str],
+    console: Console,
+    live: view.Feed | None,
 ) -> None:
-    """Show progress until every agent has exited (and feed the live view); raise if a
-    child failed. Progress comes from the agents' step logs as they are written."""
+    """Show progress until every agent process has exited (and feed the live view); raise
+    if a child failed. Progress comes from the agents' step logs as they are written."""
     tail = view.StepTail(out, cfg.mission.agents)
-    agents = [agent_name(i) for i in range(cfg.mission.agents)]
     counts: Counter[str] = Counter()
     named: set[int] = set()
     latency: list[float] = []
@@ -258,15 +289,18 @@ def run(
     console: Console | None = None,
     with_report: bool = True,
     live_port: int | None = None,
+    agents_per_process: int = 1,
 ) -> dict[str, Any]:
     """Fly the mission with real processes, then write metrics, ``run.mcap`` (and the
     report, unless ``with_report`` is false); returns the metrics. With ``live_port``, a
     Foxglove WebSocket server on that port of 127.0.0.1 shows the mission as it flies; with
-    ``keys_dir``, the nodes use the keys there rather than new ones."""
+    ``keys_dir``, the nodes use the keys there rather than new ones; with
+    ``agents_per_process`` K > 1, each agent process runs K agents (:func:`agent_groups`)."""
     console = console or Console(stderr=True)
     if listen is not None:
         check_endpoint("--listen", listen)
     check_vehicles(cfg)
+    groups = agent_groups(cfg, agents_per_process)
     check_fits(cfg)
     if keys_dir is not None:
         check_keys(cfg, keys_dir)
@@ -288,19 +322,21 @@ def run(
         _wait_for_port(endpoint)
         for j in range(cfg.protocol.servers):
             children.start(server_name(j), ["server", "--id", str(j), "--config", config_path])
-        for i in range(cfg.mission.agents):
-            children.start(agent_name(i), ["agent", "--id", str(i), "--config", config_path])
+        for name, indices in groups.items():
+            ids = [arg for i in indices for arg in ("--id", str(i))]
+            children.start(name, ["agent", *ids, "--config", config_path])
+        shared = f" in {len(groups)} processes" if agents_per_process > 1 else ""
         console.print(
             f"[bold]swarmshare[/] mission {cfg.mission.name!r}: "
-            f"{cfg.protocol.servers} servers, {cfg.mission.agents} agents, "
+            f"{cfg.protocol.servers} servers, {cfg.mission.agents} agents{shared}, "
             f"router {endpoint}; logs in {out / 'logs'}"
         )
-        asyncio.run(_watch(run_cfg, out, children, console, live))
+        asyncio.run(_watch(run_cfg, out, children, list(groups), console, live))
         servers = [n for n in children.procs if n.startswith("server-")]
         children.stop(servers)
         children.stop(["router"])
     finally:
-        children.stop([n for n in children.procs if n.startswith("agent-")])  # they land first
+        children.stop([n for n in children.procs if n in groups])  # they land first
         children.close()
         signal.signal(signal.SIGTERM, previous)
         if server is not None:

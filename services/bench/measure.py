@@ -276,9 +276,12 @@ KEPT = (
 )
 
 
-def mission(overrides: dict[str, object], seconds: float) -> dict[str, Any]:
-    """One paper-scenario mission through real processes (router, servers, agents), without
-    the failure window; the metrics that matter for performance, plus the wall time."""
+def mission(
+    overrides: dict[str, object], seconds: float, *, agents_per_process: int = 1
+) -> dict[str, Any]:
+    """One paper-scenario mission through real processes (router, servers, agents; K agents
+    to a process with ``agents_per_process``), without the failure window; the metrics that
+    matter for performance, plus the wall time."""
     from swarmshare.services import launcher  # real processes: imported only when asked for
 
     settings: dict[str, object] = {
@@ -293,7 +296,11 @@ def mission(overrides: dict[str, object], seconds: float) -> dict[str, Any]:
         out = Path(tmp) / "run"
         try:
             metrics = launcher.run(
-                cfg, out, console=Console(stderr=True, quiet=True), with_report=False
+                cfg,
+                out,
+                console=Console(stderr=True, quiet=True),
+                with_report=False,
+                agents_per_process=agents_per_process,
             )
         except launcher.LaunchError as error:
             # one failed mission is a result of its own, not the end of a long suite
@@ -302,6 +309,7 @@ def mission(overrides: dict[str, object], seconds: float) -> dict[str, Any]:
             result = {k: metrics.get(k) for k in KEPT}
     result["wall_s"] = round(time.perf_counter() - started, 1)
     result["overrides"] = {k: v for k, v in settings.items() if k != "mission.failure_window_s"}
+    result["agents_per_process"] = agents_per_process
     return result
 
 
@@ -339,6 +347,10 @@ def per_step(steps: int = 3) -> dict[str, Any]:
     }
 
 
+#: Agent processes of ``bench scaling``'s teams (the paper's six): larger teams share them.
+AGENT_PROCESSES = 6
+
+
 def _team(agents: int) -> dict[str, object]:
     """A formation of ``agents`` (its radius from the team: neighbours 2 m apart) and no
     obstacles in the way."""
@@ -351,11 +363,17 @@ def scaling(
     seconds: float = 15.0,
 ) -> dict[str, Any]:
     """Real-time cost against team size (``state`` privacy: the ``model`` setup of a 200-state
-    joint system on shares would take hours) and against the number of servers (``model``
+    joint system on shares would take hours; past 6 agents, at most 6 agent processes, as
+    ``--agents-per-process`` runs them) and against the number of servers (``model``
     privacy, cached gains; t = min(4, (n - 2) // 2)), at Ts = 0.1 s."""
     return {
         "agents": {
-            str(n): mission({"protocol.privacy": "state", **_team(n)}, seconds) for n in agents
+            str(n): mission(
+                {"protocol.privacy": "state", **_team(n)},
+                seconds,
+                agents_per_process=-(-n // AGENT_PROCESSES),
+            )
+            for n in agents
         },
         "servers": {
             str(n): mission(

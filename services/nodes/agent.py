@@ -21,6 +21,7 @@ import math
 import statistics
 import time
 from collections import Counter, defaultdict
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import IO
@@ -69,10 +70,12 @@ REJOIN_PROBE_S = 1.0
 class Agent:
     """One agent process."""
 
-    def __init__(self, cfg: Config, index: int, vehicle: Vehicle | None = None) -> None:
+    def __init__(
+        self, cfg: Config, index: int, vehicle: Vehicle | None = None, *, sharing: int = 1
+    ) -> None:
         self.cfg = cfg
         self.i = index
-        self.node = Node(cfg, agent_name(index))
+        self.node = Node(cfg, agent_name(index), sharing=sharing)
         self.pilot = Pilot(cfg, index)
         self.steps = cfg.mission.steps
         self.vehicle = vehicle or make_vehicle(cfg, index, self.initial_state())
@@ -508,13 +511,16 @@ def previous_records(path: Path, agents: int) -> list[StepRecord]:
     return records
 
 
-def main(cfg: Config, index: int) -> int:
-    """Entry point of ``swarmshare agent``."""
+def main(cfg: Config, indices: Sequence[int]) -> int:
+    """Entry point of ``swarmshare agent``: the agents ``indices`` in this process, each with
+    its own keys, Zenoh session, pilot and vehicle (several only to simulate a large team on
+    a small machine; a drone runs its own)."""
 
     private_files()
 
     async def go() -> None:
-        await Agent(cfg, index).run()
+        agents = [Agent(cfg, i, sharing=len(indices)) for i in indices]
+        await asyncio.gather(*(agent.run() for agent in agents))
 
     asyncio.run(go())
     return 0

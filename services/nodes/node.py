@@ -10,6 +10,7 @@ import os
 import resource
 import signal
 import time
+import weakref
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
@@ -48,6 +49,11 @@ SETUP_LOST_S = 20.0
 #: How often a node greets the peers whose newest session it has not confirmed.
 GREET_EVERY_S = 1.0
 
+#: Each loop's nodes, which a signal to the process stops together.
+_STOPPING: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, list[asyncio.Event]] = (
+    weakref.WeakKeyDictionary()
+)
+
 
 def too_few_servers(needed: int, n: int, up: set[int], how_long: str) -> StartupError:
     """``needed of n servers are needed and 8 have been up <how_long>: server-8, ... are
@@ -68,8 +74,10 @@ def private_files() -> None:
 class Node:
     """A connected mission participant: keys, endpoint, transport, topics and counters."""
 
-    def __init__(self, cfg: Config, name: str) -> None:
+    def __init__(self, cfg: Config, name: str, *, sharing: int = 1) -> None:
         self.cfg = cfg
+        #: Nodes in this process (each is charged its share of the process's CPU).
+        self.sharing = sharing
         self.name = name
         self.log = Log(name)
         check_certificate(cfg.network.tls, name)
@@ -101,12 +109,20 @@ class Node:
         """Remember what setup cost (bytes sent, CPU), so the mission's per-step figures
         exclude it."""
         self.setup_bytes = self.transport.bytes_sent
-        self.setup_cpu_s = time.process_time()
+        self.setup_cpu_s = time.process_time() / self.sharing
 
     def install_signal_handlers(self) -> None:
-        """SIGINT and SIGTERM ask the node to finish cleanly."""
+        """SIGINT and SIGTERM ask the node to finish cleanly: every node of this process
+        (a simulation may run several agents in one)."""
+        stopping = _STOPPING.setdefault(self.loop, [])
+        stopping.append(self.stopping)
+
+        def stop_all() -> None:
+            for event in stopping:
+                event.set()
+
         for sig in (signal.SIGINT, signal.SIGTERM):
-            self.loop.add_signal_handler(sig, self.stopping.set)
+            self.loop.add_signal_handler(sig, stop_all)
 
     def open(self, data: bytes) -> Received | None:
         """Decode and authenticate a sample; bad ones are counted (never raised), and the
@@ -214,7 +230,8 @@ class Node:
             "bytes_sent": self.transport.bytes_sent,
             "messages_sent": self.transport.messages_sent,
             "setup_bytes": self.setup_bytes,
-            "cpu_s": round(time.process_time(), 3),
+            "cpu_s": round(time.process_time() / self.sharing, 3),
+            "nodes_in_process": self.sharing,
             "setup_cpu_s": round(self.setup_cpu_s, 3),
             "max_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             "faults": self.fault_counters(),

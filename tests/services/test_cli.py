@@ -108,3 +108,13 @@ def test_fault_matrix_rows_fail_on_each_regression() -> None:
         "lost_formation",
         "delay_100ms_jitter_30ms",
     ]
+
+
+def test_an_agent_named_twice_in_one_process_exits_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = tmp_path / "node.toml"
+    config.write_text("")
+    assert main(["agent", "--id", "1", "--id", "2", "--id", "1", "--config", str(config)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err and "--id" in err[-1] and "agent 1" in err[-1]

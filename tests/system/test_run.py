@@ -153,6 +153,25 @@ def test_no_process_left_behind(mission: Finished) -> None:
     assert run_processes(mission.out, mission.endpoint) == {}
 
 
+def test_agents_can_share_a_process_in_simulation(tmp_path: Path) -> None:
+    """``--agents-per-process 3``: the six agents fly in two processes, each with its own
+    keys, session, pilot and vehicle; the mission is the same (every step secure, exact),
+    and each agent is charged its share of its process's CPU."""
+    run = run_mission(tmp_path / "run", *SHORT, "--privacy", "state", "--agents-per-process", "3")
+    assert run.returncode == 0, run.tail
+    assert "6 agents in 2 processes" in " ".join(run.stderr.split())  # however it wraps
+    assert tracebacks(run.out) == []
+    m = run.metrics
+    assert m["secure_steps"] == SHORT_STEPS * AGENTS, m["faults"]
+    assert m["control_nmse"] is not None and m["control_nmse"] <= NMSE_TOL
+    logs = sorted(p.name for p in (run.out / "logs").glob("agent*.log"))
+    assert logs == ["agents-0-2.log", "agents-3-5.log"]
+    for i in range(AGENTS):
+        node = read_json(run.out / "nodes" / f"agent-{i}.json")
+        assert node is not None and node["nodes_in_process"] == 3
+    assert m["processes"]["agent"]["count"] == AGENTS
+
+
 def test_failure_window_flies_on_the_fallback(tmp_path: Path) -> None:
     """Links cut from 1 s to 2 s: those steps fly locally; none is a deadline miss. (Calm
     air: with the default wind the shape error after a 1 s window need not be back under its
@@ -479,6 +498,21 @@ BAD_RUNS: dict[str, tuple[Any, str]] = {
     "bad-listen": (
         lambda d: ["--scenario", "scenarios/paper.toml", "--listen", "garbage"],
         "garbage",
+    ),
+    "no-agents-per-process": (
+        lambda d: ["--scenario", "scenarios/paper.toml", "--agents-per-process", "0"],
+        "--agents-per-process",
+    ),
+    "agents-per-process-with-px4": (
+        lambda d: [
+            "--scenario",
+            "scenarios/paper.toml",
+            "--vehicle",
+            "mavsdk",
+            "--agents-per-process",
+            "2",
+        ],
+        "--agents-per-process",
     ),
 }
 
