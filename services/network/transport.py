@@ -35,6 +35,15 @@ from swarmshare.services.config import NetworkConfig
 #: messages from 13 servers are ~40 MB at most).
 BACKLOG_BYTES = 256 * 1024 * 1024
 
+#: How long a link may stay too congested to take a blocking sample before Zenoh closes it
+#: (Zenoh's default is 5 s): as long as the nodes' own liveness waits for a silent server
+#: (``timing.silence_s``, 20 s by default). Round messages block rather than drop, and in a
+#: 25-server setup a busy receiver left the router's queue to it full for longer than 5 s:
+#: the router closed the link, that node saw every other node's token vanish at once and
+#: gave up on them. The price is a hung (not crashed) node: senders of blocking samples to
+#: it wait up to this long before its link is closed.
+BLOCKED_LINK_CLOSE_S = 20.0
+
 Handler = Callable[[str, bytes], None]
 LivenessHandler = Callable[[str, bool], None]
 
@@ -46,6 +55,7 @@ def zenoh_config(net: NetworkConfig, *, mode: str | None = None) -> zenoh.Config
     config.insert_json5("scouting/multicast/enabled", json.dumps(net.multicast_scouting))
     config.insert_json5("connect/endpoints", json.dumps(list(net.connect)))
     config.insert_json5("listen/endpoints", json.dumps(list(net.listen)))
+    _patient_links(config)
     if net.tls is not None:
         tls: dict[str, Any] = {"root_ca_certificate": str(net.tls.root_ca)}
         if net.tls.cert is not None and net.tls.key is not None:
@@ -69,7 +79,17 @@ def router_config(listen: list[str], *, config_file: Path | None = None) -> zeno
     config.insert_json5("scouting/multicast/enabled", "false")
     if listen:
         config.insert_json5("listen/endpoints", json.dumps(listen))
+    if config_file is None:
+        _patient_links(config)
     return config
+
+
+def _patient_links(config: zenoh.Config) -> None:
+    """Close a congested link only after :data:`BLOCKED_LINK_CLOSE_S`."""
+    config.insert_json5(
+        "transport/link/tx/queue/congestion_control/block/wait_before_close",
+        json.dumps(int(BLOCKED_LINK_CLOSE_S * 1e6)),  # microseconds
+    )
 
 
 class JoinError(SwarmshareError):
