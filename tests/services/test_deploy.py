@@ -124,7 +124,12 @@ def nodes(services: dict[str, dict[str, Any]]) -> list[Node]:
             continue
         args = parser.parse_args(command)
         path = host_path(spec, str(args.config))
-        nodes.append(Node(name, args.command, args.id, path, load_config(path), spec))
+        if args.command == "agent":  # a deployed agent runs one drone's agent
+            assert len(args.id) == 1, name
+            index = args.id[0]
+        else:
+            index = args.id
+        nodes.append(Node(name, args.command, index, path, load_config(path), spec))
     return nodes
 
 
