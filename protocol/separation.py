@@ -55,10 +55,6 @@ MASK_CLIP = 3.0
 #: which a reader discards a decoded bearing (an ungranted one decodes to ~0).
 BEARING_LOG_STD = 1.0
 BEARING_FLOOR = 1e-3
-#: An agent's contribution, in wire order: its parts shared at degree t, then the zero
-#: sharings of degree 2t (one flat double-double; :attr:`Separation.layout`).
-SHARED = ("sq", "rho", "rho_q", "rho_c", "grant")
-ZEROS = ("zero_m", "zero_b")
 
 
 @dataclass(frozen=True)
@@ -100,7 +96,8 @@ class Separation:
         return len(self.lookahead_s)
 
     def shapes(self) -> dict[str, tuple[int, ...]]:
-        """Shape of one share of each contribution part, in wire order."""
+        """Shape of one share of each contribution part, in wire order: the parts shared at
+        degree t, then the zero sharings of degree 2t."""
         n, t = self.agents, self.taus
         return {
             "sq": (t,),
@@ -125,7 +122,7 @@ class Separation:
     @cached_property
     def size(self) -> int:
         """Scalars in one share of a contribution (each word of the double-double)."""
-        return sum(math.prod(shape) for shape in self.shapes().values())
+        return sum(math.prod(shape) for _, shape in self.layout.values())
 
     def part(self, flat: FloatArray, name: str) -> FloatArray:
         """The view of part ``name`` in flat contribution shares ``(..., size)``:

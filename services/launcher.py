@@ -185,11 +185,8 @@ def agent_groups(cfg: Config, per_process: int) -> dict[str, list[int]]:
             f"{per_process} agents per process need the built-in vehicles (vehicle.kind = "
             f"'sim'), not {cfg.vehicle.kind!r}: each drone runs its own agent",
         )
-    starts = range(0, n, per_process)
-    return {
-        f"agents-{a}-{min(a + per_process, n) - 1}": list(range(a, min(a + per_process, n)))
-        for a in starts
-    }
+    groups = [list(range(a, min(a + per_process, n))) for a in range(0, n, per_process)]
+    return {f"agents-{g[0]}-{g[-1]}": g for g in groups}
 
 
 def start_vehicles(cfg: Config, children: Children) -> None:

@@ -100,11 +100,11 @@ def pooled(
     if not keys:
         raise RunFolderError(out / "nodes", f"servers {list(parties)} received no input in common")
     rows: dict[str, list[FloatArray]] = {}
+    sep = separation_of(cfg)
     for (_, inputs), index in zip(records, keyed, strict=True):
         picked = [index[key] for key in keys]
         hi, lo = inputs.state
         rows.setdefault("x", []).append(hi[picked] + lo[picked])
-        sep = separation_of(cfg)
         if inputs.contribution is not None and sep is not None:
             sq = sep.part(inputs.contribution, "sq")  # (K, 2, T): both words of each input
             rows.setdefault("sep_sq", []).append(sq[picked, 0] + sq[picked, 1])

@@ -57,6 +57,14 @@ def model_gains(cfg: Config, *, seed: int = 0) -> dict[int, DoubleDouble]:
     return lqr.gain_shares
 
 
+def server_gains(cfg: Config, *, seed: int = 0) -> Mapping[int, FloatArray | DoubleDouble]:
+    """What each server multiplies the states by: its share of the plan gain in ``model``
+    privacy (:func:`model_gains`), the public gain in ``state`` privacy."""
+    if cfg.protocol.privacy == "model":
+        return model_gains(cfg, seed=seed)
+    return dict.fromkeys(range(cfg.protocol.servers), public_gain(cfg))
+
+
 def fly(
     cfg: Config, *, seed: int = 0, gains: dict[int, DoubleDouble] | None = None
 ) -> list[list[StepRecord]]:
@@ -71,11 +79,7 @@ def fly(
     model = cfg.protocol.privacy == "model"
     pilots = [Pilot(cfg, i, SeededGaussian(seed * 1000 + i)) for i in range(n_agents)]
     vehicles = [sim_vehicle(cfg, p.i, p.initial_state()) for p in pilots]
-    shared: Mapping[int, FloatArray | DoubleDouble]
-    if not model:
-        shared = dict.fromkeys(range(cfg.protocol.servers), public_gain(cfg))
-    else:
-        shared = model_gains(cfg, seed=seed) if gains is None else gains
+    shared = gains if model and gains is not None else server_gains(cfg, seed=seed)
     masks = ZeroMasks(cfg, seed) if model else None
     cores = [Steps(cfg) for _ in range(cfg.protocol.servers)]
     states = [v.state.copy() for v in vehicles]

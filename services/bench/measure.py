@@ -11,6 +11,7 @@ process, phase by phase, messages sealed and opened as on the wire
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import statistics
@@ -371,7 +372,7 @@ def scaling(
             str(n): mission(
                 {"protocol.privacy": "state", **_team(n)},
                 seconds,
-                agents_per_process=-(-n // AGENT_PROCESSES),
+                agents_per_process=math.ceil(n / AGENT_PROCESSES),
             )
             for n in agents
         },

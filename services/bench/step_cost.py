@@ -19,25 +19,18 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-import numpy as np
-from numpy.typing import NDArray
-
 from swarmshare.protocol.crypto import NodeKeys, Roster
-from swarmshare.protocol.exact import DoubleDouble
 from swarmshare.protocol.messages import Answer, Input
 from swarmshare.protocol.parties import agent_name, server_name
 from swarmshare.protocol.rng import SeededGaussian
 from swarmshare.protocol.wire import Payload
 from swarmshare.services.bench import SCENARIOS
-from swarmshare.services.bench.flight import ZeroMasks, model_gains
+from swarmshare.services.bench.flight import ZeroMasks, server_gains
 from swarmshare.services.config import Config, load_config
-from swarmshare.services.mission import public_gain
 from swarmshare.services.network.messaging import Endpoint
 from swarmshare.services.nodes.pilot import Pilot
 from swarmshare.services.nodes.steps import Steps
 from swarmshare.services.vehicles.builtin import sim_vehicle
-
-FloatArray = NDArray[np.float64]
 
 #: The phases of a step, in order, and the role whose processes run each.
 PHASES = {
@@ -86,12 +79,9 @@ def step_cost(cfg: Config, *, steps: int = 20, seed: int = 0) -> dict[str, Any]:
     pilots = [Pilot(cfg, i, SeededGaussian(seed * 1000 + i)) for i in range(n_agents)]
     vehicles = [sim_vehicle(cfg, p.i, p.initial_state()) for p in pilots]
     cores = [Steps(cfg) for _ in range(n_servers)]
-    gains: dict[int, FloatArray | DoubleDouble]
-    masks: ZeroMasks | None
-    if cfg.protocol.privacy == "model":
-        gains, masks = dict(model_gains(cfg, seed=seed)), ZeroMasks(cfg, seed)
-    else:
-        gains, masks = dict.fromkeys(range(n_servers), public_gain(cfg)), None
+    gains = server_gains(cfg, seed=seed)
+    masks = ZeroMasks(cfg, seed) if cfg.protocol.privacy == "model" else None
+    mission_steps = cfg.mission.steps
     clock = _Clock()
     for step in range(steps):
         inputs = []
@@ -111,7 +101,6 @@ def step_cost(cfg: Config, *, steps: int = 20, seed: int = 0) -> dict[str, Any]:
                 for i, data in enumerate(inputs):
                     got = endpoints[me].open(data)
                     assert got is not None
-                    mission_steps = cfg.mission.steps
                     core.receive(
                         i,
                         step,

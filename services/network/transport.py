@@ -259,8 +259,7 @@ class Transport:
     def _drain(self) -> None:
         """Run everything queued for the loop, in arrival order, as one batch."""
         with self._queue_lock:
-            batch = list(self._queue)
-            self._queue.clear()
+            batch, self._queue = self._queue, collections.deque()
         for handler, args in batch:
             try:
                 self._deliver(handler, *args)
