@@ -3,12 +3,14 @@
 An agent sends each server an :class:`Input` (envelope kind ``input``): its share of its
 state relative to the step's origin, a double-double (array ``x``, (2, 4): the high words,
 then the low ones), and, with the separation test on, its share of its contribution (``sep``,
-(2, size), laid out as :attr:`protocol.separation.Separation.layout` says). Each server
-answers each agent with an :class:`Answer` (kind ``output``): its share of the agent's plan,
-D inputs as a double-double (``u``, (2, 2 D)), the step each agent's state it used is from
-(``basis``, int64), and, with the test on, its shares of the agent's separation outputs
-(``sep``, (2, N T + 2 N): ``m`` then the bearings) and the partners they cover
-(``sep_valid``, bool). Few arrays per message: each costs its own checks on both sides.
+(2, size), laid out as :meth:`protocol.separation.Separation.layout` says for the partners
+it covers, ``sep_to``, (N,) bool). Each server answers each agent with an :class:`Answer`
+(kind ``output``): its share of the agent's plan, D inputs as a double-double (``u``,
+(2, 2 D)), the step each agent's state it used is from (``basis``, int64), and, with the
+test on, its shares of the agent's separation outputs about the k partners whose
+contributions covered it (``sep``, (2, k (T + 2)): ``m`` then the bearings; which partners:
+``sep_valid``, (N,) bool) and the agents whose contributions covered everybody (``sep_out``,
+(N,) bool). Few arrays per message: each costs its own checks on both sides.
 
 Before the mission an agent also sends each server its shares of its model block
 (kind ``model``, :func:`parse_model`), and the servers' round programs exchange
@@ -35,7 +37,7 @@ from numpy.typing import NDArray
 from swarmshare.protocol.control import INPUT, STATE
 from swarmshare.protocol.errors import WrongType
 from swarmshare.protocol.exact import DoubleDouble
-from swarmshare.protocol.separation import PairShares, Separation
+from swarmshare.protocol.separation import Contribution, PairShares, Separation
 from swarmshare.protocol.wire import Payload, expect_array, expect_meta
 
 FloatArray = NDArray[np.float64]
@@ -47,50 +49,51 @@ class Input:
     """One agent's input to one server for one step, double-doubles as their two words."""
 
     x: FloatArray  # the state share relative to the step's origin: (2, 4), high then low
-    contribution: FloatArray | None = None  # (2, size), laid out as Separation.layout says
+    contribution: Contribution | None = None
 
     @property
     def state(self) -> DoubleDouble:
         """The state share as (high, low)."""
         return self.x[..., 0, :], self.x[..., 1, :]
 
-    def arrays(self) -> dict[str, FloatArray]:
+    def arrays(self) -> dict[str, NDArray[Any]]:
         """The payload arrays."""
-        out = {"x": self.x}
+        out: dict[str, NDArray[Any]] = {"x": self.x}
         if self.contribution is not None:
-            out["sep"] = self.contribution
+            out["sep"] = self.contribution.words
+            out["sep_to"] = self.contribution.covers
         return out
 
     @classmethod
-    def from_arrays(cls, arrays: Mapping[str, FloatArray]) -> Input:
-        """The input whose :meth:`arrays` these are, unchecked (a local record: K inputs
-        stacked along a first axis read as one); its contribution if it is there.
-
-        Raises
-        ------
-        KeyError
-            Naming the array that is missing.
-        """
-        return cls(arrays["x"], arrays.get("sep"))
-
-    @classmethod
     def parse(
-        cls, payload: Payload, separation: Separation | None, *, step: int, mission_steps: int
+        cls,
+        payload: Payload,
+        separation: Separation | None,
+        *,
+        agent: int,
+        step: int,
+        mission_steps: int,
     ) -> Input:
-        """A received input for ``step`` (its contribution read only with the test on).
+        """Agent ``agent``'s input for ``step`` (its contribution read only with the test on).
 
         Raises
         ------
         WireError
-            If ``step`` is past the mission's last one, or naming the array that is missing
-            or misshapen.
+            If ``step`` is past the mission's last one, the contribution covers the agent
+            itself, or naming the array that is missing or misshapen.
         """
         if step >= mission_steps:
             raise WrongType("step", f"{step} is past the mission's last step {mission_steps - 1}")
         x = np.array(expect_array(payload, "x", shape=(2, STATE)))
         if separation is None:
             return cls(x)
-        return cls(x, np.array(expect_array(payload, "sep", shape=(2, separation.size))))
+        n = separation.agents
+        covers = np.array(expect_array(payload, "sep_to", shape=(n,), dtype=np.bool_))
+        if covers[agent]:
+            raise WrongType("sep_to", f"covers the sending agent {agent} itself")
+        size = separation.size(int(np.count_nonzero(covers)))
+        words = np.array(expect_array(payload, "sep", shape=(2, size)))
+        return cls(x, Contribution(words, covers))
 
 
 @dataclass(frozen=True)
@@ -100,7 +103,7 @@ class Answer:
     u: DoubleDouble  # the plan share, (INPUT * D,) each
     basis: tuple[int, ...]  # per agent, the step of the state share it was computed from
     pairs: PairShares | None = None
-    valid: BoolArray | None = None  # partners the separation outputs cover
+    outside: BoolArray | None = None  # agents whose contributions covered everybody
 
     def arrays(self) -> dict[str, NDArray[Any]]:
         """The payload arrays."""
@@ -108,7 +111,7 @@ class Answer:
             "u": np.stack(self.u),
             "basis": np.array(self.basis, dtype=np.int64),
         }
-        if self.pairs is not None and self.valid is not None:
+        if self.pairs is not None and self.outside is not None:
             p = self.pairs
             out["sep"] = np.stack(
                 [
@@ -116,7 +119,8 @@ class Answer:
                     np.concatenate([p.m_lo.ravel(), p.bearing_lo.ravel()]),
                 ]
             )
-            out["sep_valid"] = self.valid
+            out["sep_valid"] = p.partners
+            out["sep_out"] = self.outside
         return out
 
     @classmethod
@@ -134,19 +138,21 @@ class Answer:
         n = agents
         u = np.array(expect_array(payload, "u", shape=(2, INPUT * plan_steps)))
         basis = expect_array(payload, "basis", shape=(n,), dtype=np.int64)
-        pairs = valid = None
+        pairs = outside = None
         if separation is not None and "sep" in payload.arrays:
-            sep = np.array(expect_array(payload, "sep", shape=(2, separation.output_size)))
-            m, bearing = sep[:, : n * separation.taus], sep[:, n * separation.taus :]
-            shape = (n, separation.taus)
+            partners = np.array(expect_array(payload, "sep_valid", shape=(n,), dtype=np.bool_))
+            k, taus = int(np.count_nonzero(partners)), separation.taus
+            sep = np.array(expect_array(payload, "sep", shape=(2, separation.output_size(k))))
+            m, bearing = sep[:, : k * taus], sep[:, k * taus :]
             pairs = PairShares(
-                m[0].reshape(shape),
-                m[1].reshape(shape),
-                bearing[0].reshape(n, 2),
-                bearing[1].reshape(n, 2),
+                m[0].reshape(k, taus),
+                m[1].reshape(k, taus),
+                bearing[0].reshape(k, 2),
+                bearing[1].reshape(k, 2),
+                partners,
             )
-            valid = np.array(expect_array(payload, "sep_valid", shape=(n,), dtype=np.bool_))
-        return cls((u[0], u[1]), tuple(basis.tolist()), pairs, valid)
+            outside = np.array(expect_array(payload, "sep_out", shape=(n,), dtype=np.bool_))
+        return cls((u[0], u[1]), tuple(basis.tolist()), pairs, outside)
 
 
 #: The model arrays every agent sends (its block of the joint dynamics), and those the

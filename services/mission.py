@@ -92,6 +92,7 @@ def separation_of(cfg: Config) -> Separation | None:
         alert_radius_m=cfg.control.alert_radius_m,
         lookahead_s=cfg.control.lookahead_s,
         noise_ratio=cfg.protocol.state_sigma / POSITION_SCALE_M,
+        bound_m=cfg.control.separation_bound_m,
         mask_log_std=cfg.protocol.separation_mask_log_std,
     )
 

@@ -32,7 +32,6 @@ from rich.console import Console
 from swarmshare.protocol.coalition import Estimator, estimator
 from swarmshare.protocol.errors import SwarmshareError
 from swarmshare.protocol.leakage import bits, share_bits, share_noise_var, worst_coalition
-from swarmshare.protocol.messages import Input
 from swarmshare.protocol.parties import server_name
 from swarmshare.protocol.separation import POSITION_SCALE_M
 from swarmshare.services import launcher
@@ -40,7 +39,7 @@ from swarmshare.services.analysis.metrics import RunFolderError, load_steps
 from swarmshare.services.bench import SCENARIOS
 from swarmshare.services.config import Config, load_config
 from swarmshare.services.mission import plan_of, separation_of
-from swarmshare.services.nodes.records import read_inputs
+from swarmshare.services.nodes.records import RecordedInputs, read_inputs
 
 FloatArray = NDArray[np.float64]
 
@@ -75,7 +74,7 @@ def recorders(cfg: Config) -> tuple[tuple[int, ...], int]:
     return coalition, extra
 
 
-def load_inputs(out: Path, server: int) -> tuple[list[tuple[int, int]], Input]:
+def load_inputs(out: Path, server: int) -> tuple[list[tuple[int, int]], RecordedInputs]:
     """What ``files.record_inputs`` made server ``server`` save
     (:func:`services.nodes.records.write_inputs`): each input's (agent, step), and the inputs
     stacked."""
@@ -100,14 +99,12 @@ def pooled(
     if not keys:
         raise RunFolderError(out / "nodes", f"servers {list(parties)} received no input in common")
     rows: dict[str, list[FloatArray]] = {}
-    sep = separation_of(cfg)
     for (_, inputs), index in zip(records, keyed, strict=True):
         picked = [index[key] for key in keys]
         hi, lo = inputs.state
         rows.setdefault("x", []).append(hi[picked] + lo[picked])
-        if inputs.contribution is not None and sep is not None:
-            sq = sep.part(inputs.contribution, "sq")  # (K, 2, T): both words of each input
-            rows.setdefault("sep_sq", []).append(sq[picked, 0] + sq[picked, 1])
+        if inputs.sq is not None:
+            rows.setdefault("sep_sq", []).append(inputs.sq[picked, 0] + inputs.sq[picked, 1])
     return keys, {name: np.stack(values).astype(np.float64) for name, values in rows.items()}
 
 

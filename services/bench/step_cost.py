@@ -105,7 +105,11 @@ def step_cost(cfg: Config, *, steps: int = 20, seed: int = 0) -> dict[str, Any]:
                         i,
                         step,
                         Input.parse(
-                            got.payload, core.separation, step=step, mission_steps=mission_steps
+                            got.payload,
+                            core.separation,
+                            agent=i,
+                            step=step,
+                            mission_steps=mission_steps,
                         ),
                     )
             with clock("server_answer"):

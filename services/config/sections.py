@@ -207,6 +207,7 @@ def _control(t: Table) -> ControlConfig:
         separation=t.flag("separation"),
         alert_radius_m=_alert_radius(t),
         lookahead_s=_lookahead(t),
+        separation_bound_m=t.number("separation_bound_m"),
         plan_steps=t.integer("plan_steps"),
         wind_compensation=t.flag("wind_compensation"),
     )

@@ -220,6 +220,13 @@ class ControlConfig:
         "Prediction times of the separation test, s.",
         rule="1 to 4 values in [0, 5]",
     )
+    separation_bound_m: float = positive(
+        1.0,
+        "Each agent keeps its predicted positions within this of its reference's, or is "
+        "tested against every partner; pairs whose references stay farther apart than the "
+        "widest alert radius plus twice this are not tested, m.",
+        high=20.0,
+    )
     plan_steps: int = setting(
         4,
         "D: each answer carries the next D inputs of the plan, so an answer up to D - 1 "

@@ -17,12 +17,12 @@ from numpy.typing import NDArray
 
 from swarmshare.protocol.control import INPUT
 from swarmshare.protocol.decoding import EXACT, decode_output
-from swarmshare.protocol.errors import ReconstructionError
+from swarmshare.protocol.errors import ReconstructionError, SchemeError
 from swarmshare.protocol.exact import share_dd
 from swarmshare.protocol.messages import Answer, Input
 from swarmshare.protocol.mission import anchor_of, origins_of
 from swarmshare.protocol.rng import ChaChaGaussian, GaussianSource
-from swarmshare.protocol.separation import Reading, contribution, quorum, read
+from swarmshare.protocol.separation import Contribution, Reading, contribution, quorum, read
 from swarmshare.protocol.sharing import Decoded
 from swarmshare.services.config import Config, formation_of
 from swarmshare.services.mission import (
@@ -36,6 +36,11 @@ from swarmshare.services.nodes.records import StepRecord
 from swarmshare.services.vehicles.safety import Filtered, safety_of
 
 FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+#: An agent whose last separation reading is older than this many steps covers every
+#: partner: it no longer knows who left their promise.
+STALE_STEPS = 2
 
 
 @dataclass(frozen=True)
@@ -109,6 +114,11 @@ class Pilot:
         self.fallback = fallback_of(cfg)
         self.safety = safety_of(cfg)
         self.separation = separation_of(cfg)
+        #: The widest radius an agent asks while it keeps to the speed limit: every agent
+        #: works it out alike from the public limits, so they agree on the pairs to test.
+        self.reach_m = self.safety.widest_radius(
+            cfg.control.alert_radius_m, cfg.control.min_separation_m
+        )
         self.scheme = cfg.protocol.scheme()
         self.rng = rng or ChaChaGaussian(os.urandom(32))
         self.degree = cfg.protocol.threshold * (2 if cfg.protocol.privacy == "model" else 1)
@@ -116,6 +126,8 @@ class Pilot:
         self.alerts = np.zeros(cfg.mission.agents, dtype=bool)  # last step's, = next grants
         self.wrong_servers: set[int] = set()
         self.last_bearings = np.zeros((cfg.mission.agents, 2))  # last read, held when unread
+        self.others_outside = np.zeros(cfg.mission.agents, dtype=bool)  # as last read
+        self.read_step: int | None = None  # the step of the last separation reading
         self.sent: dict[int, FloatArray] = {}  # the states shared, for the plans' corrections
         control = cfg.control
         self.wind = (
@@ -148,20 +160,31 @@ class Pilot:
         hi, lo = share_dd(relative, self.scheme, self.rng, sigma=self.cfg.protocol.state_sigma)
         if self.separation is None:
             return [Input(words) for words in np.stack([hi, lo], axis=1)]
+        sep = self.separation
+        radius = self.safety.alert_radius(x, sep.alert_radius_m, self.cfg.control.min_separation_m)
+        covers = self.covers(step, x, refs, radius)
         parts = contribution(
-            self.separation,
-            self.i,
-            x,
-            anchor_of(refs),
-            self.alerts,
-            self.scheme,
-            self.rng,
-            radius_m=self.safety.alert_radius(
-                x, self.separation.alert_radius_m, self.cfg.control.min_separation_m
-            ),
+            sep, self.i, x, anchor_of(refs), self.alerts, covers, self.scheme, self.rng, radius
         )
         words = zip(np.stack([hi, lo], axis=1), np.stack(parts, axis=1), strict=True)
-        return [Input(x, contribution) for x, contribution in words]
+        return [Input(state, Contribution(c, covers)) for state, c in words]
+
+    def covers(self, step: int, x: FloatArray, refs: FloatArray, radius_m: float) -> BoolArray:
+        """The partners this agent's contribution at ``step`` is about: those whose references
+        are near its own (:meth:`protocol.separation.Separation.nearby`), those it was
+        alerted about, and those that covered everybody in the last reading; everybody while
+        it is outside its promise (:meth:`~protocol.separation.Separation.outside`), needs a
+        radius wider than the widest, or read nothing for more than :data:`STALE_STEPS`."""
+        sep = self.separation
+        assert sep is not None
+        anchor = anchor_of(refs)
+        fresh = self.read_step is not None and step - self.read_step <= STALE_STEPS
+        if not fresh or radius_m > self.reach_m or sep.outside(x, refs[self.i], anchor):
+            out = np.ones(sep.agents, dtype=bool)
+        else:
+            out = sep.nearby(refs, anchor, self.reach_m)[self.i] | self.alerts | self.others_outside
+        out[self.i] = False
+        return out
 
     def offline(self, step: int, x: FloatArray) -> Decision:
         """The local fallback (no answer from the servers); separation is unknown, so the
@@ -207,7 +230,7 @@ class Pilot:
                 if tried is None or len(servers) > len(tried[2]):
                     tried = (since, basis, servers, decoded)
             else:
-                reading = self.read_separation({p: answers[since][p] for p in servers})
+                reading = self.read_separation(since, {p: answers[since][p] for p in servers})
                 self.wrong_servers.update(decoded.wrong)
                 ahead = step - since
                 planned = decoded.value[INPUT * ahead : INPUT * (ahead + 1)]
@@ -225,7 +248,7 @@ class Pilot:
         if tried is None:
             return self.offline(step, x)
         since, basis, servers, why = tried
-        reading = self.read_separation({p: answers[since][p] for p in servers})
+        reading = self.read_separation(since, {p: answers[since][p] for p in servers})
         u = self.fallback.control(x, self.own_refs(step))
         return Decision(u, None, basis, (), len(servers), reading, self.obeyed(reading), why=why)
 
@@ -276,40 +299,45 @@ class Pilot:
         except ReconstructionError as error:
             return error.reason
 
-    def read_separation(self, answers: Mapping[int, Answer]) -> Reading | None:
-        """Alerts and bearings, or None (and no alerts) without enough valid shares."""
+    def read_separation(self, since: int, answers: Mapping[int, Answer]) -> Reading | None:
+        """Alerts and bearings from ``since``'s answers, or None (and no alerts) without
+        enough shares about the same partners."""
         sep = self.separation
         granted = self.alerts.copy()
         self.alerts[:] = False
         if sep is None:
             return None
         # Which partners the test covers is decided by the most servers: one server's
-        # dissenting ``sep_valid`` can neither switch the test off nor change its scope. A
-        # dissenter is left out, not named: an honest server that missed a partner's late
-        # input dissents too.
-        by_valid: dict[bytes, list[int]] = defaultdict(list)
+        # dissenting scope can neither switch the test off nor change it. A dissenter is
+        # left out, not named: an honest server that missed a partner's late input dissents
+        # too.
+        by_scope: dict[bytes, list[int]] = defaultdict(list)
         for p, a in answers.items():
-            if a.pairs is not None and a.valid is not None:
-                by_valid[np.asarray(a.valid, dtype=bool).tobytes()].append(p)
-        if not by_valid:
+            if a.pairs is not None:
+                by_scope[np.asarray(a.pairs.partners, dtype=bool).tobytes()].append(p)
+        if not by_scope:
             return None
-        agreed, servers = max(by_valid.items(), key=lambda kv: (len(kv[1]), kv[0]))
+        _, servers = max(by_scope.items(), key=lambda kv: (len(kv[1]), kv[0]))
         if len(servers) < quorum(self.scheme):
             return None
-        valid = np.frombuffer(agreed, dtype=bool).copy()
         try:
             reading = read(
                 sep,
                 self.i,
                 {p: pairs for p in servers if (pairs := answers[p].pairs) is not None},
-                valid,
                 granted,
                 self.scheme,
             )
-        except ReconstructionError:
+        except (ReconstructionError, SchemeError):
             return None
         self.alerts[:] = reading.alerts
         self.wrong_servers.update(reading.wrong)
+        # who covered everybody: any one server's word adds a partner to cover (never drops one)
+        self.others_outside = np.zeros(sep.agents, dtype=bool)
+        for p in servers:
+            if (outside := answers[p].outside) is not None:
+                self.others_outside |= outside
+        self.read_step = since
         return reading
 
     def safe(self, step: int, x: FloatArray, decision: Decision) -> Filtered:

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from swarmshare.protocol.control import INPUT, STATE
 from swarmshare.protocol.messages import Input
 from swarmshare.protocol.parties import AGENT_BASE, agent_name, party_of
+from swarmshare.protocol.separation import Separation
 
 FloatArray = NDArray[np.float64]
 
@@ -315,26 +316,46 @@ def _text(obj: dict[str, Any], name: str) -> str:
     return value
 
 
-def write_inputs(path: Path, recorded: Mapping[tuple[int, int], Input]) -> Path:
+@dataclass(frozen=True)
+class RecordedInputs:
+    """The K input shares a server recorded, stacked: ``x`` (K, 2, 4), both words of each
+    state share, and with the separation test on ``sq`` (K, 2, T), both words of each
+    contribution's own part ``||p + tau v - anchor||^2``."""
+
+    x: FloatArray
+    sq: FloatArray | None
+
+    @property
+    def state(self) -> tuple[FloatArray, FloatArray]:
+        """The state shares as (high, low), (K, 4) each."""
+        return self.x[:, 0], self.x[:, 1]
+
+
+def write_inputs(
+    path: Path, recorded: Mapping[tuple[int, int], Input], separation: Separation | None
+) -> Path:
     """Save a server's received input shares, by (agent, step), as the ``.npz`` file
-    ``path``: ``agent`` and ``step`` (K,) int64, and each of :meth:`Input.arrays` stacked
-    over the K inputs (``x`` (K, 4), ...)."""
+    ``path``: ``agent`` and ``step`` (K,) int64, ``x`` and, with the separation test on,
+    ``sq`` stacked over the K inputs (see :class:`RecordedInputs`)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     keys = sorted(recorded)
     arrays: dict[str, Any] = {
         "agent": np.array([a for a, _ in keys], dtype=np.int64),
         "step": np.array([k for _, k in keys], dtype=np.int64),
+        "x": np.array([recorded[key].x for key in keys], dtype=np.float64).reshape(-1, 2, STATE),
     }
-    rows = [recorded[key].arrays() for key in keys]
-    for name in rows[0] if rows else ():
-        arrays[name] = np.stack([row[name] for row in rows])
+    parts = [recorded[key].contribution for key in keys]
+    if separation is not None and keys and all(c is not None for c in parts):
+        arrays["sq"] = np.stack(
+            [separation.part(c.words, "sq", c.partners) for c in parts if c is not None]
+        )
     np.savez(path, **arrays)
     return path
 
 
-def read_inputs(path: Path) -> tuple[list[tuple[int, int]], Input]:
+def read_inputs(path: Path) -> tuple[list[tuple[int, int]], RecordedInputs]:
     """What :func:`write_inputs` saved: the (agent, step) of each input, and the K inputs
-    stacked as one :class:`Input` (``x`` (K, 4) each word, ...).
+    stacked.
 
     Raises
     ------
@@ -347,7 +368,7 @@ def read_inputs(path: Path) -> tuple[list[tuple[int, int]], Input]:
         with np.load(path, allow_pickle=False) as data:
             arrays = {name: data[name] for name in data.files}
         keys = list(zip(arrays["agent"].tolist(), arrays["step"].tolist(), strict=True))
-        return keys, Input.from_arrays(arrays)
+        return keys, RecordedInputs(arrays["x"], arrays.get("sq"))
     except FileNotFoundError:
         raise
     except (OSError, ValueError, KeyError) as error:

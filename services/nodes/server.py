@@ -149,7 +149,7 @@ class Server:
                 task.cancel()
             if self.recorded is not None:
                 path = self.cfg.files.out_dir / "nodes" / f"{node.name}.inputs.npz"
-                write_inputs(path, self.recorded)
+                write_inputs(path, self.recorded, self.steps.separation)
             unchecked = self.gains.unchecked_by
             node.write_result(
                 {
@@ -205,7 +205,7 @@ class Server:
         """Hold one agent's input for ``step`` (:meth:`services.nodes.steps.Steps.receive`); serve
         the step once every input is in, or when its input deadline passes."""
         separation, steps = self.steps.separation, self.cfg.mission.steps
-        received = Input.parse(payload, separation, step=step, mission_steps=steps)
+        received = Input.parse(payload, separation, agent=agent, step=step, mission_steps=steps)
         arrival = self.steps.receive(agent, step, received)
         if self.recorded is not None and arrival is not Arrival.FAR:
             self.recorded.setdefault((agent, step), received)

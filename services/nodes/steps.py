@@ -26,7 +26,13 @@ from swarmshare.protocol.control import INPUT, Formation, output_shares
 from swarmshare.protocol.exact import DoubleDouble, shift_dd
 from swarmshare.protocol.messages import Answer, Input
 from swarmshare.protocol.mission import Timeline, anchor_of, origins_of
-from swarmshare.protocol.separation import PairShares, Separation, server_outputs
+from swarmshare.protocol.separation import (
+    Contribution,
+    PairShares,
+    Separation,
+    outside_agents,
+    server_outputs,
+)
 from swarmshare.services.config import Config, formation_of
 from swarmshare.services.mission import fallback_of, plan_of, separation_of, timeline_of
 
@@ -43,7 +49,7 @@ class AgentInputs:
     """The state shares this server holds of one agent, by step."""
 
     shares: dict[int, DoubleDouble] = field(default_factory=dict)
-    separation: dict[int, FloatArray] = field(default_factory=dict)  # (2, size) words
+    separation: dict[int, Contribution] = field(default_factory=dict)
 
     def basis_for(self, step: int) -> int | None:
         """The step whose share stands in for ``step``: itself, else the latest earlier."""
@@ -267,7 +273,7 @@ def step_outputs(
     *,
     mask: DoubleDouble | None,
     separation: Separation | None,
-    contributions: Mapping[int, FloatArray],
+    contributions: Mapping[int, Contribution],
 ) -> list[Answer]:
     """One server's answer to every agent at ``step`` (pure: shares in, shares out).
 
@@ -284,8 +290,9 @@ def step_outputs(
         The separation test's parameters, or None when it is off.
     contributions:
         Separation contributions of the agents whose shares for this very step arrived:
-        only they take part (a predicted position is a guess); ``sep_valid`` names them, the
-        same on every server of a basis.
+        only they take part (a predicted position is a guess). Each agent's answer says which
+        partners its outputs are about (those whose contributions covered it), and every
+        answer which agents covered everybody.
     """
     n = cfg.mission.agents
     joint = (np.concatenate([p[0] for p in states]), np.concatenate([p[1] for p in states]))
@@ -298,7 +305,6 @@ def step_outputs(
         return [Answer(plan, steps) for plan in plans]
     stacked = (np.stack([p[0] for p in states]), np.stack([p[1] for p in states]))
     outputs = server_outputs(separation, stacked, frame.origins, contributions, frame.anchor_m)
-    valid = np.zeros(n, dtype=np.bool_)
-    valid[list(contributions)] = True
-    nothing = PairShares.zeros(n, separation.taus)
-    return [Answer(plan, steps, outputs.get(i, nothing), valid) for i, plan in enumerate(plans)]
+    outside = outside_agents(separation, contributions)
+    nothing = PairShares.empty(n, separation.taus)
+    return [Answer(plan, steps, outputs.get(i, nothing), outside) for i, plan in enumerate(plans)]

@@ -250,6 +250,11 @@ class SafetyFilter:
         stop = speed**2 / (2.0 * SHED[0] * self.limits.accel_m_s2) + 2.0 * self.dt * speed
         return max(radius_m, min_separation_m + stop + RADIUS_MARGIN_M)
 
+    def widest_radius(self, radius_m: float, min_separation_m: float) -> float:
+        """The widest :meth:`alert_radius` within the speed limit."""
+        fastest = np.array([0.0, 0.0, self.limits.speed_m_s, 0.0])
+        return self.alert_radius(fastest, radius_m, min_separation_m)
+
     def brake(self, state: FloatArray, disturbance: FloatArray = _CALM) -> FloatArray:
         """The command of the strongest deceleration within the limits (the infeasible-QP
         fallback), against the ``disturbance`` too."""

@@ -10,7 +10,9 @@ from swarmshare.protocol.errors import WireError
 from swarmshare.protocol.messages import (
     HEARTBEAT,
     RECOVERY_TAGS,
+    Answer,
     Greeting,
+    Input,
     RecoveryAnswer,
     RecoveryRefusal,
     RecoveryRequest,
@@ -18,7 +20,10 @@ from swarmshare.protocol.messages import (
     heartbeat,
     round_tag,
 )
+from swarmshare.protocol.separation import Contribution, PairShares, Separation
 from swarmshare.protocol.wire import Payload, decode_payload, encode_payload
+
+WHERE = {"agent": 0, "step": 3, "mission_steps": 10}
 
 
 def through_the_wire(payload: Payload) -> Payload:
@@ -87,3 +92,42 @@ def test_a_greeting_asks_only_when_it_says_so() -> None:
     assert Greeting.parse(through_the_wire(Greeting(True).payload())) == Greeting(True)
     assert Greeting.parse(through_the_wire(Greeting(False).payload())) == Greeting(False)
     assert Greeting.parse(Payload(meta={"ask": "yes"})) == Greeting(False)
+
+
+def test_a_contribution_names_its_partners_and_is_as_long_as_they_say() -> None:
+    """An input's contribution is read with the partners it covers (``sep_to``); one that
+    covers its own sender, or whose words do not match the partners' count, is refused
+    naming the array."""
+    sep = Separation(4, 1.5, (0.0, 1.0), noise_ratio=10.0)
+    covers = np.array([False, True, False, True])
+    words = np.arange(2.0 * sep.size(2)).reshape(2, -1)
+    sent = Input(np.zeros((2, 4)), Contribution(words, covers))
+    got = Input.parse(through_the_wire(Payload(arrays=sent.arrays())), sep, **WHERE)
+    assert got.contribution is not None
+    np.testing.assert_array_equal(got.contribution.covers, covers)
+    np.testing.assert_array_equal(got.contribution.words, words)
+    itself = Input(np.zeros((2, 4)), Contribution(words, np.array([True, True, False, False])))
+    with pytest.raises(WireError, match="sep_to"):
+        Input.parse(through_the_wire(Payload(arrays=itself.arrays())), sep, **WHERE)
+    longer = Input(np.zeros((2, 4)), Contribution(words, np.array([False, True, True, True])))
+    with pytest.raises(WireError, match="sep"):
+        Input.parse(through_the_wire(Payload(arrays=longer.arrays())), sep, **WHERE)
+
+
+def test_an_answer_is_about_as_many_partners_as_it_says() -> None:
+    sep = Separation(4, 1.5, (0.0, 1.0), noise_ratio=10.0)
+    partners = np.array([False, True, True, False])
+    pairs = PairShares(
+        np.ones((2, 2)), np.zeros((2, 2)), np.ones((2, 2)), np.zeros((2, 2)), partners
+    )
+    sent = Answer((np.ones(2), np.zeros(2)), (0, 0, 0, 0), pairs, np.zeros(4, dtype=bool))
+    arrays = sent.arrays()
+    got = Answer.parse(
+        through_the_wire(Payload(arrays=arrays)), agents=4, plan_steps=1, separation=sep
+    )
+    assert got.pairs is not None and got.pairs.m.shape == (2, 2)
+    arrays["sep_valid"] = np.array([False, True, True, True])
+    with pytest.raises(WireError, match="sep"):
+        Answer.parse(
+            through_the_wire(Payload(arrays=arrays)), agents=4, plan_steps=1, separation=sep
+        )

@@ -15,9 +15,12 @@ from swarmshare.protocol.errors import ReconstructionError, SchemeError
 from swarmshare.protocol.exact import share_dd
 from swarmshare.protocol.rng import SeededGaussian
 from swarmshare.protocol.separation import (
+    OUTSIDE_FRACTION,
+    Contribution,
     PairShares,
     Separation,
     contribution,
+    outside_agents,
     read,
     server_outputs,
 )
@@ -31,11 +34,19 @@ SEP = Separation(N, 1.5, (0.0, 0.5, 1.0), noise_ratio=100.0)
 ANCHOR = np.array([30.0, 10.0])
 
 
+EVERYONE = ~np.eye(N, dtype=bool)
+
+
 def run_step(
-    states: np.ndarray, grants: np.ndarray, seed: int, radii: np.ndarray | None = None
+    states: np.ndarray,
+    grants: np.ndarray,
+    seed: int,
+    radii: np.ndarray | None = None,
+    covers: np.ndarray = EVERYONE,
 ) -> dict[int, dict[int, PairShares]]:
     """Every server's output shares for states (N, 4) and grants[j, i] (j grants i); agent j
-    asks to be tested against ``radii[j]`` (default the public radius)."""
+    asks to be tested against ``radii[j]`` (default the public radius), by the partners
+    ``covers[j]`` (default everybody)."""
     rng = SeededGaussian(seed)
     parts = {
         i: contribution(
@@ -44,6 +55,7 @@ def run_step(
             states[i],
             ANCHOR,
             grants[i],
+            covers[i],
             SCHEME,
             rng,
             radius_m=None if radii is None else float(radii[i]),
@@ -58,7 +70,7 @@ def run_step(
             SEP,
             (hi[s], lo[s]),
             origins,
-            {i: np.stack([parts[i][0][s], parts[i][1][s]]) for i in parts},
+            {i: Contribution(np.stack([parts[i][0][s], parts[i][1][s]]), covers[i]) for i in parts},
             ANCHOR,
         )
         for s in range(SERVERS)
@@ -88,14 +100,7 @@ def test_alerts_and_bearings_match_plaintext() -> None:
         grants = gen.random((N, N)) < 0.5
         outputs = run_step(states, grants, trial)
         for i in range(N):
-            reading = read(
-                SEP,
-                i,
-                {s: o[i] for s, o in outputs.items()},
-                np.ones(N, bool),
-                grants[:, i],
-                SCHEME,
-            )
+            reading = read(SEP, i, {s: o[i] for s, o in outputs.items()}, grants[:, i], SCHEME)
             assert np.array_equal(reading.alerts, plain_alerts(states, i))
             alerted += int(reading.alerts.sum())
             for j in range(N):
@@ -118,20 +123,21 @@ def test_a_partner_is_tested_against_the_radius_it_asks_for() -> None:
         states = random_states(gen)
         outputs = run_step(states, np.zeros((N, N), bool), 100 + trial, radii)
         for i in range(N):
-            reading = read(
-                SEP,
-                i,
-                {s: o[i] for s, o in outputs.items()},
-                np.ones(N, bool),
-                np.zeros(N, bool),
-                SCHEME,
-            )
+            reading = read(SEP, i, {s: o[i] for s, o in outputs.items()}, np.zeros(N, bool), SCHEME)
             assert np.array_equal(reading.alerts, plain_alerts(states, i, radii))
             wider += int(np.sum(reading.alerts & ~plain_alerts(states, i)))
     assert wider > 0  # some alerts came only from the wider radii
     with pytest.raises(SchemeError, match="radius_m"):
         contribution(
-            SEP, 0, states[0], ANCHOR, np.zeros(N, bool), SCHEME, SeededGaussian(0), radius_m=1.0
+            SEP,
+            0,
+            states[0],
+            ANCHOR,
+            np.zeros(N, bool),
+            EVERYONE[0],
+            SCHEME,
+            SeededGaussian(0),
+            radius_m=1.0,
         )
 
 
@@ -139,9 +145,7 @@ def test_an_ungranted_bearing_decodes_to_nothing() -> None:
     """Without the partner's grant the bearing shares reconstruct to ~0 even if asked."""
     states = random_states(np.random.default_rng(1))
     outputs = run_step(states, np.zeros((N, N), bool), 3)
-    reading = read(
-        SEP, 0, {s: o[0] for s, o in outputs.items()}, np.ones(N, bool), np.ones(N, bool), SCHEME
-    )
+    reading = read(SEP, 0, {s: o[0] for s, o in outputs.items()}, np.ones(N, bool), SCHEME)
     assert not reading.bearings.any()  # asking for it is not enough: j did not grant it
     parties = tuple(range(SERVERS))
     from swarmshare.protocol.sharing import reconstruct
@@ -154,7 +158,7 @@ def test_an_ungranted_bearing_decodes_to_nothing() -> None:
         np.stack([granted[s][0].bearing for s in parties]), SCHEME, parties, degree=2 * T
     )
     # same masks (same seed): without the grant only rounding noise is left
-    ratio = np.linalg.norm(raw[1:], axis=1) / np.linalg.norm(raw_granted[1:], axis=1)
+    ratio = np.linalg.norm(raw, axis=1) / np.linalg.norm(raw_granted, axis=1)
     assert np.all(ratio < 1e-4)
 
 
@@ -168,7 +172,7 @@ def test_the_opening_masks_the_distance() -> None:
     for seed in range(30):
         outputs = run_step(states, np.zeros((N, N), bool), seed)
         m = reconstruct(np.stack([outputs[s][0].m for s in parties]), SCHEME, parties, degree=2 * T)
-        values.append(m[1, 0])
+        values.append(m[0, 0])  # agent 0 about partner 1
     logs = np.log(np.abs(values))
     assert np.std(logs) > 2.0
     assert len({np.sign(v) for v in values}) == 1  # the sign (the alert) is all that is stable
@@ -181,8 +185,8 @@ def test_wrong_servers_are_corrected_and_named() -> None:
     answers = {s: o[2] for s, o in outputs.items()}
     for bad in (4, 9):
         a = answers[bad]
-        answers[bad] = PairShares(a.m * 3.0 + 1.0, a.m_lo, a.bearing, a.bearing_lo)
-    reading = read(SEP, 2, answers, np.ones(N, bool), grants[:, 2], SCHEME)
+        answers[bad] = PairShares(a.m * 3.0 + 1.0, a.m_lo, a.bearing, a.bearing_lo, a.partners)
+    reading = read(SEP, 2, answers, grants[:, 2], SCHEME)
     assert reading.wrong == (4, 9)
     assert np.array_equal(reading.alerts, plain_alerts(states, 2))
 
@@ -192,17 +196,99 @@ def test_too_few_shares_raise() -> None:
     outputs = run_step(states, np.zeros((N, N), bool), 6)
     few = {s: outputs[s][0] for s in range(2 * T)}
     with pytest.raises(ReconstructionError):
-        read(SEP, 0, few, np.ones(N, bool), np.zeros(N, bool), SCHEME)
+        read(SEP, 0, few, np.zeros(N, bool), SCHEME)
 
 
-def test_invalid_partners_are_never_alerted() -> None:
-    states = random_states(np.random.default_rng(5))
+def test_only_covered_pairs_are_tested_and_each_side_by_the_others_cover() -> None:
+    """Agent i's outputs are about the partners whose contributions covered it, in
+    increasing order, and match the plaintext there; a pair covered one way only is tested
+    for one side: the partner that covers i tests i."""
+    gen = np.random.default_rng(11)
+    states = random_states(gen)
     states[1, :2] = states[0, :2] + 0.1  # far too close
-    outputs = run_step(states, np.ones((N, N), bool), 7)
-    valid = np.ones(N, bool)
-    valid[1] = False
-    reading = read(SEP, 0, {s: o[0] for s, o in outputs.items()}, valid, np.ones(N, bool), SCHEME)
-    assert not reading.alerts[1] and not reading.bearings[1].any()
+    covers = EVERYONE.copy()
+    covers[1, 0] = False  # 1 does not cover 0: 0 gets nothing about 1; 1 still about 0
+    covers[3, :] = False  # 3 covers nobody, nobody covers 3
+    covers[:, 3] = False
+    outputs = run_step(states, np.ones((N, N), bool), 7, covers=covers)
+    for i in range(N):
+        scope = {tuple(np.flatnonzero(o[i].partners)) for o in outputs.values()}
+        assert scope == {tuple(j for j in range(N) if covers[j, i])}
+        reading = read(SEP, i, {s: o[i] for s, o in outputs.items()}, np.ones(N, bool), SCHEME)
+        expected = plain_alerts(states, i) & covers[:, i]
+        assert np.array_equal(reading.alerts, expected)
+    assert plain_alerts(states, 0)[1] and plain_alerts(states, 1)[0]
+    one = read(SEP, 0, {s: o[0] for s, o in outputs.items()}, np.ones(N, bool), SCHEME)
+    assert not one.alerts[1] and not one.bearings[1].any()
+    other = read(SEP, 1, {s: o[1] for s, o in outputs.items()}, np.ones(N, bool), SCHEME)
+    assert other.alerts[0] and other.bearings[0].any()
+    words = {i: SEP.size(int(covers[i].sum())) for i in range(N)}
+    assert words[3] == SEP.taus  # its own part only: bytes grow with the pairs covered
+
+
+def test_who_covered_everybody_is_told() -> None:
+    covers = EVERYONE.copy()
+    covers[2, 4] = False
+    parts = {
+        j: Contribution(np.zeros((2, SEP.size(int(covers[j].sum())))), covers[j]) for j in (0, 2, 4)
+    }
+    assert list(np.flatnonzero(outside_agents(SEP, parts))) == [0, 4]
+
+
+def test_refused_covers() -> None:
+    state = random_states(np.random.default_rng(0))[0]
+    for bad in (EVERYONE[1], np.ones(N, bool), np.ones(N + 1, bool)):  # itself, or misshapen
+        covers = bad.copy()
+        if covers.shape == (N,):
+            covers[0] = True
+        with pytest.raises(SchemeError, match="covers"):
+            contribution(
+                SEP, 0, state, ANCHOR, np.zeros(N, bool), covers, SCHEME, SeededGaussian(0)
+            )
+
+
+@cases(200)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    reach=st.floats(1.5, 5.0),
+    bound=st.floats(0.1, 3.0),
+)
+def test_a_pair_left_out_could_not_be_alerted(seed: int, reach: float, bound: float) -> None:
+    """The candidate rule's soundness: agents whose predicted positions are within the bound
+    of their references' (not :meth:`Separation.outside`) and pairs not
+    :meth:`Separation.nearby`, tested against any radius up to the reach: never within the
+    radius at any lookahead, so no alert is lost."""
+    gen = np.random.default_rng(seed)
+    sep = Separation(N, 1.5, (0.0, 0.5, 1.0), noise_ratio=100.0, bound_m=bound)
+    refs = np.concatenate([ANCHOR + gen.uniform(-8, 8, (N, 2)), gen.uniform(-2, 2, (N, 2))], 1)
+    # states anywhere inside the promise: a random offset of each prediction, kept inside
+    states = refs.copy()
+    for i in range(N):
+        for _ in range(20):
+            trial = (
+                refs[i]
+                + np.concatenate([gen.uniform(-1, 1, 2), gen.uniform(-1, 1, 2)])
+                * OUTSIDE_FRACTION
+                * bound
+            )
+            if not sep.outside(trial, refs[i], ANCHOR):
+                states[i] = trial
+                break
+    near = sep.nearby(refs, ANCHOR, reach)
+    q = sep.predicted(states, ANCHOR)
+    gaps = np.linalg.norm(q[:, None] - q[None], axis=-1).min(axis=-1)
+    far = ~near & ~np.eye(N, dtype=bool)
+    assert np.all(gaps[far] > reach)
+    assert np.array_equal(near, near.T)
+
+
+def test_an_agent_off_its_reference_is_outside() -> None:
+    sep = Separation(N, 1.5, (0.0, 0.5, 1.0), noise_ratio=100.0, bound_m=1.0)
+    ref = np.array([30.0, 10.0, 1.0, 0.0])
+    assert not sep.outside(ref, ref, ANCHOR)
+    for offset, out in (([0.0, 0.45, 0.0, 0.0], False), ([0.0, 0.55, 0.0, 0.0], True)):
+        assert sep.outside(ref + np.array(offset), ref, ANCHOR) is out
+    assert sep.outside(ref + np.array([0.0, 0.0, 0.0, 0.6]), ref, ANCHOR)  # 0.6 m in 1 s
 
 
 def _stack(answers: dict[int, PairShares], parties: tuple[int, ...]) -> tuple[np.ndarray, ...]:
@@ -216,13 +302,15 @@ def _stack(answers: dict[int, PairShares], parties: tuple[int, ...]) -> tuple[np
 
 
 def _unstack(hi: np.ndarray, lo: np.ndarray, parties: tuple[int, ...]) -> dict[int, PairShares]:
-    k = N * SEP.taus
+    """Agent 0's shares about its N - 1 partners."""
+    k, m = N - 1, (N - 1) * SEP.taus
     return {
         p: PairShares(
-            hi[r, :k].reshape(N, SEP.taus),
-            lo[r, :k].reshape(N, SEP.taus),
-            hi[r, k:].reshape(N, 2),
-            lo[r, k:].reshape(N, 2),
+            hi[r, :m].reshape(k, SEP.taus),
+            lo[r, :m].reshape(k, SEP.taus),
+            hi[r, m:].reshape(k, 2),
+            lo[r, m:].reshape(k, 2),
+            EVERYONE[0],
         )
         for r, p in enumerate(parties)
     }
@@ -258,24 +346,21 @@ def test_the_largest_accepted_corruption_neither_clears_nor_raises_an_alert(
     liars = tuple(sorted(data.draw(st.permutations(parties), label="who")[:count]))
     hi, lo = _stack(answers, parties)
     error, _ = best_attack(hi, lo, SCHEME.points, parties, liars, degree, EXACT, sign)
-    honest = read(SEP, 0, _unstack(hi, lo, parties), np.ones(N, bool), np.ones(N, bool), SCHEME)
-    attacked = read(
-        SEP, 0, _unstack(hi, lo + error, parties), np.ones(N, bool), np.ones(N, bool), SCHEME
-    )
+    honest = read(SEP, 0, _unstack(hi, lo, parties), np.ones(N, bool), SCHEME)
+    attacked = read(SEP, 0, _unstack(hi, lo + error, parties), np.ones(N, bool), SCHEME)
     expected = plain_alerts(states, 0)
     assert expected[1] and not expected[2]
     assert np.array_equal(honest.alerts, expected)
     assert np.array_equal(attacked.alerts, expected)
     # the move of each decoded m in units of the distance test it masks (rho (s - R^2))
-    k = N * SEP.taus
+    k = (N - 1) * SEP.taus
     full = tuple(range(SERVERS))
     every_hi, every_lo = _stack(answers, full)
     true_m = decode(every_hi, every_lo, SCHEME, full, degree=degree, bound=EXACT).value[:k]
     got = decode(hi, lo + error, SCHEME, parties, degree=degree, bound=EXACT).value[:k]
     q = SEP.predicted(states, ANCHOR)
-    s = np.sum((q[0][None] - q) ** 2, axis=2).ravel() - SEP.alert_radius_m**2
-    others = slice(SEP.taus, None)  # the first T entries are agent 0 with itself: zeros
-    moved_m2 = np.abs(got - true_m)[others] / np.abs(true_m / s)[others]
+    s = np.sum((q[0][None] - q[1:]) ** 2, axis=2).ravel() - SEP.alert_radius_m**2
+    moved_m2 = np.abs(got - true_m) / np.abs(true_m / s)
     assert np.max(moved_m2) < 1e-9
 
 
@@ -285,8 +370,11 @@ def test_the_old_tolerances_attack_is_named_and_the_alert_kept() -> None:
     states, answers = close_call(0)
     bad = answers[4]
     push = 0.99e-9 * np.abs(bad.m).max()
-    answers = {**answers, 4: PairShares(bad.m + push, bad.m_lo, bad.bearing, bad.bearing_lo)}
-    reading = read(SEP, 0, answers, np.ones(N, bool), np.ones(N, bool), SCHEME)
+    answers = {
+        **answers,
+        4: PairShares(bad.m + push, bad.m_lo, bad.bearing, bad.bearing_lo, bad.partners),
+    }
+    reading = read(SEP, 0, answers, np.ones(N, bool), SCHEME)
     assert reading.wrong == (4,)
     assert np.array_equal(reading.alerts, plain_alerts(states, 0))
 
@@ -297,4 +385,15 @@ def test_without_a_spare_share_nothing_is_read() -> None:
     _, answers = close_call(1)
     few = {s: answers[s] for s in range(2 * T + 1)}
     with pytest.raises(ReconstructionError, match="no redundancy"):
-        read(SEP, 0, few, np.ones(N, bool), np.ones(N, bool), SCHEME)
+        read(SEP, 0, few, np.ones(N, bool), SCHEME)
+
+
+def test_nobody_covered_gets_empty_outputs_that_read_as_no_alert() -> None:
+    states = random_states(np.random.default_rng(8))
+    outputs = run_step(states, np.zeros((N, N), bool), 2, covers=np.zeros((N, N), bool))
+    for i in range(N):
+        assert all(
+            o[i].m.shape == (0, SEP.taus) and not o[i].partners.any() for o in outputs.values()
+        )
+        reading = read(SEP, i, {s: o[i] for s, o in outputs.items()}, np.zeros(N, bool), SCHEME)
+        assert not reading.alerts.any() and not reading.bearings.any()

@@ -64,13 +64,13 @@ def fake_run(out: Path, cfg: Config, recorders: tuple[int, ...], *, seed: int = 
             for j in recorders:
                 payload = decode_payload(encode_payload(Payload(arrays=sent[j].arrays())))
                 recorded[j][(i, step)] = Input.parse(
-                    payload, sep, step=step, mission_steps=cfg.mission.steps
+                    payload, sep, agent=i, step=step, mission_steps=cfg.mission.steps
                 )
             record = StepRecord(step, step * dt, x, np.zeros(2), None, None, 1.0, True)
             lines.append(record.line())
         (out / "nodes" / f"{agent_name(i)}.steps.jsonl").write_text("".join(lines))
     for j in recorders:
-        write_inputs(out / "nodes" / f"{server_name(j)}.inputs.npz", recorded[j])
+        write_inputs(out / "nodes" / f"{server_name(j)}.inputs.npz", recorded[j], sep)
 
 
 @pytest.fixture(scope="module")

@@ -78,8 +78,9 @@ def output_arrays() -> dict[str, np.ndarray]:
     return {
         "u": np.stack([gen.normal(0, 1e5, 2), gen.normal(0, 1e-11, 2)]),
         "basis": np.arange(N_AGENTS, dtype=np.int64),
-        "sep_valid": np.ones(N_AGENTS, dtype=np.bool_),
-        "sep": gen.normal(0, 1e3, (2, SEP.output_size)) * np.array([[1.0], [1e-16]]),
+        "sep_valid": np.arange(N_AGENTS) != 0,  # agent 0's answer: about the others
+        "sep": gen.normal(0, 1e3, (2, SEP.output_size(N_AGENTS - 1))) * np.array([[1.0], [1e-16]]),
+        "sep_out": np.zeros(N_AGENTS, dtype=np.bool_),
     }
 
 
@@ -294,23 +295,26 @@ def test_fuzz_agent_output_validation(payload: Payload) -> None:
         assert answer.u[0].shape == answer.u[1].shape == (2,)
         assert len(answer.basis) == N_AGENTS
         if answer.pairs is not None:
-            assert answer.pairs.m.shape == answer.pairs.m_lo.shape == (N_AGENTS, SEP.taus)
-            assert answer.pairs.bearing.shape == answer.pairs.bearing_lo.shape == (N_AGENTS, 2)
-            assert answer.valid is not None and answer.valid.dtype == np.bool_
+            k = int(np.count_nonzero(answer.pairs.partners))
+            assert answer.pairs.m.shape == answer.pairs.m_lo.shape == (k, SEP.taus)
+            assert answer.pairs.bearing.shape == answer.pairs.bearing_lo.shape == (k, 2)
+            assert answer.pairs.partners.dtype == np.bool_
+            assert answer.outside is not None and answer.outside.shape == (N_AGENTS,)
 
 
 @cases(300)
 @given(wrong_payloads("input"), st.integers(0, 2**63 - 1))
 def test_fuzz_server_input_validation(payload: Payload, step: int) -> None:
     parsed = expect_checked(
-        lambda p: Input.parse(p, SEP, step=step, mission_steps=CFG.mission.steps), payload
+        lambda p: Input.parse(p, SEP, agent=0, step=step, mission_steps=CFG.mission.steps),
+        payload,
     )
     if parsed is not None:
         assert step < CFG.mission.steps
         (x, x_lo), parts = parsed.state, parsed.contribution
         assert x.shape == x_lo.shape == (4,) and x.flags.writeable
-        assert SEP is not None and parts is not None
-        assert parts.shape == (2, SEP.size) and parts.flags.writeable
+        assert SEP is not None and parts is not None and not parts.covers[0]
+        assert parts.words.shape == (2, SEP.size(parts.partners)) and parts.words.flags.writeable
 
 
 @cases(200)
@@ -357,13 +361,15 @@ def hostile_answers(draw: st.DrawFn) -> dict[int, dict[int, Answer]]:
                 if gen.integers(0, 4)
                 else tuple(gen.integers(0, 9, N_AGENTS))
             )
-            pairs = valid = None
+            pairs = outside = None
             if gen.integers(0, 2):
-                m = gen.normal(0, 1, (N_AGENTS, SEP.taus)) * scale
-                b = gen.normal(0, 1, (N_AGENTS, 2)) * scale
-                pairs = PairShares(m, m * 1e-17, b, b * 1e-17)
-                valid = gen.integers(0, 2, N_AGENTS).astype(bool)
-            answers[j] = Answer((u, u * 1e-17), tuple(int(b) for b in basis), pairs, valid)
+                partners = gen.integers(0, 2, N_AGENTS).astype(bool)  # itself too, at times
+                k = int(partners.sum())
+                m = gen.normal(0, 1, (k, SEP.taus)) * scale
+                b = gen.normal(0, 1, (k, 2)) * scale
+                pairs = PairShares(m, m * 1e-17, b, b * 1e-17, partners)
+                outside = gen.integers(0, 2, N_AGENTS).astype(bool)
+            answers[j] = Answer((u, u * 1e-17), tuple(int(b) for b in basis), pairs, outside)
         out[since] = answers
     return out
 

@@ -10,12 +10,13 @@ import pytest
 from swarmshare.protocol.control import INPUT, agent_dynamics, stack_inputs
 from swarmshare.protocol.decoding import CLEAR_LIAR, EXACT, consistent
 from swarmshare.protocol.messages import Answer, Input
+from swarmshare.protocol.mission import anchor_of
 from swarmshare.protocol.rng import SeededGaussian
-from swarmshare.protocol.separation import Separation
+from swarmshare.protocol.separation import PairShares, Separation
 from swarmshare.protocol.wire import Payload, decode_payload, encode_payload
 from swarmshare.services.config import Config, load_config
 from swarmshare.services.mission import public_gain
-from swarmshare.services.nodes.pilot import Decision, Pilot, record
+from swarmshare.services.nodes.pilot import STALE_STEPS, Decision, Pilot, record
 from swarmshare.services.nodes.steps import Frame, step_outputs
 
 PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
@@ -215,7 +216,11 @@ def _separation_answers(cfg: Config, step: int, states: np.ndarray) -> dict[int,
     for j in range(cfg.protocol.servers):
         contributions = {
             i: Input.parse(
-                Payload(arrays=s[j].arrays()), sep, step=step, mission_steps=cfg.mission.steps
+                Payload(arrays=s[j].arrays()),
+                sep,
+                agent=i,
+                step=step,
+                mission_steps=cfg.mission.steps,
             ).contribution
             for i, s in enumerate(sent)
         }
@@ -233,29 +238,73 @@ def _separation_answers(cfg: Config, step: int, states: np.ndarray) -> dict[int,
     return out
 
 
-def test_one_dissenting_sep_valid_cannot_switch_the_test_off_and_is_left_out() -> None:
+def test_one_dissenting_scope_cannot_switch_the_test_off_and_is_left_out() -> None:
     """Agent 1 is 0.85 m from agent 0 (alert radius 1.5 m). One server claims agent 1 did
-    not take part (a ``sep_valid`` unlike the others'): the majority's scope stands and the
-    alert is raised. That server is left out but not named: an honest server that missed
-    agent 1's input in time says the same."""
+    not cover agent 0 (its outputs about the others only, a ``sep_valid`` unlike the
+    others'): the majority's scope stands and the alert is raised. That server is left out
+    but not named: an honest server that missed agent 1's input in time says the same."""
     cfg = load_config(PAPER, {"protocol.privacy": "state"})
     states = _states(cfg, STEP)
     states[1, :2] = states[0, :2] + np.array([0.85, 0.0])
     states[1, 2:] = states[0, 2:]
     answers = _separation_answers(cfg, STEP, states)
     lying = answers[5]
-    valid = np.array(lying.valid, dtype=bool)
-    valid[1] = False
-    answers[5] = Answer(lying.u, lying.basis, lying.pairs, valid)
+    assert lying.pairs is not None
+    p = lying.pairs
+    partners = p.partners.copy()
+    row = int(np.count_nonzero(partners[:1]))  # agent 1's row among the partners
+    partners[1] = False
+    keep = np.arange(len(p.m)) != row
+    answers[5] = Answer(
+        lying.u,
+        lying.basis,
+        PairShares(p.m[keep], p.m_lo[keep], p.bearing[keep], p.bearing_lo[keep], partners),
+        lying.outside,
+    )
     pilot = Pilot(cfg, 0, SeededGaussian(7))
     pilot.inputs(STEP, states[0])
-    reading = pilot.read_separation(answers)
+    reading = pilot.read_separation(STEP, answers)
     assert reading is not None and bool(reading.alerts[1])
     assert 5 not in reading.wrong and not pilot.wrong_servers
     # with the dissenter alone the majority still reads the test; with exactly 2t + 1
     # agreeing answers there is no share to spare, and nothing is read
     few = {j: answers[j] for j in range(2 * cfg.protocol.threshold + 1)}
-    assert Pilot(cfg, 0, SeededGaussian(8)).read_separation(few) is None
+    assert Pilot(cfg, 0, SeededGaussian(8)).read_separation(STEP, few) is None
+
+
+def test_an_agent_covers_the_partners_that_can_meet_it() -> None:
+    """On its reference, with a fresh reading: the partners whose references come near
+    its own, those it was alerted about and those that covered everybody; everybody before
+    its first reading, once its reading is stale, off its reference, or asking a radius
+    wider than the speed limit needs."""
+    cfg = load_config(PAPER, {"protocol.privacy": "state", "mission.formation_radius_m": 8.0})
+    pilot = Pilot(cfg, 0, SeededGaussian(1))
+    sep = pilot.separation
+    assert sep is not None
+    refs = pilot.timeline.at(STEP)
+    x = refs[0].copy()
+    near = sep.nearby(refs, anchor_of(refs), pilot.reach_m)[0]
+    assert near.any() and not near.all()  # the neighbours only, at 8 m
+    everybody = np.arange(cfg.mission.agents) != 0
+
+    def covers(state: np.ndarray = x, radius: float = 1.5) -> np.ndarray:
+        return pilot.covers(STEP, state, refs, radius)
+
+    assert np.array_equal(covers(), everybody)  # nothing read yet
+    pilot.read_step = STEP - 1
+    assert np.array_equal(covers(), near)
+    pilot.alerts[3] = True
+    pilot.others_outside[2] = True
+    assert np.array_equal(np.flatnonzero(covers()), sorted({*np.flatnonzero(near), 2, 3}))
+    assert np.array_equal(covers(x + np.array([0.0, 0.6, 0.0, 0.0])), everybody)
+    assert np.array_equal(covers(radius=pilot.reach_m + 0.1), everybody)
+    pilot.read_step = STEP - 1 - STALE_STEPS
+    assert np.array_equal(covers(), everybody)
+    # and what it sends says so: the contribution is about the partners covered
+    pilot.read_step = STEP - 1
+    sent = pilot.inputs(STEP, x)
+    assert all(s.contribution is not None for s in sent)
+    assert all(np.array_equal(s.contribution.covers, covers()) for s in sent if s.contribution)
 
 
 def _windy(pilot: Pilot, steps: int, wind: np.ndarray, desired: np.ndarray) -> list[np.ndarray]:

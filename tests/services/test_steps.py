@@ -72,7 +72,9 @@ def test_a_step_is_due_once_every_input_is_in_and_answered_as_computed_directly(
     for a, b in zip(got, want, strict=True):
         np.testing.assert_array_equal(a.u[0], b.u[0])
         assert a.basis == b.basis
-        assert a.valid is not None and bool(np.all(a.valid))
+        assert a.pairs is not None and b.pairs is not None
+        np.testing.assert_array_equal(a.pairs.partners, b.pairs.partners)
+        np.testing.assert_array_equal(a.pairs.m, b.pairs.m)
 
 
 def test_a_silent_agent_is_predicted_on_its_share_through_the_fallback(cfg: Config) -> None:
@@ -109,7 +111,8 @@ def test_a_silent_agent_is_predicted_on_its_share_through_the_fallback(cfg: Conf
             decoded, want[0] - core.timeline.origins(k)[2], rtol=0, atol=1e-9
         )
         answers = core.answers(k, basis, public_gain(cfg), None)
-        assert answers[0].valid is not None and not answers[0].valid[2]
+        pairs = answers[0].pairs
+        assert pairs is not None and not pairs.partners[2]
 
 
 def test_duplicate_late_and_far_inputs_are_counted_and_a_late_one_kept_as_a_basis(
