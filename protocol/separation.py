@@ -34,7 +34,8 @@ past :data:`OUTSIDE_FRACTION` of the bound (or asking a radius wider than the wi
 *covers* every partner, so they all test it from that step on, and the servers tell every
 agent who covered everybody (one public bit per agent and step), so each covers those in
 return from the next step on (:meth:`Separation.outside`). The margin between that fraction
-and the whole bound is what the agent's prediction can move in the steps the news takes.
+and the whole bound is what the agent's prediction can move in the steps the news takes; an
+agent whose news is older widens its own test by what a partner can have drifted since.
 A contribution carries parts only for the partners it covers (:class:`Contribution`), and a
 server answers each agent only for the partners whose contributions covered it.
 
@@ -165,15 +166,23 @@ class Separation:
         x = np.asarray(x, dtype=np.float64)
         return np.asarray(x[..., None, :2] + tau * x[..., None, 2:] - anchor_m, dtype=np.float64)
 
-    def nearby(self, refs: FloatArray, anchor_m: FloatArray, reach_m: float) -> BoolArray:
+    def nearby(
+        self, refs: FloatArray, anchor_m: FloatArray, reach_m: float, drift_m: float = 0.0
+    ) -> BoolArray:
         """(N, N) the pairs to test while both agents keep their promise: those whose
         references' predicted positions (``refs`` (N, 4), public) come within ``reach_m``
         (the widest radius any agent asks while it covers only these) plus twice the bound
         at some lookahead. Any other pair is farther apart than any radius asked (the
-        triangle inequality), so no alert could fire."""
+        triangle inequality), so no alert could fire.
+
+        ``drift_m``: how far off its reference's a partner's prediction may be when that is
+        known better than the bound (it kept within :data:`OUTSIDE_FRACTION` of it when last
+        heard of, plus what it can have moved since); pairs are tested out to
+        ``reach_m + bound + max(bound, drift_m)``."""
         r = self.predicted(refs, anchor_m)  # (N, T, 2)
         gaps = np.linalg.norm(r[:, None] - r[None], axis=-1).min(axis=-1)
-        near = gaps <= max(reach_m, self.alert_radius_m) + 2.0 * self.bound_m
+        margin = max(2.0 * self.bound_m, self.bound_m + drift_m)
+        near = gaps <= max(reach_m, self.alert_radius_m) + margin
         np.fill_diagonal(near, False)
         return np.asarray(near, dtype=bool)
 

@@ -7,6 +7,7 @@ flag, config value or file) is one clear line on stderr and exit code 2.
 from __future__ import annotations
 
 import argparse
+import functools
 import signal
 import sys
 from collections.abc import Callable, Sequence
@@ -247,7 +248,8 @@ def _bench(args: argparse.Namespace) -> int:
         available = mpyc_compare.available()
         result["mpyc"] = mpyc_compare.run() if available else mpyc_compare.INSTALL_HINT
     elif args.target in measure.MISSION_TARGETS:
-        result, render = measure.MISSION_TARGETS[args.target](), measure.render_missions
+        result = measure.MISSION_TARGETS[args.target]()
+        render = functools.partial(measure.render_missions, path=(args.target,))
     else:
         result, render = measure.core(), measure.render
     if args.out is not None and args.target in ("scaling", "all"):

@@ -15,9 +15,12 @@ import math
 import os
 import platform
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Generator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -278,11 +281,16 @@ KEPT = (
 
 
 def mission(
-    overrides: dict[str, object], seconds: float, *, agents_per_process: int = 1
+    overrides: dict[str, object],
+    seconds: float,
+    *,
+    agents_per_process: int = 1,
+    busy_cores: int = 0,
 ) -> dict[str, Any]:
     """One paper-scenario mission through real processes (router, servers, agents; K agents
     to a process with ``agents_per_process``), without the failure window; the metrics that
-    matter for performance, plus the wall time."""
+    matter for performance, plus the wall time. ``busy_cores`` other processes spin for the
+    whole mission (another load on the machine)."""
     from swarmshare.services import launcher  # real processes: imported only when asked for
 
     settings: dict[str, object] = {
@@ -293,6 +301,8 @@ def mission(
     cfg = load_config(PAPER, settings)
     started = time.perf_counter()
     result: dict[str, Any]
+    spin = "while True: pass"
+    busy = [subprocess.Popen([sys.executable, "-c", spin]) for _ in range(busy_cores)]
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         try:
@@ -308,9 +318,14 @@ def mission(
             result = {"error": str(error), "last_words": last_words(out / "logs")}
         else:
             result = {k: metrics.get(k) for k in KEPT}
+        finally:
+            for process in busy:
+                process.kill()
+                process.wait()
     result["wall_s"] = round(time.perf_counter() - started, 1)
     result["overrides"] = {k: v for k, v in settings.items() if k != "mission.failure_window_s"}
     result["agents_per_process"] = agents_per_process
+    result["busy_cores"] = busy_cores
     return result
 
 
@@ -325,9 +340,12 @@ def last_words(logs: Path) -> dict[str, str]:
     return words
 
 
-def latency(seconds: float = 20.0) -> dict[str, Any]:
-    """Per-step secure latency of the paper scenario in real time, every cached mode."""
-    return {name: mission(overrides, seconds) for name, overrides in MODES.items()}
+def latency(seconds: float = 40.0) -> dict[str, Any]:
+    """Per-step secure latency of the paper scenario in real time, every cached mode, and
+    ``state`` again with one core kept busy by another process."""
+    out = {name: mission(overrides, seconds) for name, overrides in MODES.items()}
+    out["state_one_core_busy"] = mission(MODES["state"], seconds, busy_cores=1)
+    return out
 
 
 def per_step(steps: int = 3) -> dict[str, Any]:
@@ -464,30 +482,97 @@ MISSION_TARGETS: dict[str, Callable[[], dict[str, Any]]] = {
 }
 
 
-def render_missions(result: dict[str, Any], prefix: str = "") -> str:
-    """One line per mission found (nested) in a mission benchmark's result."""
+@dataclass(frozen=True)
+class Target:
+    """What a mission benchmark aims at: each bound given is checked and printed next to
+    the result (:func:`render_missions`)."""
+
+    p50_ms: float | None = None
+    p99_ms: float | None = None
+    misses: int | None = None
+    secure: float | None = None  # the fraction of link-up agent-steps flown secure
+    cpu_ms: float | None = None  # CPU per step summed over every process
+
+    def verdict(self, value: dict[str, Any]) -> str:
+        """``target ...: met`` or ``... not met (what)`` for one mission's result."""
+        lat = value["step_latency_ms"]
+        secure = value.get("secure_steps") or 0
+        flown = secure + value["deadline_misses"]
+        cpu = value.get("processes", {}).get("all", {}).get("cpu_ms_per_step")
+        # (bound, what it says, what was measured, whether the measure must be at least it)
+        checks: list[tuple[float | None, str, float | None, bool]] = [
+            (self.p50_ms, f"p50 <= {self.p50_ms} ms", lat["p50"], False),
+            (self.p99_ms, f"p99 <= {self.p99_ms} ms", lat["p99"], False),
+            (self.misses, f"{self.misses} misses", value["deadline_misses"], False),
+            (
+                self.secure,
+                f">= {100 * (self.secure or 0):g} % secure",
+                secure / flown if flown else None,
+                True,
+            ),
+            (self.cpu_ms, f"CPU <= {self.cpu_ms} ms", cpu, False),
+        ]
+        wanted = [
+            (text, got is not None and (got >= bound if least else got <= bound))
+            for bound, text, got, least in checks
+            if bound is not None
+        ]
+        missed = [text for text, ok in wanted if not ok]
+        head = "target " + ", ".join(text for text, _ in wanted)
+        return f"{head}: " + ("met" if not missed else f"NOT met ({'; '.join(missed)})")
+
+
+#: The real-time targets, by the path of a mission in a benchmark's result (the longest
+#: prefix applies): the paper team in every cached mode, larger teams in ``state`` privacy.
+TARGETS: dict[tuple[str, ...], Target] = {
+    ("latency",): Target(p50_ms=15, p99_ms=35, misses=0, cpu_ms=40),
+    ("latency", "state_one_core_busy"): Target(secure=0.99),
+    ("scaling", "agents", "6"): Target(p50_ms=15, p99_ms=35, misses=0, cpu_ms=40),
+    ("scaling", "agents", "12"): Target(misses=0),
+    ("scaling", "agents", "25"): Target(secure=0.99),
+    ("scaling", "agents", "50"): Target(secure=0.95),
+}
+
+
+def render_missions(result: dict[str, Any], path: tuple[str, ...] = ()) -> str:
+    """One line per mission found (nested) in a mission benchmark's result, each with its
+    target if it has one (:data:`TARGETS`); ``path`` is where ``result`` sits in the suite
+    (a benchmark's own name when run alone)."""
     lines = []
-    for name, value in result.items():
-        if not isinstance(value, dict):
-            continue
-        if "error" in value:
-            lines.append(f"  {prefix}{name:24s} failed: {value['error']}")
-        elif "step_latency_ms" in value:
-            lat = value["step_latency_ms"]
-            cpu = {k: v.get("cpu_ms_per_step_mean") for k, v in value.get("processes", {}).items()}
-            total = value.get("processes", {}).get("all", {}).get("cpu_ms_per_step")
-            lines.append(
-                f"  {prefix}{name:24s} p50 {lat['p50'] or 0:7.1f} ms  p99 {lat['p99'] or 0:7.1f} ms"
-                f"  misses {value['deadline_misses']:4d}"
-                f"  {value['bytes_per_step'] / 1e3:7.1f} kB/step"
-                f"  CPU/step {cpu.get('server') or 0:5.1f} ms a server,"
-                f" {cpu.get('agent') or 0:5.1f} an agent, {total or 0:6.1f} all"
-            )
-        elif name == "core":
-            lines.append(render(value))
-        else:
-            lines.append(render_missions(value, prefix=f"{prefix}{name} "))
+
+    def walk(node: dict[str, Any], here: tuple[str, ...]) -> None:
+        for name, value in node.items():
+            if not isinstance(value, dict):
+                continue
+            at = (*here, name)
+            label = " ".join(at[len(path) :])
+            if "error" in value:
+                lines.append(f"  {label:28s} failed: {value['error']}")
+            elif "step_latency_ms" in value:
+                lines.append(f"  {label:28s} {_mission_line(value)}")
+                found = [key for key in TARGETS if at[: len(key)] == key]
+                if found:
+                    lines.append(f"  {'':28s} {TARGETS[max(found, key=len)].verdict(value)}")
+            elif name == "core":
+                lines.append(render(value))
+            else:
+                walk(value, at)
+
+    walk(result, path)
     return "\n".join(line for line in lines if line)
+
+
+def _mission_line(value: dict[str, Any]) -> str:
+    lat = value["step_latency_ms"]
+    cpu = {k: v.get("cpu_ms_per_step_mean") for k, v in value.get("processes", {}).items()}
+    total = value.get("processes", {}).get("all", {}).get("cpu_ms_per_step")
+    return (
+        f"p50 {lat['p50'] or 0:7.1f} ms  p99 {lat['p99'] or 0:7.1f} ms"
+        f"  misses {value['deadline_misses']:4d}"
+        f"  {value['bytes_per_step'] / 1e3:7.1f} kB/step"
+        f"  CPU/step {cpu.get('server') or 0:5.1f} ms a server,"
+        f" {cpu.get('agent') or 0:5.1f} an agent, {total or 0:6.1f} all"
+    )
 
 
 # -- the fault matrix ------------------------------------------------------------------------

@@ -163,8 +163,8 @@ class Agent:
         Raises
         ------
         StartupError
-            If nodes are not ready within :data:`STARTUP_TIMEOUT_S`, or fewer servers than
-            it needs answers from are up for :data:`SETUP_LOST_S`.
+            If nodes are not ready within :data:`STARTUP_TIMEOUT_S`, or, once enough were
+            up, fewer servers than it needs answers from are up for :data:`SETUP_LOST_S`.
         """
         n, cfg = self.cfg.protocol.servers, self.cfg
         needed = self.degree + 1
@@ -174,6 +174,7 @@ class Agent:
         deadline = started + STARTUP_TIMEOUT_S
         quorum_since: float | None = None
         lost_since: float | None = None
+        seen = False  # enough servers were up at some point
         announced = False
         last_model = -1e9
         while not (announced and all(a in self.ready for a in agents)):
@@ -190,9 +191,10 @@ class Agent:
                 raise StartupError(f"timed out waiting for nodes to be ready: {missing}")
             ready_servers = [name for name in servers if name in self.ready]
             if len(self.live_servers) >= needed:
-                lost_since = None
+                lost_since, seen = None, True
             elif lost_since is None:
-                lost_since = now
+                # servers lost, not servers still starting (a crowded host starts slowly)
+                lost_since = now if seen else None
             elif now - lost_since >= SETUP_LOST_S and not announced:
                 raise too_few_servers(needed, n, self.live_servers, f"for {SETUP_LOST_S:.0f} s")
             probed = now - started >= REJOIN_PROBE_S  # a restarted agent sends no model
@@ -455,6 +457,8 @@ class Agent:
             server_name(j): Payload(arrays=shares.arrays())
             for j, shares in enumerate(self.pilot.inputs(step, x))
         }
+        if self.pilot.everybody_why is not None:
+            self.node.counters[f"separation_covers_all_{self.pilot.everybody_why}"] += 1
         data = self.node.endpoint.seal("input", step=step, round=0, payloads=payloads)
         self.node.send(self.node.topics.inputs(self.node.name), data)
 

@@ -22,7 +22,14 @@ from swarmshare.protocol.exact import share_dd
 from swarmshare.protocol.messages import Answer, Input
 from swarmshare.protocol.mission import anchor_of, origins_of
 from swarmshare.protocol.rng import ChaChaGaussian, GaussianSource
-from swarmshare.protocol.separation import Contribution, Reading, contribution, quorum, read
+from swarmshare.protocol.separation import (
+    OUTSIDE_FRACTION,
+    Contribution,
+    Reading,
+    contribution,
+    quorum,
+    read,
+)
 from swarmshare.protocol.sharing import Decoded
 from swarmshare.services.config import Config, formation_of
 from swarmshare.services.mission import (
@@ -37,10 +44,6 @@ from swarmshare.services.vehicles.safety import Filtered, safety_of
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
-
-#: An agent whose last separation reading is older than this many steps covers every
-#: partner: it no longer knows who left their promise.
-STALE_STEPS = 2
 
 
 @dataclass(frozen=True)
@@ -119,6 +122,8 @@ class Pilot:
         self.reach_m = self.safety.widest_radius(
             cfg.control.alert_radius_m, cfg.control.min_separation_m
         )
+        #: The most a prediction can move off its reference's in a step within the limits.
+        self.drift_m = self.safety.drift_per_step(max(cfg.control.lookahead_s))
         self.scheme = cfg.protocol.scheme()
         self.rng = rng or ChaChaGaussian(os.urandom(32))
         self.degree = cfg.protocol.threshold * (2 if cfg.protocol.privacy == "model" else 1)
@@ -126,8 +131,12 @@ class Pilot:
         self.alerts = np.zeros(cfg.mission.agents, dtype=bool)  # last step's, = next grants
         self.wrong_servers: set[int] = set()
         self.last_bearings = np.zeros((cfg.mission.agents, 2))  # last read, held when unread
-        self.others_outside = np.zeros(cfg.mission.agents, dtype=bool)  # as last read
-        self.read_step: int | None = None  # the step of the last separation reading
+        #: As the last separation reading said: who covered everybody, who alerted this agent.
+        self.others_outside = np.zeros(cfg.mission.agents, dtype=bool)
+        self.last_alerts = np.zeros(cfg.mission.agents, dtype=bool)
+        self.read_step: int | None = None  # the step of the last reading (or the first flown)
+        #: Why the last contribution covered everybody (fast, outside), or None.
+        self.everybody_why: str | None = None
         self.sent: dict[int, FloatArray] = {}  # the states shared, for the plans' corrections
         control = cfg.control
         self.wind = (
@@ -171,18 +180,32 @@ class Pilot:
 
     def covers(self, step: int, x: FloatArray, refs: FloatArray, radius_m: float) -> BoolArray:
         """The partners this agent's contribution at ``step`` is about: those whose references
-        are near its own (:meth:`protocol.separation.Separation.nearby`), those it was
-        alerted about, and those that covered everybody in the last reading; everybody while
-        it is outside its promise (:meth:`~protocol.separation.Separation.outside`), needs a
-        radius wider than the widest, or read nothing for more than :data:`STALE_STEPS`."""
+        are near its own (:meth:`protocol.separation.Separation.nearby`, out to what a
+        partner can have drifted since the last reading, or since the first step shared:
+        the team starts on its slots), and those it was alerted about and that covered
+        everybody as that reading said; everybody while it is outside its promise
+        (:meth:`~protocol.separation.Separation.outside`) or needs a radius wider than the
+        widest."""
         sep = self.separation
         assert sep is not None
         anchor = anchor_of(refs)
-        fresh = self.read_step is not None and step - self.read_step <= STALE_STEPS
-        if not fresh or radius_m > self.reach_m or sep.outside(x, refs[self.i], anchor):
+        if self.read_step is None:
+            self.read_step = step
+        if radius_m > self.reach_m:
+            self.everybody_why = "fast"
+        elif sep.outside(x, refs[self.i], anchor):
+            self.everybody_why = "outside"
+        else:
+            self.everybody_why = None
+        if self.everybody_why is not None:
             out = np.ones(sep.agents, dtype=bool)
         else:
-            out = sep.nearby(refs, anchor, self.reach_m)[self.i] | self.alerts | self.others_outside
+            # a reading of the last step is the news this step is meant to have (the margin
+            # past OUTSIDE_FRACTION covers it); older news leaves more room to drift
+            late = max(0, step - self.read_step - 1)
+            drift = OUTSIDE_FRACTION * sep.bound_m + late * self.drift_m
+            near = sep.nearby(refs, anchor, self.reach_m, drift)[self.i]
+            out = near | self.last_alerts | self.others_outside
         out[self.i] = False
         return out
 
@@ -331,6 +354,7 @@ class Pilot:
         except (ReconstructionError, SchemeError):
             return None
         self.alerts[:] = reading.alerts
+        self.last_alerts = reading.alerts.copy()
         self.wrong_servers.update(reading.wrong)
         # who covered everybody: any one server's word adds a partner to cover (never drops one)
         self.others_outside = np.zeros(sep.agents, dtype=bool)

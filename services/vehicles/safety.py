@@ -19,6 +19,7 @@ command inside the limits; the command flown is the solution less the disturbanc
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -254,6 +255,16 @@ class SafetyFilter:
         """The widest :meth:`alert_radius` within the speed limit."""
         fastest = np.array([0.0, 0.0, self.limits.speed_m_s, 0.0])
         return self.alert_radius(fastest, radius_m, min_separation_m)
+
+    def drift_per_step(self, lookahead_s: float) -> float:
+        """The most a position predicted ``lookahead_s`` ahead (p + tau v) can move, in one
+        step, off a reference's prediction when both keep within the limits: the velocities
+        differ by at most twice the speed limit and their change by twice the (diagonal)
+        acceleration limit."""
+        limits = self.limits
+        return self.dt * (
+            2.0 * limits.speed_m_s + lookahead_s * 2.0 * math.sqrt(2.0) * limits.accel_m_s2
+        )
 
     def brake(self, state: FloatArray, disturbance: FloatArray = _CALM) -> FloatArray:
         """The command of the strongest deceleration within the limits (the infeasible-QP

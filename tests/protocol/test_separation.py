@@ -252,29 +252,27 @@ def test_refused_covers() -> None:
     seed=st.integers(0, 2**32 - 1),
     reach=st.floats(1.5, 5.0),
     bound=st.floats(0.1, 3.0),
+    drift=st.floats(0.0, 6.0),
 )
-def test_a_pair_left_out_could_not_be_alerted(seed: int, reach: float, bound: float) -> None:
+def test_a_pair_left_out_could_not_be_alerted(
+    seed: int, reach: float, bound: float, drift: float
+) -> None:
     """The candidate rule's soundness: agents whose predicted positions are within the bound
-    of their references' (not :meth:`Separation.outside`) and pairs not
-    :meth:`Separation.nearby`, tested against any radius up to the reach: never within the
-    radius at any lookahead, so no alert is lost."""
+    of their references' (not :meth:`Separation.outside`), one of them (agent 0) anywhere
+    within ``drift`` of its reference's (a partner not heard of for a while), and the pairs
+    not :meth:`Separation.nearby` for that drift, tested against any radius up to the
+    reach: never within the radius at any lookahead, so no alert is lost."""
     gen = np.random.default_rng(seed)
     sep = Separation(N, 1.5, (0.0, 0.5, 1.0), noise_ratio=100.0, bound_m=bound)
     refs = np.concatenate([ANCHOR + gen.uniform(-8, 8, (N, 2)), gen.uniform(-2, 2, (N, 2))], 1)
-    # states anywhere inside the promise: a random offset of each prediction, kept inside
     states = refs.copy()
     for i in range(N):
-        for _ in range(20):
-            trial = (
-                refs[i]
-                + np.concatenate([gen.uniform(-1, 1, 2), gen.uniform(-1, 1, 2)])
-                * OUTSIDE_FRACTION
-                * bound
-            )
-            if not sep.outside(trial, refs[i], ANCHOR):
-                states[i] = trial
-                break
-    near = sep.nearby(refs, ANCHOR, reach)
+        offset = gen.normal(0.0, 1.0, 4)
+        off = np.linalg.norm(sep.predicted(offset, np.zeros(2)), axis=-1).max()
+        within = max(drift, OUTSIDE_FRACTION * bound) if i == 0 else OUTSIDE_FRACTION * bound
+        states[i] = refs[i] + offset * (gen.uniform(0.0, 1.0) * within / off)
+        assert i == 0 or not sep.outside(states[i], refs[i], ANCHOR)
+    near = sep.nearby(refs, ANCHOR, reach, drift)
     q = sep.predicted(states, ANCHOR)
     gaps = np.linalg.norm(q[:, None] - q[None], axis=-1).min(axis=-1)
     far = ~near & ~np.eye(N, dtype=bool)

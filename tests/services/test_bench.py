@@ -25,6 +25,27 @@ def test_a_failed_mission_is_reported_and_left_out_of_the_plot(tmp_path: Path) -
     assert path.read_bytes().startswith(b"\x89PNG")
 
 
+def test_each_mission_is_printed_next_to_its_target() -> None:
+    """The longest matching path's target applies; each bound is checked, the unmet named."""
+    fast = {
+        **OK,
+        "step_latency_ms": {"p50": 12.0, "p99": 30.0, "max": 40.0},
+        "deadline_misses": 0,
+        "secure_steps": 2400,
+        "processes": {"all": {"cpu_ms_per_step": 39.0}},
+    }
+    text = measure.render_missions(
+        {"state": fast, "beaver": OK, "state_one_core_busy": {**OK, "secure_steps": 297}},
+        path=("latency",),
+    )
+    lines = text.splitlines()
+    assert "target p50 <= 15 ms, p99 <= 35 ms, 0 misses, CPU <= 40 ms: met" in lines[1]
+    assert "NOT met (p50 <= 15 ms; p99 <= 35 ms; 0 misses; CPU <= 40 ms)" in lines[3]
+    assert "target >= 99 % secure: met" in lines[5]  # 297 of 300 link-up agent-steps
+    few = measure.render_missions({"agents": {"50": {**OK, "secure_steps": 7}}}, ("scaling",))
+    assert "target >= 95 % secure: NOT met" in few
+
+
 def test_last_words_are_the_error_lines_of_the_nodes_that_died(tmp_path: Path) -> None:
     (tmp_path / "agent-0.log").write_text(
         '{"event": "start"}\nswarmshare agent: timed out waiting for nodes to be ready\n'

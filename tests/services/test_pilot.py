@@ -16,7 +16,7 @@ from swarmshare.protocol.separation import PairShares, Separation
 from swarmshare.protocol.wire import Payload, decode_payload, encode_payload
 from swarmshare.services.config import Config, load_config
 from swarmshare.services.mission import public_gain
-from swarmshare.services.nodes.pilot import STALE_STEPS, Decision, Pilot, record
+from swarmshare.services.nodes.pilot import Decision, Pilot, record
 from swarmshare.services.nodes.steps import Frame, step_outputs
 
 PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
@@ -273,10 +273,10 @@ def test_one_dissenting_scope_cannot_switch_the_test_off_and_is_left_out() -> No
 
 
 def test_an_agent_covers_the_partners_that_can_meet_it() -> None:
-    """On its reference, with a fresh reading: the partners whose references come near
-    its own, those it was alerted about and those that covered everybody; everybody before
-    its first reading, once its reading is stale, off its reference, or asking a radius
-    wider than the speed limit needs."""
+    """On its reference: the partners whose references come near its own (out to what a
+    partner can have drifted since the last reading), and those it was alerted about and
+    that covered everybody as that reading said (held while readings fail); everybody off
+    its reference, or asking a radius wider than the speed limit needs."""
     cfg = load_config(PAPER, {"protocol.privacy": "state", "mission.formation_radius_m": 8.0})
     pilot = Pilot(cfg, 0, SeededGaussian(1))
     sep = pilot.separation
@@ -287,21 +287,21 @@ def test_an_agent_covers_the_partners_that_can_meet_it() -> None:
     assert near.any() and not near.all()  # the neighbours only, at 8 m
     everybody = np.arange(cfg.mission.agents) != 0
 
-    def covers(state: np.ndarray = x, radius: float = 1.5) -> np.ndarray:
-        return pilot.covers(STEP, state, refs, radius)
+    def covers(state: np.ndarray = x, radius: float = 1.5, step: int = STEP) -> np.ndarray:
+        return pilot.covers(step, state, refs, radius)
 
-    assert np.array_equal(covers(), everybody)  # nothing read yet
-    pilot.read_step = STEP - 1
-    assert np.array_equal(covers(), near)
-    pilot.alerts[3] = True
+    assert np.array_equal(covers(), near)  # the first step: the team starts on its slots
+    pilot.last_alerts[3] = True
     pilot.others_outside[2] = True
     assert np.array_equal(np.flatnonzero(covers()), sorted({*np.flatnonzero(near), 2, 3}))
     assert np.array_equal(covers(x + np.array([0.0, 0.6, 0.0, 0.0])), everybody)
     assert np.array_equal(covers(radius=pilot.reach_m + 0.1), everybody)
-    pilot.read_step = STEP - 1 - STALE_STEPS
-    assert np.array_equal(covers(), everybody)
+    # without news, out to what a partner can have drifted: soon the same, later everybody
+    pilot.read_step = STEP - 1  # last step's reading: the news this step is meant to have
+    assert np.array_equal(covers(step=STEP), covers(step=STEP - 1))
+    assert covers(step=STEP + 2).sum() > covers().sum()
+    assert np.array_equal(covers(step=STEP + 30), everybody)
     # and what it sends says so: the contribution is about the partners covered
-    pilot.read_step = STEP - 1
     sent = pilot.inputs(STEP, x)
     assert all(s.contribution is not None for s in sent)
     assert all(np.array_equal(s.contribution.covers, covers()) for s in sent if s.contribution)
@@ -351,3 +351,21 @@ def test_a_gap_in_the_steps_forgets_nothing_but_learns_nothing(cfg: Config) -> N
     pilot.safe(3, x, still)
     moved = np.array([0.0, -20.0, 0.5, 0.0])  # 5 m/s^2 over 0.1 s, were it one step
     assert np.all(pilot.safe(9, moved, still).accel_m_s2 == 0.0)
+
+
+def test_a_larger_team_covers_as_many_partners_per_agent() -> None:
+    """On their references, agents of 12 to 50 cover the same few partners each (their
+    neighbours in the formation): a contribution's size does not grow with the team."""
+    widest = {}
+    for agents in (12, 50):
+        cfg = load_config(
+            PAPER, {"protocol.privacy": "state", "mission.agents": agents, "mission.obstacles": []}
+        )
+        pilot = Pilot(cfg, 0, SeededGaussian(1))
+        counts = []
+        for step in range(0, cfg.mission.steps, 25):
+            refs = pilot.timeline.at(step)
+            pilot.read_step = step - 1
+            counts.append(int(pilot.covers(step, refs[0], refs, 1.5).sum()))
+        widest[agents] = max(counts)
+    assert widest[50] == widest[12] <= 8
