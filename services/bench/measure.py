@@ -442,7 +442,11 @@ def plot_scaling(result: dict[str, Any], path: Path) -> Path:
         ),
         strict=True,
     ):
-        runs = {k: r for k, r in result[key].items() if "error" not in r}  # failed: no point
+        runs = {  # failed: no point; in order of size (the JSON sorts its keys as text)
+            k: r
+            for k, r in sorted(result[key].items(), key=lambda kv: int(kv[0]))
+            if "error" not in r
+        }
         xs = [int(k) for k in runs]
         for q, style in (("p50", "o-"), ("p99", "s--")):
             ax.plot(
