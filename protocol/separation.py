@@ -147,7 +147,7 @@ class Separation:
     def size(self, partners: int) -> int:
         """Scalars in one share of a contribution covering ``partners`` partners (each word
         of the double-double)."""
-        return self.taus + partners * (5 * self.taus + 3)
+        return int(max(where.stop for where, _ in self.layout(partners).values()))
 
     def part(self, flat: FloatArray, name: str, partners: int) -> FloatArray:
         """The view of part ``name`` in flat contribution shares ``(..., size)``:
