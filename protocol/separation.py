@@ -135,13 +135,9 @@ class Separation:
         """Number of lookaheads T."""
         return len(self.lookahead_s)
 
-    def shapes(self, partners: int) -> dict[str, tuple[int, ...]]:
-        """Shape of one share of each part of a contribution covering ``partners`` partners,
-        in wire order (see :data:`PARTNER_PARTS`)."""
-        return _shapes(self.taus, partners)
-
     def layout(self, partners: int) -> dict[str, tuple[slice, tuple[int, ...]]]:
-        """Where each part sits in a flat contribution share: (slice, shape)."""
+        """Where each part of a contribution covering ``partners`` partners sits in a flat
+        share: (slice, shape), in wire order (see :data:`PARTNER_PARTS`)."""
         return _layout(self.taus, partners)
 
     def size(self, partners: int) -> int:
@@ -400,14 +396,14 @@ def server_outputs(
     rows_j: list[NDArray[np.intp]] = []
     slabs: dict[str, list[FloatArray]] = {name: [] for name in PARTNER_PARTS}
     for j in present:
-        c = parts[j]
-        own_sq[:, j] = sep.part(c.words, "sq", c.partners)
-        covered = np.flatnonzero(c.covers)
+        words, covered = parts[j].words, np.flatnonzero(parts[j].covers)
+        k = len(covered)
+        own_sq[:, j] = sep.part(words, "sq", k)
         keep = np.isin(covered, present)  # outputs go to agents that contributed
         rows_i.append(covered[keep])
         rows_j.append(np.full(int(keep.sum()), j))
         for name in PARTNER_PARTS:
-            slabs[name].append(sep.part(c.words, name, c.partners)[:, keep])
+            slabs[name].append(sep.part(words, name, k)[:, keep])
     i_of = np.concatenate(rows_i) if present else np.zeros(0, dtype=np.intp)
     j_of = np.concatenate(rows_j) if present else np.zeros(0, dtype=np.intp)
     if len(i_of) == 0:  # nobody covers anybody who contributed

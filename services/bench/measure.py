@@ -528,10 +528,11 @@ class Target:
 
 #: The real-time targets, by the path of a mission in a benchmark's result (the longest
 #: prefix applies): the paper team in every cached mode, larger teams in ``state`` privacy.
+PAPER_TEAM = Target(p50_ms=15, p99_ms=35, misses=0, cpu_ms=40)
 TARGETS: dict[tuple[str, ...], Target] = {
-    ("latency",): Target(p50_ms=15, p99_ms=35, misses=0, cpu_ms=40),
+    ("latency",): PAPER_TEAM,
     ("latency", "state_one_core_busy"): Target(secure=0.99),
-    ("scaling", "agents", "6"): Target(p50_ms=15, p99_ms=35, misses=0, cpu_ms=40),
+    ("scaling", "agents", "6"): PAPER_TEAM,
     ("scaling", "agents", "12"): Target(misses=0),
     ("scaling", "agents", "25"): Target(secure=0.99),
     ("scaling", "agents", "50"): Target(secure=0.95),
