@@ -21,18 +21,20 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from swarmshare.protocol.decoding import EXACT, ROUNDED, decode, relation_values, relations
+from swarmshare.protocol.decoding import EXACT, ROUNDED, decode, relations
 from swarmshare.protocol.errors import ReconstructionError, SchemeError
 from swarmshare.protocol.exact import (
     DoubleDouble,
     combine_dd,
+    dot_dd,
     exact_zero_weights,
-    matmul_dd,
+    reconstruct_dd,
     share_dd,
+    weighted_sums_dd,
 )
 from swarmshare.protocol.rng import GaussianSource
 from swarmshare.protocol.rounds import Exchange, Received
-from swarmshare.protocol.sharing import Scheme, reconstruct, share
+from swarmshare.protocol.sharing import Scheme, reconstruct
 
 FloatArray = NDArray[np.float64]
 
@@ -65,7 +67,14 @@ class Context:
     triples: list[Triple] = field(default_factory=list)
     live: frozenset[int] | None = None
     consumed: list[tuple[tuple[int, ...], tuple[int, ...]]] = field(default_factory=list)
-    flagged: set[int] = field(default_factory=set)  # servers caught sending wrong values
+    #: Servers caught by a check whose verdict every honest server reaches alike (a
+    #: re-sharing's relations, a zero deal's value): left out of every canonical set.
+    flagged: set[int] = field(default_factory=set)
+    #: Servers whose shares this server corrected in an opening. An opening's verdict is this
+    #: server's alone (a sender can send one server a wrong share and the others right ones),
+    #: so it only leaves them out of this server's own decodes, never out of a canonical set:
+    #: otherwise one equivocating sender would split the servers on who takes part.
+    suspects: set[int] = field(default_factory=set)
     checks: list[ReshareCheck] = field(default_factory=list)  # re-sharings not yet checked
 
     @property
@@ -121,11 +130,13 @@ def open_values(
     degree: int | None = None,
     scales: Mapping[str, float] | None = None,
 ) -> Generator[Exchange, Received, dict[str, FloatArray]]:
-    """Reveal shared values to every server, correcting wrong shares (one round).
+    """Reveal shared values to every server, correcting wrong shares (one round, after any
+    pending re-sharing checks).
 
     Each server broadcasts its shares; the value is decoded from all that arrived (less the
-    servers already caught, while enough are left), which is at least one share more than
-    the degree needs, with wrong ones corrected and named (``ctx.flagged``). Float64 shares
+    servers already caught or suspected, while enough are left), which is at least one share
+    more than the degree needs, with wrong ones corrected and suspected (``ctx.suspects``:
+    what one server decodes, another need not, so it is not a verdict they share). Float64 shares
     carry float64 rounding and are checked at :data:`ROUNDED`; double-double shares (hi, lo)
     are exact and checked at :data:`EXACT`. A single server, as in the dry run that counts
     triples, has nothing to check with.
@@ -138,9 +149,15 @@ def open_values(
     Raises
     ------
     SchemeError
-        If the openings cannot be decoded (too many wrong shares).
+        If the openings cannot be decoded (too many wrong shares), or as
+        :func:`flush_checks`.
     """
     deg = ctx.t if degree is None else degree
+    if ctx.checks:
+        # What is opened may come from re-sharings not yet checked: a combiner that re-shared
+        # garbage would make it unreadable with nobody named. Their checks come first (two
+        # rounds), so such a combiner is named by every server before anything is opened.
+        yield from flush_checks(ctx)
     arrays: dict[str, FloatArray] = {}
     for name, value in shares.items():
         if isinstance(value, tuple):
@@ -153,11 +170,10 @@ def open_values(
     )
     opened = {}
     for name, value in shares.items():
-        # A server caught in an earlier name of this opening is not heard for the later ones
-        # (while enough others are left to check with): each new error meets the full
-        # correction budget.
+        # A server caught or suspected earlier is not heard for the later names (while enough
+        # others are left to check with): each new error meets the full correction budget.
         parties = tuple(sorted(received))
-        trusted = tuple(p for p in parties if p not in ctx.flagged)
+        trusted = tuple(p for p in parties if p not in ctx.flagged | ctx.suspects)
         if len(trusted) >= deg + 2:
             parties = trusted
         exact = isinstance(value, tuple)
@@ -191,24 +207,94 @@ def open_values(
             )
         except ReconstructionError as error:
             raise SchemeError(f"the opening of {name!r} cannot be decoded: {error}") from error
-        ctx.flagged.update(decoded.wrong)
+        ctx.suspects.update(decoded.wrong)
         opened[name] = decoded.value.reshape(shape)
     return opened
 
 
-#: Std of each dealer's part of the check's coin (the coin is their sum, rounded).
+#: Std of each dealer's part of a coin (the coin is the sum of the parts that open, rounded).
 COIN_STD = 1e9
 
 
-def coin_part(ctx: Context) -> FloatArray:
-    """Shares (n, 1) of this dealer's random part of a coin; the dealers' parts sum to it."""
-    return share(COIN_STD * ctx.rng.normal((1,)), ctx.scheme, ctx.rng, sigma=COIN_STD)
+def coin_part(ctx: Context) -> DoubleDouble:
+    """Shares (n, 1) of this dealer's random part of a coin, double-doubles."""
+    return share_dd(COIN_STD * ctx.rng.normal((1,)), ctx.scheme, ctx.rng, sigma=COIN_STD)
 
 
-def coin_generator(coin: FloatArray) -> np.random.Generator:
-    """The public generator an opened coin seeds (rounded, so servers whose openings
-    differ in the last bits agree)."""
-    return np.random.default_rng(int(abs(round(float(coin[0])))))
+def coin_parts(parts: list[tuple[Any, Any]]) -> DoubleDouble:
+    """This server's shares of the dealers' coin parts, one column each, from the (hi, lo)
+    shares it got.
+
+    Raises
+    ------
+    SchemeError
+        If a part is not one number in two words.
+    """
+    try:
+        hi = np.concatenate([np.asarray(h, dtype=np.float64).reshape(1) for h, _ in parts])
+        lo = np.concatenate([np.asarray(w, dtype=np.float64).reshape(1) for _, w in parts])
+    except (TypeError, ValueError) as error:
+        raise SchemeError(f"a coin part is malformed: {error!r}") from error
+    return hi, lo
+
+
+def open_coin(ctx: Context, shares: Mapping[int, tuple[Any, Any]]) -> np.random.Generator:
+    """The public generator seeded by a coin, from every server's shares ``(hi, lo)`` of
+    the dealers' parts (:func:`coin_parts`).
+
+    Each part is decoded on its own, and the coin is the sum of the parts that decode: a
+    dealer whose part is no sharing (the same for every server that reads it) cannot make
+    the coin unreadable, and one honest part keeps it secret. The parts are double-doubles
+    decoded at :data:`EXACT`, so every server opens each one to ~2^-60 of its size whatever
+    shares it decoded from (and whatever a liar sent it alone, inside the tolerance):
+    rounded to an integer, the coin is the same on every server but with probability
+    ~2^-29. Senders of wrong shares are suspected.
+
+    Raises
+    ------
+    SchemeError
+        If the shares are malformed or no part decodes.
+    """
+    parties = tuple(sorted(shares))
+    try:
+        his = np.stack([np.asarray(shares[p][0], dtype=np.float64).reshape(-1) for p in parties])
+        los = np.stack([np.asarray(shares[p][1], dtype=np.float64).reshape(-1) for p in parties])
+    except (TypeError, ValueError) as error:
+        raise SchemeError(f"the coin's shares are malformed: {error!r}") from error
+    if len(parties) == ctx.scheme.n == ctx.t + 1:  # a single server's dry run: no check
+        total = float(np.sum(reconstruct_dd(his, los, ctx.scheme, parties, degree=ctx.t)))
+        return np.random.default_rng(int(abs(round(total))))
+    total = 0.0
+    opened = 0
+    for k in range(his.shape[1]):
+        try:
+            decoded = decode(
+                his[:, k : k + 1], los[:, k : k + 1], ctx.scheme, parties, degree=ctx.t
+            )
+        except ReconstructionError:
+            continue
+        ctx.suspects.update(decoded.wrong)
+        total += float(decoded.value[0])
+        opened += 1
+    if not opened:
+        raise SchemeError(f"none of the coin's {his.shape[1]} parts can be opened")
+    return np.random.default_rng(int(abs(round(total))))
+
+
+def coin_round(
+    ctx: Context, parts: DoubleDouble
+) -> Generator[Exchange, Received, np.random.Generator]:
+    """Open a coin from this server's shares of its parts (one round, see :func:`open_coin`)."""
+    heard = ctx.available()
+    arrays = {"coin": parts[0], "coin.lo": parts[1]}
+    received = yield Exchange(
+        broadcast(ctx, arrays), quorum=min(ctx.t + 2, len(heard)), senders=heard
+    )
+    try:
+        shares = {p: (got["coin"], got["coin.lo"]) for p, got in received.items()}
+    except KeyError as error:
+        raise SchemeError(f"a coin opening lacks {error}") from error
+    return open_coin(ctx, shares)
 
 
 #: A combiner's re-shared value may be off the others' polynomial by this fraction of the
@@ -226,6 +312,13 @@ SUMMED_TOLERANCE = 2.0**-44
 
 #: Random combinations of each re-shared value's entries that its check opens.
 CHECK_COMBINATIONS = 4
+#: What the combinations are opened at, relative to their public terms. Each share is a
+#: double-double sum over a re-shared value's entries (:func:`protocol.exact.dot_dd`, off
+#: by ~2^-85 k of its largest term): honest residuals reach 2^-68.6 of the terms with
+#: 24 agents (k = 480^2) and 2^-73 with 6. Whatever a liar makes one server open
+#: differently from the rest stays 2^8 below the verdict's own tolerance
+#: (:data:`RESHARE_TOLERANCE`), so every server reaches the same verdict.
+COMBINED_TOLERANCE = 2.0**-56
 
 
 @dataclass(frozen=True)
@@ -237,28 +330,30 @@ class ReshareCheck:
     combiners:
         Who re-shared, in order; ``degree`` the degree of the shares they re-shared.
     syndromes:
-        By name, this server's float64 shares ``(r, k)`` of the
-        ``r = len(combiners) - degree - 1`` parity relations over the combiners' values
-        (float64 is ample: they are compared with ``tolerance``).
+        By name, this server's shares ``(r, k)`` of the ``r = len(combiners) - degree - 1``
+        parity relations over the combiners' values, double-doubles: what they open must be
+        the same on every server whoever's shares it was decoded from, so that every
+        server reaches the same verdict.
     magnitudes:
         By name, the public magnitude of each combiner's share, ``(len(combiners),)``.
     coin:
-        This server's share of the check's coin (the sum of the combiners' parts, dealt
-        with the sub-shares, so no combiner knew it when it re-shared).
+        This server's shares of the check's coin parts (:func:`coin_parts`: the combiners'
+        parts, dealt with the sub-shares, so no combiner knew the coin when it re-shared).
     tolerance:
         How far off the polynomial a value may be, relative to its magnitude.
     combined, sizes:
         Once the coin is open: this server's shares ``(r, c)`` of ``c`` random combinations
-        of the relations' entries, and each combiner's public magnitude in them ``(m, c)``.
+        of the relations' entries (double-doubles), and each combiner's public magnitude in
+        them ``(m, c)``.
     """
 
     combiners: tuple[int, ...]
     degree: int
-    syndromes: dict[str, FloatArray]
+    syndromes: dict[str, DoubleDouble]
     magnitudes: dict[str, FloatArray]
-    coin: FloatArray
+    coin: DoubleDouble
     tolerance: float = RESHARE_TOLERANCE
-    combined: FloatArray | None = None
+    combined: DoubleDouble | None = None
     sizes: FloatArray | None = None
 
 
@@ -349,7 +444,7 @@ def reshare_exact(
             for p in range(n):
                 outgoing[p][name], outgoing[p][name + ".lo"] = hi[p], lo[p]
         for p in range(n):
-            outgoing[p]["coinpart"] = coin[p]
+            outgoing[p]["coinpart"], outgoing[p]["coinpart.lo"] = coin[0][p], coin[1][p]
     received = yield Exchange(outgoing, quorum=len(combiners), senders=combiners)
     ctx.checks = _advance(ctx, pending, received)
     parties = tuple(sorted(combiners))
@@ -366,11 +461,13 @@ def reshare_exact(
         v_hi, v_lo = combine_dd(weights, hi, lo)
         out[name] = (v_hi.reshape(h_hi.shape), v_lo.reshape(h_hi.shape))
         if rel.hi.shape[0]:
-            syndromes[name] = relation_values(hi, lo, rel)
+            syndromes[name] = weighted_sums_dd((rel.hi, rel.lo), (hi, lo))
     if syndromes:
         try:
-            coin_share = np.sum([np.asarray(received[p]["coinpart"]) for p in parties], axis=0)
-        except (KeyError, ValueError) as error:
+            coin_share = coin_parts(
+                [(received[p]["coinpart"], received[p]["coinpart.lo"]) for p in parties]
+            )
+        except KeyError as error:
             raise SchemeError(f"a re-sharing lacks its coin: {error!r}") from error
         ctx.checks.append(
             ReshareCheck(
@@ -408,29 +505,32 @@ def _check_arrays(pending: list[ReshareCheck]) -> dict[str, Any]:
     """What a round carries for the pending checks: a coin share, or combined relations."""
     arrays: dict[str, Any] = {}
     for k, check in enumerate(pending):
-        if check.combined is None:
-            arrays[f"coin{k}"] = check.coin
-        else:
-            arrays[f"check{k}"] = check.combined.ravel()
+        words = check.coin if check.combined is None else check.combined
+        name = f"coin{k}" if check.combined is None else f"check{k}"
+        arrays[name], arrays[name + ".lo"] = words[0].ravel(), words[1].ravel()
     return arrays
 
 
 def _opened(
-    ctx: Context, received: Received, name: str, magnitude: FloatArray | None = None
+    ctx: Context,
+    received: Received,
+    name: str,
+    magnitude: FloatArray,
+    bound: float,
 ) -> FloatArray:
-    """A degree-t value opened from everyone's float64 shares of it, liars named; checked
-    to :data:`ROUNDED` of the shares' size, or of a public ``magnitude`` of the value's
-    terms (one per entry)."""
+    """A degree-t value opened from everyone's double-double shares of it, liars suspected
+    (see :attr:`Context.suspects`); checked to ``bound`` of a public ``magnitude`` of the
+    value's terms (one per entry). So tight a check leaves a liar no room to make one server
+    open another value than the rest."""
     parties = tuple(sorted(received))
     try:
-        values = np.stack([np.asarray(received[p][name], dtype=np.float64) for p in parties])
-        known = None if magnitude is None else np.tile(magnitude.ravel(), (len(parties), 1))
-        decoded = decode(
-            values, None, ctx.scheme, parties, degree=ctx.t, bound=ROUNDED, magnitude=known
-        )
+        his = np.stack([np.asarray(received[p][name], dtype=np.float64) for p in parties])
+        los = np.stack([np.asarray(received[p][name + ".lo"], dtype=np.float64) for p in parties])
+        known = np.tile(magnitude.ravel(), (len(parties), 1))
+        decoded = decode(his, los, ctx.scheme, parties, degree=ctx.t, bound=bound, magnitude=known)
     except (KeyError, ValueError, ReconstructionError) as error:
         raise SchemeError(f"the re-sharing checks cannot be opened: {error!r}") from error
-    ctx.flagged.update(decoded.wrong)
+    ctx.suspects.update(decoded.wrong)
     return decoded.value
 
 
@@ -446,21 +546,29 @@ def _advance(ctx: Context, pending: list[ReshareCheck], received: Received) -> l
             assert check.sizes is not None
             rel = relations(ctx.scheme.points, check.combiners, check.degree)
             terms = np.abs(rel.hi) @ check.sizes
-            _verify(ctx, check, _opened(ctx, received, f"check{k}", terms))
+            opened = _opened(ctx, received, f"check{k}", terms, COMBINED_TOLERANCE)
+            _verify(ctx, check, opened)
             continue
-        coin = _opened(ctx, received, f"coin{k}")
-        gen = coin_generator(coin)
+        try:
+            gen = open_coin(
+                ctx, {p: (got[f"coin{k}"], got[f"coin{k}.lo"]) for p, got in received.items()}
+            )
+        except KeyError as error:
+            raise SchemeError(f"the re-sharing checks lack a coin: {error}") from error
         combined, sizes = [], []
         for name, values in check.syndromes.items():
-            rho = gen.standard_normal((CHECK_COMBINATIONS, values.shape[1]))
+            rho = gen.standard_normal((CHECK_COMBINATIONS, values[0].shape[1]))
             # error-free: a float64 sum over a large matrix's entries would round by more
             # than the check's tolerance (k = 480^2 entries: ~eps sqrt(k) of the sum)
-            combined.append(matmul_dd(values, rho.T)[0])
+            combined.append(dot_dd(values, rho.T))
             sizes.append(np.outer(check.magnitudes[name], np.linalg.norm(rho, axis=1)))
         left.append(
             replace(
                 check,
-                combined=np.concatenate(combined, axis=1),
+                combined=(
+                    np.concatenate([c[0] for c in combined], axis=1),
+                    np.concatenate([c[1] for c in combined], axis=1),
+                ),
                 sizes=np.concatenate(sizes, axis=1),
             )
         )

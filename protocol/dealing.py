@@ -14,9 +14,9 @@ from numpy.typing import NDArray
 from swarmshare.protocol.arithmetic import (
     Context,
     broadcast,
-    coin_generator,
     coin_part,
-    open_values,
+    coin_parts,
+    coin_round,
 )
 from swarmshare.protocol.decoding import EXACT, ROUNDED, decode
 from swarmshare.protocol.errors import ReconstructionError, SchemeError
@@ -55,7 +55,7 @@ def deal_zero(
     1. Each dealer deals its zero sharing Z_d (a double-double, so it adds no rounding to the
        outputs), a blinding sharing of :data:`ZERO_CHECKS` zeros K_d, and a degree-t sharing
        of a random coin part.
-    2. Every server opens the coin (robustly: wrong openings are corrected and named). The
+    2. Every server opens the coin (robustly: wrong openings are corrected and suspected). The
        coin, unknown to any dealer when it dealt, seeds a public random matrix rho.
     3. Every server opens ``rho Z_d + K_d`` for each dealer, in double-double; each must
        decode to zero. K_d hides the combination it opens. A dealer whose check is not zero
@@ -93,7 +93,8 @@ def deal_zero(
                 "z.lo": z_lo[p].reshape(shape),
                 "k": k_hi[p],
                 "k.lo": k_lo[p],
-                "coin": coin[p],
+                "coin": coin[0][p],
+                "coin.lo": coin[1][p],
                 "dealers": picked,
             }
             for p in range(n)
@@ -107,12 +108,13 @@ def deal_zero(
                 f"server {d} dealt zero masks for dealers {named}, "
                 f"this server picked {sorted(dealers)}"
             )
-        missing = {"z", "z.lo", "k", "k.lo", "coin"} - set(dealt[d])
+        missing = {"z", "z.lo", "k", "k.lo", "coin", "coin.lo"} - set(dealt[d])
         if missing:
             raise SchemeError(f"server {d}'s zero-mask deal lacks {sorted(missing)}")
-    coin_share = np.sum([np.asarray(dealt[d]["coin"]) for d in order], axis=0)
-    opened = yield from open_values(ctx, {"coin": coin_share})
-    rho = coin_generator(opened["coin"]).standard_normal((ZERO_CHECKS, size))
+    gen = yield from coin_round(
+        ctx, coin_parts([(dealt[d]["coin"], dealt[d]["coin.lo"]) for d in order])
+    )
+    rho = gen.standard_normal((ZERO_CHECKS, size))
     checks: dict[str, FloatArray] = {}
     for d in order:
         z_hi, z_lo = (np.asarray(dealt[d][k]).reshape(-1) for k in ("z", "z.lo"))
@@ -131,8 +133,11 @@ def deal_zero(
             los = np.stack([np.asarray(answers[p][f"{d}.lo"]) for p in parties])
             if len(parties) > degree + 1:
                 decoded = decode(his, los, ctx.scheme, parties, degree=degree, bound=EXACT)
-                ctx.flagged.update(decoded.wrong)
+                ctx.suspects.update(decoded.wrong)
                 value = decoded.value
+                # sized by the shares decoded from: one a liar sent this server alone must
+                # not widen the verdict here and not elsewhere
+                his = his[[parties.index(p) for p in decoded.used]]
             else:
                 value = reconstruct_dd(his, los, ctx.scheme, parties, degree=degree)
         except (KeyError, ValueError, ReconstructionError) as error:
@@ -172,7 +177,8 @@ def deal_random(
        dealer's sharing that is not one degree-t polynomial shows as wrong openings; so does
        a server that lies about its opening. Which of the two cannot be told for one dealer,
        but a liar lies about honest dealers too: a server wrong in the checks of t + 1 or
-       more dealers (one of them honest) is named, and a dealer whose check still shows
+       more dealers (one of them honest) is suspected (:attr:`Context.suspects`: what this
+       server saw, which another need not have), and a dealer whose check still shows
        anything wrong, or cannot be decoded, is left out (not named). At least t + 1 of
        2t + 1 dealers are honest, so what is summed is still random to any coalition of t.
 
@@ -202,7 +208,7 @@ def deal_random(
             for name, shape in shapes.items()
         }
         parts["k"] = share(blind * ctx.rng.normal((ZERO_CHECKS,)), ctx.scheme, ctx.rng, sigma=blind)
-        parts["coin"] = coin_part(ctx)
+        parts["coin"], parts["coin.lo"] = coin_part(ctx)
         for p in range(n):
             outgoing[p] = {name: part[p] for name, part in parts.items()}
     dealt = yield Exchange(outgoing, quorum=len(order), senders=dealers)
@@ -210,14 +216,21 @@ def deal_random(
         mine = {
             d: {
                 name: np.asarray(dealt[d][name], dtype=np.float64).reshape(shape)
-                for name, shape in {**shapes, "k": (ZERO_CHECKS,), "coin": (1,)}.items()
+                for name, shape in {
+                    **shapes,
+                    "k": (ZERO_CHECKS,),
+                    "coin": (1,),
+                    "coin.lo": (1,),
+                }.items()
             }
             for d in order
         }
     except (KeyError, ValueError) as error:
         raise SchemeError(f"a random deal is incomplete: {error!r}") from error
-    opened = yield from open_values(ctx, {"coin": np.sum([mine[d]["coin"] for d in order], axis=0)})
-    rho = coin_generator(opened["coin"]).standard_normal((ZERO_CHECKS, size))
+    gen = yield from coin_round(
+        ctx, coin_parts([(mine[d]["coin"], mine[d]["coin.lo"]) for d in order])
+    )
+    rho = gen.standard_normal((ZERO_CHECKS, size))
     checks = {
         str(d): rho @ np.concatenate([mine[d][name].reshape(-1) for name in shapes]) + mine[d]["k"]
         for d in order
@@ -242,7 +255,7 @@ def deal_random(
     liars = {
         p for p in parties if sum(1 for w in wrong.values() if w is not None and p in w) > ctx.t
     }
-    ctx.flagged.update(liars)
+    ctx.suspects.update(liars)
     kept = [d for d in order if (w := wrong[d]) is not None and not w - liars]
     if not kept:
         raise SchemeError(f"no dealer's random sharing checked out (dealers {order})")

@@ -283,12 +283,12 @@ def shifted_resharing(
     arrays: Mapping[str, NDArray[np.float64]], shift: float = RESHARE_SHIFT
 ) -> dict[str, NDArray[np.float64]]:
     """A Byzantine combiner's re-sharing to one server: every double-double sub-share
-    (an array ``name`` with its ``name.lo``) moved by ``shift``, for every recipient alike,
-    so it re-shares ``h + shift``, consistently: unchecked, the product would be off for
-    everyone."""
+    (an array ``name`` with its ``name.lo``, but the checks' coins and combinations) moved
+    by ``shift``, for every recipient alike, so it re-shares ``h + shift``, consistently:
+    unchecked, the product would be off for everyone."""
     out = dict(arrays)
     for name, values in arrays.items():
-        if name + ".lo" in arrays and not name.startswith("check"):
+        if name + ".lo" in arrays and not name.startswith(("check", "coin")):
             out[name] = values + shift
     return out
 

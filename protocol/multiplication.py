@@ -193,19 +193,20 @@ def masked_solve(
     rhs_scale: float,
     inverse_scale: float,
 ) -> Generator[Exchange, Received, FloatArray]:
-    """Shares of the first ``rows`` rows of ``M^-1 @ rhs`` for a shared invertible M, in ten
-    rounds whatever M's size or condition.
+    """Shares of the first ``rows`` rows of ``M^-1 @ rhs`` for a shared invertible M, in twelve
+    rounds (fourteen with ``beaver``) whatever M's size or condition.
 
     1-3. Two secret random matrices S1, S2 with N(0, 1) entries are dealt and checked
        (:func:`deal_random`, by 2t + 1 dealers).
-    4-6. ``O = S1 M S2`` is computed (two products) and opened; every server inverts it in
-       the clear.
-    7. ``X0 = S2 O^-1 S1`` (one product): a share of M^-1. These three products are degree
+    4-8. ``O = S1 M S2`` is computed (two products), their re-sharings checked (an opening
+       waits for the checks of what it opens) and O opened; every server inverts it in the
+       clear.
+    9. ``X0 = S2 O^-1 S1`` (one product): a share of M^-1. These three products are degree
        reductions in double-double whatever ``protocol`` says: O's inverse magnifies any
        inconsistency between O, S1 and S2 by O's condition.
-    8-10. One Newton–Schulz step on the rows wanted, ``X1 = X0 (2I - M X0)``: ``T = X0[:rows]
+    10-12. One Newton–Schulz step on the rows wanted, ``X1 = X0 (2I - M X0)``: ``T = X0[:rows]
        M``, then ``X1[:rows] = 2 X0[:rows] - T X0``, then times ``rhs``: only the first
-       product is of full size.
+       product is of full size (with ``beaver`` its opening waits for X0's check first).
 
     The opening replaces the ~``2 log2(cond M)`` rounds of a Newton iteration from a cold
     start; over the reals O is not independent of M, but Gaussian factors are rotation

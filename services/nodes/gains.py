@@ -83,7 +83,10 @@ class Gains:
 
     async def setup(self, model: Model) -> DoubleDouble:
         """The cached gains, computed again without any server caught re-sharing a wrong
-        value (every server catches the same lie, so they all compute again without it) or
+        value or sending wrong shares in the failed attempt (every server catches the same
+        lie, so they all compute again without it; servers that an equivocator made see
+        different lies disagree on the next attempt's servers, which then fails: no
+        mission, nobody honest named) or
         without the servers that went down during an attempt (after :data:`LIVE_SETTLE_S`,
         for every server to see the same ones gone). An attempt needs 2t + 1 servers: at
         most n - t attempts.
@@ -109,6 +112,11 @@ class Gains:
                 instead = self.instead(error)
                 if instead is not None:
                     return instead
+                # The servers this one caught in the failed attempt's openings are its own
+                # verdict (see Context.suspects); one that sent everyone wrong shares (a
+                # re-sharing of garbage unreadable before its check could name it) is caught
+                # alike by all, and every server computes again without it.
+                self.ctx.flagged |= self.ctx.suspects
                 named = self.liars() - caught
                 down = self.ctx.available() - self.live.servers
                 lost = isinstance(error, QuorumLost) and bool(down)

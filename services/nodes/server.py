@@ -104,8 +104,13 @@ class Server:
         )
 
     def liars(self) -> set[int]:
-        """Servers this one caught sending a wrong value, in any program."""
+        """Servers every honest server caught sending a wrong value, in any program (left
+        out of canonical sets from then on)."""
         return set().union(*(ctx.flagged for ctx in self.contexts))
+
+    def suspects(self) -> set[int]:
+        """Servers whose shares this server corrected in an opening (its own verdict)."""
+        return set().union(*(ctx.suspects for ctx in self.contexts))
 
     def model(self) -> Model:
         """This server's shares of the joint model (once every agent's block is in)."""
@@ -156,7 +161,7 @@ class Server:
                     "steps_served": self.steps_served,
                     "rounds": self.link.rounds,
                     "setup_rounds": self.setup_rounds,
-                    "wrong_servers": sorted(self.liars()),
+                    "wrong_servers": sorted(self.liars() | self.suspects()),
                     "rejoined": life.rejoined,
                     "gains_unchecked_by": None if unchecked is None else sorted(unchecked),
                 }

@@ -155,10 +155,13 @@ def _masked_solve(
 
 @pytest.mark.parametrize("protocol", ["beaver", "reshare"])
 @pytest.mark.parametrize(("size", "condition"), [(4, 10.0), (12, 1e4), (60, 1e3)])
-def test_masked_solve_is_exact_in_ten_rounds(protocol: str, size: int, condition: float) -> None:
-    """Any size and condition: ten rounds (a cold-start Newton inverse of condition 1e4
-    takes ~30), and the error is what M's shares carry (~1e-12 of M, times its condition),
-    not the random factors' condition, which the opened matrix's inverse multiplies."""
+def test_masked_solve_is_exact_in_a_dozen_rounds(
+    protocol: str, size: int, condition: float
+) -> None:
+    """Any size and condition: 12 rounds, 14 with Beaver's (a cold-start Newton inverse of
+    condition 1e4 takes ~30), and the error is what M's shares carry (~1e-12 of M, times
+    its condition), not the random factors' condition, which the opened matrix's inverse
+    multiplies."""
     gen = np.random.default_rng(size)
     basis, _ = np.linalg.qr(gen.normal(0, 1, (size, size)))
     m = basis @ np.diag(np.geomspace(1.0, condition, size)) @ basis.T
@@ -166,7 +169,7 @@ def test_masked_solve_is_exact_in_ten_rounds(protocol: str, size: int, condition
     rhs = gen.normal(0, 1, (size, 5))
     rows = max(1, size // 4)
     got, rounds = _masked_solve(protocol, m, rhs, rows)
-    assert rounds == 10
+    assert rounds == {"reshare": 12, "beaver": 14}[protocol]
     assert nmse(got, np.linalg.solve(m, rhs)[:rows]) <= 1e-20 + (condition * 3e-12) ** 2
 
 
@@ -254,9 +257,11 @@ def test_a_dealer_whose_random_sharing_is_off_its_polynomial_is_left_out_unnamed
     assert 0.3 < np.std(value) < 3.0
 
 
-def test_a_server_lying_in_every_check_is_named_and_the_deal_kept() -> None:
+def test_a_server_lying_in_every_check_is_suspected_and_the_deal_kept() -> None:
+    """Server 6 opens wrong shares of every dealer's check: each server leaves it out of its
+    own decodes (an opening's verdict is each server's own), and no dealer is dropped."""
     contexts, dealt = _random_deal({}, lie_in_checks=6)
-    assert all(ctx.flagged == {6} for ctx in contexts if ctx.party != 6)
+    assert all(ctx.suspects == {6} and not ctx.flagged for ctx in contexts if ctx.party != 6)
     _consistent(dealt)
 
 

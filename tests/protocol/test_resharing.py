@@ -27,13 +27,14 @@ import numpy as np
 import pytest
 
 import swarmshare.protocol.control as control
-import swarmshare.protocol.dealing as dealing
 import swarmshare.protocol.multiplication as multiplication
+import swarmshare.protocol.simulation as simulation
 from swarmshare.protocol.arithmetic import RESHARE_TOLERANCE, Context, combiners_of, share_magnitude
 from swarmshare.protocol.control import Formation, plan_matrix, stack_inputs
 from swarmshare.protocol.decoding import ROUNDED, relations
 from swarmshare.protocol.errors import LocalError
 from swarmshare.protocol.exact import DoubleDouble, exact_zero_weights
+from swarmshare.protocol.rounds import Program
 from swarmshare.protocol.settings import Mult, Settings
 from swarmshare.protocol.simulation import EncryptedLQR
 
@@ -236,8 +237,7 @@ def lying_opener(liar: int, factor: float, to: int | None = None) -> Iterator[li
             return done.value  # type: ignore[no-any-return]
 
     with pytest.MonkeyPatch.context() as patch:
-        for caller in (dealing, multiplication):  # every module that opens values
-            patch.setattr(caller, "open_values", open_values)
+        patch.setattr(multiplication, "open_values", open_values)  # Beaver's openings
         yield lies
 
 
@@ -247,32 +247,134 @@ def test_a_lie_in_every_beaver_opening_is_named_or_moves_no_control_by_the_budge
 ) -> None:
     """Openings are decoded at 2^-44 of their terms' size (float64 shares): 1.5 times the
     room passes (the shares are larger than the public bound) and moves the controls by
-    ~2e-8 m/s^2; 3 times it is named by every honest server, and the gain is still exact."""
+    ~2e-8 m/s^2; 3 times it is corrected and suspected by every honest server (left out of
+    its decodes, not of any canonical set), and the gain is still exact."""
     lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult="beaver"), seed=4)
     lqr.pregenerate_triples()
     with lying_opener(10, factor) as lies:
         lqr.compute_gains()
     assert len(lies) == 9  # every opening of the computation
     honest = [c for c in lqr.contexts if c.party != 10]
-    assert all(c.flagged == ({10} if named else set()) for c in honest)
+    assert all(c.suspects == ({10} if named else set()) and not c.flagged for c in honest)
+    assert controls_error(lqr, 2) < BUDGET
+
+
+def equivocating(program: Program, victim: int, size: float, only: str | None) -> Program:
+    """``program`` as an equivocator runs it: every array it sends everyone alike (opening
+    shares, coins, the re-sharing checks' combinations) goes to ``victim`` shifted by
+    ``size`` of itself, or only the array named ``only``; the others get the true ones."""
+
+    def shared(name: str, full: bool) -> bool:
+        if name.endswith(".lo") or name == "dealers":
+            return False
+        check = name.startswith(("coin", "check")) and name.rstrip("0123456789") in (
+            "coin",
+            "check",
+        )
+        return (full or check) and (only is None or name == only)
+
+    try:
+        exchange = next(program)
+        while True:
+            sent = list(exchange.outgoing.values())
+            full = len(sent) > 1 and all(arrays is sent[0] for arrays in sent)
+            theirs = exchange.outgoing.get(victim, {})
+            bent = {
+                name: np.asarray(v) * (1.0 + size) if shared(name, full) else v
+                for name, v in theirs.items()
+            }
+            if victim in exchange.outgoing:
+                exchange = replace(exchange, outgoing={**exchange.outgoing, victim: bent})
+            exchange = program.send((yield exchange))
+    except StopIteration as done:
+        return done.value
+
+
+@contextmanager
+def equivocator(liar: int, victim: int, size: float, only: str | None = None) -> Iterator[None]:
+    """Make ``liar`` run every gain computation :func:`equivocating` towards ``victim``."""
+    honest = control.secure_plan_gains
+
+    def plan_gains(ctx: Context, *args: Any, **kwargs: Any) -> Program:
+        program = honest(ctx, *args, **kwargs)
+        return equivocating(program, victim, size, only) if ctx.party == liar else program
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(simulation, "secure_plan_gains", plan_gains)
+        yield
+
+
+@pytest.mark.parametrize(
+    ("mult", "size"),
+    [
+        ("reshare", 1e-25),
+        ("reshare", 1e-12),
+        pytest.param("reshare", 1e-3, marks=pytest.mark.slow),
+        pytest.param("beaver", 1e-25, marks=pytest.mark.slow),
+        pytest.param("beaver", 1e-12, marks=pytest.mark.slow),
+        pytest.param("beaver", 1e-3, marks=pytest.mark.slow),
+    ],
+)
+def test_an_equivocating_server_frames_nobody_and_moves_no_control(mult: Mult, size: float) -> None:
+    """Server 10 sends server 3 (only) every array it sends everyone, shifted by ``size`` of
+    itself: inside every tolerance (1e-25), past the tolerance of the double-double
+    openings but inside the float64 ones' (1e-12), and grossly (1e-3). Coins, the masked
+    solve's opening and the checks' combinations are opened from double-double shares at a
+    tolerance far below every verdict, so server 3 opens what the others open, or corrects
+    the lie: nobody is left out of any canonical set, the gains are exact. In ``reshare``
+    nobody honest is even suspected. In ``beaver`` a Beaver opening (float64 shares) that
+    server 3 decodes slightly differently makes its later shares suspect to the others
+    (they decode without it), which costs correction budget, not a server."""
+    lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult=mult), seed=4)
+    lqr.pregenerate_triples()
+    with equivocator(10, 3, size):
+        lqr.compute_gains()
+    assert not any(c.flagged for c in lqr.contexts)
+    if mult == "reshare":
+        assert all(c.suspects <= {10} for c in lqr.contexts)
     assert controls_error(lqr, 2) < BUDGET
 
 
 @pytest.mark.slow  # a known gap, shown to stay one: make test-slow
 @pytest.mark.xfail(
     strict=True,
-    raises=AssertionError,
+    raises=LocalError,
     reason="not defended yet: each server decodes a Beaver opening from the float64 shares "
-    "it got, so a value off by the subset frames it (docs/security.md)",
+    "it got, so a value off by what the decoder lets through frames it (docs/security.md)",
 )
-def test_an_opener_telling_one_server_another_share_frames_nobody() -> None:
-    """Server 10 sends server 3 (only) its opening shares plus 0.9 of the decoder's room,
-    every opening of the gain computation. Server 3 then opens slightly different values,
-    its later products are off the others' polynomial, and today the re-sharing check names
-    the honest server 3 on every server. Defended, nobody honest is named."""
+@pytest.mark.parametrize("factor", [0.9, 1.5])
+def test_a_beaver_opener_telling_one_server_another_share_at_the_tolerance_frames_nobody(
+    factor: float,
+) -> None:
+    """The strongest equivocation of a Beaver opening: server 10 sends server 3 (only) its
+    shares plus ``factor`` times the largest shift the decoder accepts, in every opening.
+    Server 3 opens slightly different values, its later products are off the others'
+    polynomial by about what the re-sharing check tolerates, and today the check either
+    names the honest server 3 (1.5) or fails naming nobody (0.9). Defended, the gains are
+    computed and nobody is named."""
     lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult="beaver"), seed=4)
     lqr.pregenerate_triples()
-    with lying_opener(10, 0.9, to=3) as lies:
+    with lying_opener(10, factor, to=3) as lies:
         lqr.compute_gains()
     assert len(lies) == 9
-    assert all(3 not in c.flagged for c in lqr.contexts)
+    assert not any(c.flagged for c in lqr.contexts)
+    assert controls_error(lqr, 2) < BUDGET
+
+
+@pytest.mark.slow  # a known gap, shown to stay one: make test-slow
+@pytest.mark.xfail(
+    strict=True,
+    raises=LocalError,
+    reason="not defended yet: which dealers a random deal keeps is each server's own verdict "
+    "on who sent a wrong check share (docs/security.md)",
+)
+def test_an_equivocator_lying_about_one_dealers_check_frames_nobody() -> None:
+    """Server 10 sends server 3 alone a wrong share of dealer 0's check (in the masked
+    solve's random deal). Server 3 cannot tell a dealer that dealt it a bad share from a
+    server lying about its own, so it leaves dealer 0 out and the others keep it: its shares
+    of the random factors are of another matrix, and the re-sharing check names server 3
+    on every server. Defended, the gains are computed and nobody is named."""
+    lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult="reshare"), seed=4)
+    with equivocator(10, 3, 1e-6, only="0"):
+        lqr.compute_gains()
+    assert not any(c.flagged for c in lqr.contexts)
