@@ -297,6 +297,78 @@ def coin_round(
     return open_coin(ctx, shares)
 
 
+#: A verdict's vote, on the wire: no, yes, or (in the second round) undecided.
+_NO, _YES, _UNDECIDED = 0.0, 1.0, 0.5
+
+
+def agree(
+    ctx: Context, verdicts: Mapping[str, bool]
+) -> Generator[Exchange, Received, dict[str, bool]]:
+    """The yes/no verdicts every server reached on its own, agreed on by all (one or two
+    rounds), or the program fails.
+
+    A verdict reached from what each server decoded (is this dealer's sharing whole?) can
+    differ between servers when a server sent some of them wrong shares and the others right
+    ones, and servers acting on different verdicts would compute on different sharings.
+
+    With 3t + 1 or more servers heard it is graded agreement (two rounds): each votes its
+    verdicts; each then says, for each verdict, the value that ``m - t`` of the ``m`` votes
+    it got had, or that none had; a value that ``m - t`` of those say is agreed. If one
+    honest server agrees on a value, no honest server agrees on the other; one that agrees
+    on neither fails the program, and the others fail at the next round, which waits for
+    it: a split is never acted on. When every honest server reached the same verdict, every
+    one agrees on it, whatever up to t liars vote. With fewer servers heard (n < 3t + 1) a
+    verdict is agreed only if every server heard voted it (one round), so one liar can make
+    the program fail, never split it.
+
+    Raises
+    ------
+    SchemeError
+        If the servers' verdicts could not be agreed on (a liar among them, or servers that
+        saw different shares).
+    """
+    names = sorted(verdicts)
+    heard = ctx.available()
+    m, t = len(heard), ctx.t
+    mine = np.array([_YES if verdicts[k] else _NO for k in names])
+    if m == 1:
+        return dict(verdicts)
+    first = yield Exchange(broadcast(ctx, {"votes": mine}), quorum=m, senders=heard)
+    votes = _votes(first, len(names))
+    if m < 3 * t + 1:
+        agreed = {k: bool(mine[i]) for i, k in enumerate(names) if np.all(votes[:, i] == mine[i])}
+        if len(agreed) < len(names):
+            raise SchemeError(
+                f"the servers' verdicts on {sorted(set(names) - set(agreed))} differ "
+                f"({m} servers, t = {t}: fewer than 3t + 1 need them unanimous)"
+            )
+        return agreed
+    yes, no = (votes == _YES).sum(axis=0), (votes == _NO).sum(axis=0)
+    said = np.where(yes >= m - t, _YES, np.where(no >= m - t, _NO, _UNDECIDED))
+    second = yield Exchange(broadcast(ctx, {"votes": said}), quorum=m, senders=heard)
+    grades = _votes(second, len(names))
+    yes, no = (grades == _YES).sum(axis=0), (grades == _NO).sum(axis=0)
+    undecided = [k for i, k in enumerate(names) if max(yes[i], no[i]) < m - t]
+    if undecided:
+        raise SchemeError(
+            f"the servers did not agree on the verdicts on {undecided} (a server sent some "
+            "of them other shares than the rest)"
+        )
+    return {k: bool(yes[i] >= m - t) for i, k in enumerate(names)}
+
+
+def _votes(received: Received, count: int) -> NDArray[np.float64]:
+    """The votes ``(senders, count)`` a round brought; a malformed one counts as undecided."""
+    rows = []
+    for p in sorted(received):
+        try:
+            v = np.asarray(received[p]["votes"], dtype=np.float64).reshape(count)
+        except (KeyError, TypeError, ValueError):
+            v = np.full(count, _UNDECIDED)
+        rows.append(np.where(np.isin(v, (_NO, _YES, _UNDECIDED)), v, _UNDECIDED))
+    return np.stack(rows) if rows else np.zeros((0, count))
+
+
 #: A combiner's re-shared value may be off the others' polynomial by this fraction of the
 #: public magnitude of the shares it re-shares (see :func:`share_magnitude`). The products
 #: re-shared are formed error-free from float64 shares (and Beaver's products from

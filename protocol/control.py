@@ -393,7 +393,7 @@ def secure_gains(
     ctx: Context, protocol: str, model: Model, horizon: int, scales: Scales
 ) -> Generator[Exchange, Received, FloatArray]:
     """This server's share of G (see :func:`gain_matrix`) computed on shared A, B, Q, R, P_f,
-    in the condensed form (:class:`Condensed`): ``ceil(log2 Np) + 14`` rounds (``+ 16``
+    in the condensed form (:class:`Condensed`): ``ceil(log2 Np) + 16`` rounds (``+ 18``
     with ``beaver``).
 
     The powers ``A^k`` and ``A^m B`` come by repeated doubling (each round multiplies the

@@ -13,6 +13,7 @@ from numpy.typing import NDArray
 
 from swarmshare.protocol.arithmetic import (
     Context,
+    agree,
     broadcast,
     coin_part,
     coin_parts,
@@ -167,7 +168,8 @@ def deal_random(
     ctx: Context, shapes: Mapping[str, tuple[int, ...]], dealers: frozenset[int]
 ) -> Generator[Exchange, Received, dict[str, FloatArray]]:
     """Shares of secret random matrices with unit-variance N(0, 1) entries, by name, summed
-    over the dealers whose sharings check out (three rounds).
+    over the dealers whose sharings check out (five rounds; four with fewer than 3t + 1
+    servers).
 
     1. Each of ``dealers`` shares its own N(0, 1 / d) matrices (d dealers, sharing noise
        ``share_ratio / sqrt(d)``), a blinding sharing of :data:`ZERO_CHECKS` random values
@@ -181,6 +183,9 @@ def deal_random(
        server saw, which another need not have), and a dealer whose check still shows
        anything wrong, or cannot be decoded, is left out (not named). At least t + 1 of
        2t + 1 dealers are honest, so what is summed is still random to any coalition of t.
+    4-5. Which dealers are kept is each server's own verdict (a server can send one server a
+       wrong check share and the others right ones), so the servers agree on it
+       (:func:`protocol.arithmetic.agree`) before anything is summed.
 
     A coalition that holds some kept dealers knows their parts; the rest stays hidden as long
     as one kept dealer is outside it.
@@ -256,7 +261,9 @@ def deal_random(
         p for p in parties if sum(1 for w in wrong.values() if w is not None and p in w) > ctx.t
     }
     ctx.suspects.update(liars)
-    kept = [d for d in order if (w := wrong[d]) is not None and not w - liars]
+    whole = {str(d): (w := wrong[d]) is not None and not w - liars for d in order}
+    agreed = yield from agree(ctx, whole)
+    kept = [d for d in order if agreed[str(d)]]
     if not kept:
         raise SchemeError(f"no dealer's random sharing checked out (dealers {order})")
     rescale = np.sqrt(len(order) / len(kept))  # public: unit variance with fewer dealers

@@ -120,7 +120,7 @@ def take_triple(
     """``ctx``'s first stored triple with these factor shapes, made on the spot if none is.
 
     Every server runs the same program against the same store, so they all run out at
-    the same point and generate the missing triple together (four extra rounds).
+    the same point and generate the missing triple together (eight extra rounds).
     """
     ctx.consumed.append((shape_a, shape_b))
     for k, triple in enumerate(ctx.triples):
@@ -133,10 +133,11 @@ def take_triple(
 def generate_triples(
     ctx: Context, shapes: list[tuple[tuple[int, ...], tuple[int, ...]]]
 ) -> Generator[Exchange, Received, list[Triple]]:
-    """Make unit-scale triples for the given factor shapes, with no dealer (four rounds).
+    """Make unit-scale triples for the given factor shapes, with no dealer (six rounds, and
+    two for the checks).
 
-    Rounds 1-3: the t+1 canonical dealers deal random A and B, checked (:func:`deal_random`).
-    Round 4: ``C = A @ B`` by degree reduction. No coalition of t servers knows A or B, since
+    Rounds 1-5: the t+1 canonical dealers deal random A and B, checked (:func:`deal_random`).
+    Round 6: ``C = A @ B`` by degree reduction. No coalition of t servers knows A or B, since
     at least one dealer is outside it.
     """
     ctx.checks = []  # a failed program's checks are no longer anybody's
@@ -193,18 +194,18 @@ def masked_solve(
     rhs_scale: float,
     inverse_scale: float,
 ) -> Generator[Exchange, Received, FloatArray]:
-    """Shares of the first ``rows`` rows of ``M^-1 @ rhs`` for a shared invertible M, in twelve
-    rounds (fourteen with ``beaver``) whatever M's size or condition.
+    """Shares of the first ``rows`` rows of ``M^-1 @ rhs`` for a shared invertible M, in 14
+    rounds (16 with ``beaver``) whatever M's size or condition.
 
-    1-3. Two secret random matrices S1, S2 with N(0, 1) entries are dealt and checked
-       (:func:`deal_random`, by 2t + 1 dealers).
-    4-8. ``O = S1 M S2`` is computed (two products), their re-sharings checked (an opening
+    1-5. Two secret random matrices S1, S2 with N(0, 1) entries are dealt, checked and the
+       dealers kept agreed on (:func:`deal_random`, by 2t + 1 dealers).
+    6-10. ``O = S1 M S2`` is computed (two products), their re-sharings checked (an opening
        waits for the checks of what it opens) and O opened; every server inverts it in the
        clear.
-    9. ``X0 = S2 O^-1 S1`` (one product): a share of M^-1. These three products are degree
+    11. ``X0 = S2 O^-1 S1`` (one product): a share of M^-1. These three products are degree
        reductions in double-double whatever ``protocol`` says: O's inverse magnifies any
        inconsistency between O, S1 and S2 by O's condition.
-    10-12. One Newton–Schulz step on the rows wanted, ``X1 = X0 (2I - M X0)``: ``T = X0[:rows]
+    12-14. One Newton–Schulz step on the rows wanted, ``X1 = X0 (2I - M X0)``: ``T = X0[:rows]
        M``, then ``X1[:rows] = 2 X0[:rows] - T X0``, then times ``rhs``: only the first
        product is of full size (with ``beaver`` its opening waits for X0's check first).
 

@@ -7,16 +7,18 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from swarmshare.protocol.arithmetic import Context, Noise, flush_checks
+from swarmshare.protocol.arithmetic import Context, Noise, agree, flush_checks
 from swarmshare.protocol.dealing import ZERO_CHECKS, deal_random, deal_zero
 from swarmshare.protocol.decoding import EXACT, ROUNDED, decode
-from swarmshare.protocol.errors import LocalError
+from swarmshare.protocol.errors import LocalError, SchemeError, SwarmshareError
 from swarmshare.protocol.exact import reconstruct_dd
 from swarmshare.protocol.faults import biased_zero_deal
 from swarmshare.protocol.multiplication import generate_triples, masked_solve, multiply
 from swarmshare.protocol.rng import SeededGaussian
-from swarmshare.protocol.rounds import Exchange, Machine, Received
+from swarmshare.protocol.rounds import Exchange, Machine, Program, Received
 from swarmshare.protocol.sharing import Scheme, default_points, reconstruct, share
 from swarmshare.protocol.simulation import Bus, Faults
 
@@ -158,7 +160,7 @@ def _masked_solve(
 def test_masked_solve_is_exact_in_a_dozen_rounds(
     protocol: str, size: int, condition: float
 ) -> None:
-    """Any size and condition: 12 rounds, 14 with Beaver's (a cold-start Newton inverse of
+    """Any size and condition: 14 rounds, 16 with Beaver's (a cold-start Newton inverse of
     condition 1e4 takes ~30), and the error is what M's shares carry (~1e-12 of M, times
     its condition), not the random factors' condition, which the opened matrix's inverse
     multiplies."""
@@ -169,7 +171,7 @@ def test_masked_solve_is_exact_in_a_dozen_rounds(
     rhs = gen.normal(0, 1, (size, 5))
     rows = max(1, size // 4)
     got, rounds = _masked_solve(protocol, m, rhs, rows)
-    assert rounds == {"reshare": 12, "beaver": 14}[protocol]
+    assert rounds == {"reshare": 14, "beaver": 16}[protocol]
     assert nmse(got, np.linalg.solve(m, rhs)[:rows]) <= 1e-20 + (condition * 3e-12) ** 2
 
 
@@ -356,3 +358,88 @@ def test_a_dealer_whose_sharing_is_inconsistent_fails_the_deal() -> None:
 
     with pytest.raises(LocalError, match="checks of dealer 2 cannot be read"):
         bus.run("zero", 0, deal)
+
+
+def _lockstep(programs: dict[int, Program]) -> dict[int, Any]:
+    """Run round programs in lockstep, each round's messages delivered to all at once:
+    every party's result, or the error it failed with."""
+    results: dict[int, Any] = {}
+    waiting: dict[int, Exchange] = {}
+    for p, program in programs.items():
+        try:
+            waiting[p] = next(program)
+        except (StopIteration, SwarmshareError) as end:
+            results[p] = end.value if isinstance(end, StopIteration) else end
+    while waiting:
+        sent = {q: ex.outgoing for q, ex in waiting.items()}
+        nxt: dict[int, Exchange] = {}
+        for p in waiting:
+            got = {q: out[p] for q, out in sent.items() if p in out}
+            try:
+                nxt[p] = programs[p].send(got)
+            except StopIteration as done:
+                results[p] = done.value
+            except SwarmshareError as error:
+                results[p] = error
+        waiting = nxt
+    return results
+
+
+def _liar(ctx: Context, votes: Callable[[int, int], float]) -> Program:
+    """A server voting ``votes(round, recipient)`` on the one verdict ``"d"``."""
+    for r in range(2):
+        yield Exchange(
+            {p: {"votes": np.array([votes(r, p)])} for p in range(ctx.scheme.n)},
+            quorum=ctx.scheme.n,
+        )
+    return {}
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    honest_yes=st.integers(0, 9),
+    liars=st.integers(0, 4),
+    told_yes=st.lists(st.sets(st.integers(0, 12)), min_size=2, max_size=2),
+    undecided=st.sets(st.integers(0, 12)),
+)
+def test_servers_agree_on_a_verdict_or_fail_but_never_split(
+    honest_yes: int, liars: int, told_yes: list[set[int]], undecided: set[int]
+) -> None:
+    """13 servers, t = 4: ``honest_yes`` of the honest servers reached "yes", the rest "no";
+    up to 4 liars (the highest-numbered) tell each server what splits best, in either round:
+    "yes" to those in ``told_yes[round]``, "undecided" in the second round to those in
+    ``undecided``, "no" to the rest. The honest servers that finish all agree on one verdict;
+    if the honest ones all reached the same verdict, every one finishes with it."""
+    n, t = 13, 4
+    scheme = Scheme(default_points(n), t)
+    contexts = {j: Context(j, scheme, SeededGaussian(j)) for j in range(n)}
+    liar_ids = set(range(n - liars, n))
+    honest = [j for j in range(n) if j not in liar_ids]
+
+    def vote(r: int, p: int) -> float:
+        if r == 1 and p in undecided:
+            return 0.5
+        return 1.0 if p in told_yes[r] else 0.0
+
+    programs = {
+        j: _liar(contexts[j], vote) if j in liar_ids else agree(contexts[j], {"d": j < honest_yes})
+        for j in range(n)
+    }
+    results = _lockstep(programs)
+    agreed = {results[j]["d"] for j in honest if not isinstance(results[j], SwarmshareError)}
+    assert len(agreed) <= 1
+    verdicts = {j < honest_yes for j in honest}
+    if len(verdicts) == 1:
+        assert agreed == verdicts and all(isinstance(results[j], dict) for j in honest)
+
+
+def test_fewer_than_3t_plus_1_servers_agree_only_unanimously() -> None:
+    """9 servers, t = 4: one server that saw a dealer's check otherwise makes the agreement
+    fail on every server (one liar could, too): nobody acts on a split."""
+    n, t = 9, 4
+    scheme = Scheme(default_points(n), t)
+    contexts = {j: Context(j, scheme, SeededGaussian(j)) for j in range(n)}
+    results = _lockstep({j: agree(contexts[j], {"d": j != 3}) for j in range(n)})
+    assert all(isinstance(r, SchemeError) and "unanimous" in str(r) for r in results.values())
+    results = _lockstep({j: agree(contexts[j], {"d": True}) for j in range(n)})
+    assert all(r == {"d": True} for r in results.values())

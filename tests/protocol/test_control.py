@@ -76,15 +76,15 @@ def test_the_condensed_problem_has_the_recursions_gain() -> None:
 
 @pytest.mark.parametrize("mult", [pytest.param("beaver", marks=pytest.mark.slow), "reshare"])
 def test_the_gains_take_tens_of_rounds_and_are_exact(mult: Mult) -> None:
-    """The paper problem (6 agents, horizon 10, plans of 4 steps): 26 rounds with its
-    checks (28 with Beaver's, whose openings after the masked solve wait for its checks),
+    """The paper problem (6 agents, horizon 10, plans of 4 steps): 28 rounds with its
+    checks (30 with Beaver's, whose openings after the masked solve wait for its checks),
     where the recursion with Newton inversions took 199; the plan gain as exact as the
     products that form it."""
     formation = Formation(agents=6, plan_steps=4)
     lqr = EncryptedLQR(formation, Settings(privacy="model", mult=mult), seed=2)
     lqr.pregenerate_triples()
     lqr.compute_gains()
-    assert set(lqr.bus.stats.rounds.values()) == {{"reshare": 26, "beaver": 28}[mult]}
+    assert set(lqr.bus.stats.rounds.values()) == {{"reshare": 28, "beaver": 30}[mult]}
     parties = tuple(sorted(lqr.gain_shares))
     hi = np.stack([lqr.gain_shares[j][0] for j in parties])
     lo = np.stack([lqr.gain_shares[j][1] for j in parties])

@@ -361,20 +361,15 @@ def test_a_beaver_opener_telling_one_server_another_share_at_the_tolerance_frame
     assert controls_error(lqr, 2) < BUDGET
 
 
-@pytest.mark.slow  # a known gap, shown to stay one: make test-slow
-@pytest.mark.xfail(
-    strict=True,
-    raises=LocalError,
-    reason="not defended yet: which dealers a random deal keeps is each server's own verdict "
-    "on who sent a wrong check share (docs/security.md)",
-)
 def test_an_equivocator_lying_about_one_dealers_check_frames_nobody() -> None:
     """Server 10 sends server 3 alone a wrong share of dealer 0's check (in the masked
     solve's random deal). Server 3 cannot tell a dealer that dealt it a bad share from a
-    server lying about its own, so it leaves dealer 0 out and the others keep it: its shares
-    of the random factors are of another matrix, and the re-sharing check names server 3
-    on every server. Defended, the gains are computed and nobody is named."""
+    server lying about its own, so on its own it would leave dealer 0 out while the others
+    keep it, and its shares of the random factors would be of another matrix (before the
+    servers agreed on the dealers kept, every other server then named server 3). The
+    servers agree to keep dealer 0; nobody is named, the gains are exact."""
     lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult="reshare"), seed=4)
     with equivocator(10, 3, 1e-6, only="0"):
         lqr.compute_gains()
     assert not any(c.flagged for c in lqr.contexts)
+    assert controls_error(lqr, 2) < BUDGET
