@@ -390,8 +390,9 @@ def newton_schedule(formation: Formation, *, margin: float = 1.5) -> tuple[float
 
 def online_rounds(formation: Formation) -> int:
     """Sequential rounds of one gain computation and output: the rounds of
-    :func:`~protocol.control.secure_gains` (the same for both protocols once the triples
-    exist), counted on a single plaintext server, plus the output's zero-mask round."""
+    :func:`~protocol.control.secure_gains` with ``reshare`` (``beaver``'s are two more once
+    its triples exist: its first opening after the masked solve waits for the solve's
+    checks), counted on a single plaintext server, plus the output's zero-mask round."""
     solo = Context(0, Scheme((1.0,), 0), SeededGaussian(0), Noise())
     model = formation_model(formation)
     bus = Bus([Machine(0, 1)])

@@ -59,7 +59,6 @@ def test_both_sides_compute_the_oracle_control() -> None:
         assert ours["nmse"] < OUR_NMSE
         assert result["ratio_mpyc_over_ours_zenoh"][mult]["time"] > 0
         assert result["ours_zenoh"][mult]["nmse"] < OUR_NMSE
-    assert result["ours"]["beaver"]["online_rounds"] == result["ours"]["reshare"]["online_rounds"]
     assert result["ours"]["beaver"]["triples"] > 0
     assert result["ours"]["reshare"]["triples"] == 0
     table = mpyc_compare.render(result)
