@@ -173,7 +173,8 @@ def open_values(
         # A server caught or suspected earlier is not heard for the later names (while enough
         # others are left to check with): each new error meets the full correction budget.
         parties = tuple(sorted(received))
-        trusted = tuple(p for p in parties if p not in ctx.flagged | ctx.suspects)
+        distrusted = ctx.flagged | ctx.suspects
+        trusted = tuple(p for p in parties if p not in distrusted)
         if len(trusted) >= deg + 2:
             parties = trusted
         exact = isinstance(value, tuple)
@@ -262,23 +263,21 @@ def open_coin(ctx: Context, shares: Mapping[int, tuple[Any, Any]]) -> np.random.
     except (TypeError, ValueError) as error:
         raise SchemeError(f"the coin's shares are malformed: {error!r}") from error
     if len(parties) == ctx.scheme.n == ctx.t + 1:  # a single server's dry run: no check
-        total = float(np.sum(reconstruct_dd(his, los, ctx.scheme, parties, degree=ctx.t)))
-        return np.random.default_rng(int(abs(round(total))))
-    total = 0.0
-    opened = 0
-    for k in range(his.shape[1]):
-        try:
-            decoded = decode(
-                his[:, k : k + 1], los[:, k : k + 1], ctx.scheme, parties, degree=ctx.t
-            )
-        except ReconstructionError:
-            continue
-        ctx.suspects.update(decoded.wrong)
-        total += float(decoded.value[0])
-        opened += 1
-    if not opened:
+        parts = list(reconstruct_dd(his, los, ctx.scheme, parties, degree=ctx.t))
+    else:
+        parts = []
+        for k in range(his.shape[1]):
+            try:
+                decoded = decode(
+                    his[:, k : k + 1], los[:, k : k + 1], ctx.scheme, parties, degree=ctx.t
+                )
+            except ReconstructionError:
+                continue
+            ctx.suspects.update(decoded.wrong)
+            parts.append(decoded.value[0])
+    if not parts:
         raise SchemeError(f"none of the coin's {his.shape[1]} parts can be opened")
-    return np.random.default_rng(int(abs(round(total))))
+    return np.random.default_rng(int(abs(round(float(np.sum(parts))))))
 
 
 def coin_round(
@@ -583,23 +582,19 @@ def _check_arrays(pending: list[ReshareCheck]) -> dict[str, Any]:
     return arrays
 
 
-def _opened(
-    ctx: Context,
-    received: Received,
-    name: str,
-    magnitude: FloatArray,
-    bound: float,
-) -> FloatArray:
-    """A degree-t value opened from everyone's double-double shares of it, liars suspected
-    (see :attr:`Context.suspects`); checked to ``bound`` of a public ``magnitude`` of the
-    value's terms (one per entry). So tight a check leaves a liar no room to make one server
-    open another value than the rest."""
+def _combinations(ctx: Context, received: Received, name: str, magnitude: FloatArray) -> FloatArray:
+    """A check's combinations opened from everyone's double-double shares of them, liars
+    suspected (see :attr:`Context.suspects`); checked to :data:`COMBINED_TOLERANCE` of a
+    public ``magnitude`` of their terms (one per entry). So tight a check leaves a liar no
+    room to make one server open other values than the rest."""
     parties = tuple(sorted(received))
     try:
         his = np.stack([np.asarray(received[p][name], dtype=np.float64) for p in parties])
         los = np.stack([np.asarray(received[p][name + ".lo"], dtype=np.float64) for p in parties])
         known = np.tile(magnitude.ravel(), (len(parties), 1))
-        decoded = decode(his, los, ctx.scheme, parties, degree=ctx.t, bound=bound, magnitude=known)
+        decoded = decode(
+            his, los, ctx.scheme, parties, degree=ctx.t, bound=COMBINED_TOLERANCE, magnitude=known
+        )
     except (KeyError, ValueError, ReconstructionError) as error:
         raise SchemeError(f"the re-sharing checks cannot be opened: {error!r}") from error
     ctx.suspects.update(decoded.wrong)
@@ -618,8 +613,7 @@ def _advance(ctx: Context, pending: list[ReshareCheck], received: Received) -> l
             assert check.sizes is not None
             rel = relations(ctx.scheme.points, check.combiners, check.degree)
             terms = np.abs(rel.hi) @ check.sizes
-            opened = _opened(ctx, received, f"check{k}", terms, COMBINED_TOLERANCE)
-            _verify(ctx, check, opened)
+            _verify(ctx, check, _combinations(ctx, received, f"check{k}", terms))
             continue
         try:
             gen = open_coin(
