@@ -21,20 +21,20 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from swarmshare.protocol.decoding import EXACT, ROUNDED, decode, relations
+from swarmshare.protocol.decoding import decode, relation_values, relations
 from swarmshare.protocol.errors import ReconstructionError, SchemeError
 from swarmshare.protocol.exact import (
     DoubleDouble,
     combine_dd,
     dot_dd,
+    each_part,
     exact_zero_weights,
     reconstruct_dd,
     share_dd,
-    weighted_sums_dd,
 )
 from swarmshare.protocol.rng import GaussianSource
 from swarmshare.protocol.rounds import Exchange, Received
-from swarmshare.protocol.sharing import Scheme, reconstruct
+from swarmshare.protocol.sharing import Scheme
 
 FloatArray = NDArray[np.float64]
 
@@ -111,11 +111,11 @@ class Context:
 
 @dataclass(frozen=True)
 class Triple:
-    """This server's shares of a unit-scale Beaver triple ``C = A @ B``."""
+    """This server's shares of a unit-scale Beaver triple ``C = A @ B``, double-doubles."""
 
-    a: FloatArray
-    b: FloatArray
-    c: FloatArray
+    a: DoubleDouble
+    b: DoubleDouble
+    c: DoubleDouble
 
 
 def broadcast(ctx: Context, arrays: Mapping[str, FloatArray]) -> dict[int, Mapping[str, Any]]:
@@ -124,27 +124,17 @@ def broadcast(ctx: Context, arrays: Mapping[str, FloatArray]) -> dict[int, Mappi
 
 
 def open_values(
-    ctx: Context,
-    shares: Mapping[str, FloatArray | DoubleDouble],
-    *,
-    degree: int | None = None,
-    scales: Mapping[str, float] | None = None,
-) -> Generator[Exchange, Received, dict[str, FloatArray]]:
-    """Reveal shared values to every server, correcting wrong shares (one round, after any
-    pending re-sharing checks).
+    ctx: Context, shares: Mapping[str, DoubleDouble]
+) -> Generator[Exchange, Received, dict[str, DoubleDouble]]:
+    """Reveal degree-t double-double shares to every server, correcting wrong shares (one
+    round, after any pending re-sharing checks).
 
     Each server broadcasts its shares; the value is decoded from all that arrived (less the
     servers already caught or suspected, while enough are left), which is at least one share
-    more than the degree needs, with wrong ones corrected and suspected (``ctx.suspects``:
-    what one server decodes, another need not, so it is not a verdict they share). Float64 shares
-    carry float64 rounding and are checked at :data:`ROUNDED`; double-double shares (hi, lo)
-    are exact and checked at :data:`EXACT`. A single server, as in the dry run that counts
-    triples, has nothing to check with.
-
-    ``scales``: by name, the public magnitude of the terms a float64 share was computed
-    from, when it may be far smaller than they are (``X - A``: a difference of two shares
-    of similar size rounds by eps of theirs, not of its own). The check is then relative to
-    the larger of a share and :func:`share_magnitude` of that scale.
+    more than the degree needs, at :data:`EXACT` (the shares lie on one polynomial to
+    ~eps^2), with wrong ones corrected and suspected (``ctx.suspects``: what one server
+    decodes, another need not, so it is not a verdict they share). A single server, as in
+    the dry run that counts triples, has nothing to check with.
 
     Raises
     ------
@@ -152,24 +142,21 @@ def open_values(
         If the openings cannot be decoded (too many wrong shares), or as
         :func:`flush_checks`.
     """
-    deg = ctx.t if degree is None else degree
+    deg = ctx.t
     if ctx.checks:
         # What is opened may come from re-sharings not yet checked: a combiner that re-shared
         # garbage would make it unreadable with nobody named. Their checks come first (two
         # rounds), so such a combiner is named by every server before anything is opened.
         yield from flush_checks(ctx)
     arrays: dict[str, FloatArray] = {}
-    for name, value in shares.items():
-        if isinstance(value, tuple):
-            arrays[name], arrays[name + ".lo"] = value
-        else:
-            arrays[name] = value
+    for name, (hi, lo) in shares.items():
+        arrays[name], arrays[name + ".lo"] = hi, lo
     heard = ctx.available()  # a server caught lying is not waited for (nor heard) again
     received = yield Exchange(
         broadcast(ctx, arrays), quorum=min(deg + 2, len(heard)), senders=heard
     )
     opened = {}
-    for name, value in shares.items():
+    for name in shares:
         # A server caught or suspected earlier is not heard for the later names (while enough
         # others are left to check with): each new error meets the full correction budget.
         parties = tuple(sorted(received))
@@ -177,39 +164,30 @@ def open_values(
         trusted = tuple(p for p in parties if p not in distrusted)
         if len(trusted) >= deg + 2:
             parties = trusted
-        exact = isinstance(value, tuple)
         try:
-            his = np.stack([np.asarray(received[p][name], dtype=np.float64) for p in parties])
-            los = (
-                np.stack([np.asarray(received[p][name + ".lo"]) for p in parties])
-                if exact
-                else None
+            his, los = (
+                np.stack([np.asarray(received[p][key], dtype=np.float64) for p in parties])
+                for key in (name, name + ".lo")
             )
         except (KeyError, ValueError) as error:
             raise SchemeError(f"the opening of {name!r} is incomplete: {error!r}") from error
         shape = his.shape[1:]
-        flat = his.reshape(len(parties), -1)
         if len(parties) == ctx.scheme.n == deg + 1:
-            opened[name] = reconstruct(his, ctx.scheme, parties, degree=deg)
+            weights = exact_zero_weights(ctx.scheme.points, parties, deg)
+            opened[name] = combine_dd(weights, his, los)
             continue
-        known = None
-        if scales is not None and name in scales and not exact:
-            public = share_magnitude(ctx, parties, deg, scales[name])
-            known = np.maximum(np.abs(flat), public[:, None])
         try:
             decoded = decode(
-                flat,
-                None if los is None else los.reshape(len(parties), -1),
+                his.reshape(len(parties), -1),
+                los.reshape(len(parties), -1),
                 ctx.scheme,
                 parties,
                 degree=deg,
-                bound=EXACT if exact else ROUNDED,
-                magnitude=known,
             )
         except ReconstructionError as error:
             raise SchemeError(f"the opening of {name!r} cannot be decoded: {error}") from error
         ctx.suspects.update(decoded.wrong)
-        opened[name] = decoded.value.reshape(shape)
+        opened[name] = (decoded.value.reshape(shape), decoded.low.reshape(shape))
     return opened
 
 
@@ -532,7 +510,7 @@ def reshare_exact(
         v_hi, v_lo = combine_dd(weights, hi, lo)
         out[name] = (v_hi.reshape(h_hi.shape), v_lo.reshape(h_hi.shape))
         if rel.hi.shape[0]:
-            syndromes[name] = weighted_sums_dd((rel.hi, rel.lo), (hi, lo))
+            syndromes[name] = relation_values(hi, lo, rel)
     if syndromes:
         try:
             coin_share = coin_parts(
@@ -576,8 +554,9 @@ def _check_arrays(pending: list[ReshareCheck]) -> dict[str, Any]:
     """What a round carries for the pending checks: a coin share, or combined relations."""
     arrays: dict[str, Any] = {}
     for k, check in enumerate(pending):
-        words = check.coin if check.combined is None else check.combined
-        name = f"coin{k}" if check.combined is None else f"check{k}"
+        name, words = (
+            (f"coin{k}", check.coin) if check.combined is None else (f"check{k}", check.combined)
+        )
         arrays[name], arrays[name + ".lo"] = words[0].ravel(), words[1].ravel()
     return arrays
 
@@ -631,10 +610,7 @@ def _advance(ctx: Context, pending: list[ReshareCheck], received: Received) -> l
         left.append(
             replace(
                 check,
-                combined=(
-                    np.concatenate([c[0] for c in combined], axis=1),
-                    np.concatenate([c[1] for c in combined], axis=1),
-                ),
+                combined=each_part(lambda *c: np.concatenate(c, axis=1), *combined),
                 sizes=np.concatenate(sizes, axis=1),
             )
         )

@@ -35,9 +35,19 @@ from numpy.typing import NDArray
 
 from swarmshare.protocol.arithmetic import SUMMED_TOLERANCE, Context, flush_checks, reshare_exact
 from swarmshare.protocol.errors import SchemeError
-from swarmshare.protocol.exact import DoubleDouble, affine_dd
+from swarmshare.protocol.exact import (
+    DoubleDouble,
+    affine_dd,
+    as_dd,
+    each_part,
+    scale_dd,
+    share_dd,
+    sum_dd,
+)
 from swarmshare.protocol.multiplication import masked_solve, multiply
+from swarmshare.protocol.rng import GaussianSource
 from swarmshare.protocol.rounds import Exchange, Received
+from swarmshare.protocol.sharing import Scheme
 
 FloatArray = NDArray[np.float64]
 STATE = 4  # px, py, vx, vy
@@ -389,9 +399,56 @@ def _rms(x: NDArray[Any]) -> float:
     return float(np.sqrt(np.mean(np.square(x))))
 
 
+@dataclass(frozen=True)
+class SharedModel:
+    """A server's shares of the LQR data (``model`` privacy), as double-doubles: the agents
+    deal them so (:func:`share_model`), and every product on them keeps them on one
+    polynomial to ~eps^2, so what the gain computation opens can be checked at that
+    precision."""
+
+    a: DoubleDouble
+    b: DoubleDouble
+    q: DoubleDouble
+    r: DoubleDouble
+    pf: DoubleDouble
+
+    @classmethod
+    def joint(cls, blocks: Mapping[int, Mapping[str, DoubleDouble]], owner: int) -> SharedModel:
+        """:func:`joint_model` of each agent's shares, high and low parts alike."""
+        hi, lo = (
+            joint_model({i: {k: v[part] for k, v in b.items()} for i, b in blocks.items()}, owner)
+            for part in (0, 1)
+        )
+        return cls(*((getattr(hi, k), getattr(lo, k)) for k in MODEL_FIELDS))
+
+    @classmethod
+    def public(cls, model: Model) -> SharedModel:
+        """``model`` itself, as a single server's shares (the dry run that counts triples)."""
+        return cls(*(as_dd(getattr(model, k)) for k in MODEL_FIELDS))
+
+
+#: The fields of :class:`Model`, in order.
+MODEL_FIELDS = ("a", "b", "q", "r", "pf")
+
+
+def share_model(
+    parts: Mapping[str, FloatArray],
+    scheme: Scheme,
+    rng: GaussianSource,
+    scales: Scales,
+    share_ratio: float,
+) -> dict[str, DoubleDouble]:
+    """Double-double Shamir shares of model matrices (by name: a, b, q, r, pf), the noise
+    of each sized by :meth:`Scales.model_sigma`; ``(n, *shape)`` each."""
+    return {
+        name: share_dd(value, scheme, rng, sigma=scales.model_sigma(name, share_ratio))
+        for name, value in parts.items()
+    }
+
+
 def secure_gains(
-    ctx: Context, protocol: str, model: Model, horizon: int, scales: Scales
-) -> Generator[Exchange, Received, FloatArray]:
+    ctx: Context, protocol: str, model: SharedModel, horizon: int, scales: Scales
+) -> Generator[Exchange, Received, DoubleDouble]:
     """This server's share of G (see :func:`gain_matrix`) computed on shared A, B, Q, R, P_f,
     in the condensed form (:class:`Condensed`): ``ceil(log2 Np) + 16`` rounds (``+ 18``
     with ``beaver``).
@@ -399,12 +456,13 @@ def secure_gains(
     The powers ``A^k`` and ``A^m B`` come by repeated doubling (each round multiplies the
     highest power so far by all the lower ones); one round weights them by Q and P_f; one
     forms H and F; :func:`protocol.multiplication.masked_solve` gives the first block row of
-    ``H^-1 [-F | Y']``. ``model`` holds this server's *shares*.
+    ``H^-1 [-F | Y']``. ``model`` holds this server's *shares*; every value is a
+    double-double.
     """
     s = scales
     a, b = model.a, model.b
-    q, pf = 0.5 * (model.q + model.q.T), 0.5 * (model.pf + model.pf.T)
-    nu = b.shape[1]
+    q, pf = (scale_dd(0.5, sum_dd(m, each_part(np.transpose, m))) for m in (model.q, model.pf))
+    nu = b[0].shape[1]
     powers, drives = [a], [b]
     while len(powers) < horizon:
         top, new = powers[-1], range(min(len(powers), horizon - len(powers)))
@@ -430,18 +488,27 @@ def secure_gains(
     )
     qdrives = [got[f"qd{m}"] for m in range(horizon - 1)]
     pdrives = [got[f"pd{m}"] for m in range(horizon)]
-    gamma = stack_drives(drives, horizon)
-    y = stack_drives(qdrives, horizon, last=pdrives)
-    psi = np.vstack([got[f"qa{k}"] for k in range(horizon - 1)] + [got["pa"]])
+    gamma = each_part(lambda *d: stack_drives(list(d), horizon), *drives)
+    y = each_part(
+        lambda *d: stack_drives(list(d[: horizon - 1]), horizon, last=list(d[horizon - 1 :])),
+        *qdrives,
+        *pdrives,
+    )
+    psi = each_part(
+        lambda *p: np.vstack(p), *(got[f"qa{k}"] for k in range(horizon - 1)), got["pa"]
+    )
+    gamma_t = each_part(np.transpose, gamma)
     got = yield from multiply(
         ctx,
         protocol,
-        {"h": (gamma.T, y), "f": (gamma.T, psi)},
+        {"h": (gamma_t, y), "f": (gamma_t, psi)},
         {"h": (s["gamma"], s["y"]), "f": (s["gamma"], s["psi"])},
     )
-    hess = got["h"] + np.kron(np.eye(horizon), model.r)
-    hess = 0.5 * (hess + hess.T)
-    rhs = np.hstack([-got["f"], y.T])
+    hess = sum_dd(
+        got["h"], each_part(lambda r: np.kron(np.eye(horizon), r).astype(np.float64), model.r)
+    )
+    hess = scale_dd(0.5, sum_dd(hess, each_part(np.transpose, hess)))
+    rhs = each_part(lambda f, y_t: np.hstack([-f, y_t]), got["f"], each_part(np.transpose, y))
     return (
         yield from masked_solve(
             ctx,
@@ -459,11 +526,11 @@ def secure_gains(
 def secure_plan(
     ctx: Context,
     protocol: str,
-    model: Model,
-    gain: FloatArray,
+    model: SharedModel,
+    gain: DoubleDouble,
     steps: int,
     scales: Scales,
-) -> Generator[Exchange, Received, FloatArray]:
+) -> Generator[Exchange, Received, DoubleDouble]:
     """This server's share of the plan gain (see :func:`plan_matrix`) from its shares of the
     model and of ``G = [G_x | G_r]``; with ``steps = 1`` it is G, no round.
 
@@ -472,13 +539,14 @@ def secure_plan(
     products are only the D - 1 ``M_i G_r`` (2N x 2N by 2N x 4N Np), the rest are small, in
     D + 1 rounds.
     """
-    state = model.a.shape[0]
-    g_x, g_r = gain[:, :state], gain[:, state:]
+    state = model.a[0].shape[0]
+    g_x = each_part(lambda g: g[:, :state], gain)
+    g_r = each_part(lambda g: g[:, state:], gain)
     if steps == 1:
         return gain
     s = scales
     closed = yield from multiply(ctx, protocol, {"bg": (model.b, g_x)}, {"bg": (s["b"], s["g"])})
-    phi = model.a + closed["bg"]
+    phi = sum_dd(model.a, closed["bg"])
     ells, ems = [g_x], []
     for i in range(steps - 1):
         got = yield from multiply(
@@ -495,36 +563,36 @@ def secure_plan(
         {str(i): (m, g_r) for i, m in enumerate(ems)},
         {str(i): (s["plan_m"], s["g"]) for i in range(len(ems))},
     )
+    width = state * steps + g_r[0].shape[1]
     rows = []
     for j in range(steps):
-        row = plan_feed(g_r, state, j, steps)
-        row[:, :state] = ells[j]
+        terms = [each_part(lambda g, j=j: plan_feed(g, state, j, steps), g_r)]
+        terms.append(each_part(lambda ell: np.pad(ell, ((0, 0), (0, width - state))), ells[j]))
         for m in range(j):
-            row += plan_feed(feeds[str(j - 1 - m)], state, m, steps)
-        rows.append(row)
-    return np.vstack(rows)
+            feed = feeds[str(j - 1 - m)]
+            terms.append(each_part(lambda f, m=m: plan_feed(f, state, m, steps), feed))
+        rows.append(sum_dd(*terms))
+    return each_part(lambda *r: np.vstack(r), *rows)
 
 
 def secure_plan_gains(
-    ctx: Context, protocol: str, model: Model, horizon: int, steps: int, scales: Scales
+    ctx: Context, protocol: str, model: SharedModel, horizon: int, steps: int, scales: Scales
 ) -> Generator[Exchange, Received, DoubleDouble]:
     """:func:`secure_gains` then :func:`secure_plan`: this server's share of the plan gain,
     made exactly consistent.
 
-    The computation runs mostly in float64, so its shares are off their polynomial by its rounding
-    (~1e-15 of their size). An output share is such a share times a state share a hundred
-    thousand times the state, so that rounding would be the agents' check tolerance, and a
-    Byzantine server could hide an offset of up to ~6e-3 m/s^2 in it. One more round
-    re-shares the result as double-doubles (:func:`protocol.arithmetic.reshare_exact`), whose
-    products with the state shares lie on one polynomial to ~eps^2: the check is then as
-    tight as with a public gain.
+    The computation's shares lie on one polynomial to ~eps^2 of their size already (every
+    value a double-double), but a final re-sharing gives the agents a sharing with fresh
+    randomness that no multiplication protocol's internals shape (an output share is such a
+    share times a state share a hundred thousand times the state, so only a sharing this
+    exact lets the agents check outputs as tightly as with a public gain).
     """
     ctx.checks = []  # a failed program's checks are no longer anybody's
     gain = yield from secure_gains(ctx, protocol, model, horizon, scales)
     plan = yield from secure_plan(ctx, protocol, model, gain, steps, scales)
     exact = yield from reshare_exact(
         ctx,
-        {"plan": (plan, np.zeros_like(plan))},
+        {"plan": plan},
         {"plan": scales["g"]},
         degree=ctx.t,
         tolerance=SUMMED_TOLERANCE,

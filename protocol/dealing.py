@@ -19,17 +19,20 @@ from swarmshare.protocol.arithmetic import (
     coin_parts,
     coin_round,
 )
-from swarmshare.protocol.decoding import EXACT, ROUNDED, decode
+from swarmshare.protocol.decoding import EXACT, decode
 from swarmshare.protocol.errors import ReconstructionError, SchemeError
 from swarmshare.protocol.exact import (
     DoubleDouble,
     affine_dd,
     combine_dd,
+    dot_dd,
+    each_part,
     reconstruct_dd,
+    scale_dd,
     share_dd,
+    sum_dd,
 )
 from swarmshare.protocol.rounds import Exchange, Received
-from swarmshare.protocol.sharing import share
 
 FloatArray = NDArray[np.float64]
 
@@ -166,16 +169,19 @@ def deal_zero(
 
 def deal_random(
     ctx: Context, shapes: Mapping[str, tuple[int, ...]], dealers: frozenset[int]
-) -> Generator[Exchange, Received, dict[str, FloatArray]]:
+) -> Generator[Exchange, Received, dict[str, DoubleDouble]]:
     """Shares of secret random matrices with unit-variance N(0, 1) entries, by name, summed
     over the dealers whose sharings check out (five rounds; four with fewer than 3t + 1
-    servers).
+    servers), as double-doubles: they lie on one polynomial to ~eps^2, so what is computed
+    from them can be opened at that precision.
 
     1. Each of ``dealers`` shares its own N(0, 1 / d) matrices (d dealers, sharing noise
-       ``share_ratio / sqrt(d)``), a blinding sharing of :data:`ZERO_CHECKS` random values
-       :data:`CHECK_BLIND` times larger, and a part of a coin.
+       ``share_ratio / sqrt(d)``) as double-doubles, a blinding sharing of
+       :data:`ZERO_CHECKS` random values :data:`CHECK_BLIND` times larger, and a part of a
+       coin.
     2. The coin is opened; unknown to any dealer when it dealt, it seeds a public matrix rho.
-    3. Every server opens ``rho S_d + K_d`` for each dealer d, decoded with redundancy. A
+    3. Every server opens ``rho S_d + K_d`` for each dealer d (in double-double), decoded
+       with redundancy at the precision the sharings have. A
        dealer's sharing that is not one degree-t polynomial shows as wrong openings; so does
        a server that lies about its opening. Which of the two cannot be told for one dealer,
        but a liar lies about honest dealers too: a server wrong in the checks of t + 1 or
@@ -204,42 +210,50 @@ def deal_random(
     if ctx.party in dealers:
         blind = CHECK_BLIND * ctx.noise.share_ratio * unit * np.sqrt(size)
         parts = {
-            name: share(
-                unit * ctx.rng.normal(shape),
+            name: share_dd(
+                unit * ctx.rng.normal((int(np.prod(shape)),)),
                 ctx.scheme,
                 ctx.rng,
                 sigma=ctx.noise.share_ratio * unit,
             )
             for name, shape in shapes.items()
         }
-        parts["k"] = share(blind * ctx.rng.normal((ZERO_CHECKS,)), ctx.scheme, ctx.rng, sigma=blind)
-        parts["coin"], parts["coin.lo"] = coin_part(ctx)
+        parts["k"] = share_dd(
+            blind * ctx.rng.normal((ZERO_CHECKS,)), ctx.scheme, ctx.rng, sigma=blind
+        )
+        parts["coin"] = coin_part(ctx)
         for p in range(n):
-            outgoing[p] = {name: part[p] for name, part in parts.items()}
+            for name, (hi, lo) in parts.items():
+                outgoing[p][name], outgoing[p][name + ".lo"] = hi[p], lo[p]
     dealt = yield Exchange(outgoing, quorum=len(order), senders=dealers)
+    sizes = {**{name: int(np.prod(shape)) for name, shape in shapes.items()}, "k": ZERO_CHECKS}
     try:
-        mine = {
+        mine: dict[int, dict[str, DoubleDouble]] = {
             d: {
-                name: np.asarray(dealt[d][name], dtype=np.float64).reshape(shape)
-                for name, shape in {
-                    **shapes,
-                    "k": (ZERO_CHECKS,),
-                    "coin": (1,),
-                    "coin.lo": (1,),
-                }.items()
+                name: (
+                    np.asarray(dealt[d][name], dtype=np.float64).reshape(length),
+                    np.asarray(dealt[d][name + ".lo"], dtype=np.float64).reshape(length),
+                )
+                for name, length in {**sizes, "coin": 1}.items()
             }
             for d in order
         }
     except (KeyError, ValueError) as error:
         raise SchemeError(f"a random deal is incomplete: {error!r}") from error
-    gen = yield from coin_round(
-        ctx, coin_parts([(mine[d]["coin"], mine[d]["coin.lo"]) for d in order])
-    )
+    gen = yield from coin_round(ctx, coin_parts([mine[d]["coin"] for d in order]))
     rho = gen.standard_normal((ZERO_CHECKS, size))
-    checks = {
-        str(d): rho @ np.concatenate([mine[d][name].reshape(-1) for name in shapes]) + mine[d]["k"]
-        for d in order
-    }
+    checks: dict[str, FloatArray] = {}
+    # rho's rows are long (every entry dealt), so the combinations are error-free BLAS
+    # products (:func:`dot_dd`), every dealer's a column: the blinding K_d is 1e3 times
+    # their error's bound
+    dealt_hi, dealt_lo = (
+        np.stack([np.concatenate([mine[d][name][part] for name in shapes]) for d in order], 1)
+        for part in (0, 1)
+    )
+    combined = dot_dd(rho, (dealt_hi, dealt_lo))
+    for column, d in enumerate(order):
+        mixed = each_part(lambda part, c=column: part[:, c], combined)
+        checks[str(d)], checks[f"{d}.lo"] = sum_dd(mixed, mine[d]["k"])
     heard = ctx.available()
     answers = yield Exchange(
         broadcast(ctx, checks), quorum=min(ctx.t + 2, len(heard)), senders=heard
@@ -251,10 +265,11 @@ def deal_random(
             wrong[d] = set()
             continue
         try:
-            values = np.stack([np.asarray(answers[p][str(d)], dtype=np.float64) for p in parties])
-            wrong[d] = set(
-                decode(values, None, ctx.scheme, parties, degree=ctx.t, bound=ROUNDED).wrong
+            his, los = (
+                np.stack([np.asarray(answers[p][key], dtype=np.float64) for p in parties])
+                for key in (str(d), f"{d}.lo")
             )
+            wrong[d] = set(decode(his, los, ctx.scheme, parties, degree=ctx.t).wrong)
         except (KeyError, ValueError, ReconstructionError):
             wrong[d] = None
     liars = {
@@ -266,5 +281,11 @@ def deal_random(
     kept = [d for d in order if agreed[str(d)]]
     if not kept:
         raise SchemeError(f"no dealer's random sharing checked out (dealers {order})")
-    rescale = np.sqrt(len(order) / len(kept))  # public: unit variance with fewer dealers
-    return {name: rescale * np.sum([mine[d][name] for d in kept], axis=0) for name in shapes}
+    rescale = float(np.sqrt(len(order) / len(kept)))  # public: unit variance with fewer dealers
+    return {
+        name: each_part(
+            lambda part, shape=shape: part.reshape(shape),
+            scale_dd(rescale, sum_dd(*(mine[d][name] for d in kept))),
+        )
+        for name, shape in shapes.items()
+    }

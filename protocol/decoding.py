@@ -43,7 +43,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from swarmshare.protocol.errors import ReconstructionError
-from swarmshare.protocol.exact import reconstruct_dd, weighted_sums_dd
+from swarmshare.protocol.exact import (
+    DoubleDouble,
+    combine_dd,
+    dot_dd,
+    exact_zero_weights,
+    weighted_sums_dd,
+)
 from swarmshare.protocol.sharing import Decoded, Scheme
 
 FloatArray = NDArray[np.float64]
@@ -109,11 +115,25 @@ def relations(points: tuple[float, ...], parties: tuple[int, ...], degree: int) 
     return Relations(hi, lo)
 
 
-def relation_values(hi: FloatArray, lo: FloatArray, rel: Relations) -> FloatArray:
+#: :func:`relation_values` takes the error-free BLAS products (:func:`protocol.exact.dot_dd`)
+#: where their error bound is below this fraction of ``sum_j |c_j| |y_j|``, 2^6 below the
+#: tightest check (:data:`EXACT`), and the entry-by-entry sums elsewhere (many servers: the
+#: largest weights and the largest shares then sit far apart). The bound: each of the m
+#: terms drops at most 7 slice products of ``2^-96`` of its line maxima (below 2^-91 of
+#: ``max_j |c_j| max_j |y_j|`` with the maxima rounded up to powers of two).
+FAST_RELATIONS = 2.0**-78
+
+
+def relation_values(hi: FloatArray, lo: FloatArray, rel: Relations) -> DoubleDouble:
     """Each relation's value ``sum_j c_j (hi_j + lo_j)`` on double-double shares ``(m, k)``,
-    ``(r, k)``, to ~``(m eps)^2 sum_j |c_j| |y_j|`` (:func:`protocol.exact.weighted_sums_dd`)."""
-    value, _ = weighted_sums_dd((rel.hi, rel.lo), (hi, lo))
-    return value
+    a double-double ``(r, k)``, to ~``(m eps)^2 sum_j |c_j| |y_j|``
+    (:func:`protocol.exact.weighted_sums_dd`), or to :data:`FAST_RELATIONS` of it."""
+    weights = np.abs(rel.hi)
+    scale = weights @ np.abs(hi)
+    bound = 2.0**-91 * len(hi) * np.max(weights, axis=1)[:, None] * np.max(np.abs(hi), axis=0)
+    if np.all(bound <= FAST_RELATIONS * scale):
+        return dot_dd((rel.hi, rel.lo), (hi, lo))
+    return weighted_sums_dd((rel.hi, rel.lo), (hi, lo))
 
 
 def residuals(
@@ -209,11 +229,11 @@ def decode(
             keep = answers.keep(drop)
             low = np.zeros_like(hi[keep]) if lo is None else lo[keep]
             kept = tuple(parties[k] for k in keep)
-            value = reconstruct_dd(hi[keep], low, scheme, kept, degree=degree)
+            value, rest = combine_dd(exact_zero_weights(scheme.points, kept, degree), hi[keep], low)
             named = tuple(sorted(parties[k] for k in drop))
             if named and not answers.holds(drop, bound / CLEAR_LIAR):
                 named = ()  # too near the tolerance to tell who is off
-            return Decoded(value, named, kept)
+            return Decoded(value, named, kept, rest)
     raise ReconstructionError(
         "shares are inconsistent beyond what can be corrected",
         received=m,
@@ -263,7 +283,7 @@ def _signed_residuals(
     hi: FloatArray, lo: FloatArray | None, rel: Relations, magnitude: FloatArray | None
 ) -> tuple[FloatArray, FloatArray]:
     """:func:`residuals` with their signs: the misfit a drop set must explain."""
-    value = rel.hi @ hi if lo is None else relation_values(hi, lo, rel)
+    value = rel.hi @ hi if lo is None else relation_values(hi, lo, rel)[0]
     size = (
         np.abs(hi)
         if magnitude is None

@@ -1,16 +1,19 @@
-"""Error-free transformations for the output path (double-double precision).
+"""Error-free transformations and double-double arithmetic (hi + lo, ~106 bits).
 
 Output shares are products of two large shares (a gain share and a state share, each up to
 ~1e5 times its secret), and the control is what is left after they cancel, so float64
 rounding in those products would dominate the error (~1e-6 m/s^2). The agents therefore
 share their state as double-doubles (hi + lo), the servers form output shares with exact
 products (Dekker's TwoProduct) and compensated sums (Sum2), and the agents
-reconstruct with exact rational Lagrange weights. Everything else stays float64.
+reconstruct with exact rational Lagrange weights. The gain computation on shares runs in
+double-double too (:func:`sum_dd`, :func:`scale_dd`, :func:`dot_dd`), so its shares stay on
+one polynomial to ~eps^2 and its openings can be checked at that precision.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from fractions import Fraction
 from functools import lru_cache
 
@@ -47,6 +50,38 @@ def two_sum(a: FloatArray, b: FloatArray) -> tuple[FloatArray, FloatArray]:
     s = a + b
     bb = s - a
     return s, (a - (s - bb)) + (b - bb)
+
+
+def as_dd(x: FloatArray | DoubleDouble) -> DoubleDouble:
+    """``x`` as a double-double (a float64 array gets a zero low part)."""
+    if isinstance(x, tuple):
+        return x
+    hi = np.asarray(x, dtype=np.float64)
+    return hi, np.zeros_like(hi)
+
+
+def sum_dd(*terms: FloatArray | DoubleDouble) -> DoubleDouble:
+    """The sum of float64 and double-double arrays (broadcast to one shape) as a
+    double-double, to ~eps^2 of the terms (:func:`sum_rows`)."""
+    parts = [part for term in terms for part in as_dd(term)]
+    shape = np.broadcast_shapes(*(np.shape(part) for part in parts))
+    return sum_rows(np.stack([np.broadcast_to(part, shape) for part in parts], axis=-1))
+
+
+def scale_dd(alpha: float, x: FloatArray | DoubleDouble) -> DoubleDouble:
+    """``alpha * x`` as a double-double: the leading product exact (TwoProduct), the low
+    part's in float64 (~eps^2 of the result)."""
+    hi, lo = as_dd(x)
+    p, e = two_prod(np.full_like(hi, alpha), hi)
+    small = e + alpha * lo
+    total = p + small
+    return total, small - (total - p)
+
+
+def each_part(arrange: Callable[..., FloatArray], *values: DoubleDouble) -> DoubleDouble:
+    """``arrange`` (a map that only moves entries: slicing, stacking, transposing) applied to
+    the high parts and to the low parts of ``values`` alike."""
+    return arrange(*(v[0] for v in values)), arrange(*(v[1] for v in values))
 
 
 def shift_dd(hi: FloatArray, lo: FloatArray, offset: FloatArray) -> DoubleDouble:
@@ -130,7 +165,7 @@ def share_dd(
     secret_lo: FloatArray | None = None,
     degree: int | None = None,
 ) -> tuple[FloatArray, FloatArray]:
-    """Shamir shares of a 1-D ``secret`` (+ ``secret_lo``) as double-doubles, (n, k) each.
+    """Shamir shares of ``secret`` (+ ``secret_lo``) as double-doubles, ``(n, *shape)`` each.
 
     The same polynomial as :func:`protocol.sharing.share` (Gaussian coefficients of std
     ``sigma``, a scalar or one per entry, degree ``degree``, by default the threshold),
@@ -138,13 +173,17 @@ def share_dd(
     terms.
     """
     t = scheme.threshold if degree is None else degree
-    coeffs = rng.normal((t, secret.shape[0])) * sigma  # (t, k)
+    shape = np.shape(secret)
+    flat = np.asarray(secret, dtype=np.float64).reshape(-1)
+    spread = sigma if isinstance(sigma, int | float) else np.reshape(sigma, -1)
+    coeffs = rng.normal((t, flat.shape[0])) * spread  # (t, k)
     terms_hi, terms_lo = dot_dd(_powers_dd(scheme.points, t), coeffs)  # (n, k)
-    low = terms_lo if secret_lo is None else terms_lo + secret_lo[None, :]
-    hi, err = two_sum(np.broadcast_to(secret, terms_hi.shape), terms_hi)
+    low = terms_lo if secret_lo is None else terms_lo + np.reshape(secret_lo, (1, -1))
+    hi, err = two_sum(np.broadcast_to(flat, terms_hi.shape), terms_hi)
     lo = err + low
     total = hi + lo
-    return total, lo - (total - hi)
+    n = len(scheme.points)
+    return total.reshape(n, *shape), (lo - (total - hi)).reshape(n, *shape)
 
 
 @lru_cache(maxsize=64)

@@ -285,8 +285,12 @@ def shifted_resharing(
     """A Byzantine combiner's re-sharing to one server: every double-double sub-share
     (an array ``name`` with its ``name.lo``, but the checks' coins and combinations) moved
     by ``shift``, for every recipient alike, so it re-shares ``h + shift``, consistently:
-    unchecked, the product would be off for everyone."""
+    unchecked, the product would be off for everyone. Only a re-sharing's round is changed
+    (it carries the combiners' coin parts, ``coinpart``): random deals and Beaver openings
+    are double-doubles too."""
     out = dict(arrays)
+    if "coinpart" not in arrays:
+        return out
     for name, values in arrays.items():
         if name + ".lo" in arrays and not name.startswith(("check", "coin")):
             out[name] = values + shift

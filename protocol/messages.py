@@ -161,9 +161,10 @@ MODEL_BLOCK = ("a", "b")
 MODEL_WEIGHTS = ("q", "r", "pf")
 
 
-def parse_model(payload: Payload, *, agents: int, owner: bool) -> dict[str, FloatArray]:
-    """An agent's model shares: A_i (4, 4) and B_i (4, 2); the owner's also Q, R and P_f of
-    the joint model (``agents`` agents).
+def parse_model(payload: Payload, *, agents: int, owner: bool) -> dict[str, DoubleDouble]:
+    """An agent's model shares, double-doubles (each array ``k`` with its low part
+    ``k.lo``): A_i (4, 4) and B_i (4, 2); the owner's also Q, R and P_f of the joint model
+    (``agents`` agents).
 
     Raises
     ------
@@ -179,7 +180,13 @@ def parse_model(payload: Payload, *, agents: int, owner: bool) -> dict[str, Floa
         "pf": (n4, n4),
     }
     names = MODEL_BLOCK + MODEL_WEIGHTS if owner else MODEL_BLOCK
-    return {k: np.array(expect_array(payload, k, shape=shapes[k])) for k in names}
+    return {
+        k: (
+            np.array(expect_array(payload, k, shape=shapes[k])),
+            np.array(expect_array(payload, k + ".lo", shape=shapes[k])),
+        )
+        for k in names
+    }
 
 
 #: The tag of a server's heartbeat on the round topics: a sealed message with nothing in it.

@@ -34,83 +34,75 @@ from swarmshare.protocol.errors import SchemeError
 from swarmshare.protocol.exact import (
     DoubleDouble,
     dot_dd,
-    matmul_dd,
-    sum_rows,
+    each_part,
+    scale_dd,
+    sum_dd,
 )
 from swarmshare.protocol.rounds import Exchange, Received
 
 FloatArray = NDArray[np.float64]
 
 
-def reshare_many(
+def mul_reshare(
     ctx: Context,
-    products: Mapping[str, DoubleDouble],
+    pairs: Mapping[str, tuple[DoubleDouble, DoubleDouble]],
     scales: Mapping[str, float],
-) -> Generator[Exchange, Received, dict[str, FloatArray]]:
-    """Reduce degree-2t shares of several products to degree t in one round.
+) -> Generator[Exchange, Received, dict[str, DoubleDouble]]:
+    """``[X @ Y]`` for several pairs at once by degree reduction (one round, opens nothing).
 
     The local products of large shares are far larger than the product itself, so they are
-    formed, re-shared and recombined as double-doubles (:func:`reshare_exact`); the new
-    degree-t shares are rounded to float64 once.
-
-    Parameters
-    ----------
-    products:
-        This server's degree-2t shares (local products of degree-t shares), by name, as
-        double-doubles (hi, lo).
-    scales:
-        Public magnitude of each product's entries.
-    """
-    out = yield from reshare_exact(ctx, products, scales, degree=2 * ctx.t)
-    return {name: hi for name, (hi, _) in out.items()}
-
-
-def mul_reshare(
-    ctx: Context, pairs: Mapping[str, tuple[FloatArray, FloatArray]], scales: Mapping[str, float]
-) -> Generator[Exchange, Received, dict[str, FloatArray]]:
-    """``[X @ Y]`` for several pairs at once by degree reduction (one round, opens nothing)."""
-    products = {name: matmul_dd(x, y) for name, (x, y) in pairs.items()}
-    return (yield from reshare_many(ctx, products, scales))
-
-
-def mul_beaver(
-    ctx: Context,
-    pairs: Mapping[str, tuple[FloatArray, FloatArray]],
-    scales: Mapping[str, tuple[float, float]],
-) -> Generator[Exchange, Received, dict[str, FloatArray]]:
-    """``[X @ Y]`` for several pairs at once with Beaver triples (one opening round).
+    formed, re-shared and recombined as double-doubles (:func:`reshare_exact`).
 
     Parameters
     ----------
     pairs:
-        This server's shares of X and Y, by name.
+        This server's degree-t shares of X and Y, by name.
+    scales:
+        Public magnitude of each product's entries.
+    """
+    products = {name: dot_dd(x, y) for name, (x, y) in pairs.items()}
+    return (yield from reshare_exact(ctx, products, scales, degree=2 * ctx.t))
+
+
+def mul_beaver(
+    ctx: Context,
+    pairs: Mapping[str, tuple[DoubleDouble, DoubleDouble]],
+    scales: Mapping[str, tuple[float, float]],
+) -> Generator[Exchange, Received, dict[str, DoubleDouble]]:
+    """``[X @ Y]`` for several pairs at once with Beaver triples (one opening round).
+
+    Everything is a double-double: the triple, ``X - A`` and ``Y - B``, their openings and
+    the product. The shares so stay on one polynomial to ~eps^2, the openings are decoded at
+    that precision, and what a server that sends one server alone a slightly wrong share
+    can make that server open differently is ~eps^2 too: far below what any later check
+    sees, so nobody is framed by it (float64 shares would leave it ~eps, which the next
+    re-sharing's check names).
+
+    Parameters
+    ----------
+    pairs:
+        This server's shares of X and Y, by name (double-doubles on one polynomial to
+        ~eps^2: they are opened at that precision).
     scales:
         Public magnitudes of X's and Y's entries; the unit triple is scaled by
         ``mask_ratio`` times them so the opened ``X - A`` and ``Y - B`` hide X and Y.
     """
-    used: dict[str, tuple[FloatArray, FloatArray, FloatArray]] = {}
-    masked: dict[str, FloatArray] = {}
-    terms: dict[str, float] = {}
+    used: dict[str, tuple[DoubleDouble, DoubleDouble, DoubleDouble]] = {}
+    masked: dict[str, DoubleDouble] = {}
     for name, (x, y) in pairs.items():
-        triple = yield from take_triple(ctx, x.shape, y.shape)
+        triple = yield from take_triple(ctx, x[0].shape, y[0].shape)
         alpha = ctx.noise.mask_ratio * scales[name][0]
         beta = ctx.noise.mask_ratio * scales[name][1]
-        a, b, c = alpha * triple.a, beta * triple.b, alpha * beta * triple.c
+        a, b = scale_dd(alpha, triple.a), scale_dd(beta, triple.b)
+        c = scale_dd(alpha, scale_dd(beta, triple.c))  # alpha * beta would round
         used[name] = (a, b, c)
-        masked[name + ".d"] = x - a
-        masked[name + ".e"] = y - b
-        terms[name + ".d"] = (1.0 + ctx.noise.mask_ratio) * scales[name][0]
-        terms[name + ".e"] = (1.0 + ctx.noise.mask_ratio) * scales[name][1]
-    opened = yield from open_values(ctx, masked, scales=terms)
+        masked[name + ".d"] = sum_dd(x, scale_dd(-1.0, a))
+        masked[name + ".e"] = sum_dd(y, scale_dd(-1.0, b))
+    opened = yield from open_values(ctx, masked)
     out = {}
     for name, (a, b, c) in used.items():
         d, e = opened[name + ".d"], opened[name + ".e"]
-        # The share-dependent products error-free, so every server's share carries one
-        # rounding of its own size: the shares stay on one polynomial to ~eps, which the
-        # checks of later re-sharings can then be held to (float64 products left them off
-        # by ~sqrt(k) eps of their terms). D E is public, the same on every server.
-        hi, lo = sum_rows(np.stack([*matmul_dd(d, b), *matmul_dd(a, e), c], axis=-1))
-        out[name] = hi + (lo + d @ e)
+        out[name] = sum_dd(dot_dd(d, b), dot_dd(a, e), c, dot_dd(d, e))
     return out
 
 
@@ -124,7 +116,7 @@ def take_triple(
     """
     ctx.consumed.append((shape_a, shape_b))
     for k, triple in enumerate(ctx.triples):
-        if triple.a.shape == shape_a and triple.b.shape == shape_b:
+        if triple.a[0].shape == shape_a and triple.b[0].shape == shape_b:
             return ctx.triples.pop(k)
     made = yield from generate_triples(ctx, [(shape_a, shape_b)])
     return made[0]
@@ -158,10 +150,11 @@ def generate_triples(
 def multiply(
     ctx: Context,
     protocol: str,
-    pairs: Mapping[str, tuple[FloatArray, FloatArray]],
+    pairs: Mapping[str, tuple[DoubleDouble, DoubleDouble]],
     scales: Mapping[str, tuple[float, float]],
-) -> Generator[Exchange, Received, dict[str, FloatArray]]:
-    """``[X @ Y]`` for several pairs with the configured protocol (``beaver`` or ``reshare``).
+) -> Generator[Exchange, Received, dict[str, DoubleDouble]]:
+    """``[X @ Y]`` for several pairs with the configured protocol (``beaver`` or ``reshare``),
+    as double-doubles.
 
     ``scales`` gives the public magnitude of X's and Y's entries; reshare uses their product
     times the inner dimension as the scale of the result.
@@ -170,7 +163,8 @@ def multiply(
         return (yield from mul_beaver(ctx, pairs, scales))
     if protocol == "reshare":
         product_scales = {
-            name: sx * sy * np.sqrt(pairs[name][0].shape[-1]) for name, (sx, sy) in scales.items()
+            name: sx * sy * np.sqrt(pairs[name][0][0].shape[-1])
+            for name, (sx, sy) in scales.items()
         }
         return (yield from mul_reshare(ctx, pairs, product_scales))
     raise SchemeError(f"unknown multiplication protocol {protocol!r}; use beaver or reshare")
@@ -186,14 +180,14 @@ SINGULAR = 1e12
 def masked_solve(
     ctx: Context,
     protocol: str,
-    m: FloatArray,
-    rhs: FloatArray,
+    m: DoubleDouble,
+    rhs: DoubleDouble,
     *,
     rows: int,
     matrix_scale: float,
     rhs_scale: float,
     inverse_scale: float,
-) -> Generator[Exchange, Received, FloatArray]:
+) -> Generator[Exchange, Received, DoubleDouble]:
     """Shares of the first ``rows`` rows of ``M^-1 @ rhs`` for a shared invertible M, in 14
     rounds (16 with ``beaver``) whatever M's size or condition.
 
@@ -232,7 +226,7 @@ def masked_solve(
         If the opened O is singular to working precision (:data:`SINGULAR`: M is, or, with
         probability near zero, the random factors are), or as the rounds it runs.
     """
-    k = m.shape[0]
+    k = m[0].shape[0]
     root = float(np.sqrt(k))
     dealers = ctx.canonical(min(2 * ctx.t + 1, len(ctx.available())))
     masks = yield from deal_random(ctx, {"s1": (k, k), "s2": (k, k)}, dealers)
@@ -240,36 +234,35 @@ def masked_solve(
     # O in double-double whatever the protocol: its inverse is multiplied by the factors'
     # condition, so O must be consistent with S1, M and S2 to more than float64 shares give
     ms = yield from reshare_exact(
-        ctx, {"ms": matmul_dd(m, s2)}, {"ms": matrix_scale * root}, degree=2 * ctx.t
+        ctx, {"ms": dot_dd(m, s2)}, {"ms": matrix_scale * root}, degree=2 * ctx.t
     )
     o = yield from reshare_exact(
         ctx, {"o": dot_dd(s1, ms["ms"])}, {"o": matrix_scale * k}, degree=2 * ctx.t
     )
-    opened = yield from open_values(ctx, o)
-    condition = np.linalg.cond(opened["o"])
+    opened, _ = (yield from open_values(ctx, o))["o"]  # rounded once: the same everywhere
+    condition = np.linalg.cond(opened)
     if not condition < SINGULAR:
         raise SchemeError(f"the masked matrix is singular (condition {condition:.1e})")
-    inverse = np.linalg.inv(opened["o"])
+    inverse = np.asarray(np.linalg.inv(opened), dtype=np.float64)
     # S2 O^-1 is public times shares, so local. Its factors are as large as O^-1 is (S1^-1
     # and S2^-1 are in it) and cancel to M^-1: reduced with noise of M^-1's size, its check
     # sized by the factors'.
-    s2p = s2 @ inverse
+    s2p = dot_dd(s2, inverse)
     factor_scale = float(np.sqrt(np.mean(inverse**2))) * root
     x0 = yield from reshare_exact(
         ctx,
-        {"x0": matmul_dd(s2p, s1)},
+        {"x0": dot_dd(s2p, s1)},
         {"x0": inverse_scale},
         degree=2 * ctx.t,
         magnitudes={"x0": factor_scale * root},
     )
-    x = x0["x0"][0]
-    near = yield from multiply(
-        ctx, protocol, {"t": (x[:rows], m)}, {"t": (inverse_scale, matrix_scale)}
-    )
+    x = x0["x0"]
+    top = each_part(lambda part: part[:rows], x)
+    near = yield from multiply(ctx, protocol, {"t": (top, m)}, {"t": (inverse_scale, matrix_scale)})
     rows_x = yield from multiply(
         ctx, protocol, {"tx": (near["t"], x)}, {"tx": (1.0 / root, inverse_scale)}
     )
-    refined = 2.0 * x[:rows] - rows_x["tx"]
+    refined = sum_dd(scale_dd(2.0, top), scale_dd(-1.0, rows_x["tx"]))
     out = yield from multiply(
         ctx, protocol, {"z": (refined, rhs)}, {"z": (inverse_scale, rhs_scale)}
     )

@@ -16,6 +16,7 @@ from swarmshare.protocol.control import (
     STATE,
     Formation,
     Scales,
+    SharedModel,
     formation_model,
     secure_plan_gains,
 )
@@ -73,11 +74,13 @@ class Settings:
 #: separation test's degree-2t outputs: every alert and bearing right at 70 (64 servers,
 #: t = 8), alerts wrong at 85 (t = 10).
 PRECISION_BITS = 70.0
-#: Model privacy computes the gains on shares, in float64 products of degree 2t, and loses
-#: more with t than the margin says. Controls' NMSE measured in memory: 8e-20 at t = 4
-#: (13, 25 and 40 servers), 1e-17 to 2e-17 at t = 5 (16 and 25 servers, both
-#: multiplications), 5e-16 to 6e-13 at t = 6 and 7 with re-sharing, 2e-10 at t = 6 with
-#: Beaver triples, 9e2 at t = 8.
+#: Model privacy computes the gains on shares (double-double, products of degree 2t), which
+#: loses more with t than the margin says. The controls' largest deviation from the
+#: plaintext, measured in memory: 1.4e-14 m/s^2 at t = 4 to 6 (13, 16 and 25 servers, both
+#: multiplications), 3.6e-14 at t = 5 on 64 servers (both), 1.8e-14 at t = 8 on 18 servers
+#: and 1.2e-8 on 25 (re-sharing), 3.6e-4 at t = 11 on 25; with Beaver triples at t = 8 on
+#: 25 servers the openings no longer decode at 2^-72 of their terms. (In float64 the NMSE
+#: was 2e-10 at t = 6 with Beaver triples and 9e2 at t = 8.)
 MODEL_THRESHOLD = 5
 
 
@@ -113,7 +116,7 @@ def gain_triple_shapes(
     the per-step schedule asks for it every step.
     """
     solo = Context(0, Scheme((1.0,), 0), SeededGaussian(0), noise)
-    model = formation_model(formation)
+    model = SharedModel.public(formation_model(formation))
     program = secure_plan_gains(
         solo, "beaver", model, formation.horizon, formation.plan_steps, scales
     )

@@ -154,11 +154,15 @@ class Decoded:
         when excluded shares were too near the tolerance to tell who was off.
     used:
         Party ids whose shares made the value.
+    low:
+        What ``value`` (correctly rounded) leaves of the secret: ``value + low`` is the
+        secret as a double-double.
     """
 
     value: FloatArray
     wrong: tuple[int, ...]
     used: tuple[int, ...]
+    low: FloatArray
 
 
 def _check_parties(

@@ -18,14 +18,16 @@ import numpy as np
 from swarmshare.protocol.arithmetic import Context
 from swarmshare.protocol.control import (
     INPUT,
+    MODEL_FIELDS,
     Formation,
-    Model,
     Scales,
+    SharedModel,
     formation_model,
     origin,
     output_shares,
     plan_matrix,
     secure_plan_gains,
+    share_model,
 )
 from swarmshare.protocol.dealing import deal_zero
 from swarmshare.protocol.decoding import EXACT, decode_output
@@ -43,7 +45,7 @@ from swarmshare.protocol.rounds import (
     RoundMessage,
 )
 from swarmshare.protocol.settings import Settings, gain_triple_shapes, zero_mask_scale
-from swarmshare.protocol.sharing import Scheme, default_points, share
+from swarmshare.protocol.sharing import Scheme, default_points
 
 
 @dataclass
@@ -202,19 +204,16 @@ class EncryptedLQR:
         self.steps = 0
         self.wrong_servers: set[int] = set()
 
-    def _share_model(self) -> list[Model]:
-        ratio = self.settings.noise.share_ratio
-        parts = {
-            name: share(
-                getattr(self.model, name),
-                self.scheme,
-                self._owner_rng,
-                sigma=self.scales.model_sigma(name, ratio),
-            )
-            for name in ("a", "b", "q", "r", "pf")
-        }
+    def _share_model(self) -> list[SharedModel]:
+        parts = share_model(
+            {name: getattr(self.model, name) for name in MODEL_FIELDS},
+            self.scheme,
+            self._owner_rng,
+            self.scales,
+            self.settings.noise.share_ratio,
+        )
         return [
-            Model(*(parts[k][j] for k in ("a", "b", "q", "r", "pf")))
+            SharedModel(*((parts[k][0][j], parts[k][1][j]) for k in MODEL_FIELDS))
             for j in range(self.settings.servers)
         ]
 

@@ -118,7 +118,9 @@ class Limits:
     max_array_elements:
         Largest number of elements in one array (and in any one dimension).
     max_arrays:
-        Largest number of arrays in one payload.
+        Largest number of arrays in one payload (a Beaver round of the gain computation
+        sends four per product, hi and lo of X - A and Y - B: up to ~600 at the longest
+        horizon).
     max_dims:
         Largest number of dimensions of one array.
     max_text:
@@ -134,7 +136,7 @@ class Limits:
 
     max_message_bytes: int = 4 * 1024 * 1024
     max_array_elements: int = 1_000_000
-    max_arrays: int = 64
+    max_arrays: int = 1024
     max_dims: int = 4
     max_text: int = 256
     max_meta: int = 64

@@ -19,7 +19,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Generator
+from collections.abc import Callable, Generator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +31,7 @@ from swarmshare.protocol.arithmetic import Context, Noise
 from swarmshare.protocol.control import Formation, lqr_control
 from swarmshare.protocol.decoding import ROUNDED, decode
 from swarmshare.protocol.errors import SwarmshareError
+from swarmshare.protocol.exact import DoubleDouble, reconstruct_dd, share_dd
 from swarmshare.protocol.multiplication import generate_triples, masked_solve, multiply
 from swarmshare.protocol.rng import ChaChaGaussian, SeededGaussian
 from swarmshare.protocol.rounds import Exchange, Machine, Received
@@ -93,8 +94,8 @@ def _multiplication(
     """Online cost of one product (Beaver's triples are made beforehand, untimed)."""
     gen = np.random.default_rng(1)
     x, y = gen.normal(0, 1, sa), gen.normal(0, 1, sb)
-    xs = share(x, scheme, SeededGaussian(2), sigma=10.0)
-    ys = share(y, scheme, SeededGaussian(3), sigma=10.0)
+    xs = share_dd(x, scheme, SeededGaussian(2), sigma=10.0)
+    ys = share_dd(y, scheme, SeededGaussian(3), sigma=10.0)
     contexts = [Context(j, scheme, SeededGaussian(j), Noise()) for j in range(N)]
     bus = Bus([Machine(j, N) for j in range(N)])
     runs = 20
@@ -107,9 +108,13 @@ def _multiplication(
     results: dict[int, Any] = {}
     for step in range(runs):
         start = time.perf_counter()
-        results = bus.run("mul", step, lambda j: _mul(contexts[j], protocol, xs[j], ys[j]))
+        results = bus.run(
+            "mul",
+            step,
+            lambda j: _mul(contexts[j], protocol, (xs[0][j], xs[1][j]), (ys[0][j], ys[1][j])),
+        )
         online.append((time.perf_counter() - start) * 1e3)
-    z = reconstruct(np.stack([results[j] for j in range(N)]), scheme, tuple(range(N)))
+    z = _reconstruct(results, scheme)
     return {
         "online_median_ms": statistics.median(online),
         "messages_per_product": (bus.stats.messages - messages_before) / runs,
@@ -118,10 +123,17 @@ def _multiplication(
 
 
 def _mul(
-    ctx: Context, protocol: str, x: np.ndarray, y: np.ndarray
-) -> Generator[Exchange, Received, np.ndarray]:
+    ctx: Context, protocol: str, x: DoubleDouble, y: DoubleDouble
+) -> Generator[Exchange, Received, DoubleDouble]:
     out = yield from multiply(ctx, protocol, {"z": (x, y)}, {"z": (1.0, 1.0)})
     return out["z"]
+
+
+def _reconstruct(shares: Mapping[int, DoubleDouble], scheme: Scheme) -> np.ndarray:
+    """The value of every server's double-double share."""
+    parties = tuple(sorted(shares))
+    hi, lo = (np.stack([shares[j][part] for j in parties]) for part in (0, 1))
+    return reconstruct_dd(hi, lo, scheme, parties, degree=scheme.threshold)
 
 
 def _solve(scheme: Scheme, protocol: str, size: int = 120) -> dict[str, Any]:
@@ -131,8 +143,8 @@ def _solve(scheme: Scheme, protocol: str, size: int = 120) -> dict[str, Any]:
     root = gen.normal(0, 1, (size, size))
     m = root @ root.T / size + 0.5 * np.eye(size)
     rhs = gen.normal(0, 1, (size, 264))
-    ms = share(m, scheme, SeededGaussian(5), sigma=1.0)
-    rs = share(rhs, scheme, SeededGaussian(6), sigma=10.0)
+    ms = share_dd(m, scheme, SeededGaussian(5), sigma=1.0)
+    rs = share_dd(rhs, scheme, SeededGaussian(6), sigma=10.0)
     scales = {
         "matrix_scale": float(np.sqrt(np.mean(m**2))),
         "rhs_scale": 1.0,
@@ -144,10 +156,15 @@ def _solve(scheme: Scheme, protocol: str, size: int = 120) -> dict[str, Any]:
         got, bus = _in_memory(
             scheme,
             lambda ctx: masked_solve(
-                ctx, protocol, ms[ctx.party], rs[ctx.party], rows=12, **scales
+                ctx,
+                protocol,
+                (ms[0][ctx.party], ms[1][ctx.party]),
+                (rs[0][ctx.party], rs[1][ctx.party]),
+                rows=12,
+                **scales,
             ),
         )
-        holder["x"] = reconstruct(np.stack([got[j] for j in range(N)]), scheme, tuple(range(N)))
+        holder["x"] = _reconstruct(got, scheme)
         holder["rounds"] = max(bus.stats.rounds.values())
 
     timing = _timed(once, repeat=3)

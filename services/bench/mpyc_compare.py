@@ -48,6 +48,7 @@ from swarmshare.protocol.control import (
     Formation,
     Model,
     Scales,
+    SharedModel,
     formation_model,
     lqr_control,
     secure_gains,
@@ -394,7 +395,7 @@ def online_rounds(formation: Formation) -> int:
     its triples exist: its first opening after the masked solve waits for the solve's
     checks), counted on a single plaintext server, plus the output's zero-mask round."""
     solo = Context(0, Scheme((1.0,), 0), SeededGaussian(0), Noise())
-    model = formation_model(formation)
+    model = SharedModel.public(formation_model(formation))
     bus = Bus([Machine(0, 1)])
     scales = Scales.nominal(formation)
     bus.run("dry", 0, lambda _: secure_gains(solo, "reshare", model, formation.horizon, scales))

@@ -29,12 +29,11 @@ from typing import IO
 import numpy as np
 from numpy.typing import NDArray
 
-from swarmshare.protocol.control import Scales, agent_dynamics, formation_model
+from swarmshare.protocol.control import Scales, agent_dynamics, formation_model, share_model
 from swarmshare.protocol.errors import RemoteError
 from swarmshare.protocol.messages import MODEL_BLOCK, MODEL_WEIGHTS, Answer
 from swarmshare.protocol.parties import agent_name, server_name, server_party
 from swarmshare.protocol.separation import quorum
-from swarmshare.protocol.sharing import share
 from swarmshare.protocol.wire import Payload
 from swarmshare.services.config import Config
 from swarmshare.services.network.messaging import Tokens
@@ -304,17 +303,15 @@ class Agent:
             model = self.formation_model_parts()
             scales = Scales.nominal(self.pilot.formation)
             ratio = self.cfg.protocol.share_ratio
-            shares = {
-                name: share(
-                    value,
-                    self.pilot.scheme,
-                    self.pilot.rng,
-                    sigma=scales.model_sigma(name, ratio),
-                )
-                for name, value in model.items()
-            }
+            shares = share_model(model, self.pilot.scheme, self.pilot.rng, scales, ratio)
             self.model_payloads = {
-                server_name(j): Payload(arrays={k: v[j] for k, v in shares.items()})
+                server_name(j): Payload(
+                    arrays={
+                        key: part[j]
+                        for k, (hi, lo) in shares.items()
+                        for key, part in ((k, hi), (k + ".lo", lo))
+                    }
+                )
                 for j in range(self.cfg.protocol.servers)
             }
         data = self.node.endpoint.seal("model", step=0, round=0, payloads=self.model_payloads)

@@ -17,7 +17,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from swarmshare.protocol.arithmetic import Context, Triple
-from swarmshare.protocol.control import Formation, Model, Scales, secure_plan_gains
+from swarmshare.protocol.control import Formation, Scales, SharedModel, secure_plan_gains
 from swarmshare.protocol.errors import QuorumLost, SwarmshareError
 from swarmshare.protocol.exact import DoubleDouble
 from swarmshare.protocol.multiplication import generate_triples
@@ -81,7 +81,7 @@ class Gains:
         self.unchecked_by: frozenset[int] | None = None
         self.triple_batches: dict[int, asyncio.Task[list[Triple]]] = {}
 
-    async def setup(self, model: Model) -> DoubleDouble:
+    async def setup(self, model: SharedModel) -> DoubleDouble:
         """The cached gains, computed again without any server caught re-sharing a wrong
         value or sending wrong shares in the failed attempt (every server catches the same
         lie, so they all compute again without it; servers that an equivocator made see
@@ -129,7 +129,7 @@ class Gains:
                     await asyncio.sleep(LIVE_SETTLE_S)
         raise AssertionError("unreachable")
 
-    async def compute(self, step: int, model: Model, *, setup: bool = False) -> DoubleDouble:
+    async def compute(self, step: int, model: SharedModel, *, setup: bool = False) -> DoubleDouble:
         """The gain and plan computation on shares of ``model``; returns this server's share
         of the plan gain (G when ``control.plan_steps`` is 1).
 

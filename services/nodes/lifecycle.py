@@ -16,7 +16,7 @@ import enum
 import time
 from collections.abc import Callable
 
-from swarmshare.protocol.control import Model
+from swarmshare.protocol.control import SharedModel
 from swarmshare.protocol.exact import DoubleDouble
 from swarmshare.protocol.parties import server_name
 from swarmshare.protocol.recovery import Share
@@ -68,7 +68,7 @@ class Lifecycle:
         gains: Gains,
         masks: Masks,
         conduct: Conduct,
-        model: Callable[[], Model],
+        model: Callable[[], SharedModel],
         latest_step: Callable[[], int],
     ) -> None:
         self.node = node

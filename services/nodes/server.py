@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from swarmshare.protocol.arithmetic import Context
-from swarmshare.protocol.control import Model, Scales, joint_model
+from swarmshare.protocol.control import Scales, SharedModel
 from swarmshare.protocol.errors import RemoteError, SwarmshareError
 from swarmshare.protocol.exact import DoubleDouble
 from swarmshare.protocol.messages import HEARTBEAT, RECOVERY_TAGS, Input, parse_model, round_tag
@@ -83,7 +83,7 @@ class Server:
             liars=self.liars,
             instead=self.without_gains,
         )
-        self.model_parts: dict[int, dict[str, FloatArray]] = {}
+        self.model_parts: dict[int, dict[str, DoubleDouble]] = {}
         self.life = Lifecycle(
             node,
             index,
@@ -112,9 +112,9 @@ class Server:
         """Servers whose shares this server corrected in an opening (its own verdict)."""
         return set().union(*(ctx.suspects for ctx in self.contexts))
 
-    def model(self) -> Model:
+    def model(self) -> SharedModel:
         """This server's shares of the joint model (once every agent's block is in)."""
-        return joint_model(self.model_parts, self.cfg.mission.owner)
+        return SharedModel.joint(self.model_parts, self.cfg.mission.owner)
 
     def without_gains(self, error: SwarmshareError) -> DoubleDouble | None:
         instead = self.conduct.without_gains(error, self.items.gain_shape)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Generator
+from collections.abc import Callable, Generator, Mapping
 from typing import Any
 
 import numpy as np
@@ -12,14 +12,14 @@ from hypothesis import strategies as st
 
 from swarmshare.protocol.arithmetic import Context, Noise, agree, flush_checks
 from swarmshare.protocol.dealing import ZERO_CHECKS, deal_random, deal_zero
-from swarmshare.protocol.decoding import EXACT, ROUNDED, decode
+from swarmshare.protocol.decoding import EXACT, decode
 from swarmshare.protocol.errors import LocalError, SchemeError, SwarmshareError
-from swarmshare.protocol.exact import reconstruct_dd
+from swarmshare.protocol.exact import DoubleDouble, reconstruct_dd, share_dd
 from swarmshare.protocol.faults import biased_zero_deal
 from swarmshare.protocol.multiplication import generate_triples, masked_solve, multiply
 from swarmshare.protocol.rng import SeededGaussian
 from swarmshare.protocol.rounds import Exchange, Machine, Program, Received
-from swarmshare.protocol.sharing import Scheme, default_points, reconstruct, share
+from swarmshare.protocol.sharing import Scheme, default_points
 from swarmshare.protocol.simulation import Bus, Faults
 
 N, T = 13, 4
@@ -31,6 +31,18 @@ def nmse(got: np.ndarray, want: np.ndarray) -> float:
     return float(np.mean((got - want) ** 2) / np.mean(want**2))
 
 
+def parts(shares: DoubleDouble) -> list[DoubleDouble]:
+    """Each server's double-double share, from :func:`share_dd`'s ``(n, ...)`` arrays."""
+    return list(zip(shares[0], shares[1], strict=True))
+
+
+def value_of(shares: Mapping[int, DoubleDouble], scheme: Scheme) -> np.ndarray:
+    """The value of the servers' degree-t double-double shares."""
+    parties = tuple(sorted(shares))
+    hi, lo = (np.stack([shares[j][k] for j in parties]) for k in (0, 1))
+    return reconstruct_dd(hi, lo, scheme, parties, degree=scheme.threshold)
+
+
 def setup(seed: int = 0, faults: Faults | None = None) -> tuple[list[Context], Bus]:
     contexts = [Context(j, SCHEME, SeededGaussian(seed + j), Noise()) for j in range(N)]
     bus = Bus([Machine(j, N) for j in range(N)], faults=faults)
@@ -40,19 +52,25 @@ def setup(seed: int = 0, faults: Faults | None = None) -> tuple[list[Context], B
 @pytest.mark.parametrize("protocol", ["beaver", "reshare"])
 @pytest.mark.parametrize("shapes", [((12, 24), (24, 1)), ((4, 4), (4, 4))])
 def test_product_matches_plaintext(protocol: str, shapes: tuple[tuple[int, ...], ...]) -> None:
+    """Both protocols' products are exact, and their shares lie on one polynomial to ~eps^2:
+    at the precision the next opening is decoded at (a product that left them off by a
+    float64 rounding would show every share wrong there)."""
     gen = np.random.default_rng(1)
     x, y = gen.normal(0, 3, shapes[0]), gen.normal(0, 3, shapes[1])
-    xs = share(x, SCHEME, SeededGaussian(2), sigma=3.0)
-    ys = share(y, SCHEME, SeededGaussian(3), sigma=3.0)
+    xs = parts(share_dd(x, SCHEME, SeededGaussian(2), sigma=3.0))
+    ys = parts(share_dd(y, SCHEME, SeededGaussian(3), sigma=3.0))
     contexts, bus = setup(faults=Faults(reorder=True, duplicate=0.2, seed=4))
 
-    def program(j: int) -> Generator[Exchange, Received, np.ndarray]:
+    def program(j: int) -> Generator[Exchange, Received, DoubleDouble]:
         out = yield from multiply(contexts[j], protocol, {"z": (xs[j], ys[j])}, {"z": (3.0, 3.0)})
         return out["z"]
 
     got = bus.run("mul", 0, program)
-    z = reconstruct(np.stack([got[j] for j in range(N)]), SCHEME, tuple(range(N)))
-    assert nmse(z, x @ y) <= NMSE_MAX
+    z = value_of(got, SCHEME)
+    assert nmse(z, x @ y) <= 1e-28
+    parties = tuple(range(N))
+    hi, lo = (np.stack([got[j][k].reshape(-1) for j in parties]) for k in (0, 1))
+    assert decode(hi, lo, SCHEME, parties, degree=T, bound=EXACT).wrong == ()
 
 
 def test_a_re_sharing_of_a_large_matrix_passes_its_own_checks() -> None:
@@ -62,18 +80,18 @@ def test_a_re_sharing_of_a_large_matrix_passes_its_own_checks() -> None:
     scheme = Scheme(default_points(5), 1)
     gen = np.random.default_rng(5)
     x, y = gen.normal(0, 1, (480, 480)), gen.normal(0, 1, (480, 480))
-    xs = share(x, scheme, SeededGaussian(6), sigma=1.0)
-    ys = share(y, scheme, SeededGaussian(7), sigma=1.0)
+    xs = parts(share_dd(x, scheme, SeededGaussian(6), sigma=1.0))
+    ys = parts(share_dd(y, scheme, SeededGaussian(7), sigma=1.0))
     contexts = [Context(j, scheme, SeededGaussian(j), Noise()) for j in range(5)]
     bus = Bus([Machine(j, 5) for j in range(5)])
 
-    def program(j: int) -> Generator[Exchange, Received, np.ndarray]:
+    def program(j: int) -> Generator[Exchange, Received, DoubleDouble]:
         out = yield from multiply(contexts[j], "reshare", {"z": (xs[j], ys[j])}, {"z": (1, 1)})
         yield from flush_checks(contexts[j])
         return out["z"]
 
     got = bus.run("mul", 0, program)
-    z = reconstruct(np.stack([got[j] for j in range(5)]), scheme, tuple(range(5)))
+    z = value_of(got, scheme)
     assert nmse(z, x @ y) <= NMSE_MAX
     assert not any(ctx.flagged for ctx in contexts)
 
@@ -82,9 +100,9 @@ def test_triples_are_valid_products() -> None:
     contexts, bus = setup(seed=9)
     made = bus.run("triples", 0, lambda j: generate_triples(contexts[j], [((3, 5), (5, 2))]))
     parties = tuple(range(N))
-    a = reconstruct(np.stack([made[j][0].a for j in parties]), SCHEME, parties)
-    b = reconstruct(np.stack([made[j][0].b for j in parties]), SCHEME, parties)
-    c = reconstruct(np.stack([made[j][0].c for j in parties]), SCHEME, parties)
+    a = value_of({j: made[j][0].a for j in parties}, SCHEME)
+    b = value_of({j: made[j][0].b for j in parties}, SCHEME)
+    c = value_of({j: made[j][0].c for j in parties}, SCHEME)
     assert nmse(c, a @ b) <= NMSE_MAX
     assert np.std(a) > 0.3  # unit-variance masks, not zeros
 
@@ -92,8 +110,8 @@ def test_triples_are_valid_products() -> None:
 def test_beaver_survives_a_lost_server_and_lost_messages() -> None:
     gen = np.random.default_rng(5)
     x, y = gen.normal(0, 1, (4, 4)), gen.normal(0, 1, (4, 4))
-    xs = share(x, SCHEME, SeededGaussian(6), sigma=1.0)
-    ys = share(y, SCHEME, SeededGaussian(7), sigma=1.0)
+    xs = parts(share_dd(x, SCHEME, SeededGaussian(6), sigma=1.0))
+    ys = parts(share_dd(y, SCHEME, SeededGaussian(7), sigma=1.0))
     contexts, bus = setup()
     # the online phase is what must tolerate loss; triples are made beforehand
     made = bus.run("triples", 0, lambda j: generate_triples(contexts[j], [((4, 4), (4, 4))]))
@@ -107,13 +125,12 @@ def test_beaver_survives_a_lost_server_and_lost_messages() -> None:
     for m in bus.machines:
         m.set_live(range(N - 1))
 
-    def program(j: int) -> Generator[Exchange, Received, np.ndarray]:
+    def program(j: int) -> Generator[Exchange, Received, DoubleDouble]:
         out = yield from multiply(contexts[j], "beaver", {"z": (xs[j], ys[j])}, {"z": (1.0, 1.0)})
         return out["z"]
 
     got = bus.run("mul", 0, program)
-    parties = tuple(sorted(got))
-    z = reconstruct(np.stack([got[j] for j in parties]), SCHEME, parties)
+    z = value_of(got, SCHEME)
     assert nmse(z, x @ y) <= NMSE_MAX
 
 
@@ -121,8 +138,14 @@ def _masked_solve(
     protocol: str, m: np.ndarray, rhs: np.ndarray, rows: int, *, seed: int = 1
 ) -> tuple[np.ndarray, int]:
     """Rows of M^-1 rhs computed on shares of M and rhs; and the rounds it took."""
-    ms = share(m, SCHEME, SeededGaussian(seed), sigma=10.0 * float(np.sqrt(np.mean(m**2))))
-    rs = share(rhs, SCHEME, SeededGaussian(seed + 1), sigma=10.0 * float(np.sqrt(np.mean(rhs**2))))
+    ms = parts(
+        share_dd(m, SCHEME, SeededGaussian(seed), sigma=10.0 * float(np.sqrt(np.mean(m**2))))
+    )
+    rs = parts(
+        share_dd(
+            rhs, SCHEME, SeededGaussian(seed + 1), sigma=10.0 * float(np.sqrt(np.mean(rhs**2)))
+        )
+    )
     contexts, bus = setup(seed=seed, faults=Faults(reorder=True, seed=seed))
     if protocol == "beaver":  # the three products after the opening
         k, c = rhs.shape
@@ -135,7 +158,7 @@ def _masked_solve(
         for j, triples in made.items():
             contexts[j].triples.extend(triples)
 
-    def program(j: int) -> Generator[Exchange, Received, np.ndarray]:
+    def program(j: int) -> Generator[Exchange, Received, DoubleDouble]:
         return (
             yield from masked_solve(
                 contexts[j],
@@ -150,7 +173,7 @@ def _masked_solve(
         )
 
     got = bus.run("solve", 0, program)
-    value = reconstruct(np.stack([got[j] for j in range(N)]), SCHEME, tuple(range(N)))
+    value = value_of(got, SCHEME)
     assert len(set(bus.stats.rounds.values())) == 1
     return value, bus.stats.rounds[0]
 
@@ -203,7 +226,7 @@ def _dealing(program: Deal, change: Callable[[dict[str, Any]], dict[str, Any]]) 
 
 def _random_deal(
     change: dict[int, Callable[[int, dict[str, Any]], dict[str, Any]]], *, lie_in_checks: int = -1
-) -> tuple[list[Context], dict[int, dict[str, np.ndarray]]]:
+) -> tuple[list[Context], dict[int, dict[str, DoubleDouble]]]:
     """A checked random deal by the 2t + 1 canonical dealers of 13 servers; ``change[d]``
     alters what dealer d deals to each server (given the recipient), and server
     ``lie_in_checks`` reports noise in every check opening."""
@@ -235,22 +258,27 @@ def _random_deal(
     return contexts, bus.run("deal", 0, program)
 
 
-def _consistent(dealt: dict[int, dict[str, np.ndarray]]) -> np.ndarray:
+def _consistent(dealt: dict[int, dict[str, DoubleDouble]]) -> np.ndarray:
     parties = tuple(range(N))
-    values = np.stack([dealt[j]["s"].reshape(-1) for j in parties])
-    decoded = decode(values, None, SCHEME, parties, degree=T, bound=ROUNDED)
+    hi, lo = (np.stack([dealt[j]["s"][k].reshape(-1) for j in parties]) for k in (0, 1))
+    decoded = decode(hi, lo, SCHEME, parties, degree=T)
     assert decoded.wrong == ()  # one degree-t sharing on every server
     return decoded.value
 
 
-def test_a_dealer_whose_random_sharing_is_off_its_polynomial_is_left_out_unnamed() -> None:
+@pytest.mark.parametrize(("part", "shift"), [("s", 0.3), ("s.lo", 1e-14)])
+def test_a_dealer_whose_random_sharing_is_off_its_polynomial_is_left_out_unnamed(
+    part: str, shift: float
+) -> None:
     """Dealer 3 shifts the shares it deals to servers 5 and 8 (as if they lied about them:
-    which, one check cannot tell): it is left out, nobody is named, and the rest is still
-    one sharing of a unit random matrix."""
+    which, one check cannot tell): grossly, or by ~eps of a share in its low parts only
+    (what a float64 check cannot see, and would make every Beaver opening computed from it
+    unreadable at the precision it is decoded at). It is left out, nobody is named, and the
+    rest is still one sharing of a unit random matrix, exact to ~eps^2."""
 
     def shifted(p: int, arrays: dict[str, Any]) -> dict[str, Any]:
         if p in (5, 8):
-            arrays["s"] = arrays["s"] + 0.3
+            arrays[part] = arrays[part] + shift * np.abs(arrays["s"])
         return arrays
 
     contexts, dealt = _random_deal({3: shifted})

@@ -10,9 +10,12 @@ from hypothesis import strategies as st
 
 from swarmshare.protocol.exact import (
     affine_dd,
+    each_part,
     exact_zero_weights,
     reconstruct_dd,
+    scale_dd,
     share_dd,
+    sum_dd,
     sum_rows,
     two_prod,
 )
@@ -174,3 +177,34 @@ def test_zero_weights_are_the_exact_least_squares_weights(points: list[float], d
         exact = sum((a * f for a, f in zip(row, first, strict=True)), Fraction(0))
         assert hi[i] == float(exact)
         assert lo[i] == float(exact - Fraction(hi[i]))
+
+
+def _exact(value: tuple[np.ndarray, np.ndarray]) -> list[Fraction]:
+    return [Fraction(float(h)) + Fraction(float(lo)) for h, lo in zip(*value, strict=True)]
+
+
+@given(
+    terms=st.lists(
+        st.tuples(finite.filter(lambda h: abs(h) < 1e12), st.floats(-1.0, 1.0)),
+        min_size=1,
+        max_size=12,
+    ),
+    alpha=st.floats(-1e6, 1e6).filter(lambda a: a == 0 or abs(a) > 1e-6),
+)
+@settings(max_examples=300)
+def test_sums_and_scalings_of_double_doubles_keep_about_106_bits(
+    terms: list[tuple[float, float]], alpha: float
+) -> None:
+    """The gain computation's arithmetic on shares: a sum of double-doubles and float64
+    arrays, and a double-double scaled, are within ~eps^2 of the terms of the exact result
+    (what lets its shares be opened at 2^-72 of their terms)."""
+    dds = [(np.array([h]), np.array([h * lo * 2.0**-54])) for h, lo in terms]  # |lo| < ulp/2
+    total = sum_dd(*dds, np.array([1.0]))
+    exact = sum(_exact(d)[0] for d in dds) + 1
+    size = sum(abs(Fraction(h)) for h, _ in terms) + 1
+    assert abs(_exact(total)[0] - exact) <= size * Fraction(2) ** -100
+    scaled = scale_dd(alpha, dds[0])
+    want = Fraction(alpha) * _exact(dds[0])[0]
+    assert abs(_exact(scaled)[0] - want) <= abs(want) * Fraction(2) ** -100
+    moved = each_part(lambda *p: np.concatenate(p), *dds)
+    assert _exact(moved) == [_exact(d)[0] for d in dds]

@@ -424,7 +424,7 @@ def test_a_recovered_zero_mask_is_exact_enough_for_the_agents_check(seed: int) -
     parties = tuple(range(N))
     rel = relations(SCHEME.points, parties, 2 * T)
     scale = np.abs(rel.hi) @ np.abs(hi)
-    assert np.all(np.abs(relation_values(hi, lo, rel)) < 2.0**-80 * scale)
+    assert np.all(np.abs(relation_values(hi, lo, rel)[0]) < 2.0**-80 * scale)
     assert decode(hi, lo, SCHEME, parties, degree=2 * T, bound=EXACT).wrong == ()
     tolerance = agreement_tolerance(max(sigmas), 9, consistency=DEALT)
     for other in got[1:]:

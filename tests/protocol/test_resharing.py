@@ -31,9 +31,9 @@ import swarmshare.protocol.multiplication as multiplication
 import swarmshare.protocol.simulation as simulation
 from swarmshare.protocol.arithmetic import RESHARE_TOLERANCE, Context, combiners_of, share_magnitude
 from swarmshare.protocol.control import Formation, plan_matrix, stack_inputs
-from swarmshare.protocol.decoding import ROUNDED, relations
+from swarmshare.protocol.decoding import EXACT, relations
 from swarmshare.protocol.errors import LocalError
-from swarmshare.protocol.exact import DoubleDouble, exact_zero_weights
+from swarmshare.protocol.exact import DoubleDouble, exact_zero_weights, two_sum
 from swarmshare.protocol.rounds import Program
 from swarmshare.protocol.settings import Mult, Settings
 from swarmshare.protocol.simulation import EncryptedLQR
@@ -191,48 +191,51 @@ def test_two_lying_combiners_are_both_named() -> None:
 
 @contextmanager
 def lying_opener(liar: int, factor: float, to: int | None = None) -> Iterator[list[int]]:
-    """Make ``liar`` add ``factor`` times the largest shift the decoder accepts (sized by the
-    public magnitude of the terms, as the check is) to its shares of every Beaver opening
-    (the same sign everywhere): in what it sends everyone, or only server ``to`` (an
-    equivocator: the others get its true shares). Yields the count."""
+    """Make ``liar`` add ``factor`` times the largest shift the decoder accepts to its shares
+    of every Beaver opening (the same sign everywhere): in what it sends everyone, or only
+    server ``to`` (an equivocator: the others get its true shares). The decoder holds each
+    relation to :data:`EXACT` of ``sum_j |c_j| |y_j|`` over the shares it got; the liar
+    knows only its own share, so it takes the others' from its own by the public profile of
+    share sizes over the points (:func:`share_magnitude`). Yields the count."""
     honest = cast(  # an outer liar's, when nested
-        Callable[..., Generator[Any, Any, dict[str, np.ndarray]]],
+        Callable[..., Generator[Any, Any, dict[str, DoubleDouble]]],
         vars(multiplication)["open_values"],
     )
     lies: list[int] = []
 
     def open_values(
-        ctx: Context,
-        shares: Mapping[str, Any],
-        *,
-        degree: int | None = None,
-        scales: Mapping[str, float] | None = None,
-    ) -> Generator[Any, Any, dict[str, np.ndarray]]:
-        if ctx.party != liar or not scales:
-            return (yield from honest(ctx, shares, degree=degree, scales=scales))
-        deg = ctx.t if degree is None else degree
+        ctx: Context, shares: Mapping[str, Any], **options: Any
+    ) -> Generator[Any, Any, dict[str, DoubleDouble]]:
+        beaver = all(name.endswith((".d", ".e")) for name in shares)
+        if ctx.party != liar or not beaver:
+            return (yield from honest(ctx, shares, **options))
         parties = tuple(range(ctx.scheme.n))
-        rel = relations(ctx.scheme.points, parties, deg)
+        rel = relations(ctx.scheme.points, parties, ctx.t)
         column = np.abs(rel.hi[:, liar])
+        profile = share_magnitude(ctx, parties, ctx.t, 1.0)
+        reach = float(
+            np.min(((np.abs(rel.hi) @ profile) / profile[liar])[column > 0] / column[column > 0])
+        )
 
         def shifted(arrays: Mapping[str, Any]) -> dict[str, Any]:
             out = dict(arrays)
-            for name, scale in scales.items():
-                room = ROUNDED * (np.abs(rel.hi) @ share_magnitude(ctx, parties, deg, scale))
-                reach = room[column > 0] / column[column > 0]
-                out[name] = arrays[name] + factor * float(np.min(reach))
+            for name in shares:
+                hi, lo = two_sum(arrays[name], factor * EXACT * reach * np.abs(arrays[name]))
+                out[name], out[name + ".lo"] = hi, lo + arrays[name + ".lo"]
             return out
 
         lies.append(1)
-        if to is None:
-            return (yield from honest(ctx, shifted(shares), degree=degree, scales=scales))
-        program = honest(ctx, shares, degree=degree, scales=scales)
-        first = next(program)
-        outgoing = {**first.outgoing, to: shifted(first.outgoing[to])}
-        received = yield replace(first, outgoing=outgoing)
+        program = honest(ctx, shares, **options)
         try:
-            while True:
-                received = yield program.send(received)
+            exchange = next(program)
+            while True:  # the opening's round (after any pending checks' rounds)
+                if all(name in exchange.outgoing.get(ctx.party, {}) for name in shares):
+                    bent = {
+                        p: shifted(arrays) if to in (None, p) else arrays
+                        for p, arrays in exchange.outgoing.items()
+                    }
+                    exchange = replace(exchange, outgoing=bent)
+                exchange = program.send((yield exchange))
         except StopIteration as done:
             return done.value  # type: ignore[no-any-return]
 
@@ -241,14 +244,14 @@ def lying_opener(liar: int, factor: float, to: int | None = None) -> Iterator[li
         yield lies
 
 
-@pytest.mark.parametrize(("factor", "named"), [(1.5, False), (3.0, True)])
+@pytest.mark.parametrize(("factor", "named"), [(0.1, False), (1.0, True)])
 def test_a_lie_in_every_beaver_opening_is_named_or_moves_no_control_by_the_budget(
     factor: float, named: bool
 ) -> None:
-    """Openings are decoded at 2^-44 of their terms' size (float64 shares): 1.5 times the
-    room passes (the shares are larger than the public bound) and moves the controls by
-    ~2e-8 m/s^2; 3 times it is corrected and suspected by every honest server (left out of
-    its decodes, not of any canonical set), and the gain is still exact."""
+    """Beaver openings are of double-double shares, decoded at 2^-72 of their terms' size:
+    a tenth of the room the liar estimates passes and moves the controls by nothing the
+    budget sees; the whole of it is corrected and suspected by every honest server (left out
+    of its decodes, not of any canonical set), and the gain is still exact."""
     lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult="beaver"), seed=4)
     lqr.pregenerate_triples()
     with lying_opener(10, factor) as lies:
@@ -322,9 +325,10 @@ def test_an_equivocating_server_frames_nobody_and_moves_no_control(mult: Mult, s
     solve's opening and the checks' combinations are opened from double-double shares at a
     tolerance far below every verdict, so server 3 opens what the others open, or corrects
     the lie: nobody is left out of any canonical set, the gains are exact. In ``reshare``
-    nobody honest is even suspected. In ``beaver`` a Beaver opening (float64 shares) that
-    server 3 decodes slightly differently makes its later shares suspect to the others
-    (they decode without it), which costs correction budget, not a server."""
+    nobody honest is even suspected. In ``beaver`` a Beaver opening that server 3 decodes
+    a little differently (by what the decoder lets through, ~eps^2 of the terms) can make its
+    later shares suspect to the others (they decode without it), which costs correction
+    budget, not a server."""
     lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult=mult), seed=4)
     lqr.pregenerate_triples()
     with equivocator(10, 3, size):
@@ -335,29 +339,24 @@ def test_an_equivocating_server_frames_nobody_and_moves_no_control(mult: Mult, s
     assert controls_error(lqr, 2) < BUDGET
 
 
-@pytest.mark.slow  # a known gap, shown to stay one: make test-slow
-@pytest.mark.xfail(
-    strict=True,
-    raises=LocalError,
-    reason="not defended yet: each server decodes a Beaver opening from the float64 shares "
-    "it got, so a value off by what the decoder lets through frames it (docs/security.md)",
-)
-@pytest.mark.parametrize("factor", [0.9, 1.5])
+@pytest.mark.parametrize("factor", [0.1, 1.0, 3.0])
 def test_a_beaver_opener_telling_one_server_another_share_at_the_tolerance_frames_nobody(
     factor: float,
 ) -> None:
     """The strongest equivocation of a Beaver opening: server 10 sends server 3 (only) its
-    shares plus ``factor`` times the largest shift the decoder accepts, in every opening.
-    Server 3 opens slightly different values, its later products are off the others'
-    polynomial by about what the re-sharing check tolerates, and today the check either
-    names the honest server 3 (1.5) or fails naming nobody (0.9). Defended, the gains are
-    computed and nobody is named."""
+    shares plus ``factor`` times the largest shift it reckons the decoder accepts, in every
+    opening. Accepted (0.1), server 3 opens values off by ~eps^2 of their terms: its later
+    shares are off the others' polynomial by that much, which the next Beaver opening may
+    correct (the others then suspect server 3, their own verdict) but no re-sharing check
+    sees. Caught (1.0, 3.0), server 3 alone suspects server 10. Nobody is named, the gains
+    are exact."""
     lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult="beaver"), seed=4)
     lqr.pregenerate_triples()
     with lying_opener(10, factor, to=3) as lies:
         lqr.compute_gains()
     assert len(lies) == 9
     assert not any(c.flagged for c in lqr.contexts)
+    assert all(c.suspects <= {3, 10} for c in lqr.contexts)
     assert controls_error(lqr, 2) < BUDGET
 
 

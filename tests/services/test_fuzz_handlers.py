@@ -235,7 +235,7 @@ def model_arrays(owner: bool) -> dict[str, np.ndarray]:
     arrays = {"a": np.eye(4), "b": np.ones((4, 2))}
     if owner:
         arrays |= {"q": np.eye(n4), "r": np.eye(n2), "pf": np.eye(n4)}
-    return arrays
+    return arrays | {k + ".lo": np.zeros_like(v) for k, v in arrays.items()}
 
 
 VALID = {
