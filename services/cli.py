@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import os
 import signal
 import sys
 from collections.abc import Callable, Sequence
@@ -18,6 +19,12 @@ from swarmshare.protocol.errors import ConfigError, LocalError, SwarmshareError
 
 EXIT_USAGE = 2
 EXIT_FAILURE = 1
+
+#: Every swarmshare process multiplies small matrices (a few hundred a side at most) and
+#: shares the cores with the other nodes, so BLAS runs on the calling thread only unless the
+#: user asks otherwise: its worker threads spin while they wait, which cost a 13-server gain
+#: setup on 2 cores more than half its CPU (8.2 s per server, 3.1 s with one thread).
+BLAS_THREADS = {"OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
 
 
 def _speed(text: str) -> str:
@@ -551,6 +558,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the process exit code."""
+    for name, value in BLAS_THREADS.items():  # before numpy is first imported
+        os.environ.setdefault(name, value)
     parser = build_parser()
     args = parser.parse_args(argv)
     handler: Callable[[argparse.Namespace], int] = args.handler
