@@ -9,10 +9,11 @@ and completes a round when every expected sender has answered, or at its deadlin
 quorum has; it fails a round at once when too few of its senders are up to reach the
 quorum (a crashed peer is not waited for until the deadline). Messages can be lost: while
 a round waits, it asks the live senders still missing to send again (a :class:`Request`,
-at doubling intervals), and every machine keeps what it sent in the rounds of its window to
-answer such requests. It never reads a clock or does
-I/O: callers pass ``now`` and deliver the returned messages and requests (h11's
-``Connection``: bytes in, events out).
+at doubling intervals, once it has waited longer than that program's rounds usually do),
+and every machine keeps what it sent in the rounds of its window to answer such requests.
+It never reads a clock or does I/O: callers pass ``now`` (and :meth:`Machine.settle` it
+after each call) and deliver the returned messages and requests (h11's ``Connection``:
+bytes in, events out).
 
 Rounds are numbered by a program counter (MPyC): every server runs the same deterministic
 program, so ``(tag, step, round)`` names the same exchange everywhere without a coordinator.
@@ -152,6 +153,30 @@ ARRIVAL_BYTES_PER_S = 25e6
 
 
 @dataclass
+class _Waits:
+    """How long one tag's rounds wait for their last contribution, smoothed as TCP smooths
+    its round-trip time (Jacobson–Karels: gains 1/8 and 1/4) and sampled, as Karn samples
+    it, only from rounds that completed without asking anybody again. A round asks once it
+    has waited :meth:`usual` (the mean plus four deviations): on a crowded host the peers
+    of a computation run seconds apart, and a fixed patience asked them for every large
+    message that was merely late, which then came twice."""
+
+    mean: float | None = None
+    deviation: float = 0.0
+
+    def add(self, waited: float) -> None:
+        if self.mean is None:
+            self.mean, self.deviation = waited, waited / 2
+            return
+        error = waited - self.mean
+        self.mean += error / 8
+        self.deviation += (abs(error) - self.deviation) / 4
+
+    def usual(self) -> float:
+        return 0.0 if self.mean is None else self.mean + 4 * self.deviation
+
+
+@dataclass
 class Output:
     """What a call into the machine produced: messages and retransmission requests to
     deliver, events to handle."""
@@ -173,9 +198,11 @@ class _Running:
     round: int
     exchange: Exchange
     deadline: float
+    opened: float  # when it began to wait (see Machine.settle)
     asked: float  # when the missing senders were last asked again, or it last heard (or opened)
     patience: float  # silence before asking: resend_after_s plus the round's transfer time
     asks: int = 0  # how often they were asked (each wait doubles, up to MAX_BACKOFF times)
+    settled: bool = False  # its silence counts from the end of the call that opened it
     received: dict[int, Arrays] = field(default_factory=dict)
     phase: Phase = Phase.WAITING
 
@@ -234,6 +261,7 @@ class Machine:
         self._finished: set[tuple[str, int]] = set()
         self._timeouts: dict[tuple[str, int], float] = {}
         self._resend_after: dict[tuple[str, int], float] = {}
+        self._waits: dict[str, _Waits] = {}
 
     # -- inputs -------------------------------------------------------------------------
 
@@ -280,6 +308,18 @@ class Machine:
         out.extend(self._advance(key, program, None, round_no=0, now=now))
         return out
 
+    def settle(self, *, now: float) -> None:
+        """The last calls into the machine (and sending what they produced) ran until
+        ``now``: the rounds they opened count their silence from here, not from when the
+        call began. A program's arithmetic between two rounds can take seconds on a
+        crowded host, and a round that counted it as its senders' silence would ask them
+        at once for messages that are only just on their way (each asked-for contribution
+        is sent again in full)."""
+        for run in self._running.values():
+            if not run.settled:
+                run.opened = run.asked = max(run.asked, now)
+                run.settled = True
+
     def receive(self, msg: RoundMessage, *, now: float) -> Output:
         """Buffer one contribution; completes its round when that was the last one needed."""
         key = (msg.tag, msg.step)
@@ -309,17 +349,20 @@ class Machine:
         round still misses to send again once it has heard nothing for ``resend_after_s``
         plus the time the round's messages take at :data:`ARRIVAL_BYTES_PER_S` (n times
         what this machine sends in it: every sender sends alike, through the same links),
-        since it opened or its last message, then at doubling intervals up to
-        ``2**MAX_BACKOFF`` times that (a peer that has not started yet is not asked at the
-        full rate for long, and a round whose large messages are still arriving is not asked
-        to send them twice)."""
+        or for as long as its program's rounds usually wait (:class:`_Waits`, at most a
+        quarter of the round timeout), whichever is longer, since it opened or its last
+        message; then at doubling intervals up to ``2**MAX_BACKOFF`` times that (a peer
+        that has not started yet is not asked at the full rate for long, and a round whose
+        large messages are still arriving is not asked to send them twice)."""
         out = Output()
         for key, run in list(self._running.items()):
             if run.phase is not Phase.WAITING:
                 continue
+            usual = self._waits.get(key[0], _Waits()).usual()
+            patience = max(run.patience, min(usual, self._timeouts[key] / 4))
             if now >= run.deadline:
                 out.extend(self._try_complete(key, now=now))
-            elif now - run.asked >= run.patience * 2 ** min(run.asks, MAX_BACKOFF):
+            elif now - run.asked >= patience * 2 ** min(run.asks, MAX_BACKOFF):
                 run.asked, run.asks = now, run.asks + 1
                 wanted = run.exchange.senders if run.exchange.senders is not None else self.live
                 missing = (wanted & self.live) - run.received.keys() - {self.party}
@@ -379,7 +422,8 @@ class Machine:
             # every sender sends about what this one does, through the same links
             moved = sum(_size(a) for r, a in exchange.outgoing.items() if r != self.party)
             patience = self._resend_after[key] + moved * self.n / ARRIVAL_BYTES_PER_S
-            run = _Running(program, round_no, exchange, now + self._timeouts[key], now, patience)
+            deadline = now + self._timeouts[key]
+            run = _Running(program, round_no, exchange, deadline, now, now, patience)
             self._running[key] = run
             sent: dict[int, Arrays] = {}
             for recipient, arrays in exchange.outgoing.items():
@@ -410,6 +454,8 @@ class Machine:
         )
         if not isinstance(verdict, dict):
             return Output(events=verdict)
+        if now is not None and run.settled and run.asks == 0:
+            self._waits.setdefault(key[0], _Waits()).add(now - run.opened)
         return self._advance(key, run.program, verdict, round_no=run.round + 1, now=at)
 
     def _verdict(

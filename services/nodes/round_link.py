@@ -32,6 +32,7 @@ from swarmshare.protocol.rounds import (
     RoundMessage,
 )
 from swarmshare.protocol.wire import Payload
+from swarmshare.services.network.topics import Topics
 from swarmshare.services.nodes.node import Node
 
 FloatArray = NDArray[np.float64]
@@ -39,6 +40,14 @@ FloatArray = NDArray[np.float64]
 #: A round's payloads go out in messages of at most this many bytes of arrays (the codec
 #: refuses messages over 4 MiB).
 ROUND_MESSAGE_BYTES = 3 * 1024 * 1024
+#: A round whose contributions average at least this many bytes of arrays per recipient
+#: sends each on its recipient's own key; smaller ones travel together in one sample on the
+#: sender's key, which every server receives whole. A sample costs ~150 us of CPU through
+#: the router on its own and every byte a few ns at each hop, so one sample for n - 1
+#: recipients wins below a few kB each, and above it each recipient would otherwise
+#: receive and discard n - 2 others' ciphertexts (with 25 servers a gain setup moved 24
+#: times the bytes it needed).
+DIRECT_BYTES = 16 * 1024
 #: Round deadline of setup programs (servers finish loading seconds apart).
 SETUP_ROUND_TIMEOUT_S = 60.0
 #: How long a round waits for a live server's message before asking it to send it again
@@ -105,10 +114,9 @@ class RoundLink:
                 RoundPart(req.tag, {}, request=True).payload()
             )
             self.node.counters["round_requests"] += 1
-        topic = self.node.topics.rounds(self.node.name)
         for batches in (groups, requests):
             for (_, step, rnd), payloads in batches.items():
-                for part in split_payloads(payloads, ROUND_MESSAGE_BYTES):
+                for topic, part in round_samples(self.node.topics, self.node.name, payloads):
                     data = self.node.endpoint.seal("round", step=step, round=rnd, payloads=part)
                     self.node.send(topic, data)
         self.rounds += len(groups)
@@ -122,6 +130,7 @@ class RoundLink:
                         future.set_exception(event.error)
             elif isinstance(event, Anomaly):
                 self.node.counters[f"round_{event.kind}"] += 1
+        self.machine.settle(now=time.monotonic())
 
     async def run(
         self,
@@ -163,16 +172,32 @@ class RoundLink:
             self.emit(self.machine.poll(now=time.monotonic()))
 
 
+def round_samples(
+    topics: Topics, sender: str, payloads: Mapping[str, Payload]
+) -> list[tuple[str, dict[str, Payload]]]:
+    """The samples one round's payloads from ``sender`` travel in, each with its key: one
+    per recipient on its own key when they average :data:`DIRECT_BYTES` or more, else
+    together on the sender's key (split under :data:`ROUND_MESSAGE_BYTES`)."""
+    size = sum(_array_bytes(p) for p in payloads.values())
+    if payloads and size >= DIRECT_BYTES * len(payloads):
+        return [(topics.rounds_to(sender, node), {node: p}) for node, p in payloads.items()]
+    return [(topics.rounds(sender), part) for part in split_payloads(payloads, ROUND_MESSAGE_BYTES)]
+
+
 def split_payloads(payloads: Mapping[str, Payload], budget: int) -> list[dict[str, Payload]]:
     """Recipients' payloads in groups of at most ``budget`` bytes of arrays each (a payload
     larger than that alone): one round's messages stay under the codec's size limit."""
     parts: list[dict[str, Payload]] = [{}]
     used = 0
     for recipient, payload in payloads.items():
-        size = sum(np.asarray(a).nbytes for a in payload.arrays.values())
+        size = _array_bytes(payload)
         if parts[-1] and used + size > budget:
             parts.append({})
             used = 0
         parts[-1][recipient] = payload
         used += size
     return parts
+
+
+def _array_bytes(payload: Payload) -> int:
+    return sum(np.asarray(a).nbytes for a in payload.arrays.values())

@@ -243,6 +243,49 @@ def test_a_program_asks_again_after_its_own_patience() -> None:
     assert {r.tag for r in m.poll(now=0.6).requests} == {"step", "deal"}
 
 
+def test_a_round_counts_its_senders_silence_from_when_its_program_stopped_computing() -> None:
+    """The shell settles the machine after each call: a second of arithmetic before a round
+    opened is not a second of silence from its senders (the round would ask them at once
+    for messages that are only just on their way)."""
+    m = Machine(0, N, round_timeout_s=10.0, resend_after_s=0.1)
+    m.start("t", 0, sum_rounds(0), now=0.0)
+    m.settle(now=1.0)  # the program computed until 1.0 before its first round went out
+    assert m.poll(now=1.05).requests == []
+    assert sorted(r.recipient for r in m.poll(now=1.11).requests) == [1, 2, 3, 4]
+
+
+def test_a_program_whose_rounds_usually_wait_long_asks_only_after_that_long() -> None:
+    """On a crowded host a computation's peers answer half a second apart: once its rounds
+    have waited so, a round of it asks only past the usual wait (the mean plus four
+    deviations), while another program's rounds still ask after ``resend_after_s``."""
+    m = Machine(0, N, round_timeout_s=10.0, resend_after_s=0.05)
+    m.start("slow", 0, sum_rounds(0, rounds=6), now=0.0)
+    now = 0.0
+    for rnd in range(4):
+        m.settle(now=now)
+        now += 0.5
+        for sender in range(1, N):
+            m.receive(RoundMessage("slow", 0, rnd, sender, 0, {"v": np.array([1.0])}), now=now)
+    m.settle(now=now)
+    m.start("fast", 0, sum_rounds(0), now=now)
+    m.settle(now=now)
+    # waits of 0.5 s: mean 0.5, deviation 0.25 then 3/4 of it each time: 0.105
+    assert {r.tag for r in m.poll(now=now + 0.8).requests} == {"fast"}
+    assert "slow" in {r.tag for r in m.poll(now=now + 1.0).requests}
+
+
+def test_a_round_that_had_to_ask_does_not_teach_its_program_to_wait() -> None:
+    """Karn's rule: a round completed after a request measured the request, not the wait."""
+    m = Machine(0, N, round_timeout_s=10.0, resend_after_s=0.05)
+    m.start("t", 0, sum_rounds(0), now=0.0)
+    m.settle(now=0.0)
+    assert len(m.poll(now=0.06).requests) == N - 1
+    for sender in range(1, N):
+        m.receive(RoundMessage("t", 0, 0, sender, 0, {"v": np.array([1.0])}), now=3.0)
+    m.settle(now=3.0)
+    assert len(m.poll(now=3.06).requests) == N - 1
+
+
 def test_a_machine_says_whether_a_program_runs() -> None:
     """What lets a node's poller sleep while nothing waits on a deadline."""
     machines = [Machine(p, N, round_timeout_s=1.0) for p in range(N)]
