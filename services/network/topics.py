@@ -2,7 +2,8 @@
 
 Everything lives under ``swarmshare/<mission>/``; one key per sending node and message kind,
 so a subscriber picks traffic by wildcard and every message is one publication (batched:
-a node's message for all its recipients travels as one sample).
+a node's message for all its recipients travels as one sample), but for a round's large
+contributions, which go to each recipient on a key of its own.
 """
 
 from __future__ import annotations
@@ -30,6 +31,14 @@ class Topics:
     def rounds(self, server: str) -> str:
         """Server -> servers: round-program traffic."""
         return f"{self.prefix}/round/{server}"
+
+    def rounds_to(self, server: str, recipient: str) -> str:
+        """Server -> one server: a round's large contribution for that server alone."""
+        return f"{self.prefix}/round/{server}/{recipient}"
+
+    def rounds_for(self, recipient: str) -> str:
+        """Wildcard over every server's :meth:`rounds_to` ``recipient``."""
+        return f"{self.prefix}/round/*/{recipient}"
 
     def outputs(self, server: str) -> str:
         """Server -> agents: control shares."""

@@ -128,12 +128,16 @@ class Server:
         node.install_signal_handlers()
         node.transport.subscribe(topics.all("in"), self.on_agent_sample)
         node.transport.subscribe(topics.all("round"), self.on_round_sample)
+        node.transport.subscribe(topics.rounds_for(node.name), self.on_round_sample)
         node.greeted = self.live.on_heard
         node.start_greeting()
         node.watch_tokens(self.live.tokens, then=self.live.refresh)
         node.watch_tokens(life.ready_tokens)
         node.transport.declare(topics.outputs(node.name), block=False)
         node.transport.declare(topics.rounds(node.name), block=True)
+        for peer in range(node.cfg.protocol.servers):
+            if server_name(peer) != node.name:
+                node.transport.declare(topics.rounds_to(node.name, server_name(peer)), block=True)
         jobs = (self.link.poll_forever(), self.live.heartbeat_forever(), self.serve())
         tasks = [asyncio.create_task(job) for job in jobs]
         setup = asyncio.create_task(life.setup())

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import zenoh
 
 from swarmshare.protocol.wire import Payload
+from swarmshare.services.network.topics import Topics
 from swarmshare.services.nodes.gains import TRIPLE_CHUNK_COUNT, chunks
 from swarmshare.services.nodes.lifecycle import NEXT, Phase
-from swarmshare.services.nodes.round_link import split_payloads
+from swarmshare.services.nodes.round_link import DIRECT_BYTES, round_samples, split_payloads
 
 
 def test_every_phase_is_reached_from_starting_and_every_path_ends_serving() -> None:
@@ -34,6 +36,24 @@ def test_a_rounds_payloads_are_split_under_the_budget_and_none_is_lost() -> None
         ["server-3"],
         ["server-4", "server-5"],
     ]
+
+
+def test_a_rounds_large_contributions_go_each_on_its_recipients_key_and_small_ones_together() -> (
+    None
+):
+    topics = Topics("m")
+    peers = ["server-1", "server-2", "server-3"]
+    small = {p: Payload(arrays={"v": np.zeros(DIRECT_BYTES // 8 - 1)}) for p in peers}
+    (together,) = round_samples(topics, "server-0", small)
+    assert together == (topics.rounds("server-0"), small)
+    large = {p: Payload(arrays={"v": np.zeros(DIRECT_BYTES // 8)}) for p in peers}
+    direct = round_samples(topics, "server-0", large)
+    assert direct == [(topics.rounds_to("server-0", p), {p: large[p]}) for p in peers]
+    # each server's subscription takes what is sent to it alone, and nobody else's
+    mine = zenoh.KeyExpr(topics.rounds_for("server-2"))
+    assert [mine.intersects(zenoh.KeyExpr(key)) for key, _ in direct] == [False, True, False]
+    assert not mine.intersects(zenoh.KeyExpr(topics.rounds("server-0")))
+    assert not zenoh.KeyExpr(topics.all("round")).intersects(zenoh.KeyExpr(direct[0][0]))
 
 
 def test_triples_are_made_in_chunks_within_the_byte_and_count_budgets() -> None:
