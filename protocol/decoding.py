@@ -76,10 +76,13 @@ class Relations:
     hi, lo:
         Weights as double-doubles, ``(m - d - 1, m)``: row ``r`` relates the ``d + 1`` base
         shares (the first ones) and share ``d + 1 + r``.
+    members:
+        Those ``d + 2`` shares of each row, ``(m - d - 1, d + 2)``: the other weights are 0.
     """
 
     hi: FloatArray
     lo: FloatArray
+    members: NDArray[np.intp]
 
 
 @lru_cache(maxsize=4096)
@@ -110,9 +113,10 @@ def relations(points: tuple[float, ...], parties: tuple[int, ...], degree: int) 
             hi[r, j] = top / p
             num, den = hi[r, j].as_integer_ratio()
             lo[r, j] = (top * den - num * p) / (p * den)
-    hi.setflags(write=False)
-    lo.setflags(write=False)
-    return Relations(hi, lo)
+    members = np.array([[*base, degree + 1 + r] for r in range(rows)], dtype=np.intp)
+    for array in (hi, lo, members):
+        array.setflags(write=False)
+    return Relations(hi, lo, members.reshape(rows, degree + 2))
 
 
 #: :func:`relation_values` takes the error-free BLAS products (:func:`protocol.exact.dot_dd`)
@@ -127,13 +131,16 @@ FAST_RELATIONS = 2.0**-78
 def relation_values(hi: FloatArray, lo: FloatArray, rel: Relations) -> DoubleDouble:
     """Each relation's value ``sum_j c_j (hi_j + lo_j)`` on double-double shares ``(m, k)``,
     a double-double ``(r, k)``, to ~``(m eps)^2 sum_j |c_j| |y_j|``
-    (:func:`protocol.exact.weighted_sums_dd`), or to :data:`FAST_RELATIONS` of it."""
+    (:func:`protocol.exact.weighted_sums_dd` over each relation's members only), or to
+    :data:`FAST_RELATIONS` of it."""
     weights = np.abs(rel.hi)
     scale = weights @ np.abs(hi)
     bound = 2.0**-91 * len(hi) * np.max(weights, axis=1)[:, None] * np.max(np.abs(hi), axis=0)
     if np.all(bound <= FAST_RELATIONS * scale):
         return dot_dd((rel.hi, rel.lo), (hi, lo))
-    return weighted_sums_dd((rel.hi, rel.lo), (hi, lo))
+    members = rel.members
+    sparse = (np.take_along_axis(rel.hi, members, 1), np.take_along_axis(rel.lo, members, 1))
+    return weighted_sums_dd(sparse, (hi[members], lo[members]))
 
 
 def residuals(

@@ -281,7 +281,8 @@ def affine_dd(
 def weighted_sums_dd(weights: DoubleDouble, values: DoubleDouble) -> DoubleDouble:
     """``weights @ values`` for double-double weights ``(r, m)`` and values ``(m, k)``, as a
     double-double ``(r, k)``, to ~``(m eps)^2 sum_j |w_j| |v_j|`` per entry whatever the
-    spread of the weights and the values.
+    spread of the weights and the values. Values ``(r, m, k)`` give each row of weights its
+    own ``m`` values (the few shares a sparse row weighs, gathered).
 
     Every leading product is exact (TwoProduct) and their sum compensated (Sum2); the
     products' errors and those with the low parts (~eps of a term) are summed in float64.
@@ -292,8 +293,10 @@ def weighted_sums_dd(weights: DoubleDouble, values: DoubleDouble) -> DoubleDoubl
     """
     w_hi, w_lo = weights[0][:, :, None], weights[1][:, :, None]
     v_hi, v_lo = values
-    products, errors = two_prod(w_hi, v_hi[None, :, :])  # (r, m, k)
-    small = (errors + w_hi * v_lo[None, :, :] + w_lo * v_hi[None, :, :]).sum(axis=1)
+    if v_hi.ndim == 2:
+        v_hi, v_lo = v_hi[None], v_lo[None]
+    products, errors = two_prod(w_hi, v_hi)  # (r, m, k)
+    small = (errors + w_hi * v_lo + w_lo * v_hi).sum(axis=1)
     total, carry = sum_rows(np.moveaxis(products, 1, -1))
     lo = carry + small
     hi = total + lo

@@ -30,7 +30,7 @@ from swarmshare.protocol.decoding import (
     decode_output,
 )
 from swarmshare.protocol.errors import ReconstructionError
-from swarmshare.protocol.exact import share_dd
+from swarmshare.protocol.exact import share_dd, weighted_sums_dd
 from swarmshare.protocol.mission import Fallback
 from swarmshare.protocol.rng import SeededGaussian
 from swarmshare.protocol.settings import Privacy, Settings
@@ -345,3 +345,22 @@ def test_relations_are_exact_for_any_dyadic_points(
         total: Fraction = sum(terms, Fraction(0))
         size: Fraction = sum((abs(x) for x in terms), Fraction(0))
         assert abs(total) <= size / 2**100
+    # every weight outside a relation's members is zero: its value is summed over them only
+    outside = np.ones_like(rel.hi, dtype=bool)
+    np.put_along_axis(outside, rel.members, False, axis=1)
+    assert not rel.hi[outside].any() and not rel.lo[outside].any()
+
+
+@pytest.mark.parametrize(("n", "degree"), [(25, 4), (40, 9), (64, 8)])
+def test_relation_values_over_members_equal_the_sums_over_every_share(n: int, degree: int) -> None:
+    """Many servers take the exact sums (their largest weights and shares sit apart); those
+    run over each relation's d + 2 members, and give what the sums over all n would."""
+    points = default_points(n)
+    rel = decoding.relations(points, tuple(range(n)), degree)
+    rng = np.random.default_rng(n)
+    hi = rng.normal(size=(n, 300)) * np.abs(np.array(points))[:, None] ** degree
+    lo = hi * rng.uniform(-1e-17, 1e-17, size=hi.shape)
+    fast = decoding.relation_values(hi, lo, rel)
+    every = weighted_sums_dd((rel.hi, rel.lo), (hi, lo))
+    scale = np.abs(rel.hi) @ np.abs(hi)
+    assert np.max(np.abs((fast[0] - every[0]) + (fast[1] - every[1])) / scale) < 2.0**-100
