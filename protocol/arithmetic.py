@@ -76,6 +76,9 @@ class Context:
     #: otherwise one equivocating sender would split the servers on who takes part.
     suspects: set[int] = field(default_factory=set)
     checks: list[ReshareCheck] = field(default_factory=list)  # re-sharings not yet checked
+    #: A dry run that only counts what a program consumes (:attr:`consumed`): triples it
+    #: lacks are zero ones, not made with the other servers.
+    dry: bool = False
 
     @property
     def t(self) -> int:

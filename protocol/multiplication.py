@@ -33,6 +33,7 @@ from swarmshare.protocol.dealing import deal_random
 from swarmshare.protocol.errors import SchemeError
 from swarmshare.protocol.exact import (
     DoubleDouble,
+    as_dd,
     dot_dd,
     each_part,
     scale_dd,
@@ -109,7 +110,8 @@ def mul_beaver(
 def take_triple(
     ctx: Context, shape_a: tuple[int, ...], shape_b: tuple[int, ...]
 ) -> Generator[Exchange, Received, Triple]:
-    """``ctx``'s first stored triple with these factor shapes, made on the spot if none is.
+    """``ctx``'s first stored triple with these factor shapes, made on the spot if none is
+    (a zero one in a dry run, :attr:`Context.dry`).
 
     Every server runs the same program against the same store, so they all run out at
     the same point and generate the missing triple together (eight extra rounds).
@@ -118,6 +120,9 @@ def take_triple(
     for k, triple in enumerate(ctx.triples):
         if triple.a[0].shape == shape_a and triple.b[0].shape == shape_b:
             return ctx.triples.pop(k)
+    if ctx.dry:
+        zero = (np.zeros(shape_a), np.zeros(shape_b), np.zeros((shape_a[0], shape_b[-1])))
+        return Triple(*(as_dd(z) for z in zero))
     made = yield from generate_triples(ctx, [(shape_a, shape_b)])
     return made[0]
 

@@ -112,10 +112,10 @@ def gain_triple_shapes(
     """Factor shapes of every triple one :func:`secure_plan_gains` run consumes, in order.
 
     Found by running the program once on a single plaintext server (n = 1, t = 0), where
-    every round completes at once and the context records what it consumed; cached, since
-    the per-step schedule asks for it every step.
+    every round completes at once and the context records what it consumed (a dry run:
+    zero triples, none made); cached, since the per-step schedule asks for it every step.
     """
-    solo = Context(0, Scheme((1.0,), 0), SeededGaussian(0), noise)
+    solo = Context(0, Scheme((1.0,), 0), SeededGaussian(0), noise, dry=True)
     model = SharedModel.public(formation_model(formation))
     program = secure_plan_gains(
         solo, "beaver", model, formation.horizon, formation.plan_steps, scales

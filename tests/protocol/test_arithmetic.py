@@ -16,7 +16,7 @@ from swarmshare.protocol.decoding import EXACT, decode
 from swarmshare.protocol.errors import LocalError, SchemeError, SwarmshareError
 from swarmshare.protocol.exact import DoubleDouble, reconstruct_dd, share_dd
 from swarmshare.protocol.faults import biased_zero_deal
-from swarmshare.protocol.multiplication import generate_triples, masked_solve, multiply
+from swarmshare.protocol.multiplication import generate_triples, masked_solve, multiply, take_triple
 from swarmshare.protocol.rng import SeededGaussian
 from swarmshare.protocol.rounds import Exchange, Machine, Program, Received
 from swarmshare.protocol.sharing import Scheme, default_points
@@ -471,3 +471,19 @@ def test_fewer_than_3t_plus_1_servers_agree_only_unanimously() -> None:
     assert all(isinstance(r, SchemeError) and "unanimous" in str(r) for r in results.values())
     results = _lockstep({j: agree(contexts[j], {"d": True}) for j in range(n)})
     assert all(r == {"d": True} for r in results.values())
+
+
+def test_a_dry_run_takes_zero_triples_it_lacks_without_a_round_and_counts_them() -> None:
+    """What lets every server count a gain computation's triples in a tenth of a second:
+    alone, it would otherwise deal and multiply each one it lacks."""
+    ctx = Context(0, Scheme((1.0,), 0), SeededGaussian(0), dry=True)
+    program = take_triple(ctx, (3, 4), (4, 2))
+    with pytest.raises(StopIteration) as done:
+        next(program)
+    triple = done.value.value
+    assert [part[0].shape for part in (triple.a, triple.b, triple.c)] == [(3, 4), (4, 2), (3, 2)]
+    assert not any(np.any(x) for part in (triple.a, triple.b, triple.c) for x in part)
+    assert ctx.consumed == [((3, 4), (4, 2))]
+    # an ordinary context makes the one it lacks with the others: its first round goes out
+    real = Context(0, Scheme((1.0,), 0), SeededGaussian(0))
+    assert isinstance(next(take_triple(real, (3, 4), (4, 2))), Exchange)
