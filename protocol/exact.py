@@ -199,10 +199,16 @@ def _powers_dd(points: tuple[float, ...], degree: int) -> tuple[FloatArray, Floa
 
 #: Slices of each factor in :func:`matmul_dd`, and the slice pairs it keeps (s + t below it).
 SLICES = 4
+#: :func:`matmul_dd` cuts longer inner dimensions into blocks of this many and sums their
+#: double-doubles: a slice keeps ``(53 - log2 k) / 2`` bits, so one product over a million
+#: terms (a random deal's check combination in one piece) kept only 64 bits of each factor
+#: and honest deals failed their own check.
+LONG_INNER = 2**14
 
 
 def matmul_dd(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """``x @ y`` (2-D) as a double-double, to ~2^-85 of ``k max|x| max|y|`` per entry.
+    """``x @ y`` (2-D) as a double-double, to ~2^-85 of ``k max|x| max|y|`` per entry (for
+    ``k`` past :data:`LONG_INNER`, of each block's).
 
     Ozaki's error-free splitting: each row of x and each column of y is cut into slices of
     ``beta`` bits below the row's (column's) largest power of two, with ``2 beta + log2 k
@@ -213,6 +219,12 @@ def matmul_dd(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
     k = x.shape[1]
     if x.size == 0 or y.size == 0:
         return np.zeros((x.shape[0], y.shape[1])), np.zeros((x.shape[0], y.shape[1]))
+    if k > LONG_INNER:
+        blocks = [
+            matmul_dd(x[:, start : start + LONG_INNER], y[start : start + LONG_INNER])
+            for start in range(0, k, LONG_INNER)
+        ]
+        return sum_dd(*blocks)
     beta = (53 - max(1, math.ceil(math.log2(max(k, 2))))) // 2
     xs = _slices(x, beta, axis=1)
     ys = _slices(y, beta, axis=0)

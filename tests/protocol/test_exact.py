@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from fractions import Fraction
 
 import numpy as np
@@ -12,6 +13,7 @@ from swarmshare.protocol.exact import (
     affine_dd,
     each_part,
     exact_zero_weights,
+    matmul_dd,
     reconstruct_dd,
     scale_dd,
     share_dd,
@@ -208,3 +210,23 @@ def test_sums_and_scalings_of_double_doubles_keep_about_106_bits(
     assert abs(_exact(scaled)[0] - want) <= abs(want) * Fraction(2) ** -100
     moved = each_part(lambda *p: np.concatenate(p), *dds)
     assert _exact(moved) == [_exact(d)[0] for d in dds]
+
+
+def test_a_product_over_a_million_terms_keeps_double_double_precision() -> None:
+    """A random deal's check combines every dealt entry in one product: its slices of
+    (53 - log2 k) / 2 bits each kept only 64 bits of the factors at k = 2^20, and honest
+    deals of 12-agent teams failed their own check. Against the exact sum (every product
+    split exactly by two_prod; fsum rounds the sum correctly, and its remainder too)."""
+    rng = np.random.default_rng(7)
+    k = 2**20 + 3
+    x = rng.normal(size=(2, k))
+    y = rng.normal(size=(k, 2))
+    hi, lo = matmul_dd(x, y)
+    for i in range(2):
+        for j in range(2):
+            terms = np.concatenate(two_prod(x[i], y[:, j])).tolist()
+            top = math.fsum(terms)
+            exact = Fraction(top) + Fraction(math.fsum([*terms, -top]))
+            size = float(np.abs(x[i]) @ np.abs(y[:, j]))
+            # the check holds it to 2^-72 of its terms: before, this was 2^-72.6
+            assert abs(Fraction(hi[i, j]) + Fraction(lo[i, j]) - exact) <= size * 2.0**-80
