@@ -244,8 +244,8 @@ def deal_random(
     rho = gen.standard_normal((ZERO_CHECKS, size))
     checks: dict[str, FloatArray] = {}
     # rho's rows are long (every entry dealt), so the combinations are error-free BLAS
-    # products (:func:`dot_dd`), every dealer's a column: the blinding K_d is 1e3 times
-    # their error's bound
+    # products (:func:`dot_dd`, summed by blocks past ``LONG_INNER`` entries), every
+    # dealer's a column: the blinding K_d is 1e3 times their error's bound
     dealt_hi, dealt_lo = (
         np.stack([np.concatenate([mine[d][name][part] for name in shapes]) for d in order], 1)
         for part in (0, 1)

@@ -133,9 +133,9 @@ def relation_values(hi: FloatArray, lo: FloatArray, rel: Relations) -> DoubleDou
     a double-double ``(r, k)``, to ~``(m eps)^2 sum_j |c_j| |y_j|``
     (:func:`protocol.exact.weighted_sums_dd` over each relation's members only), or to
     :data:`FAST_RELATIONS` of it."""
-    weights = np.abs(rel.hi)
-    scale = weights @ np.abs(hi)
-    bound = 2.0**-91 * len(hi) * np.max(weights, axis=1)[:, None] * np.max(np.abs(hi), axis=0)
+    weights, size = np.abs(rel.hi), np.abs(hi)
+    scale = weights @ size
+    bound = 2.0**-91 * len(hi) * np.max(weights, axis=1)[:, None] * np.max(size, axis=0)
     if np.all(bound <= FAST_RELATIONS * scale):
         return dot_dd((rel.hi, rel.lo), (hi, lo))
     members = rel.members

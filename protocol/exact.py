@@ -304,9 +304,7 @@ def weighted_sums_dd(weights: DoubleDouble, values: DoubleDouble) -> DoubleDoubl
     and degree 31 the two differ by 2^120).
     """
     w_hi, w_lo = weights[0][:, :, None], weights[1][:, :, None]
-    v_hi, v_lo = values
-    if v_hi.ndim == 2:
-        v_hi, v_lo = v_hi[None], v_lo[None]
+    v_hi, v_lo = values  # (m, k) broadcasts against the weights' (r, m, 1)
     products, errors = two_prod(w_hi, v_hi)  # (r, m, k)
     small = (errors + w_hi * v_lo + w_lo * v_hi).sum(axis=1)
     total, carry = sum_rows(np.moveaxis(products, 1, -1))
