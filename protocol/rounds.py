@@ -261,6 +261,7 @@ class Machine:
         self._finished: set[tuple[str, int]] = set()
         self._timeouts: dict[tuple[str, int], float] = {}
         self._resend_after: dict[tuple[str, int], float] = {}
+        self._needs: dict[tuple[str, int], frozenset[int]] = {}
         self._waits: dict[str, _Waits] = {}
 
     # -- inputs -------------------------------------------------------------------------
@@ -287,13 +288,18 @@ class Machine:
         now: float,
         timeout_s: float | None = None,
         resend_after_s: float | None = None,
+        needs: frozenset[int] | None = None,
     ) -> Output:
         """Start ``program`` as ``(tag, step)`` and run it to its first exchange.
 
         ``timeout_s`` overrides the machine's round timeout for this program's rounds (setup
         work, where peers may start seconds apart, waits longer than a control step), and
         ``resend_after_s`` its silence before asking again (work in the background, whose
-        peers reach it steps apart, asks later than a step's round).
+        peers reach it steps apart, asks later than a step's round). With ``needs``, the
+        program fails (:class:`QuorumLost`) as soon as one of those parties is down, in
+        whatever round it is: every party that runs it with the same ``needs`` gives it up
+        alike, also one whose round could carry on without the lost party (a computation
+        that is started again without it, rather than finished by some and not others).
 
         Programs of the same tag more than ``window_steps`` behind are abandoned (reported as
         :class:`Failed` with :class:`Superseded`), which bounds memory.
@@ -304,6 +310,8 @@ class Machine:
         self._latest[tag] = max(step, self._latest.get(tag, step))
         self._timeouts[key] = self.round_timeout_s if timeout_s is None else timeout_s
         self._resend_after[key] = self.resend_after_s if resend_after_s is None else resend_after_s
+        if needs is not None:
+            self._needs[key] = needs
         out = self._forget_old(tag)
         out.extend(self._advance(key, program, None, round_no=0, now=now))
         return out
@@ -465,17 +473,21 @@ class Machine:
         wanted = run.exchange.senders if run.exchange.senders is not None else self.live
         have = wanted & run.received.keys()
         up = wanted & (self.live | {self.party})
-        if (have == up or deadline_passed) and len(have) >= run.exchange.quorum:
-            return {s: run.received[s] for s in sorted(have)}
-        if not deadline_passed and len(up) >= run.exchange.quorum:
-            return []  # wait: the live senders still missing may yet answer
-        # the deadline passed, or too few senders are up for the round ever to complete
+        needs = self._needs.get(key, frozenset())
+        lost = needs - self.live - {self.party}
+        if not lost:
+            if (have == up or deadline_passed) and len(have) >= run.exchange.quorum:
+                return {s: run.received[s] for s in sorted(have)}
+            if not deadline_passed and len(up) >= run.exchange.quorum:
+                return []  # wait: the live senders still missing may yet answer
+        # the deadline passed, too few senders are up for the round ever to complete, or
+        # a party it needs is down
         tag, step = key
         error = QuorumLost(
             step=step,
             round=run.round,
-            missing=tuple(sorted(wanted - have)),
-            needed=run.exchange.quorum,
+            missing=tuple(sorted((wanted - have) | lost)),
+            needed=len(needs) if lost else run.exchange.quorum,
             received=len(have),
             down=tuple(sorted(set(range(self.n)) - self.live)),
         )
@@ -487,6 +499,7 @@ class Machine:
         run = self._running.pop(key, None)
         self._timeouts.pop(key, None)
         self._resend_after.pop(key, None)
+        self._needs.pop(key, None)
         if run is not None:
             run.phase = Phase.FAILED if failed else Phase.DONE
         self._finished.add(key)

@@ -91,6 +91,11 @@ class Gains:
         for every server to see the same ones gone). An attempt needs 2t + 1 servers: at
         most n - t attempts.
 
+        An attempt is numbered by how many servers are gone or caught when it starts, so
+        servers that see the same ones gone run the same attempt however many failed
+        attempts each took to see them all (crashes noticed seconds apart on a loaded
+        machine take one server two attempts and another one); the number only grows.
+
         Raises
         ------
         StartupError
@@ -100,14 +105,17 @@ class Gains:
             last one failed.
         """
         attempts = self.n - self.t
-        for attempt in range(attempts):
+        attempt = -1
+        for tried in range(attempts):
             caught = self.liars()
-            if len(self.live.servers - caught) < self.fewest:
+            available = self.live.servers - caught
+            if len(available) < self.fewest:
                 raise too_few_servers(
                     self.fewest, self.n, self.live.servers, "since the last attempt"
                 )
+            attempt = max(attempt + 1, self.n - len(available))
             try:
-                return await self.compute(attempt, model, setup=True)
+                return await self.compute(attempt, model, setup=True, whole=True)
             except SwarmshareError as error:
                 instead = self.instead(error)
                 if instead is not None:
@@ -120,7 +128,7 @@ class Gains:
                 named = self.liars() - caught
                 down = self.ctx.available() - self.live.servers
                 lost = isinstance(error, QuorumLost) and bool(down)
-                if attempt == attempts - 1 or not (named or lost):
+                if tried == attempts - 1 or not (named or lost):
                     raise
                 self.node.log(
                     "gains_again", named=sorted(named), down=sorted(down), error=str(error)
@@ -129,12 +137,18 @@ class Gains:
                     await asyncio.sleep(LIVE_SETTLE_S)
         raise AssertionError("unreachable")
 
-    async def compute(self, step: int, model: SharedModel, *, setup: bool = False) -> DoubleDouble:
+    async def compute(
+        self, step: int, model: SharedModel, *, setup: bool = False, whole: bool = False
+    ) -> DoubleDouble:
         """The gain and plan computation on shares of ``model``; returns this server's share
         of the plan gain (G when ``control.plan_steps`` is 1).
 
         The live view that picks canonical sets is frozen for the whole computation, so a
         liveliness change noticed at slightly different moments cannot split the servers.
+        A ``whole`` computation (a setup attempt) fails as soon as one of those servers is
+        down, in whichever round each server is: all give it up alike and meet in the next
+        attempt, where a server still waiting in a round the others have left would wait
+        for the round deadline.
         """
         self.ctx.live = frozenset(self.live.servers) - self.liars()
         available = self.ctx.available()
@@ -144,7 +158,7 @@ class Gains:
         if self.mult == "beaver":
             batch = self.triple_batches.pop(step, None)
             if batch is None:
-                batch = self.start_triples(step, setup=setup)
+                batch = self.start_triples(step, setup=setup, whole=whole)
             self.ctx.triples = await batch
             if self.per_step:
                 # top up in the background for the next step while this one computes
@@ -158,24 +172,30 @@ class Gains:
             self.formation.plan_steps,
             self.scales,
         )
-        share: DoubleDouble = await self.link.run("gains", step, program, setup=setup)
+        needs = available if whole else None
+        share: DoubleDouble = await self.link.run("gains", step, program, setup=setup, needs=needs)
         self.node.log("gains", step=step, seconds=round(time.monotonic() - started, 3))
         return share
 
-    def start_triples(self, batch: int, *, setup: bool) -> asyncio.Task[list[Triple]]:
-        """Start making the triples of gain computation ``batch`` (kept for it)."""
-        task = self.node.loop.create_task(self._make_triples(batch, setup))
+    def start_triples(
+        self, batch: int, *, setup: bool, whole: bool = False
+    ) -> asyncio.Task[list[Triple]]:
+        """Start making the triples of gain computation ``batch`` (kept for it; ``whole``:
+        as :meth:`compute`)."""
+        task = self.node.loop.create_task(self._make_triples(batch, setup, whole))
         self.triple_batches[batch] = task
         return task
 
-    async def _make_triples(self, batch: int, setup: bool) -> list[Triple]:
+    async def _make_triples(self, batch: int, setup: bool, whole: bool) -> list[Triple]:
         """One gain computation's worth of triples, made in codec-sized chunks."""
         shapes = gain_triple_shapes(self.formation, self.settings.noise, self.scales)
         triples: list[Triple] = []
         for k, chunk in enumerate(chunks(shapes, TRIPLE_CHUNK_BYTES)):
             self.triple_ctx.live = frozenset(self.live.servers) - self.liars()
             program = generate_triples(self.triple_ctx, chunk)
-            triples.extend(await self.link.run("triples", batch * 1000 + k, program, setup=setup))
+            needs = self.triple_ctx.available() if whole else None
+            step = batch * 1000 + k
+            triples.extend(await self.link.run("triples", step, program, setup=setup, needs=needs))
         return triples
 
 

@@ -141,10 +141,12 @@ class RoundLink:
         setup: bool = False,
         timeout_s: float | None = None,
         resend_after_s: float | None = None,
+        needs: frozenset[int] | None = None,
     ) -> Any:
         """Run one round program to completion (``setup``: peers may start seconds apart;
         else each round waits ``timeout_s``, by default ``timing.round_timeout_s``, and asks
-        a silent peer again after ``resend_after_s``, by default :data:`ROUND_RESEND_S`)."""
+        a silent peer again after ``resend_after_s``, by default :data:`ROUND_RESEND_S`;
+        ``needs``: the servers without which it fails at once, see :meth:`Machine.start`)."""
         future: asyncio.Future[Any] = self.node.loop.create_future()
         self.futures[(tag, step)] = future
         timeout = SETUP_ROUND_TIMEOUT_S if setup else timeout_s
@@ -156,6 +158,7 @@ class RoundLink:
                 now=time.monotonic(),
                 timeout_s=timeout,
                 resend_after_s=resend_after_s,
+                needs=needs,
             )
         )
         self._started.set()

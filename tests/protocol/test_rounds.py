@@ -152,6 +152,29 @@ def test_a_round_too_few_are_up_for_fails_at_once_naming_the_down() -> None:
     assert m.phase("q", 0) is Phase.DONE
 
 
+def test_a_program_that_needs_a_party_fails_as_soon_as_it_is_down() -> None:
+    def program(party: int) -> Generator[Exchange, Received, int]:
+        got = yield Exchange({p: {"v": np.array([1.0])} for p in range(N)}, quorum=2)
+        return len(got)
+
+    needing, plain = Machine(0, N, round_timeout_s=60.0), Machine(0, N, round_timeout_s=60.0)
+    needing.start("q", 0, program(0), now=0.0, needs=frozenset(range(N)))
+    plain.start("q", 0, program(0), now=0.0)
+    for m in (needing, plain):
+        m.receive(RoundMessage("q", 0, 0, 1, 0, {"v": np.array([1.0])}), now=0.0)
+    assert plain.set_live({0, 1, 2, 3}).events == []  # 2 and 3 may yet answer
+    events = needing.set_live({0, 1, 2, 3}).events
+    assert len(events) == 1 and isinstance(events[0], Failed)
+    error = events[0].error
+    assert isinstance(error, QuorumLost)
+    assert (error.missing, error.down, error.needed) == ((2, 3, 4), (4,), N)
+    # the next program of the tag needs only what it is given
+    needing.start("q", 1, program(0), now=1.0, needs=frozenset({0, 1}))
+    out = needing.receive(RoundMessage("q", 1, 0, 1, 0, {"v": np.array([1.0])}), now=1.0)
+    assert out.events == []  # waits for 2 and 3, up
+    assert needing.set_live({0, 1}).events == [Finished(0, "q", 1, 2, 1)]
+
+
 def test_dropped_messages_cost_nothing_while_quorum_holds() -> None:
     def program(party: int) -> Generator[Exchange, Received, int]:
         got = yield Exchange({p: {"v": np.array([1.0])} for p in range(N)}, quorum=2)

@@ -12,6 +12,8 @@ and exits within 30 s.
 from __future__ import annotations
 
 import json
+import os
+import signal
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -81,6 +83,49 @@ def test_three_servers_crashing_in_the_setup_leave_a_secure_mission(tmp_path: Pa
         again = event(out / "logs" / f"{name}.log", "gains_again")
         assert again is not None and {10, 11, 12} >= set(again["down"]) != set(), (name, again)
         assert event(out / "logs" / f"{name}.log", "gains_unchecked") is None
+    assert tracebacks(out) == []
+
+
+def test_a_server_that_sees_three_crashes_at_once_joins_the_others_attempt(
+    tmp_path: Path,
+) -> None:
+    """server-9 is stopped (SIGSTOP) in the gain computation; server-12 crashes, and the
+    others compute again without it; 1.6 s later servers 11 and 10 crash, and they compute
+    again without those too. server-9 resumes (SIGCONT) and sees all three gone at once: one
+    failed attempt for it, two for the others, and they must still meet in the same one
+    (a server whose crashes arrive slower than another's, as on a loaded machine)."""
+    out = tmp_path / "run"
+    run = launch(
+        out, "--privacy", "model", "--mult", "reshare", "--speed", "max",
+        "--set", "mission.failure_window_s=[]", "--duration", "3",
+    )  # fmt: skip
+    try:
+        run.wait_for_event("server-0", "model_received")
+        time.sleep(INTO_GAINS_S)
+        frozen = node_pid(out, "server", 9)
+        os.kill(frozen, signal.SIGSTOP)
+        try:
+            kill_node(node_pid(out, "server", 12))
+            time.sleep(1.6)
+            for j in (11, 10):
+                kill_node(node_pid(out, "server", j))
+            time.sleep(1.6)
+        finally:
+            os.kill(frozen, signal.SIGCONT)
+        assert run.wait() == 0, run.stderr_tail()
+    finally:
+        run.stop()
+    m = _metrics(out)
+    assert m["secure_steps"] == m["steps"] * AGENTS, m["fallback_reasons"]
+    assert m["control_nmse"] <= 1e-12
+    downs, attempts = {}, {}
+    for name in _survivors(3):
+        events = log_events(out / "logs" / f"{name}.log")
+        downs[name] = [e["down"] for e in events if e["event"] == "gains_again"]
+        attempts[name] = next(e["step"] for e in events if e["event"] == "gains")
+    assert downs["server-9"] == [[10, 11, 12]], downs
+    assert all(len(seen) >= 2 for name, seen in downs.items() if name != "server-9"), downs
+    assert attempts == dict.fromkeys(downs, 3), attempts  # three gone: attempt 3 for all
     assert tracebacks(out) == []
 
 
