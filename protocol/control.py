@@ -450,8 +450,7 @@ def secure_gains(
     ctx: Context, protocol: str, model: SharedModel, horizon: int, scales: Scales
 ) -> Generator[Exchange, Received, DoubleDouble]:
     """This server's share of G (see :func:`gain_matrix`) computed on shared A, B, Q, R, P_f,
-    in the condensed form (:class:`Condensed`): ``ceil(log2 Np) + 16`` rounds (``+ 18``
-    with ``beaver``).
+    in the condensed form (:class:`Condensed`): ``ceil(log2 Np) + 16`` rounds.
 
     The powers ``A^k`` and ``A^m B`` come by repeated doubling (each round multiplies the
     highest power so far by all the lower ones); one round weights them by Q and P_f; one
@@ -512,7 +511,6 @@ def secure_gains(
     return (
         yield from masked_solve(
             ctx,
-            protocol,
             hess,
             rhs,
             rows=nu,

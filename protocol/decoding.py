@@ -61,7 +61,8 @@ EXACT = 2.0**-72
 #: residuals ~1e-16 of the scale): the re-sharing checks' own shares.
 ROUNDED = 2.0**-44
 #: A sender is named only if the others then hold well inside the tolerance, to this fraction
-#: of it (honest residuals stay far below: 2^-101 of the scale against 2^-72 at ``EXACT``).
+#: of it (honest residuals stay far below: at most 2^-82.8 of the scale in the gain
+#: computation's openings, 2-24 agents on 5-25 servers, against 2^-72 at ``EXACT``).
 #: Near the tolerance a corruption could otherwise be pinned on an honest sender whose
 #: relations happen to weigh it less: the first subset that held at the tolerance was taken.
 CLEAR_LIAR = 8.0

@@ -199,6 +199,12 @@ def _powers_dd(points: tuple[float, ...], degree: int) -> tuple[FloatArray, Floa
 
 #: Slices of each factor in :func:`matmul_dd`, and the slice pairs it keeps (s + t below it).
 SLICES = 4
+#: The slices of products whose rounding must differ from server to server by far less
+#: than :data:`protocol.decoding.EXACT` of the smallest entries (a Beaver product's local
+#: terms, which are opened later): ``5 beta`` bits keep ~2^-95 of ``k`` times the line
+#: maxima for inner dimensions up to 1 000, where four slices kept 2^-75 and a 16-agent
+#: team's honest openings failed their check.
+EXACT_SLICES = 5
 #: :func:`matmul_dd` cuts longer inner dimensions into blocks of this many and sums their
 #: double-doubles: a slice keeps ``(53 - log2 k) / 2`` bits, so one product over a million
 #: terms (a random deal's check combination in one piece) kept only 64 bits of each factor
@@ -206,31 +212,35 @@ SLICES = 4
 LONG_INNER = 2**14
 
 
-def matmul_dd(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """``x @ y`` (2-D) as a double-double, to ~2^-85 of ``k max|x| max|y|`` per entry (for
-    ``k`` past :data:`LONG_INNER`, of each block's).
+def matmul_dd(
+    x: FloatArray, y: FloatArray, *, slices: int = SLICES
+) -> tuple[FloatArray, FloatArray]:
+    """``x @ y`` (2-D) as a double-double, to ~``2^(-slices beta)`` of ``k max|x| max|y|``
+    per entry (2^-85 with four slices; for ``k`` past :data:`LONG_INNER`, of each block's).
 
     Ozaki's error-free splitting: each row of x and each column of y is cut into slices of
     ``beta`` bits below the row's (column's) largest power of two, with ``2 beta + log2 k
     <= 53``, so every slice product is computed exactly by BLAS whatever the order of its
     sums; the slice products whose pair is significant are summed in double-double. Ten
-    BLAS products instead of k two-products per entry.
+    BLAS products instead of k two-products per entry (15 with five slices).
     """
     k = x.shape[1]
     if x.size == 0 or y.size == 0:
         return np.zeros((x.shape[0], y.shape[1])), np.zeros((x.shape[0], y.shape[1]))
     if k > LONG_INNER:
         blocks = [
-            matmul_dd(x[:, start : start + LONG_INNER], y[start : start + LONG_INNER])
+            matmul_dd(
+                x[:, start : start + LONG_INNER], y[start : start + LONG_INNER], slices=slices
+            )
             for start in range(0, k, LONG_INNER)
         ]
         return sum_dd(*blocks)
     beta = (53 - max(1, math.ceil(math.log2(max(k, 2))))) // 2
-    xs = _slices(x, beta, axis=1)
-    ys = _slices(y, beta, axis=0)
+    xs = _slices(x, beta, slices, axis=1)
+    ys = _slices(y, beta, slices, axis=0)
     hi = np.zeros((x.shape[0], y.shape[1]))
     lo = np.zeros_like(hi)
-    for order in range(SLICES):
+    for order in range(slices):
         for s in range(order + 1):
             hi, err = two_sum(hi, xs[s] @ ys[order - s])
             lo = lo + err
@@ -238,12 +248,15 @@ def matmul_dd(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
     return total, lo - (total - hi)
 
 
-def dot_dd(w: FloatArray | DoubleDouble, v: FloatArray | DoubleDouble) -> DoubleDouble:
+def dot_dd(
+    w: FloatArray | DoubleDouble, v: FloatArray | DoubleDouble, *, slices: int = SLICES
+) -> DoubleDouble:
     """``w @ v`` (2-D) for float64 or double-double factors, as a double-double: the leading
-    product by :func:`matmul_dd`, the products with low parts (~eps of it) in float64."""
+    product by :func:`matmul_dd` (in ``slices``), the products with low parts (~eps of it)
+    in float64."""
     w_hi, w_lo = w if isinstance(w, tuple) else (w, None)
     v_hi, v_lo = v if isinstance(v, tuple) else (v, None)
-    hi, lo = matmul_dd(w_hi, v_hi)
+    hi, lo = matmul_dd(w_hi, v_hi, slices=slices)
     if v_lo is not None:
         lo = lo + w_hi @ v_lo
     if w_lo is not None:
@@ -252,8 +265,8 @@ def dot_dd(w: FloatArray | DoubleDouble, v: FloatArray | DoubleDouble) -> Double
     return total, lo - (total - hi)
 
 
-def _slices(x: FloatArray, beta: int, *, axis: int) -> list[FloatArray]:
-    """:data:`SLICES` arrays summing to x but for ~2^(-beta SLICES) of each line's largest
+def _slices(x: FloatArray, beta: int, count: int, *, axis: int) -> list[FloatArray]:
+    """``count`` arrays summing to x but for ~2^(-beta count) of each line's largest
     entry (lines along ``axis``); slice s holds multiples of ``2^(e + 1 - beta (s + 1))``
     below ``2^(e - beta s)`` in magnitude, where ``2^e`` bounds the line (Rump's
     ExtractVector: adding and subtracting ``1.5 * 2^(e + 53 - beta (s + 1))`` rounds away
@@ -262,7 +275,7 @@ def _slices(x: FloatArray, beta: int, *, axis: int) -> list[FloatArray]:
     exponent = np.ceil(np.log2(np.where(top > 0, top, 1.0)))
     rest = np.array(x, dtype=np.float64)
     out = []
-    for s in range(SLICES):
+    for s in range(count):
         sigma = 1.5 * np.exp2(exponent + 53 - beta * (s + 1))
         head = (rest + sigma) - sigma
         rest = rest - head

@@ -12,7 +12,8 @@ Both protocols:
 
 Triples are made by the servers themselves (no dealer): t+1 dealers each share random
 matrices, the sums are the triple's A and B, and C = AB is computed by degree reduction.
-:func:`masked_solve` solves a shared linear system with one masked opening.
+:func:`masked_solve` solves a shared linear system with one masked opening, by degree
+reductions in either protocol.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from swarmshare.protocol.arithmetic import (
 from swarmshare.protocol.dealing import deal_random
 from swarmshare.protocol.errors import SchemeError
 from swarmshare.protocol.exact import (
+    EXACT_SLICES,
     DoubleDouble,
     as_dd,
     dot_dd,
@@ -73,7 +75,8 @@ def mul_beaver(
     """``[X @ Y]`` for several pairs at once with Beaver triples (one opening round).
 
     Everything is a double-double: the triple, ``X - A`` and ``Y - B``, their openings and
-    the product. The shares so stay on one polynomial to ~eps^2, the openings are decoded at
+    the product (its local terms in :data:`~protocol.exact.EXACT_SLICES`). The shares so
+    stay on one polynomial to ~eps^2, the openings are decoded at
     that precision, and what a server that sends one server alone a slightly wrong share
     can make that server open differently is ~eps^2 too: far below what any later check
     sees, so nobody is framed by it (float64 shares would leave it ~eps, which the next
@@ -103,7 +106,9 @@ def mul_beaver(
     out = {}
     for name, (a, b, c) in used.items():
         d, e = opened[name + ".d"], opened[name + ".e"]
-        out[name] = sum_dd(dot_dd(d, b), dot_dd(a, e), c, dot_dd(d, e))
+        # the terms with shares round differently on each server (d @ e is the same on all)
+        terms = dot_dd(d, b, slices=EXACT_SLICES), dot_dd(a, e, slices=EXACT_SLICES)
+        out[name] = sum_dd(*terms, c, dot_dd(d, e))
     return out
 
 
@@ -184,7 +189,6 @@ SINGULAR = 1e12
 
 def masked_solve(
     ctx: Context,
-    protocol: str,
     m: DoubleDouble,
     rhs: DoubleDouble,
     *,
@@ -194,19 +198,23 @@ def masked_solve(
     inverse_scale: float,
 ) -> Generator[Exchange, Received, DoubleDouble]:
     """Shares of the first ``rows`` rows of ``M^-1 @ rhs`` for a shared invertible M, in 14
-    rounds (16 with ``beaver``) whatever M's size or condition.
+    rounds whatever M's size or condition, by degree reductions in double-double whatever
+    the multiplication protocol of the rest (nothing is opened but O).
 
     1-5. Two secret random matrices S1, S2 with N(0, 1) entries are dealt, checked and the
        dealers kept agreed on (:func:`deal_random`, by 2t + 1 dealers).
     6-10. ``O = S1 M S2`` is computed (two products), their re-sharings checked (an opening
        waits for the checks of what it opens) and O opened; every server inverts it in the
        clear.
-    11. ``X0 = S2 O^-1 S1`` (one product): a share of M^-1. These three products are degree
-       reductions in double-double whatever ``protocol`` says: O's inverse magnifies any
-       inconsistency between O, S1 and S2 by O's condition.
+    11. ``X0 = S2 O^-1 S1`` (one product): a share of M^-1. O's inverse magnifies any
+       inconsistency between O, S1 and S2 by O's condition, so O is formed in double-double;
+       and X0's factors are ~cond(S1) cond(S2) times larger than X0, so its shares lie on
+       one polynomial only to ~eps^2 of the factors (2^-75 of X0's shares with 6 agents):
+       a Beaver opening of it, checked at :data:`~protocol.decoding.EXACT` of its own
+       shares, would fail when the random factors come out ill-conditioned.
     12-14. One Newton–Schulz step on the rows wanted, ``X1 = X0 (2I - M X0)``: ``T = X0[:rows]
        M``, then ``X1[:rows] = 2 X0[:rows] - T X0``, then times ``rhs``: only the first
-       product is of full size (with ``beaver`` its opening waits for X0's check first).
+       product is of full size.
 
     The opening replaces the ~``2 log2(cond M)`` rounds of a Newton iteration from a cold
     start; over the reals O is not independent of M, but Gaussian factors are rotation
@@ -263,12 +271,14 @@ def masked_solve(
     )
     x = x0["x0"]
     top = each_part(lambda part: part[:rows], x)
-    near = yield from multiply(ctx, protocol, {"t": (top, m)}, {"t": (inverse_scale, matrix_scale)})
+    near = yield from multiply(
+        ctx, "reshare", {"t": (top, m)}, {"t": (inverse_scale, matrix_scale)}
+    )
     rows_x = yield from multiply(
-        ctx, protocol, {"tx": (near["t"], x)}, {"tx": (1.0 / root, inverse_scale)}
+        ctx, "reshare", {"tx": (near["t"], x)}, {"tx": (1.0 / root, inverse_scale)}
     )
     refined = sum_dd(scale_dd(2.0, top), scale_dd(-1.0, rows_x["tx"]))
     out = yield from multiply(
-        ctx, protocol, {"z": (refined, rhs)}, {"z": (inverse_scale, rhs_scale)}
+        ctx, "reshare", {"z": (refined, rhs)}, {"z": (inverse_scale, rhs_scale)}
     )
     return out["z"]

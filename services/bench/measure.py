@@ -136,7 +136,7 @@ def _reconstruct(shares: Mapping[int, DoubleDouble], scheme: Scheme) -> np.ndarr
     return reconstruct_dd(hi, lo, scheme, parties, degree=scheme.threshold)
 
 
-def _solve(scheme: Scheme, protocol: str, size: int = 120) -> dict[str, Any]:
+def _solve(scheme: Scheme, size: int = 120) -> dict[str, Any]:
     """One :func:`~protocol.multiplication.masked_solve` of the gain computation's size (the
     condensed 6-agent Hessian is 120 x 120, condition ~30), 12 rows of 264 columns."""
     gen = np.random.default_rng(4)
@@ -157,7 +157,6 @@ def _solve(scheme: Scheme, protocol: str, size: int = 120) -> dict[str, Any]:
             scheme,
             lambda ctx: masked_solve(
                 ctx,
-                protocol,
                 (ms[0][ctx.party], ms[1][ctx.party]),
                 (rs[0][ctx.party], rs[1][ctx.party]),
                 rows=12,
@@ -218,7 +217,7 @@ def core() -> dict[str, Any]:
             for protocol in ("beaver", "reshare")
             for a, b in (((12, 24), (24, 1)), ((4, 4), (4, 4)))
         },
-        "masked_solve_120": {p: _solve(scheme, p) for p in ("beaver", "reshare")},
+        "masked_solve_120": _solve(scheme),
         "zenoh_sample": sample_cost(NetworkConfig(mode="client"), free_port()),
         "step_cost": {privacy: step_cost.paper(privacy) for privacy in ("state", "model")},
         "lqr_step": {

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from swarmshare.protocol.arithmetic import Context, Noise, agree, flush_checks
 from swarmshare.protocol.dealing import ZERO_CHECKS, deal_random, deal_zero
-from swarmshare.protocol.decoding import EXACT, decode
+from swarmshare.protocol.decoding import EXACT, decode, relations, residuals
 from swarmshare.protocol.errors import LocalError, SchemeError, SwarmshareError
 from swarmshare.protocol.exact import DoubleDouble, reconstruct_dd, share_dd
 from swarmshare.protocol.faults import biased_zero_deal
@@ -71,6 +71,33 @@ def test_product_matches_plaintext(protocol: str, shapes: tuple[tuple[int, ...],
     parties = tuple(range(N))
     hi, lo = (np.stack([got[j][k].reshape(-1) for j in parties]) for k in (0, 1))
     assert decode(hi, lo, SCHEME, parties, degree=T, bound=EXACT).wrong == ()
+
+
+def test_a_beaver_product_over_a_long_inner_dimension_keeps_its_shares_on_one_polynomial() -> None:
+    """The gain computation's products of 16-agent teams (inner dimension 320, entries over
+    three decades): four slices of each factor left the product's shares 2^-72 off one
+    polynomial, at the tolerance its next opening is decoded at, and honest openings failed.
+    Five keep them 2^-92 off (every entry against its own relation's scale)."""
+    scheme, k = Scheme(default_points(5), 1), 320
+    gen = np.random.default_rng(3)
+    spread = np.geomspace(1.0, 1e3, k)
+    x, y = gen.normal(0, 1, (32, k)) * spread, gen.normal(0, 1, (k, k)) / spread[:, None]
+    sx, sy = (float(np.sqrt(np.mean(v**2))) for v in (x, y))
+    xs = parts(share_dd(x, scheme, SeededGaussian(4), sigma=sx))
+    ys = parts(share_dd(y, scheme, SeededGaussian(5), sigma=sy))
+    contexts = [Context(j, scheme, SeededGaussian(10 + j), Noise()) for j in range(5)]
+    bus = Bus([Machine(j, 5) for j in range(5)])
+
+    def program(j: int) -> Generator[Exchange, Received, DoubleDouble]:
+        out = yield from multiply(contexts[j], "beaver", {"z": (xs[j], ys[j])}, {"z": (sx, sy)})
+        return out["z"]
+
+    got = bus.run("mul", 0, program)
+    parties = tuple(range(5))
+    hi, lo = (np.stack([got[j][part].reshape(-1) for j in parties]) for part in (0, 1))
+    off, scale = residuals(hi, lo, relations(scheme.points, parties, 1))
+    assert np.max(off / scale) <= 2.0**-86
+    assert nmse(value_of(got, scheme), x @ y) <= 1e-28
 
 
 def test_a_re_sharing_of_a_large_matrix_passes_its_own_checks() -> None:
@@ -135,7 +162,7 @@ def test_beaver_survives_a_lost_server_and_lost_messages() -> None:
 
 
 def _masked_solve(
-    protocol: str, m: np.ndarray, rhs: np.ndarray, rows: int, *, seed: int = 1
+    m: np.ndarray, rhs: np.ndarray, rows: int, *, seed: int = 1
 ) -> tuple[np.ndarray, int]:
     """Rows of M^-1 rhs computed on shares of M and rhs; and the rounds it took."""
     ms = parts(
@@ -147,22 +174,11 @@ def _masked_solve(
         )
     )
     contexts, bus = setup(seed=seed, faults=Faults(reorder=True, seed=seed))
-    if protocol == "beaver":  # the three products after the opening
-        k, c = rhs.shape
-        shapes: list[tuple[tuple[int, ...], tuple[int, ...]]] = [
-            ((rows, k), (k, k)),
-            ((rows, k), (k, k)),
-            ((rows, k), (k, c)),
-        ]
-        made = bus.run("triples", 0, lambda j: generate_triples(contexts[j], shapes))
-        for j, triples in made.items():
-            contexts[j].triples.extend(triples)
 
     def program(j: int) -> Generator[Exchange, Received, DoubleDouble]:
         return (
             yield from masked_solve(
                 contexts[j],
-                protocol,
                 ms[j],
                 rs[j],
                 rows=rows,
@@ -178,12 +194,9 @@ def _masked_solve(
     return value, bus.stats.rounds[0]
 
 
-@pytest.mark.parametrize("protocol", ["beaver", "reshare"])
 @pytest.mark.parametrize(("size", "condition"), [(4, 10.0), (12, 1e4), (60, 1e3)])
-def test_masked_solve_is_exact_in_a_dozen_rounds(
-    protocol: str, size: int, condition: float
-) -> None:
-    """Any size and condition: 14 rounds, 16 with Beaver's (a cold-start Newton inverse of
+def test_masked_solve_is_exact_in_a_dozen_rounds(size: int, condition: float) -> None:
+    """Any size and condition: 14 rounds (a cold-start Newton inverse of
     condition 1e4 takes ~30), and the error is what M's shares carry (~1e-12 of M, times
     its condition), not the random factors' condition, which the opened matrix's inverse
     multiplies."""
@@ -193,8 +206,8 @@ def test_masked_solve_is_exact_in_a_dozen_rounds(
     m += 0.1 * gen.normal(0, 1, (size, size))  # not symmetric: any invertible M
     rhs = gen.normal(0, 1, (size, 5))
     rows = max(1, size // 4)
-    got, rounds = _masked_solve(protocol, m, rhs, rows)
-    assert rounds == {"reshare": 14, "beaver": 16}[protocol]
+    got, rounds = _masked_solve(m, rhs, rows)
+    assert rounds == 14
     assert nmse(got, np.linalg.solve(m, rhs)[:rows]) <= 1e-20 + (condition * 3e-12) ** 2
 
 
@@ -202,7 +215,7 @@ def test_masked_solve_refuses_a_singular_matrix() -> None:
     gen = np.random.default_rng(3)
     root = gen.normal(0, 1, (6, 5))
     with pytest.raises(LocalError, match="singular"):
-        _masked_solve("reshare", root @ root.T, gen.normal(0, 1, (6, 2)), 2)
+        _masked_solve(root @ root.T, gen.normal(0, 1, (6, 2)), 2)
 
 
 # -- zero masks: a dealer that shares something other than zero ---------------------------

@@ -11,8 +11,8 @@ passes: a quarter of the largest shift each entry's relations would accept, from
 combiner whose shift moves the product most, the same sign in every re-sharing (half of it
 is caught: the check opens random combinations of the entries, where a coherent lie adds
 up). The check is as tight as the honest shares' rounding allows (one rounding of their own
-size: every product is formed error-free), and that lie moves the controls by ~1e-7 m/s^2
-(reshare) and ~1e-8 (beaver), inside the 1e-6 budget; with the check at 2^-44 it moved them
+size: every product is formed error-free), and that lie moves the controls by ~1.4e-7 m/s^2
+(reshare) and ~2.1e-7 (beaver), inside the 1e-6 budget; with the check at 2^-44 it moved them
 by 2e-6 and 1e-5.
 """
 
@@ -160,13 +160,15 @@ def test_the_largest_shift_the_check_lets_through_moves_no_control_by_the_budget
 
 def test_the_strongest_lie_in_the_inverse_alone_moves_no_control_by_the_budget() -> None:
     """X0 = S2 O^-1 S1 is re-shared with a check sized by its factors, which cancel: the
-    most room any one re-sharing leaves. The largest lie there that passes (0.7 of the
-    room; 0.75 is caught) moves the controls by ~4e-7 m/s^2, through the Newton step."""
+    most room any one re-sharing leaves. The largest lie there that passes (the whole room
+    the liar reckons; twice it is caught) moves the controls by ~2.4e-7 m/s^2, through the
+    Newton step (when that step opened X0 with Beaver's, 0.75 of the room was caught
+    there, and 0.7 moved them by 4e-7)."""
     lqr = EncryptedLQR(PAPER, Settings(privacy="model", mult="beaver"), seed=4)
     lqr.pregenerate_triples()
     ctx = lqr.contexts[0]
     liar = strongest_liar(ctx, tuple(sorted(combiners_of(ctx, 2 * ctx.t))), 2 * ctx.t)
-    with lying_combiner(liar, 0.7, only="x0") as lies:
+    with lying_combiner(liar, 1.0, only="x0") as lies:
         lqr.compute_gains()
     assert len(lies) == 1 and all(not c.flagged for c in lqr.contexts)
     assert controls_error(lqr, 2) < BUDGET
@@ -256,7 +258,7 @@ def test_a_lie_in_every_beaver_opening_is_named_or_moves_no_control_by_the_budge
     lqr.pregenerate_triples()
     with lying_opener(10, factor) as lies:
         lqr.compute_gains()
-    assert len(lies) == 9  # every opening of the computation
+    assert len(lies) == 6  # every opening (the masked solve's Newton step opens nothing)
     honest = [c for c in lqr.contexts if c.party != 10]
     assert all(c.suspects == ({10} if named else set()) and not c.flagged for c in honest)
     assert controls_error(lqr, 2) < BUDGET
@@ -354,7 +356,7 @@ def test_a_beaver_opener_telling_one_server_another_share_at_the_tolerance_frame
     lqr.pregenerate_triples()
     with lying_opener(10, factor, to=3) as lies:
         lqr.compute_gains()
-    assert len(lies) == 9
+    assert len(lies) == 6
     assert not any(c.flagged for c in lqr.contexts)
     assert all(c.suspects <= {3, 10} for c in lqr.contexts)
     assert controls_error(lqr, 2) < BUDGET
