@@ -146,6 +146,11 @@ _ENTRY_BYTES = 256
 MAX_SENT_BYTES = 64 * 1024 * 1024
 #: A round's retransmission requests go out at doubling intervals, at most this many doublings.
 MAX_BACKOFF = 2
+#: A program's usual wait (:class:`_Waits`) sets a round's patience up to its deadline over
+#: this: with the doubling intervals it then still asks five times before the deadline
+#: (at a quarter, a setup round that had learnt to wait 15 s asked twice in 60 s, and at
+#: 5 % loss on every key a contribution lost twice lost the setup).
+PATIENCE_SHARE = 16
 #: Bytes per second a round's messages are assumed to arrive at, at the least: a round that
 #: moves a lot waits longer before asking (37 ms per MB was measured on a loaded 2-core host
 #: with 19 processes), so its large messages, still on their way, are not sent twice.
@@ -357,8 +362,8 @@ class Machine:
         round still misses to send again once it has heard nothing for ``resend_after_s``
         plus the time the round's messages take at :data:`ARRIVAL_BYTES_PER_S` (n times
         what this machine sends in it: every sender sends alike, through the same links),
-        or for as long as its program's rounds usually wait (:class:`_Waits`, at most a
-        quarter of the round timeout), whichever is longer, since it opened or its last
+        or for as long as its program's rounds usually wait (:class:`_Waits`, at most
+        1/:data:`PATIENCE_SHARE` of the round timeout), whichever is longer, since it opened or its last
         message; then at doubling intervals up to ``2**MAX_BACKOFF`` times that (a peer
         that has not started yet is not asked at the full rate for long, and a round whose
         large messages are still arriving is not asked to send them twice)."""
@@ -367,7 +372,7 @@ class Machine:
             if run.phase is not Phase.WAITING:
                 continue
             usual = self._waits.get(key[0], _Waits()).usual()
-            patience = max(run.patience, min(usual, self._timeouts[key] / 4))
+            patience = max(run.patience, min(usual, self._timeouts[key] / PATIENCE_SHARE))
             if now >= run.deadline:
                 out.extend(self._try_complete(key, now=now))
             elif now - run.asked >= patience * 2 ** min(run.asks, MAX_BACKOFF):

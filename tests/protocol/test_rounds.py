@@ -281,7 +281,7 @@ def test_a_program_whose_rounds_usually_wait_long_asks_only_after_that_long() ->
     """On a crowded host a computation's peers answer half a second apart: once its rounds
     have waited so, a round of it asks only past the usual wait (the mean plus four
     deviations), while another program's rounds still ask after ``resend_after_s``."""
-    m = Machine(0, N, round_timeout_s=10.0, resend_after_s=0.05)
+    m = Machine(0, N, round_timeout_s=20.0, resend_after_s=0.05)
     m.start("slow", 0, sum_rounds(0, rounds=6), now=0.0)
     now = 0.0
     for rnd in range(4):
@@ -295,6 +295,27 @@ def test_a_program_whose_rounds_usually_wait_long_asks_only_after_that_long() ->
     # waits of 0.5 s: mean 0.5, deviation 0.25 then 3/4 of it each time: 0.105
     assert {r.tag for r in m.poll(now=now + 0.8).requests} == {"fast"}
     assert "slow" in {r.tag for r in m.poll(now=now + 1.0).requests}
+
+
+def test_a_round_asks_five_times_before_its_deadline_however_long_its_program_waited() -> None:
+    """A setup's first rounds wait seconds for peers still loading; a later round that lost
+    a contribution must still ask for it often enough before its deadline (a message and
+    its answer can each be lost)."""
+    m = Machine(0, N, round_timeout_s=60.0, resend_after_s=0.05)
+    m.start("setup", 0, sum_rounds(0, rounds=3), now=0.0)
+    now = 0.0
+    for rnd in range(2):  # two rounds that waited 30 s, without asking
+        m.settle(now=now)
+        now += 30.0
+        for sender in range(1, N):
+            m.receive(RoundMessage("setup", 0, rnd, sender, 0, {"v": np.array([1.0])}), now=now)
+    m.settle(now=now)
+    for sender in range(2, N):  # party 1's contribution to the last round was lost
+        m.receive(RoundMessage("setup", 0, 2, sender, 0, {"v": np.array([1.0])}), now=now)
+    asks = 0
+    for tick in range(1, 600):
+        asks += len(m.poll(now=now + 0.1 * tick).requests)
+    assert asks >= 5
 
 
 def test_a_round_that_had_to_ask_does_not_teach_its_program_to_wait() -> None:
