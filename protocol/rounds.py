@@ -363,10 +363,11 @@ class Machine:
         plus the time the round's messages take at :data:`ARRIVAL_BYTES_PER_S` (n times
         what this machine sends in it: every sender sends alike, through the same links),
         or for as long as its program's rounds usually wait (:class:`_Waits`, at most
-        1/:data:`PATIENCE_SHARE` of the round timeout), whichever is longer, since it opened or its last
-        message; then at doubling intervals up to ``2**MAX_BACKOFF`` times that (a peer
-        that has not started yet is not asked at the full rate for long, and a round whose
-        large messages are still arriving is not asked to send them twice)."""
+        1/:data:`PATIENCE_SHARE` of the round timeout), whichever is longer, since it
+        opened or its last message; then at doubling intervals up to ``2**MAX_BACKOFF``
+        times that (a peer that has not started yet is not asked at the full rate for long,
+        and a round whose large messages are still arriving is not asked to send them
+        twice)."""
         out = Output()
         for key, run in list(self._running.items()):
             if run.phase is not Phase.WAITING:
