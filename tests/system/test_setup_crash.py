@@ -68,6 +68,13 @@ def _metrics(out: Path) -> dict[str, Any]:
     return metrics
 
 
+def _flew_secure(out: Path) -> None:
+    """Every agent-step of the run flew a secure control, exact and without collision."""
+    m = _metrics(out)
+    assert m["secure_steps"] == m["steps"] * AGENTS, m["fallback_reasons"]
+    assert m["control_nmse"] <= 1e-12 and m["collisions"] == 0
+
+
 def test_three_servers_crashing_in_the_setup_leave_a_secure_mission(tmp_path: Path) -> None:
     out = tmp_path / "run"
     run, _ = _kill_during_gains(out, 3, "--duration", "3")
@@ -75,10 +82,7 @@ def test_three_servers_crashing_in_the_setup_leave_a_secure_mission(tmp_path: Pa
         assert run.wait() == 0, run.stderr_tail()
     finally:
         run.stop()
-    m = _metrics(out)
-    assert m["secure_steps"] == m["steps"] * AGENTS, m["fallback_reasons"]
-    assert m["control_nmse"] <= 1e-12
-    assert m["collisions"] == 0
+    _flew_secure(out)
     for name in _survivors(3):
         again = event(out / "logs" / f"{name}.log", "gains_again")
         assert again is not None and {10, 11, 12} >= set(again["down"]) != set(), (name, again)
@@ -115,9 +119,7 @@ def test_a_server_that_sees_three_crashes_at_once_joins_the_others_attempt(
         assert run.wait() == 0, run.stderr_tail()
     finally:
         run.stop()
-    m = _metrics(out)
-    assert m["secure_steps"] == m["steps"] * AGENTS, m["fallback_reasons"]
-    assert m["control_nmse"] <= 1e-12
+    _flew_secure(out)
     downs, attempts = {}, {}
     for name in _survivors(3):
         events = log_events(out / "logs" / f"{name}.log")
@@ -169,9 +171,7 @@ def test_a_copied_token_of_a_server_crashing_in_the_setup_does_not_hold_it(
                 token.undeclare()
             watchers[0].close()
         run.stop()
-    m = _metrics(out)
-    assert m["secure_steps"] == m["steps"] * AGENTS, m["fallback_reasons"]
-    assert m["control_nmse"] <= 1e-12 and m["collisions"] == 0
+    _flew_secure(out)
     for name in _survivors(1):
         events = log_events(out / "logs" / f"{name}.log")
         assert any(e["event"] == "silent" and e["server"] == "server-12" for e in events), name
