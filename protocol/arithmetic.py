@@ -126,18 +126,28 @@ def broadcast(ctx: Context, arrays: Mapping[str, FloatArray]) -> dict[int, Mappi
     return {p: arrays for p in range(ctx.scheme.n)}
 
 
+def openers(ctx: Context) -> frozenset[int]:
+    """The servers whose shares an opening is decoded from: the 3t + 1 canonical ones
+    (every :meth:`Context.available` server when fewer). A server caught lying is left out
+    by every server at the same round, so all wait for the same senders; a suspect is one
+    server's own verdict and stays (:attr:`Context.suspects`)."""
+    return ctx.canonical(min(3 * ctx.t + 1, len(ctx.available())))
+
+
 def open_values(
     ctx: Context, shares: Mapping[str, DoubleDouble]
 ) -> Generator[Exchange, Received, dict[str, DoubleDouble]]:
     """Reveal degree-t double-double shares to every server, correcting wrong shares (one
     round, after any pending re-sharing checks).
 
-    Each server broadcasts its shares; the value is decoded from all that arrived (less the
-    servers already caught or suspected, while enough are left), which is at least one share
-    more than the degree needs, at :data:`EXACT` (the shares lie on one polynomial to
-    ~eps^2), with wrong ones corrected and suspected (``ctx.suspects``: what one server
-    decodes, another need not, so it is not a verdict they share). A single server, as in
-    the dry run that counts triples, has nothing to check with.
+    The 3t + 1 canonical servers (:func:`openers`) broadcast their shares; the value is
+    decoded from all that arrived (less the servers already caught or suspected, while
+    enough are left), which is at least one share more than the degree needs, at
+    :data:`EXACT` (the shares lie on one polynomial to ~eps^2), with wrong ones corrected
+    and suspected (``ctx.suspects``: what one server decodes, another need not, so it is not
+    a verdict they share). 3t + 1 shares correct the t wrong ones any coalition can send;
+    more would add bytes and decoding work, not safety. A single server, as in the dry run
+    that counts triples, has nothing to check with.
 
     Raises
     ------
@@ -154,10 +164,9 @@ def open_values(
     arrays: dict[str, FloatArray] = {}
     for name, (hi, lo) in shares.items():
         arrays[name], arrays[name + ".lo"] = hi, lo
-    heard = ctx.available()  # a server caught lying is not waited for (nor heard) again
-    received = yield Exchange(
-        broadcast(ctx, arrays), quorum=min(deg + 2, len(heard)), senders=heard
-    )
+    heard = openers(ctx)  # a server caught lying is not waited for (nor heard) again
+    outgoing = broadcast(ctx, arrays) if ctx.party in heard else {}
+    received = yield Exchange(outgoing, quorum=min(deg + 2, len(heard)), senders=heard)
     opened = {}
     for name in shares:
         # A server caught or suspected earlier is not heard for the later names (while enough

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from swarmshare.protocol.arithmetic import Context, Noise, agree, flush_checks
+from swarmshare.protocol.arithmetic import Context, Noise, agree, flush_checks, open_values
 from swarmshare.protocol.dealing import ZERO_CHECKS, deal_random, deal_zero
 from swarmshare.protocol.decoding import EXACT, decode, relations, residuals
 from swarmshare.protocol.errors import LocalError, SchemeError, SwarmshareError
@@ -159,6 +159,40 @@ def test_beaver_survives_a_lost_server_and_lost_messages() -> None:
     got = bus.run("mul", 0, program)
     z = value_of(got, SCHEME)
     assert nmse(z, x @ y) <= NMSE_MAX
+
+
+@pytest.mark.parametrize("caught", [frozenset(), frozenset({0, 5})])
+def test_an_opening_among_many_servers_is_decoded_from_3t_plus_1_of_them(
+    caught: frozenset[int],
+) -> None:
+    """25 servers, t = 4: the 13 lowest-numbered servers not caught lying send their
+    shares of an opening, the others none (their shares would add bytes and decoding
+    work, not safety). t of those 13 sending grossly wrong shares are corrected by every
+    server and suspected, and nobody else; a server caught before is neither waited for nor
+    heard, and the next one opens in its place."""
+    n, t = 25, 4
+    scheme = Scheme(default_points(n), t)
+    x = np.random.default_rng(9).normal(0, 3, (6, 5))
+    shares = parts(share_dd(x, scheme, SeededGaussian(10), sigma=3.0))
+    contexts = [Context(j, scheme, SeededGaussian(j), Noise()) for j in range(n)]
+    for ctx in contexts:
+        ctx.flagged |= caught
+    openers = sorted(set(range(n)) - caught)[: 3 * t + 1]
+    liars = set(openers[-t:])
+    bus = Bus([Machine(j, n) for j in range(n)], down=caught)
+
+    def program(j: int) -> Generator[Exchange, Received, DoubleDouble]:
+        hi, lo = shares[j]
+        if j in liars:
+            hi = hi + 1e3
+        out = yield from open_values(contexts[j], {"x": (hi, lo)})
+        return out["x"]
+
+    got = bus.run("open", 0, program)
+    assert bus.stats.messages == len(openers) * (n - 1)  # to every other server
+    for j, (hi, lo) in got.items():
+        assert np.max(np.abs((hi + lo) - x)) <= 1e-14 * np.max(np.abs(x))
+        assert contexts[j].suspects == liars
 
 
 def _masked_solve(
