@@ -409,21 +409,23 @@ def render(result: dict[str, Any]) -> str:
     ratio = result["ratio_mpyc_over_ours_zenoh"]
     load = result["machine"]
     mpyc_label = f"MPyC {m['version']} SecFxp{m['bits']}, TCP" + ("" if m["prss"] else ", no PRSS")
-    head = ("time s", "CPU s", "MB", "NMSE", "MPyC/ours time", "CPU")
+    head = ("time s", "CPU s", "MB", "NMSE", "rounds", "MPyC/ours time", "CPU")
     lines = [
         f"encrypted finite-horizon LQR, 4 states, horizon {result['problem']['horizon']}, "
         f"{result['parties']} parties, t = {result['threshold']} "
         f"(load {load['load_avg_1m_before']:.1f} -> {load['load_avg_1m_after']:.1f} "
         f"on {load['cpus']} CPUs)",
-        f"{'':38s}{head[0]:>9s}{head[1]:>9s}{head[2]:>9s}{head[3]:>10s}{head[4]:>16s}{head[5]:>7s}",
+        f"{'':38s}{head[0]:>9s}{head[1]:>9s}{head[2]:>9s}{head[3]:>10s}{head[4]:>8s}"
+        f"{head[5]:>16s}{head[6]:>7s}",
         f"{mpyc_label:38s}{m['compute_s']:9.2f}{m['cpu_s']:9.2f}{m['bytes'] / 1e6:9.1f}"
-        f"{m['nmse']:10.1e}",
+        f"{m['nmse']:10.1e}{m['messages_per_party_per_peer']:8.0f}",
     ]
     for mult, r in zenoh.items():
         label = f"swarmshare {mult}, Zenoh processes"
         lines.append(
             f"{label:38s}{r['gains_s']:9.2f}{r['cpu_s']:9.2f}{r['bytes'] / 1e6:9.1f}"
-            f"{r['nmse']:10.1e}{ratio[mult]['time']:15.1f}x{ratio[mult]['cpu']:6.1f}x"
+            f"{r['nmse']:10.1e}{r['rounds']:8.0f}"
+            f"{ratio[mult]['time']:15.1f}x{ratio[mult]['cpu']:6.1f}x"
         )
     for mult, r in ours.items():
         label = f"swarmshare {mult}, in memory"
@@ -433,7 +435,7 @@ def render(result: dict[str, Any]) -> str:
         )
     lines.append(
         f"MPyC wall incl. process start {m['wall_s']:.1f} s (CPU of ours over Zenoh includes "
-        f"process start-up); sequential rounds: ours {ours['reshare']['online_rounds']}, MPyC "
-        f"messages per party per peer {m['messages_per_party_per_peer']:.0f}"
+        f"process start-up); rounds: ours as each server ran them (its triples' included), "
+        f"MPyC's messages per party per peer"
     )
     return "\n".join(lines)

@@ -63,6 +63,10 @@ def test_both_sides_compute_the_oracle_control() -> None:
     assert result["ours"]["reshare"]["triples"] == 0
     table = mpyc_compare.render(result)
     assert "MPyC 0." in table and "swarmshare beaver" in table and "swarmshare reshare" in table
+    for mult in ("beaver", "reshare"):  # the rounds each side really ran, side by side
+        rounds = result["ours_zenoh"][mult]["rounds"]
+        assert rounds > mpyc_compare.online_rounds(mpyc_compare.problem(2)[0])
+        assert f"{rounds:8.0f}" in table
 
 
 @needs_mpyc
