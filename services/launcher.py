@@ -307,6 +307,9 @@ def run(
     config_path = str((out / "run.toml").resolve())
     children = Children(out / "logs")
     previous = signal.signal(signal.SIGTERM, raise_terminated)
+    # Ctrl-C stops the mission even when this process inherited SIGINT ignored (a script's
+    # background job): its nodes always stop on it, so the launcher must stop them all too
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     server = None
     try:
         live = None
@@ -336,6 +339,7 @@ def run(
         children.stop([n for n in children.procs if n in groups])  # they land first
         children.close()
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
         if server is not None:
             server.stop()
     result = metrics.write(run_cfg, out)

@@ -303,13 +303,21 @@ class Launch:
         kill_leftovers(self.out, endpoint)
 
 
-def launch(out: Path, *flags: str, new_session: bool = False, report: bool = False) -> Launch:
+def launch(
+    out: Path,
+    *flags: str,
+    new_session: bool = False,
+    report: bool = False,
+    ignoring_sigint: bool = False,
+) -> Launch:
     """Start ``swarmshare run --scenario paper.toml --out <out> <flags>`` in the background.
 
     The launcher's own stdout and stderr go to files next to the run folder. With
     ``new_session`` it leads its own process group (as a shell job would), so a test can
-    signal the whole group like a terminal's Ctrl-C does. Without ``report`` the run skips
-    the plots and report.html (``--no-report``: 4 s of matplotlib a mission).
+    signal the whole group like a terminal's Ctrl-C does; with ``ignoring_sigint`` it
+    starts with SIGINT ignored, as a non-interactive shell starts a background job. Without
+    ``report`` the run skips the plots and report.html (``--no-report``: 4 s of matplotlib a
+    mission).
     """
     if not report:
         flags = (*flags, "--no-report")
@@ -324,8 +332,13 @@ def launch(out: Path, *flags: str, new_session: bool = False, report: bool = Fal
             stderr=stderr,
             stdin=subprocess.DEVNULL,
             start_new_session=new_session,
+            preexec_fn=_ignore_sigint if ignoring_sigint else None,
         )
     return Launch(out, proc, stdout_path, stderr_path)
+
+
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 @dataclass

@@ -208,7 +208,9 @@ def test_failure_window_flies_on_the_fallback(tmp_path: Path) -> None:
 STOPS = {
     "SIGINT": (signal.SIGINT, False),
     "SIGTERM": (signal.SIGTERM, False),
-    # A terminal's Ctrl-C: SIGINT to the launcher and its children at once.
+    # A terminal's Ctrl-C: SIGINT to the launcher and its children at once; the launcher
+    # started as a script's background job is (with SIGINT ignored), which its nodes do not
+    # inherit: they stop on it, so it must stop too, not report their end as the mission's.
     "ctrl-c-group": (signal.SIGINT, True),
 }
 
@@ -222,7 +224,10 @@ def test_signal_stops_every_child(tmp_path: Path, how: str) -> None:
     sig, group = STOPS[how]
     out = tmp_path / "run"
     run = launch(
-        out, "--privacy", "state", "--speed", "1.0", "--duration", "120", new_session=group
+        out,
+        *("--privacy", "state", "--speed", "1.0", "--duration", "120"),
+        new_session=group,
+        ignoring_sigint=group,
     )
     try:
         run.wait_for_event("agent-0", "start")
