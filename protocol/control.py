@@ -447,16 +447,24 @@ def share_model(
 
 
 def secure_gains(
-    ctx: Context, protocol: str, model: SharedModel, horizon: int, scales: Scales
-) -> Generator[Exchange, Received, DoubleDouble]:
+    ctx: Context,
+    protocol: str,
+    model: SharedModel,
+    horizon: int,
+    scales: Scales,
+    inverse: DoubleDouble | None = None,
+) -> Generator[Exchange, Received, tuple[DoubleDouble, DoubleDouble]]:
     """This server's share of G (see :func:`gain_matrix`) computed on shared A, B, Q, R, P_f,
-    in the condensed form (:class:`Condensed`): ``ceil(log2 Np) + 16`` rounds.
+    in the condensed form (:class:`Condensed`): ``ceil(log2 Np) + 16`` rounds; and its share
+    of the inverse Hessian the solve refined.
 
     The powers ``A^k`` and ``A^m B`` come by repeated doubling (each round multiplies the
     highest power so far by all the lower ones); one round weights them by Q and P_f; one
     forms H and F; :func:`protocol.multiplication.masked_solve` gives the first block row of
     ``H^-1 [-F | Y']``. ``model`` holds this server's *shares*; every value is a
-    double-double.
+    double-double. ``inverse``: that inverse from an earlier computation on the same model
+    (H is the same): the solve then refines it, with no random deal and nothing opened
+    (``ceil(log2 Np) + 5`` rounds).
     """
     s = scales
     a, b = model.a, model.b
@@ -517,6 +525,7 @@ def secure_gains(
             matrix_scale=s["hess"],
             rhs_scale=s["rhs"],
             inverse_scale=s["hinv"],
+            inverse=inverse,
         )
     )
 
@@ -573,11 +582,40 @@ def secure_plan(
     return each_part(lambda *r: np.vstack(r), *rows)
 
 
+#: The per-step schedule solves cold (a masked solve: a random deal and one opening) at the
+#: steps that are multiples of this, and at the steps between refines that solve's inverse
+#: (:func:`secure_gains`; the model does not change during a mission): a server whose cold
+#: solve failed sits out until the next one, which every server reaches at the same step.
+COLD_EVERY_STEPS = 10
+
+
+def cold_step(step: int) -> int:
+    """The step whose cold solve a per-step computation at ``step`` refines (``step`` itself
+    when it is a cold one)."""
+    return step - step % COLD_EVERY_STEPS
+
+
+@dataclass(frozen=True)
+class GainShares:
+    """What one gain computation leaves a server: its share of the plan gain, and of the
+    inverse Hessian it was solved with (which the per-step schedule gives the next
+    computation on the same model, see :func:`secure_gains`)."""
+
+    plan: DoubleDouble
+    inverse: DoubleDouble
+
+
 def secure_plan_gains(
-    ctx: Context, protocol: str, model: SharedModel, horizon: int, steps: int, scales: Scales
-) -> Generator[Exchange, Received, DoubleDouble]:
-    """:func:`secure_gains` then :func:`secure_plan`: this server's share of the plan gain,
-    made exactly consistent.
+    ctx: Context,
+    protocol: str,
+    model: SharedModel,
+    horizon: int,
+    steps: int,
+    scales: Scales,
+    inverse: DoubleDouble | None = None,
+) -> Generator[Exchange, Received, GainShares]:
+    """:func:`secure_gains` (from ``inverse``, if given) then :func:`secure_plan`: this
+    server's share of the plan gain, made exactly consistent.
 
     The computation's shares lie on one polynomial to ~eps^2 of their size already (every
     value a double-double), but a final re-sharing gives the agents a sharing with fresh
@@ -586,7 +624,7 @@ def secure_plan_gains(
     exact lets the agents check outputs as tightly as with a public gain).
     """
     ctx.checks = []  # a failed program's checks are no longer anybody's
-    gain = yield from secure_gains(ctx, protocol, model, horizon, scales)
+    gain, inverse = yield from secure_gains(ctx, protocol, model, horizon, scales, inverse)
     plan = yield from secure_plan(ctx, protocol, model, gain, steps, scales)
     exact = yield from reshare_exact(
         ctx,
@@ -596,7 +634,7 @@ def secure_plan_gains(
         tolerance=SUMMED_TOLERANCE,
     )
     yield from flush_checks(ctx)
-    return exact["plan"]
+    return GainShares(exact["plan"], inverse)
 
 
 def output_shares(

@@ -197,6 +197,7 @@ def mission_ledger(
     model_share_ratio: float | None = None,
     mask_ratio: float | None = None,
     gain_computations: int = 0,
+    masked_openings: int | None = None,
     separation: bool = False,
 ) -> Ledger:
     """What t colluding servers learn in a mission, secret by secret.
@@ -212,8 +213,11 @@ def mission_ledger(
       recomputing the same gains every step (``per-step``) re-opens the same values under
       fresh masks.
     - ``hessian_entry`` (``model`` privacy): an entry of the condensed problem's H, opened
-      once per gain computation as ``S1 H S2`` with factors dealt by 2t + 1 servers
-      (:func:`masked_opening_noise_var`).
+      as ``S1 H S2`` with factors dealt by 2t + 1 servers (:func:`masked_opening_noise_var`)
+      once per cold solve: ``masked_openings`` of them (every gain computation's, unless
+      given; the per-step schedule solves cold every
+      :data:`~protocol.control.COLD_EVERY_STEPS` steps and refines in between, opening
+      nothing).
     - ``separation_share``: a separation contribution scalar (e.g. ``||q_i||^2``), shared once
       per step at the state's noise ratio; the servers never open anything of the test.
     """
@@ -231,10 +235,11 @@ def mission_ledger(
     if model_share_ratio is not None:
         ledger.declare("model_entry", 1.0)
         ledger.observe("model_entry", share_noise_var(scheme, model_share_ratio))
-    if model_share_ratio is not None and gain_computations > 0:
+    opened = gain_computations if masked_openings is None else masked_openings
+    if model_share_ratio is not None and opened > 0:
         dealers = min(2 * scheme.threshold + 1, scheme.n)
         ledger.declare("hessian_entry", 1.0)
-        for _ in range(gain_computations):
+        for _ in range(opened):
             ledger.observe("hessian_entry", masked_opening_noise_var(scheme, dealers))
     if mask_ratio is not None and gain_computations > 0:
         ledger.declare("riccati_intermediate", 1.0)

@@ -12,8 +12,10 @@ Both protocols:
 
 Triples are made by the servers themselves (no dealer): t+1 dealers each share random
 matrices, the sums are the triple's A and B, and C = AB is computed by degree reduction.
-:func:`masked_solve` solves a shared linear system with one masked opening, by degree
-reductions in either protocol.
+:func:`masked_solve` solves a shared linear system with one masked opening
+(:func:`masked_inverse`), or from an earlier solve's inverse of the same matrix with none,
+refining it by a Newton–Schulz step (:func:`newton_rows`), by degree reductions in either
+protocol.
 """
 
 from __future__ import annotations
@@ -196,10 +198,39 @@ def masked_solve(
     matrix_scale: float,
     rhs_scale: float,
     inverse_scale: float,
+    inverse: DoubleDouble | None = None,
+) -> Generator[Exchange, Received, tuple[DoubleDouble, DoubleDouble]]:
+    """Shares of the first ``rows`` rows of ``M^-1 @ rhs`` for a shared invertible M, and
+    the shares of the inverse they were refined from (:func:`masked_inverse`, 11 rounds),
+    by one Newton–Schulz step on those rows (:func:`newton_rows`, 3 rounds).
+
+    ``inverse``: shares of that inverse from an earlier solve *of the same M* (the
+    per-step schedule's, whose model does not change): the 11 rounds, their random deal
+    and their opening are skipped, and the step refines it as it refined it then.
+    """
+    if inverse is None:
+        inverse = yield from masked_inverse(
+            ctx, m, matrix_scale=matrix_scale, inverse_scale=inverse_scale
+        )
+    solved = yield from newton_rows(
+        ctx,
+        m,
+        inverse,
+        rhs,
+        rows=rows,
+        matrix_scale=matrix_scale,
+        rhs_scale=rhs_scale,
+        inverse_scale=inverse_scale,
+    )
+    return solved, inverse
+
+
+def masked_inverse(
+    ctx: Context, m: DoubleDouble, *, matrix_scale: float, inverse_scale: float
 ) -> Generator[Exchange, Received, DoubleDouble]:
-    """Shares of the first ``rows`` rows of ``M^-1 @ rhs`` for a shared invertible M, in 14
-    rounds whatever M's size or condition, by degree reductions in double-double whatever
-    the multiplication protocol of the rest (nothing is opened but O).
+    """Shares of ``X0 ~ M^-1`` for a shared invertible M, in 11 rounds whatever M's size or
+    condition, by degree reductions in double-double whatever the multiplication protocol of
+    the rest (nothing is opened but O).
 
     1-5. Two secret random matrices S1, S2 with N(0, 1) entries are dealt, checked and the
        dealers kept agreed on (:func:`deal_random`, by 2t + 1 dealers).
@@ -212,26 +243,21 @@ def masked_solve(
        one polynomial only to ~eps^2 of the factors (2^-75 of X0's shares with 6 agents):
        a Beaver opening of it, checked at :data:`~protocol.decoding.EXACT` of its own
        shares, would fail when the random factors come out ill-conditioned.
-    12-14. One Newton–Schulz step on the rows wanted, ``X1 = X0 (2I - M X0)``: ``T = X0[:rows]
-       M``, then ``X1[:rows] = 2 X0[:rows] - T X0``, then times ``rhs``: only the first
-       product is of full size.
 
     The opening replaces the ~``2 log2(cond M)`` rounds of a Newton iteration from a cold
     start; over the reals O is not independent of M, but Gaussian factors are rotation
     invariant, so with both unknown O depends on M only through its singular values (counted
-    by :func:`protocol.leakage.masked_opening_noise_var`). The Newton step squares the error
-    of X0, which the random factors' condition multiplies (cond(O) reaches 1e5-1e7 for
-    M of size 120), so the result is as exact as the products that form it.
+    by :func:`protocol.leakage.masked_opening_noise_var`). X0 is as exact as O's inverse in
+    float64 times the random factors' condition (cond(O) reaches 1e5-1e7 for M of size
+    120): :func:`newton_rows` squares that error.
 
     Parameters
     ----------
     m:
         This server's share of M, shape (k, k).
-    rhs:
-        This server's share of the right-hand side, shape (k, c).
-    matrix_scale, rhs_scale, inverse_scale:
-        Public magnitudes (RMS of the entries) of M, of ``rhs`` and of M^-1; they set masks
-        and re-sharing noise.
+    matrix_scale, inverse_scale:
+        Public magnitudes (RMS of the entries) of M and of M^-1; they set masks and
+        re-sharing noise.
 
     Raises
     ------
@@ -269,7 +295,26 @@ def masked_solve(
         degree=2 * ctx.t,
         magnitudes={"x0": factor_scale * root},
     )
-    x = x0["x0"]
+    return x0["x0"]
+
+
+def newton_rows(
+    ctx: Context,
+    m: DoubleDouble,
+    x: DoubleDouble,
+    rhs: DoubleDouble,
+    *,
+    rows: int,
+    matrix_scale: float,
+    rhs_scale: float,
+    inverse_scale: float,
+) -> Generator[Exchange, Received, DoubleDouble]:
+    """The first ``rows`` rows of ``X1 rhs`` for one Newton–Schulz step ``X1 = X (2I - M X)``
+    from shares of an approximate inverse X of M, in three rounds of degree reductions:
+    ``T = X[:rows] M``, then ``X1[:rows] = 2 X[:rows] - T X``, then times ``rhs``. Only
+    the rows wanted are formed (each product is ``rows`` by k), and the step squares X's
+    error, so the result is as exact as the products that form it."""
+    root = float(np.sqrt(m[0].shape[0]))
     top = each_part(lambda part: part[:rows], x)
     near = yield from multiply(
         ctx, "reshare", {"t": (top, m)}, {"t": (inverse_scale, matrix_scale)}

@@ -22,6 +22,7 @@ from swarmshare.protocol.control import (
     Formation,
     Scales,
     SharedModel,
+    cold_step,
     formation_model,
     origin,
     output_shares,
@@ -201,6 +202,8 @@ class EncryptedLQR:
         )
         self._model_shares = self._share_model() if settings.privacy == "model" else None
         self._gain_shares: dict[int, DoubleDouble] | None = None
+        #: The per-step schedule's last cold solve's inverse shares (see compute_gains).
+        self._inverses: dict[int, DoubleDouble] = {}
         self.steps = 0
         self.wrong_servers: set[int] = set()
 
@@ -235,7 +238,9 @@ class EncryptedLQR:
             return
         shares = self._model_shares
         s = self.settings
-        self._gain_shares = self.bus.run(
+        per_step = s.riccati == "per-step"
+        inverses = self._inverses if per_step and cold_step(self.steps) != self.steps else {}
+        computed = self.bus.run(
             "gains",
             self.steps,
             lambda j: secure_plan_gains(
@@ -245,8 +250,12 @@ class EncryptedLQR:
                 self.formation.horizon,
                 self.formation.plan_steps,
                 self.scales,
+                inverses.get(j),
             ),
         )
+        self._gain_shares = {j: got.plan for j, got in computed.items()}
+        if per_step and not inverses:
+            self._inverses = {j: got.inverse for j, got in computed.items()}
 
     @property
     def gain_shares(self) -> dict[int, DoubleDouble]:

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from swarmshare.protocol.control import INPUT, stack_inputs
+from swarmshare.protocol.control import COLD_EVERY_STEPS, INPUT, stack_inputs
 from swarmshare.protocol.errors import LocalError
 from swarmshare.protocol.leakage import alert_opening_bits, bearing_bits, mission_ledger
 from swarmshare.protocol.parties import agent_name, server_name
@@ -264,7 +264,9 @@ def leakage(cfg: Config, steps: int) -> dict[str, dict[str, float]]:
     """Bits per scalar that the worst coalition of t servers learns, by secret."""
     model = cfg.protocol.privacy == "model"
     beaver = model and cfg.protocol.mult == "beaver"
-    gains = (steps if cfg.protocol.riccati == "per-step" else 1) if model else 0
+    per_step = cfg.protocol.riccati == "per-step"
+    gains = (steps if per_step else 1) if model else 0
+    cold = -(-steps // COLD_EVERY_STEPS) if per_step else gains  # steps 0, 10, 20, ...
     ledger = mission_ledger(
         cfg.protocol.scheme(),
         state_sigma=cfg.protocol.state_sigma,
@@ -272,6 +274,7 @@ def leakage(cfg: Config, steps: int) -> dict[str, dict[str, float]]:
         model_share_ratio=cfg.protocol.share_ratio if model else None,
         mask_ratio=cfg.protocol.mask_ratio if beaver else None,
         gain_computations=gains,
+        masked_openings=cold if model else 0,
         separation=cfg.control.separation,
     )
     return ledger.report()

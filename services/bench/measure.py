@@ -152,17 +152,20 @@ def _solve(scheme: Scheme, size: int = 120) -> dict[str, Any]:
     }
     holder: dict[str, Any] = {}
 
-    def once() -> None:
-        got, bus = _in_memory(
-            scheme,
-            lambda ctx: masked_solve(
-                ctx,
-                (ms[0][ctx.party], ms[1][ctx.party]),
-                (rs[0][ctx.party], rs[1][ctx.party]),
-                rows=12,
-                **scales,
-            ),
+    def solve(ctx: Context) -> Generator[Exchange, Received, DoubleDouble]:
+        solved, _ = yield from masked_solve(
+            ctx,
+            (ms[0][ctx.party], ms[1][ctx.party]),
+            (rs[0][ctx.party], rs[1][ctx.party]),
+            rows=12,
+            matrix_scale=scales["matrix_scale"],
+            rhs_scale=scales["rhs_scale"],
+            inverse_scale=scales["inverse_scale"],
         )
+        return solved
+
+    def once() -> None:
+        got, bus = _in_memory(scheme, solve)
         holder["x"] = _reconstruct(got, scheme)
         holder["rounds"] = max(bus.stats.rounds.values())
 
@@ -364,10 +367,12 @@ def latency(seconds: float = 40.0) -> dict[str, Any]:
     return out
 
 
-def per_step(steps: int = 3) -> dict[str, Any]:
+def per_step(steps: int = 12) -> dict[str, Any]:
     """The whole gain computation on shares every step (paper-faithful), at speed "max",
-    where agents wait up to 10 minutes for each step's answer (it takes tens of
-    seconds over Zenoh; the default 2 s wait would time every step out)."""
+    where agents wait up to 10 minutes for each step's answer (seconds over Zenoh; the
+    default 2 s wait would time every step out). Twelve steps: two of them (0 and 10) solve
+    cold (:data:`~protocol.control.COLD_EVERY_STEPS`), the rest refine, as a long mission's
+    do."""
     return {
         mult: mission(
             {

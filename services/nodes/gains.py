@@ -5,7 +5,8 @@ shares of the joint model; with ``mult = "beaver"`` it takes a batch of Beaver t
 before it (:func:`protocol.multiplication.generate_triples`, in codec-sized chunks). With
 ``riccati = "cached"`` it runs once, in the setup (:meth:`Gains.setup`, again without any
 server caught lying or gone down); with ``"per-step"`` every step, the next step's triples
-made while it runs.
+made while it runs, its masked solve cold every :data:`~protocol.control.COLD_EVERY_STEPS`
+steps and refined from that solve's inverse in between (:meth:`Gains.refined_from`).
 """
 
 from __future__ import annotations
@@ -17,8 +18,16 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from swarmshare.protocol.arithmetic import Context, Triple
-from swarmshare.protocol.control import Formation, Scales, SharedModel, secure_plan_gains
-from swarmshare.protocol.errors import QuorumLost, SwarmshareError
+from swarmshare.protocol.control import (
+    COLD_EVERY_STEPS,
+    Formation,
+    GainShares,
+    Scales,
+    SharedModel,
+    cold_step,
+    secure_plan_gains,
+)
+from swarmshare.protocol.errors import LocalError, QuorumLost, SwarmshareError
 from swarmshare.protocol.exact import DoubleDouble
 from swarmshare.protocol.multiplication import generate_triples
 from swarmshare.protocol.settings import Settings, gain_triple_shapes
@@ -80,6 +89,9 @@ class Gains:
         #: made from them never gain the redundancy that would let agents fly them.
         self.unchecked_by: frozenset[int] | None = None
         self.triple_batches: dict[int, asyncio.Task[list[Triple]]] = {}
+        #: The per-step schedule's last cold solve: its step and this server's share of
+        #: the inverse Hessian it found (the model never changes during a mission).
+        self.inverse: tuple[int, DoubleDouble] | None = None
 
     async def setup(self, model: SharedModel) -> DoubleDouble:
         """The cached gains, computed again without any server caught re-sharing a wrong
@@ -150,6 +162,7 @@ class Gains:
         attempt, where a server still waiting in a round the others have left would wait
         for the round deadline.
         """
+        inverse = self.refined_from(step) if self.per_step else None
         self.ctx.live = frozenset(self.live.servers) - self.liars()
         available = self.ctx.available()
         self.unchecked_by = available if len(available) <= self.fewest else None
@@ -171,11 +184,35 @@ class Gains:
             self.formation.horizon,
             self.formation.plan_steps,
             self.scales,
+            inverse,
         )
         needs = available if whole else None
-        share: DoubleDouble = await self.link.run("gains", step, program, setup=setup, needs=needs)
-        self.node.log("gains", step=step, seconds=round(time.monotonic() - started, 3))
-        return share
+        shares: GainShares = await self.link.run("gains", step, program, setup=setup, needs=needs)
+        if self.per_step and inverse is None:
+            self.inverse = (step, shares.inverse)
+        seconds = round(time.monotonic() - started, 3)
+        self.node.log("gains", step=step, seconds=seconds, cold=inverse is None)
+        return shares.plan
+
+    def refined_from(self, step: int) -> DoubleDouble | None:
+        """The inverse a per-step computation at ``step`` refines: None at a cold step
+        (:func:`protocol.control.cold_step`), else the share of the last cold step's.
+
+        Raises
+        ------
+        LocalError
+            If this server's solve at that cold step failed: every other server refines it,
+            so this one sits out until the next cold step.
+        """
+        cold = cold_step(step)
+        if cold == step:
+            return None
+        if self.inverse is None or self.inverse[0] != cold:
+            raise LocalError(
+                f"step {step}: no share of the inverse from step {cold} (its cold solve "
+                f"failed here); computing again at step {cold + COLD_EVERY_STEPS}"
+            )
+        return self.inverse[1]
 
     def start_triples(
         self, batch: int, *, setup: bool, whole: bool = False

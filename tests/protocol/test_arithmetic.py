@@ -196,9 +196,16 @@ def test_an_opening_among_many_servers_is_decoded_from_3t_plus_1_of_them(
 
 
 def _masked_solve(
-    m: np.ndarray, rhs: np.ndarray, rows: int, *, seed: int = 1
+    m: np.ndarray,
+    rhs: np.ndarray,
+    rows: int,
+    *,
+    seed: int = 1,
+    inverses: dict[int, DoubleDouble] | None = None,
 ) -> tuple[np.ndarray, int]:
-    """Rows of M^-1 rhs computed on shares of M and rhs; and the rounds it took."""
+    """Rows of M^-1 rhs computed on shares of M and rhs (refining ``inverses``, each
+    server's share of an earlier solve's inverse, if given; the shares of this one's are
+    left in it); and the rounds it took."""
     ms = parts(
         share_dd(m, SCHEME, SeededGaussian(seed), sigma=10.0 * float(np.sqrt(np.mean(m**2))))
     )
@@ -209,18 +216,22 @@ def _masked_solve(
     )
     contexts, bus = setup(seed=seed, faults=Faults(reorder=True, seed=seed))
 
+    earlier = {} if inverses is None else dict(inverses)
+
     def program(j: int) -> Generator[Exchange, Received, DoubleDouble]:
-        return (
-            yield from masked_solve(
-                contexts[j],
-                ms[j],
-                rs[j],
-                rows=rows,
-                matrix_scale=float(np.sqrt(np.mean(m**2))),
-                rhs_scale=float(np.sqrt(np.mean(rhs**2))),
-                inverse_scale=float(np.sqrt(np.mean(np.linalg.inv(m) ** 2))),
-            )
+        solved, inverse = yield from masked_solve(
+            contexts[j],
+            ms[j],
+            rs[j],
+            rows=rows,
+            matrix_scale=float(np.sqrt(np.mean(m**2))),
+            rhs_scale=float(np.sqrt(np.mean(rhs**2))),
+            inverse_scale=float(np.sqrt(np.mean(np.linalg.inv(m) ** 2))),
+            inverse=earlier.get(j),
         )
+        if inverses is not None:
+            inverses[j] = inverse
+        return solved
 
     got = bus.run("solve", 0, program)
     value = value_of(got, SCHEME)
@@ -243,6 +254,23 @@ def test_masked_solve_is_exact_in_a_dozen_rounds(size: int, condition: float) ->
     got, rounds = _masked_solve(m, rhs, rows)
     assert rounds == 14
     assert nmse(got, np.linalg.solve(m, rhs)[:rows]) <= 1e-20 + (condition * 3e-12) ** 2
+
+
+def test_a_solve_from_an_earlier_inverse_of_the_same_matrix_is_as_exact_in_three_rounds() -> None:
+    """The per-step schedule's refined solve: given each server's share of the inverse an
+    earlier solve of the same M found, the 11 rounds of the random deal, the masked opening
+    and X0 are skipped, and the Newton step gives the rows as exactly as the cold solve."""
+    gen = np.random.default_rng(12)
+    basis, _ = np.linalg.qr(gen.normal(0, 1, (12, 12)))
+    m = basis @ np.diag(np.geomspace(1.0, 1e3, 12)) @ basis.T
+    rhs = gen.normal(0, 1, (12, 5))
+    inverses: dict[int, DoubleDouble] = {}
+    cold, cold_rounds = _masked_solve(m, rhs, 3, inverses=inverses)
+    warm, warm_rounds = _masked_solve(m, 2.0 * rhs, 3, seed=5, inverses=inverses)
+    want = np.linalg.solve(m, rhs)[:3]
+    assert (cold_rounds, warm_rounds) == (14, 3)
+    assert nmse(cold, want) <= 1e-20 + (1e3 * 3e-12) ** 2
+    assert nmse(warm, 2.0 * want) <= 1e-20 + (1e3 * 3e-12) ** 2
 
 
 def test_masked_solve_refuses_a_singular_matrix() -> None:

@@ -95,6 +95,26 @@ def test_the_gains_take_tens_of_rounds_and_are_exact(mult: Mult) -> None:
     assert np.mean((got.reshape(want.shape) - want) ** 2) / np.mean(want**2) <= 1e-18
 
 
+def test_per_step_gains_refine_the_last_cold_solve_in_eleven_rounds_fewer() -> None:
+    """``per-step``: a cold solve at step 0 (the random deal and the masked opening), then at
+    steps 1-9 one Newton step from that solve's inverse, nothing opened; step 10 is cold
+    again. Every step's plan gain is as exact as the cold one's."""
+    formation = Formation(agents=6, plan_steps=4)
+    settings = Settings(privacy="model", riccati="per-step", mult="reshare")
+    lqr = EncryptedLQR(formation, settings, seed=2)
+    want = plan_matrix(lqr.model, formation.horizon, formation.plan_steps)
+    rounds = {}
+    for step in (0, 1, 9, 10):
+        lqr.steps = step
+        lqr.compute_gains()
+        rounds[step] = set(lqr.bus.stats.rounds.values())
+        parties = tuple(sorted(lqr.gain_shares))
+        hi, lo = (np.stack([lqr.gain_shares[j][k].reshape(-1) for j in parties]) for k in (0, 1))
+        got = reconstruct_dd(hi, lo, lqr.scheme, parties, degree=4).reshape(want.shape)
+        assert np.mean((got - want) ** 2) / np.mean(want**2) <= 1e-18, step
+    assert rounds == {0: {28}, 1: {17}, 9: {17}, 10: {28}}
+
+
 def test_a_large_team_gets_exact_gains_from_a_small_committee() -> None:
     """24 agents (H is 480 x 480) on 5 servers: the re-sharing checks combine 480^2 entries
     and must round less than they tolerate (a float64 sum over them failed every 24-agent

@@ -111,6 +111,19 @@ def test_a_masked_opening_hides_more_the_more_dealers_the_coalition_misses() -> 
     )
     assert ledger.report()["hessian_entry"]["bits"] == pytest.approx(0.159, abs=1e-3)
     assert masked_opening_noise_var(scheme, 13) > masked_opening_noise_var(scheme, 9)
+    # the per-step schedule: 40 computations, 4 of them cold solves that open S1 H S2
+    per_step = mission_ledger(
+        scheme,
+        state_sigma=1000.0,
+        steps=40,
+        model_share_ratio=10.0,
+        gain_computations=40,
+        masked_openings=4,
+    )
+    four = mission_ledger(
+        scheme, state_sigma=1000.0, steps=40, model_share_ratio=10.0, gain_computations=4
+    )
+    assert per_step.report()["hessian_entry"] == four.report()["hessian_entry"]
 
 
 @pytest.mark.parametrize(("n", "t"), [(7, 2), (13, 4), (13, 6), (16, 5)])
