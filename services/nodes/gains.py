@@ -162,7 +162,6 @@ class Gains:
         attempt, where a server still waiting in a round the others have left would wait
         for the round deadline.
         """
-        inverse = self.refined_from(step) if self.per_step else None
         self.ctx.live = frozenset(self.live.servers) - self.liars()
         available = self.ctx.available()
         self.unchecked_by = available if len(available) <= self.fewest else None
@@ -176,6 +175,9 @@ class Gains:
             if self.per_step:
                 # top up in the background for the next step while this one computes
                 self.triple_batches = {step + 1: self.start_triples(step + 1, setup=True)}
+        # after the triples: a server that sits this step out still makes the next step's
+        # with the others (their programs wait for it)
+        inverse = self.refined_from(step) if self.per_step else None
         started = time.monotonic()
         program = secure_plan_gains(
             self.ctx,
