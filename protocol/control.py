@@ -595,6 +595,11 @@ def cold_step(step: int) -> int:
     return step - step % COLD_EVERY_STEPS
 
 
+def cold_solves(steps: int) -> int:
+    """How many of steps ``0 .. steps - 1`` solve cold (:func:`cold_step`)."""
+    return -(-steps // COLD_EVERY_STEPS)
+
+
 @dataclass(frozen=True)
 class GainShares:
     """What one gain computation leaves a server: its share of the plan gain, and of the

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from swarmshare.protocol.control import COLD_EVERY_STEPS, INPUT, stack_inputs
+from swarmshare.protocol.control import INPUT, cold_solves, stack_inputs
 from swarmshare.protocol.errors import LocalError
 from swarmshare.protocol.leakage import alert_opening_bits, bearing_bits, mission_ledger
 from swarmshare.protocol.parties import agent_name, server_name
@@ -266,7 +266,6 @@ def leakage(cfg: Config, steps: int) -> dict[str, dict[str, float]]:
     beaver = model and cfg.protocol.mult == "beaver"
     per_step = cfg.protocol.riccati == "per-step"
     gains = (steps if per_step else 1) if model else 0
-    cold = -(-steps // COLD_EVERY_STEPS) if per_step else gains  # steps 0, 10, 20, ...
     ledger = mission_ledger(
         cfg.protocol.scheme(),
         state_sigma=cfg.protocol.state_sigma,
@@ -274,7 +273,7 @@ def leakage(cfg: Config, steps: int) -> dict[str, dict[str, float]]:
         model_share_ratio=cfg.protocol.share_ratio if model else None,
         mask_ratio=cfg.protocol.mask_ratio if beaver else None,
         gain_computations=gains,
-        masked_openings=cold if model else 0,
+        masked_openings=cold_solves(steps) if per_step else gains,
         separation=cfg.control.separation,
     )
     return ledger.report()
