@@ -243,8 +243,12 @@ def _bench(args: argparse.Namespace) -> int:
         )
         render = teams.render
     elif args.target == "mpyc":
+        if args.agents is not None and len(args.agents) > 1:
+            raise ConfigError("--agents", f"mpyc takes one team size, got {args.agents}")
         result = mpyc_compare.run(
-            parties=args.parties, progress=lambda line: print(line, file=sys.stderr)
+            parties=args.parties,
+            agents=1 if args.agents is None else args.agents[0],
+            progress=lambda line: print(line, file=sys.stderr),
         )
         render = mpyc_compare.render
     elif args.target == "faults":
@@ -484,7 +488,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_int,
         action="append",
         default=None,
-        help="teams: a team size (repeatable; default 2 3 4 5 7 9 12 16 24)",
+        help="teams: a team size (repeatable; default 2 3 4 5 7 9 12 16 24); mpyc: the "
+        "agents of the joint problem (default 1: one agent's 4 states)",
     )
     bench.add_argument(
         "--servers",
@@ -511,7 +516,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--parties",
         type=_positive_int,
         default=13,
-        help="mpyc: parties on each side, at least 3 (default 13)",
+        help="mpyc: parties on each side, at least 4 (default 13)",
     )
     bench.add_argument("--json", action="store_true", help="print the JSON result")
     bench.add_argument("--out", type=Path, default=None, help="also write the JSON here")

@@ -1,10 +1,12 @@
 """``swarmshare bench mpyc``: the same encrypted finite-horizon LQR in MPyC and in swarmshare.
 
-The problem: one agent's 2-D double integrator (4 states, 2 inputs, Ts = 0.1 s),
-horizon 10, secret A, B, Q, R, P_f = Q and x, output u_0 = -K_0 x. The weights are
-:func:`~protocol.control.formation_model`'s for ``Formation(agents=1, shape_weight=0)``
-(Q = diag(10, 10, 0, 0), R = 0.1 I); the oracle is :func:`~protocol.control.lqr_control`
-with zero references.
+The problem (:func:`problem`): by default one agent's 2-D double integrator (4 states,
+2 inputs, Ts = 0.1 s), horizon 10, secret A, B, Q, R, P_f = Q and x, output u_0 = -K_0 x,
+with :func:`~protocol.control.formation_model`'s weights for ``Formation(agents=1,
+shape_weight=0)`` (Q = diag(10, 10, 0, 0), R = 0.1 I); with ``agents`` > 1 the joint
+problem of that many agents in a ring with the paper's shape term (6 agents: 24 states,
+12 inputs, Q dense over neighbours), what the servers solve for the paper mission. The
+oracle is :func:`~protocol.control.lqr_control` with zero references.
 
 - MPyC (:mod:`services.bench.mpyc_lqr`): one OS process per party, TCP on 127.0.0.1, secure
   fixed-point arrays (``SecFxp``, l bits with l/2 fractional, MPyC's default l = 32), random
@@ -83,15 +85,25 @@ def default_threshold(parties: int) -> int:
     return min(4, (parties - 2) // 2)
 
 
-def problem(horizon: int) -> tuple[Formation, Model, FloatArray]:
-    """The compared problem: formation, model and state x_0 (4,)."""
-    formation = Formation(agents=1, horizon=horizon, shape_weight=0.0)
-    return formation, formation_model(formation), np.array(X0)
+def problem(horizon: int, agents: int = 1) -> tuple[Formation, Model, FloatArray]:
+    """The compared problem: formation, model and state x_0 (4 per agent: agent i is
+    :data:`X0` turned by i sixths of a turn, so that no two agents' errors are alike)."""
+    shape = 0.0 if agents == 1 else Formation(agents=agents).shape_weight
+    formation = Formation(agents=agents, horizon=horizon, shape_weight=shape)
+    turns = [np.exp(1j * np.pi * i / 3) for i in range(agents)]
+    x0 = [
+        part
+        for turn in turns
+        for z in (complex(*X0[:2]) * turn, complex(*X0[2:]) * turn)
+        for part in (z.real, z.imag)
+    ]
+    return formation, formation_model(formation), np.array(x0)
 
 
 def run(
     *,
     parties: int = 13,
+    agents: int = 1,
     horizon: int = 10,
     threshold: int | None = None,
     bits: int = MPYC_BITS,
@@ -107,7 +119,7 @@ def run(
     Raises
     ------
     ConfigError
-        ``parties`` < 4, ``horizon`` < 1, or ``threshold`` out of range.
+        ``parties`` < 4, ``agents`` or ``horizon`` < 1, or ``threshold`` out of range.
     LocalError
         MPyC is not installed.
     LaunchError
@@ -117,13 +129,15 @@ def run(
         raise ConfigError("--parties", f"needs at least 4 parties (t >= 1), got {parties}")
     if horizon < 1:
         raise ConfigError("horizon", f"must be at least 1, got {horizon}")
+    if agents < 1:
+        raise ConfigError("--agents", f"must be at least 1, got {agents}")
     t = default_threshold(parties) if threshold is None else threshold
     if not 1 <= t <= (parties - 2) // 2:
         raise ConfigError("threshold", f"needs 1 <= t <= (parties - 2) / 2, got {t}")
     if not available():
         raise LocalError(INSTALL_HINT)
     say = progress or (lambda _line: None)
-    formation, model, x0 = problem(horizon)
+    formation, model, x0 = problem(horizon, agents)
     want = lqr_control(model, x0, np.zeros((horizon + 1, x0.size)))
     load_before = os.getloadavg()[0]
     say(f"MPyC {importlib.metadata.version('mpyc')}: {parties} local parties, t = {t} ...")
@@ -145,14 +159,16 @@ def run(
         ours[mult] = our_side(formation, x0, parties=parties, threshold=t, mult=mult)
         ours[mult]["nmse"] = nmse(np.array(ours[mult]["u0"]), want)
         say(f"swarmshare {mult}: {parties} server processes over Zenoh, t = {t} ...")
-        zenoh[mult] = zenoh_side(horizon, parties=parties, threshold=t, mult=mult)
+        zenoh[mult] = zenoh_side(horizon, agents=agents, parties=parties, threshold=t, mult=mult)
     return {
         "problem": {
+            "agents": agents,
+            "shape_weight": formation.shape_weight,
             "states": x0.size,
             "inputs": want.size,
             "horizon": horizon,
             "dt_s": formation.dt_s,
-            "x0": list(X0),
+            "x0": x0.tolist(),
             "q_diag": np.diag(model.q).tolist(),
             "r_diag": np.diag(model.r).tolist(),
             "u0_plain": want.tolist(),
@@ -170,7 +186,7 @@ def run(
         "ours_zenoh": zenoh,
         # like with like only: both sides as one process per party over sockets
         "ratio_mpyc_over_ours_zenoh": {
-            mult: {"time": theirs["compute_s"] / r["gains_s"], "cpu": theirs["cpu_s"] / r["cpu_s"]}
+            mult: {"time": theirs["compute_s"] / r["total_s"], "cpu": theirs["cpu_s"] / r["cpu_s"]}
             for mult, r in zenoh.items()
         },
     }
@@ -315,16 +331,20 @@ def our_side(
     }
 
 
-def zenoh_side(horizon: int, *, parties: int, threshold: int, mult: Mult) -> dict[str, Any]:
+def zenoh_side(
+    horizon: int, *, agents: int, parties: int, threshold: int, mult: Mult
+) -> dict[str, Any]:
     """The same gain computation and output through the real runtime: ``parties`` server
-    processes, one agent and a router over Zenoh, sealed messages, one per-step mission step
-    at speed "max" (the agent's state is its own, so NMSE is against the plaintext control
-    of that state). The time is the servers' gain computation from their logs; CPU is the
-    servers' whole processes, start-up included."""
+    processes, ``agents`` agents and a router over Zenoh, sealed messages, one per-step
+    mission step at speed "max" (the agents' states are their own, so NMSE is against the
+    plaintext control of those states). The time is the servers', from their logs: the
+    triples the computation takes (``beaver``: made before it, where MPyC makes its
+    randomness online) and the gain computation; CPU is the servers' whole processes,
+    start-up included."""
     from swarmshare.services import launcher  # real processes: imported only when asked for
 
     overrides: dict[str, object] = {
-        "mission.agents": 1,
+        "mission.agents": agents,
         "mission.horizon": horizon,
         "mission.duration_s": 0.1,
         "mission.failure_window_s": [],
@@ -345,16 +365,21 @@ def zenoh_side(horizon: int, *, parties: int, threshold: int, mult: Mult) -> dic
         metrics = launcher.run(
             cfg, out, console=Console(stderr=True, quiet=True), with_report=False
         )
-        seconds = [
-            float(event["seconds"])
-            for path in sorted((out / "logs").glob("server-*.log"))
-            for event in _events(path)
-            if event.get("event") == "gains"
+        events = [
+            event for path in sorted((out / "logs").glob("server-*.log")) for event in _events(path)
         ]
+    gains_s = float(np.median([e["seconds"] for e in events if e.get("event") == "gains"]))
+    first = [e["seconds"] for e in events if e.get("event") == "triples" and e["batch"] == 0]
+    triples_s = float(np.median(first)) if first else 0.0
     servers = metrics["processes"]["server"]
     return {
-        "transport": f"Zenoh through a router, {parties} server processes and one agent, sealed",
-        "gains_s": float(np.median(seconds)),
+        "transport": (
+            f"Zenoh through a router, {parties} server processes and {agents} agent "
+            f"process{'es' if agents > 1 else ''}, sealed"
+        ),
+        "gains_s": gains_s,
+        "triples_s": triples_s,
+        "total_s": triples_s + gains_s,
         "cpu_s": servers["cpu_s_mean"] * servers["count"],
         "bytes": metrics["bytes_per_step"],
         "rounds": metrics["rounds_per_step"],
@@ -411,7 +436,8 @@ def render(result: dict[str, Any]) -> str:
     mpyc_label = f"MPyC {m['version']} SecFxp{m['bits']}, TCP" + ("" if m["prss"] else ", no PRSS")
     head = ("time s", "CPU s", "MB", "NMSE", "rounds", "MPyC/ours time", "CPU")
     lines = [
-        f"encrypted finite-horizon LQR, 4 states, horizon {result['problem']['horizon']}, "
+        f"encrypted finite-horizon LQR, {result['problem']['states']} states, "
+        f"horizon {result['problem']['horizon']}, "
         f"{result['parties']} parties, t = {result['threshold']} "
         f"(load {load['load_avg_1m_before']:.1f} -> {load['load_avg_1m_after']:.1f} "
         f"on {load['cpus']} CPUs)",
@@ -423,7 +449,7 @@ def render(result: dict[str, Any]) -> str:
     for mult, r in zenoh.items():
         label = f"swarmshare {mult}, Zenoh processes"
         lines.append(
-            f"{label:38s}{r['gains_s']:9.2f}{r['cpu_s']:9.2f}{r['bytes'] / 1e6:9.1f}"
+            f"{label:38s}{r['total_s']:9.2f}{r['cpu_s']:9.2f}{r['bytes'] / 1e6:9.1f}"
             f"{r['nmse']:10.1e}{r['rounds']:8.0f}"
             f"{ratio[mult]['time']:15.1f}x{ratio[mult]['cpu']:6.1f}x"
         )
@@ -435,7 +461,7 @@ def render(result: dict[str, Any]) -> str:
         )
     lines.append(
         f"MPyC wall incl. process start {m['wall_s']:.1f} s (CPU of ours over Zenoh includes "
-        f"process start-up); rounds: ours as each server ran them (its triples' included), "
-        f"MPyC's messages per party per peer"
+        f"process start-up); time of ours over Zenoh: triples and gains; rounds: ours as "
+        f"each server ran them (its triples' included), MPyC's messages per party per peer"
     )
     return "\n".join(lines)

@@ -227,14 +227,18 @@ class Gains:
 
     async def _make_triples(self, batch: int, setup: bool, whole: bool) -> list[Triple]:
         """One gain computation's worth of triples, made in codec-sized chunks."""
+        started = time.monotonic()
         shapes = gain_triple_shapes(self.formation, self.settings.noise, self.scales)
         triples: list[Triple] = []
-        for k, chunk in enumerate(chunks(shapes, TRIPLE_CHUNK_BYTES)):
+        batches = chunks(shapes, TRIPLE_CHUNK_BYTES)
+        for k, chunk in enumerate(batches):
             self.triple_ctx.live = frozenset(self.live.servers) - self.liars()
             program = generate_triples(self.triple_ctx, chunk)
             needs = self.triple_ctx.available() if whole else None
             step = batch * 1000 + k
             triples.extend(await self.link.run("triples", step, program, setup=setup, needs=needs))
+        seconds = round(time.monotonic() - started, 3)
+        self.node.log("triples", batch=batch, seconds=seconds, chunks=len(batches))
         return triples
 
 

@@ -25,8 +25,8 @@ MPYC_NMSE = 1e-5
 OUR_NMSE = 1e-12
 
 
-def _oracle(horizon: int) -> np.ndarray:
-    _, model, x0 = mpyc_compare.problem(horizon)
+def _oracle(horizon: int, agents: int = 1) -> np.ndarray:
+    _, model, x0 = mpyc_compare.problem(horizon, agents)
     return lqr_control(model, x0, np.zeros((horizon + 1, x0.size)))
 
 
@@ -43,11 +43,24 @@ def _our_children() -> list[int]:
     return kids
 
 
+def test_the_joint_problem_couples_the_agents_and_gives_each_its_own_state() -> None:
+    formation, model, x0 = mpyc_compare.problem(10, agents=6)
+    assert (x0.size, model.b.shape[1], formation.shape_weight) == (24, 12, 5.0)
+    assert np.any(model.q[:4, 4:8] != 0)  # neighbours' positions weigh on each other
+    states = x0.reshape(6, 4)
+    assert np.allclose(np.linalg.norm(states, axis=1), np.linalg.norm(mpyc_compare.X0))
+    assert len({tuple(np.round(s, 9)) for s in states}) == 6
+    one, model1, x1 = mpyc_compare.problem(10)
+    assert one.shape_weight == 0.0 and x1.tolist() == list(mpyc_compare.X0)
+    assert model1.q.tolist() == np.diag([10.0, 10.0, 0.0, 0.0]).tolist()
+
+
 @needs_mpyc
-def test_both_sides_compute_the_oracle_control() -> None:
-    result = mpyc_compare.run(parties=4, horizon=2)
-    want = _oracle(2)
+def test_both_sides_compute_the_oracle_control_of_a_joint_problem() -> None:
+    result = mpyc_compare.run(parties=4, agents=2, horizon=2)
+    want = _oracle(2, agents=2)
     assert result["problem"]["u0_plain"] == pytest.approx(want.tolist())
+    assert result["problem"]["states"] == 8
     assert result["threshold"] == 1
     mpyc = result["mpyc"]
     np.testing.assert_allclose(mpyc["u0"], want, atol=1e-2)
@@ -61,12 +74,17 @@ def test_both_sides_compute_the_oracle_control() -> None:
         assert result["ours_zenoh"][mult]["nmse"] < OUR_NMSE
     assert result["ours"]["beaver"]["triples"] > 0
     assert result["ours"]["reshare"]["triples"] == 0
+    zenoh = result["ours_zenoh"]  # the time compared with MPyC's includes beaver's triples
+    assert zenoh["beaver"]["triples_s"] > 0 and zenoh["reshare"]["triples_s"] == 0
+    for r in zenoh.values():
+        assert r["total_s"] == r["triples_s"] + r["gains_s"]
     table = mpyc_compare.render(result)
     assert "MPyC 0." in table and "swarmshare beaver" in table and "swarmshare reshare" in table
     for mult in ("beaver", "reshare"):  # the rounds each side really ran, side by side
         rounds = result["ours_zenoh"][mult]["rounds"]
-        assert rounds > mpyc_compare.online_rounds(mpyc_compare.problem(2)[0])
+        assert rounds > mpyc_compare.online_rounds(mpyc_compare.problem(2, agents=2)[0])
         assert f"{rounds:8.0f}" in table
+        assert f"{zenoh[mult]['total_s']:9.2f}" in table
 
 
 @needs_mpyc
@@ -109,3 +127,10 @@ def test_without_mpyc_the_cli_says_how_to_install_it(
 def test_too_few_parties_exit_2_naming_the_flag(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "mpyc", "--parties", "3"]) == 2
     assert "--parties: needs at least 4 parties" in capsys.readouterr().err
+
+
+def test_more_than_one_team_size_exits_2_naming_the_flag(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["bench", "mpyc", "--agents", "2", "--agents", "6"]) == 2
+    assert "--agents: mpyc takes one team size, got [2, 6]" in capsys.readouterr().err
