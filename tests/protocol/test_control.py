@@ -22,16 +22,21 @@ from swarmshare.protocol.settings import Mult, Privacy, Riccati, Settings
 from swarmshare.protocol.simulation import EncryptedLQR, Faults
 
 PAPER = Formation(agents=6, dt_s=0.1, horizon=10, position_weight=10.0, effort_weight=0.1)
+#: For what does not depend on the team's size (the output's correction): its gains on
+#: shares cost a twentieth of the paper team's.
+PAIR = Formation(agents=2, dt_s=0.1, horizon=10, position_weight=10.0, effort_weight=0.1)
 NMSE_MAX = 1e-12
 
 
-def _states(seed: int, steps: int) -> list[tuple[np.ndarray, np.ndarray]]:
+def _states(
+    seed: int, steps: int, formation: Formation = PAPER
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """Joint states around a moving reference, as in flight: positions tens of metres."""
     gen = np.random.default_rng(seed)
     out = []
     for k in range(steps):
-        centre = np.tile([3.0 * k, 1.0 * k, 3.0, 1.0], PAPER.agents)
-        refs = centre[None, :] + gen.normal(0.0, 0.5, (PAPER.horizon + 1, centre.size))
+        centre = np.tile([3.0 * k, 1.0 * k, 3.0, 1.0], formation.agents)
+        refs = centre[None, :] + gen.normal(0.0, 0.5, (formation.horizon + 1, centre.size))
         x0 = refs[0] + gen.normal(0.0, 0.3, centre.size)
         out.append((x0, refs))
     return out
@@ -99,7 +104,7 @@ def test_per_step_gains_refine_the_last_cold_solve_in_eleven_rounds_fewer() -> N
     """``per-step``: a cold solve at step 0 (the random deal and the masked opening), then at
     steps 1-9 one Newton step from that solve's inverse, nothing opened; step 10 is cold
     again. Every step's plan gain is as exact as the cold one's."""
-    formation = Formation(agents=6, plan_steps=4)
+    formation = Formation(agents=3, plan_steps=4)
     settings = Settings(privacy="model", riccati="per-step", mult="reshare")
     lqr = EncryptedLQR(formation, settings, seed=2)
     want = plan_matrix(lqr.model, formation.horizon, formation.plan_steps)
@@ -177,8 +182,8 @@ def test_wrong_output_shares_are_corrected_and_named(privacy: Privacy, correctab
         11: lambda k, s: s + 1e-3,
     }
     chosen = dict(list(bad.items())[:correctable])
-    lqr = EncryptedLQR(PAPER, Settings(privacy=privacy), seed=6, tamper=chosen)
-    assert _nmse(lqr, _states(7, 2)) <= NMSE_MAX
+    lqr = EncryptedLQR(PAIR, Settings(privacy=privacy), seed=6, tamper=chosen)
+    assert _nmse(lqr, _states(7, 2, PAIR)) <= NMSE_MAX
     assert lqr.wrong_servers == set(chosen)
 
 
@@ -186,8 +191,8 @@ def test_wrong_output_shares_are_corrected_and_named(privacy: Privacy, correctab
 def test_too_many_wrong_servers_is_an_error_not_a_value(privacy: Privacy, too_many: int) -> None:
     gen = np.random.default_rng(8)
     tamper = {j: (lambda k, s: s + gen.normal(0, 10.0, s.shape)) for j in range(too_many)}
-    lqr = EncryptedLQR(PAPER, Settings(privacy=privacy), seed=9, tamper=tamper)
-    x0, refs = _states(10, 1)[0]
+    lqr = EncryptedLQR(PAIR, Settings(privacy=privacy), seed=9, tamper=tamper)
+    x0, refs = _states(10, 1, PAIR)[0]
     with pytest.raises(ReconstructionError):
         lqr.step(x0, refs)
 

@@ -36,7 +36,8 @@ from tests.system.helpers import (
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
 
-MISSION_S = 6.0
+#: Long enough for a view started once the mission flies to join it and see two steps.
+MISSION_S = 12.0
 DT_S = 0.1
 #: The Foxglove SDK's subprotocol, then the older one of the same protocol (Foxglove offers both).
 SUBPROTOCOLS = (Subprotocol("foxglove.sdk.v1"), Subprotocol("foxglove.websocket.v1"))
@@ -112,20 +113,43 @@ def watchers() -> Iterator[list[Watcher]]:
         w.close()
 
 
-def test_a_live_client_sees_the_mission_fly_at_10_hz(
+def test_a_live_client_sees_the_mission_fly_at_10_hz_and_a_view_serves_public_channels_only(
     tmp_path: Path, watchers: list[Watcher]
 ) -> None:
-    port = free_port()
+    """One mission, two watchers: a client of the run's own live view (``--live``), from the
+    setup to the end, and one of a ``swarmshare view`` started beside the running mission
+    (it joins the mission's router), which serves the public channels only."""
+    port, router = free_port(), free_endpoint()
     out = tmp_path / "run"
     run = launch(
         out, "--speed", "1", "--privacy", "state", "--set", f"mission.duration_s={MISSION_S}",
-        "--live", str(port),
+        "--live", str(port), "--listen", router,
     )  # fmt: skip
+    view = None
     try:
         watcher = Watcher(port)
         watchers.append(watcher)
+        run.wait_for_event("agent-0", "start", timeout=180)
+        view_port = free_port()
+        view = subprocess.Popen(
+            swarmshare("view", "--config", str(out / "run.toml"), "--connect", router,
+                       "--port", str(view_port)),
+            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        public = Watcher(view_port)
+        watchers.append(public)
+        wait_until(
+            lambda: sum(1 for t, _, _ in public.frames if t == "/agents/status") >= 2 * AGENTS,
+            60.0,
+            "public statuses through the view",
+        )
+        time.sleep(2.0)
+        public.close()
         assert run.proc.wait(timeout=240) == 0, run.stderr_tail()
     finally:
+        if view is not None:
+            view.terminate()
+            view.wait(timeout=30)
         run.stop()
     watcher.close()
     assert watcher.error is None, repr(watcher.error)
@@ -156,43 +180,10 @@ def test_a_live_client_sees_the_mission_fly_at_10_hz(
     assert logged == steps * AGENTS
     assert recorded["/agents/status"] == recorded["/eval/steps"] == logged
     assert recorded["/mission/scene"] == recorded["/eval/agents"] == steps
-
-
-def test_view_serves_a_running_missions_public_channels_only(
-    tmp_path: Path, watchers: list[Watcher]
-) -> None:
-    router = free_endpoint()
-    out = tmp_path / "run"
-    run = launch(
-        out, "--speed", "1", "--privacy", "state", "--set", "mission.duration_s=20",
-        "--listen", router,
-    )  # fmt: skip
-    view = None
-    try:
-        run.wait_for_event("agent-0", "start", timeout=180)
-        port = free_port()
-        view = subprocess.Popen(
-            swarmshare("view", "--config", str(out / "run.toml"), "--connect", router,
-                       "--port", str(port)),
-            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-        )  # fmt: skip
-        watcher = Watcher(port)
-        watchers.append(watcher)
-        wait_until(
-            lambda: sum(1 for t, _, _ in watcher.frames if t == "/agents/status") >= 2 * AGENTS,
-            60.0,
-            "public statuses through the view",
-        )
-        time.sleep(2.0)
-        watcher.close()
-    finally:
-        if view is not None:
-            view.terminate()
-            view.wait(timeout=30)
-        run.stop()
-    assert watcher.error is None, repr(watcher.error)
-    assert watcher.topics() == {"/mission/scene", "/agents/status", "/log"}  # no /eval/...
-    counts = Counter(topic for topic, _, _ in watcher.frames)
-    assert counts["/mission/scene"] >= 10, counts  # the plan at 10 Hz
-    statuses = [json.loads(p) for topic, _, p in watcher.frames if topic == "/agents/status"]
-    assert all("x" not in s for s in statuses)
+    # the view beside it: what anybody on the router may see, no evaluation channel
+    assert public.error is None, repr(public.error)
+    assert public.topics() == {"/mission/scene", "/agents/status", "/log"}  # no /eval/...
+    seen = Counter(topic for topic, _, _ in public.frames)
+    assert seen["/mission/scene"] >= 10, seen  # the plan at 10 Hz
+    public_statuses = [json.loads(p) for t, _, p in public.frames if t == "/agents/status"]
+    assert all("x" not in s for s in public_statuses)
