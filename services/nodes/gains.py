@@ -37,7 +37,7 @@ from swarmshare.services.nodes.round_link import RoundLink
 
 #: Triples are made in batches of at most this many bytes of shares per recipient.
 TRIPLE_CHUNK_BYTES = 96 * 1024  # x2 for the double-double re-sharing round
-TRIPLE_CHUNK_COUNT = 30  # two arrays each, within the codec's 64 arrays a message
+TRIPLE_CHUNK_COUNT = 30  # a few arrays each, far within the codec's Limits.max_arrays
 #: How long a server lets the live view settle before it computes the gains again without
 #: the servers that went down during an attempt (crashes are seen a few ms apart).
 LIVE_SETTLE_S = 1.0
