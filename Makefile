@@ -31,12 +31,12 @@ static: $(STAMP) .pkg/swarmshare
 	ln -sfn ../../services $@/services
 
 # The everyday loop: static checks and every test that starts no process network, on every
-# core (about 5.5 minutes on 2 cores).
+# core (about 5 minutes on 2 cores).
 check: static
 	$(BIN)/pytest -q -n auto -m "not system and not compose and not slow"
 
 # `check`, then the system tests one at a time (they time real missions), but those marked
-# slow (about 8.5 minutes more here: with the install, under 15 on a fresh clone).
+# slow (about 7 minutes more here: with the install, 12.5 minutes on a fresh clone).
 test: check
 	$(BIN)/pytest -q -m "system and not slow"
 
