@@ -9,11 +9,11 @@ and completes a round when every expected sender has answered, or at its deadlin
 quorum has; it fails a round at once when too few of its senders are up to reach the
 quorum (a crashed peer is not waited for until the deadline). Messages can be lost: while
 a round waits, it asks the live senders still missing to send again (a :class:`Request`,
-at doubling intervals, once it has waited longer than that program's rounds usually do),
-and every machine keeps what it sent in the rounds of its window to answer such requests.
-It never reads a clock or does I/O: callers pass ``now`` (and :meth:`Machine.settle` it
-after each call) and deliver the returned messages and requests (h11's ``Connection``:
-bytes in, events out).
+at doubling intervals, once it has waited longer than that program's rounds usually do; at
+once, a sender whose next round's contribution came first), and every machine keeps what
+it sent in the rounds of its window to answer such requests. It never reads a clock or
+does I/O: callers pass ``now`` (and :meth:`Machine.settle` it after each call) and deliver
+the returned messages and requests (h11's ``Connection``: bytes in, events out).
 
 Rounds are numbered by a program counter (MPyC): every server runs the same deterministic
 program, so ``(tag, step, round)`` names the same exchange everywhere without a coordinator.
@@ -209,6 +209,7 @@ class _Running:
     asks: int = 0  # how often they were asked (each wait doubles, up to MAX_BACKOFF times)
     settled: bool = False  # its silence counts from the end of the call that opened it
     received: dict[int, Arrays] = field(default_factory=dict)
+    lost: set[int] = field(default_factory=set)  # asked at once: seen in a later round
     phase: Phase = Phase.WAITING
 
 
@@ -355,7 +356,22 @@ class Machine:
         if rejected is not None:
             return rejected
         self.early_bytes += size
-        return Output()
+        return self._lost_before(key, msg)
+
+    def _lost_before(self, key: tuple[str, int], msg: RoundMessage) -> Output:
+        """A sender already in a later round of the program this machine waits in sent its
+        contribution to this round before it moved on, and that never came: it was lost, so
+        ask for it now (once) rather than after the round's patience, which at 5 % loss on
+        every key made nearly every setup round wait seconds for its last contribution."""
+        run = self._running.get(key)
+        if run is None or run.phase is not Phase.WAITING or msg.round <= run.round:
+            return Output()
+        wanted = run.exchange.senders if run.exchange.senders is not None else self.live
+        sender = msg.sender
+        if sender not in wanted or sender in run.received or sender in run.lost:
+            return Output()
+        run.lost.add(sender)
+        return Output(requests=[Request(key[0], key[1], run.round, self.party, sender)])
 
     def poll(self, *, now: float) -> Output:
         """Complete or fail rounds whose deadline has passed; ask the live senders a waiting

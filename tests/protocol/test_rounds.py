@@ -236,6 +236,23 @@ def test_a_large_round_waits_for_its_messages_before_asking_for_them_again() -> 
     assert sorted(r.recipient for r in m.poll(now=0.52).requests) == [2, 3, 4]
 
 
+def test_a_sender_seen_in_the_next_round_is_asked_at_once_for_the_one_lost_before() -> None:
+    """A sender's next round comes only once it sent this one: the missing contribution was
+    lost, and waiting out the round's patience (seconds in a setup that had learnt to wait)
+    would only delay every server behind this one. Asked once; a sender this round does not
+    wait for, or one already heard, is not asked."""
+    one = {"v": np.array([1.0])}
+    m = Machine(0, N, round_timeout_s=10.0, resend_after_s=5.0)
+    m.start("t", 0, sum_rounds(0), now=0.0)
+    m.settle(now=0.0)
+    m.receive(RoundMessage("t", 0, 0, 1, 0, one), now=0.01)
+    assert m.receive(RoundMessage("t", 0, 1, 1, 0, one), now=0.02).requests == []  # heard
+    ahead = m.receive(RoundMessage("t", 0, 1, 2, 0, one), now=0.03).requests
+    assert ahead == [Request("t", 0, 0, sender=0, recipient=2)]
+    assert m.receive(RoundMessage("t", 0, 2, 2, 0, one), now=0.04).requests == []  # once
+    assert m.poll(now=1.0).requests == []  # the others are only late: the patience holds
+
+
 def test_a_request_is_answered_with_the_same_contribution_only_for_its_recipient() -> None:
     m = Machine(1, N, round_timeout_s=10.0, resend_after_s=0.1)
     first = m.start("t", 0, sum_rounds(1), now=0.0).messages
