@@ -356,14 +356,13 @@ class Machine:
         if rejected is not None:
             return rejected
         self.early_bytes += size
-        return self._lost_before(key, msg)
+        return self._lost_before(key, run, msg)
 
-    def _lost_before(self, key: tuple[str, int], msg: RoundMessage) -> Output:
+    def _lost_before(self, key: tuple[str, int], run: _Running | None, msg: RoundMessage) -> Output:
         """A sender already in a later round of the program this machine waits in sent its
         contribution to this round before it moved on, and that never came: it was lost, so
         ask for it now (once) rather than after the round's patience, which at 5 % loss on
         every key made nearly every setup round wait seconds for its last contribution."""
-        run = self._running.get(key)
         if run is None or run.phase is not Phase.WAITING or msg.round <= run.round:
             return Output()
         wanted = run.exchange.senders if run.exchange.senders is not None else self.live

@@ -273,7 +273,7 @@ def leakage(cfg: Config, steps: int) -> dict[str, dict[str, float]]:
         model_share_ratio=cfg.protocol.share_ratio if model else None,
         mask_ratio=cfg.protocol.mask_ratio if beaver else None,
         gain_computations=gains,
-        masked_openings=cold_solves(steps) if per_step else gains,
+        masked_openings=cold_solves(gains) if per_step else gains,
         separation=cfg.control.separation,
     )
     return ledger.report()
