@@ -302,7 +302,8 @@ def agree(
 
     With 3t + 1 or more servers heard it is graded agreement (two rounds): each votes its
     verdicts; each then says, for each verdict, the value that ``m - t`` of the ``m`` votes
-    it got had, or that none had; a value that ``m - t`` of those say is agreed. If one
+    had (of those it got: each round takes ``m - t`` at its deadline), or that none had; a
+    value that ``m - t`` of those say is agreed. If one
     honest server agrees on a value, no honest server agrees on the other; one that agrees
     on neither fails the program, and the others fail at the next round, which waits for
     it: a split is never acted on. When every honest server reached the same verdict, every
@@ -322,7 +323,10 @@ def agree(
     mine = np.array([_YES if verdicts[k] else _NO for k in names])
     if m == 1:
         return dict(verdicts)
-    first = yield Exchange(broadcast(ctx, {"votes": mine}), quorum=m, senders=heard)
+    # graded agreement needs no more than m - t of the votes at the deadline (a server
+    # seconds late costs no agreement); unanimity needs them all
+    quorum = m if m < 3 * t + 1 else m - t
+    first = yield Exchange(broadcast(ctx, {"votes": mine}), quorum=quorum, senders=heard)
     votes = _votes(first, len(names))
     if m < 3 * t + 1:
         agreed = {k: bool(mine[i]) for i, k in enumerate(names) if np.all(votes[:, i] == mine[i])}
@@ -334,7 +338,7 @@ def agree(
         return agreed
     yes, no = (votes == _YES).sum(axis=0), (votes == _NO).sum(axis=0)
     said = np.where(yes >= m - t, _YES, np.where(no >= m - t, _NO, _UNDECIDED))
-    second = yield Exchange(broadcast(ctx, {"votes": said}), quorum=m, senders=heard)
+    second = yield Exchange(broadcast(ctx, {"votes": said}), quorum=quorum, senders=heard)
     grades = _votes(second, len(names))
     yes, no = (grades == _YES).sum(axis=0), (grades == _NO).sum(axis=0)
     undecided = [k for i, k in enumerate(names) if max(yes[i], no[i]) < m - t]

@@ -50,7 +50,7 @@ def deal_zero(
     ctx: Context, shape: tuple[int, ...], *, degree: int, scale: float
 ) -> Generator[Exchange, Received, DoubleDouble]:
     """A fresh sharing of zero of the given degree, summed over the canonical dealers whose
-    sharing checks out (three rounds).
+    sharing checks out (five rounds; four with fewer than 3t + 1 servers).
 
     Added to a degree-2t output share it re-randomises the output polynomial's higher
     coefficients without changing its value. A dealer that shared ``c`` instead of zero would
@@ -62,11 +62,17 @@ def deal_zero(
     2. Every server opens the coin (robustly: wrong openings are corrected and suspected). The
        coin, unknown to any dealer when it dealt, seeds a public random matrix rho.
     3. Every server opens ``rho Z_d + K_d`` for each dealer, in double-double; each must
-       decode to zero. K_d hides the combination it opens. A dealer whose check is not zero
-       is named (``ctx.flagged``) and left out of the sum; at least one of the t + 1 dealers is
+       decode to zero. K_d hides the combination it opens. A dealer whose check is not zero,
+       or cannot be read at all from answers enough to correct t liars among the openers
+       (``degree + 1 + 2t``: its sharing is not one of the degree, which would stop every
+       deal it is a dealer of), is named (``ctx.flagged``); it and any dealer whose check
+       cannot be read are left out of the sum. At least one of the t + 1 dealers is
        honest, so the rest is still a sharing of zero no coalition of t knows. With only
        ``degree + 1`` servers up the checks still show that each deal is of zero, but a
        wrong one cannot be pinned on anybody: the program fails.
+    4-5. Each verdict is this server's own (a dealer can send some servers wrong shares), so
+       the servers agree on them (:func:`protocol.arithmetic.agree`) before anything is
+       summed or anybody named.
 
     Each dealer names the dealer set it picked; a server whose own pick differs (its live view
     disagreed, e.g. around a server's restart) fails the program rather than sum
@@ -129,13 +135,23 @@ def deal_zero(
     # is not zero then shows that somebody lied but not who, and the deal fails as a whole.
     quorum = min(degree + 2, max(len(heard), degree + 1))
     answers = yield Exchange(broadcast(ctx, checks), quorum=quorum, senders=heard)
-    parties = tuple(sorted(answers))
-    honest = []
+    verdicts: dict[str, bool] = {}
     for d in order:
+        # an opener's malformed answer is left out (and it suspected), never the dealer's
+        parties = _well_formed(ctx, answers, (f"{d}", f"{d}.lo"), ZERO_CHECKS)
+        redundant = len(parties) > degree + 1
+        # Enough answers that t lying openers are always corrected: a check that cannot be
+        # read then shows the dealer's sharing is not one of this degree.
+        blameable = len(parties) >= degree + 1 + 2 * ctx.t
+        if len(parties) <= degree:
+            raise SchemeError(
+                f"only {len(parties)} servers answered the zero-mask check of dealer {d} "
+                f"(degree {degree})"
+            )
+        his = np.stack([np.asarray(answers[p][f"{d}"]) for p in parties])
+        los = np.stack([np.asarray(answers[p][f"{d}.lo"]) for p in parties])
         try:
-            his = np.stack([np.asarray(answers[p][f"{d}"]) for p in parties])
-            los = np.stack([np.asarray(answers[p][f"{d}.lo"]) for p in parties])
-            if len(parties) > degree + 1:
+            if redundant:
                 decoded = decode(his, los, ctx.scheme, parties, degree=degree, bound=EXACT)
                 ctx.suspects.update(decoded.wrong)
                 value = decoded.value
@@ -144,19 +160,23 @@ def deal_zero(
                 his = his[[parties.index(p) for p in decoded.used]]
             else:
                 value = reconstruct_dd(his, los, ctx.scheme, parties, degree=degree)
-        except (KeyError, ValueError, ReconstructionError) as error:
-            raise SchemeError(
-                f"the zero-mask checks of dealer {d} cannot be read: {error}"
-            ) from error
-        if np.all(np.abs(value) <= ZERO_TOLERANCE * np.abs(his).max()):
-            honest.append(d)
-        elif len(parties) > degree + 1:
-            ctx.flagged.add(d)
-        else:
+        except (ValueError, ReconstructionError) as error:
+            if not blameable:
+                raise SchemeError(
+                    f"the zero-mask checks of dealer {d} cannot be read: {error}"
+                ) from error
+            verdicts[f"zero.{d}"], verdicts[f"named.{d}"] = False, True
+            continue
+        zero = bool(np.all(np.abs(value) <= ZERO_TOLERANCE * np.abs(his).max()))
+        if not zero and not redundant:
             raise SchemeError(
                 f"the zero-mask check of dealer {d} is not zero, and with {len(parties)} "
                 f"servers (degree {degree}) there is no redundancy to tell who lied"
             )
+        verdicts[f"zero.{d}"], verdicts[f"named.{d}"] = zero, not zero
+    agreed = yield from agree(ctx, verdicts)
+    ctx.flagged.update(d for d in order if agreed[f"named.{d}"])
+    honest = [d for d in order if agreed[f"zero.{d}"]]
     if not honest:
         raise SchemeError(f"no dealer's zero mask passed its check (dealers {order})")
     ones = (np.ones(len(honest)), np.zeros(len(honest)))
@@ -165,6 +185,24 @@ def deal_zero(
         np.stack([np.asarray(dealt[d]["z"]) for d in honest]),
         np.stack([np.asarray(dealt[d]["z.lo"]) for d in honest]),
     )
+
+
+def _well_formed(
+    ctx: Context, answers: Received, keys: tuple[str, ...], length: int
+) -> tuple[int, ...]:
+    """The parties whose answer holds each of ``keys`` as ``length`` finite numbers; the
+    others are suspected (what they sent this server is not an answer)."""
+    good = []
+    for p in sorted(answers):
+        try:
+            arrays = [np.asarray(answers[p][k], dtype=np.float64) for k in keys]
+        except (KeyError, TypeError, ValueError):
+            arrays = []
+        if arrays and all(a.shape == (length,) and np.all(np.isfinite(a)) for a in arrays):
+            good.append(p)
+        else:
+            ctx.suspects.add(p)
+    return tuple(good)
 
 
 def deal_random(

@@ -312,3 +312,24 @@ def biased_zero_deal(
         hi, err = two_sum(out["z"], np.full_like(out["z"], bias))
         out["z"], out["z.lo"] = hi, out["z.lo"] + err
     return out
+
+
+#: The coefficient a Byzantine refresh dealer adds at one degree above the sharing's
+#: (``faults.byzantine_in = ["refresh"]``), times the gain's coefficient scale.
+RAISED_DEGREE = 1.0
+
+
+def raised_degree_deal(
+    arrays: Mapping[str, NDArray[np.float64]], point: float, degree: int, scale: float
+) -> dict[str, NDArray[np.float64]]:
+    """A Byzantine dealer's deal of zero to the server at ``point``: still a sharing of
+    zero, blinding included, but of degree ``degree + 1`` (``RAISED_DEGREE * scale *
+    x^(degree + 1)`` added, the same polynomial for every recipient), so no check of it
+    reads at ``degree``: unnamed, such a dealer would fail every deal it deals in."""
+    out = dict(arrays)
+    term = RAISED_DEGREE * scale * point ** (degree + 1)
+    for name in ("z", "k"):
+        if name in out and name + ".lo" in out:
+            hi, err = two_sum(out[name], np.full_like(out[name], term))
+            out[name], out[name + ".lo"] = hi, out[name + ".lo"] + err
+    return out

@@ -128,30 +128,46 @@ def gain_triple_shapes(
 
 def mask_block(item: str) -> int | None:
     """The block of a ``zero.<block>`` item, else None."""
+    return _numbered(item, "zero")
+
+
+def gain_epoch(item: str) -> int | None:
+    """The epoch of a ``gain.<epoch>`` item, else None."""
+    return _numbered(item, "gain")
+
+
+def _numbered(item: str, name: str) -> int | None:
     head, _, tail = item.partition(".")
-    return decimal(tail) if head == "zero" else None
+    return decimal(tail) if head == name else None
 
 
 @dataclass(frozen=True)
 class Items:
     """The shares a server holds for the whole mission (``model`` privacy), which a
-    restarted server recovers, and how each is shared: the plan gain (``gain``: degree t)
-    and each block of zero masks (``zero.<block>``: degree 2t, a row of one plan's width per
-    step, each the sum of t + 1 dealers' sharings)."""
+    restarted server recovers, and how each is shared: the plan gain of each refresh epoch
+    (``gain.<epoch>``: degree t; an epoch is named by its first mask block, and each adds
+    t + 1 dealers' sharings of zero of the gain's scale to the last) and each block of zero masks
+    (``zero.<block>``: degree 2t, a row of one plan's width per step, each the sum of t + 1
+    dealers' sharings). ``refresh_blocks`` is an epoch's length in mask blocks (0: the
+    whole mission is epoch 0)."""
 
     threshold: int
     gain_shape: tuple[int, int]
     gain_scale: float  # the public coefficient scale of each sharing
     deal_scale: float  # that of one dealer's sharing of a zero mask
+    refresh_blocks: int = 0
 
     @classmethod
-    def of(cls, settings: Settings, formation: Formation, scales: Scales) -> Items:
+    def of(
+        cls, settings: Settings, formation: Formation, scales: Scales, *, refresh_blocks: int = 0
+    ) -> Items:
         n, plan = formation.agents, formation.plan_steps
         return cls(
             threshold=settings.threshold,
             gain_shape=(INPUT * n * plan, STATE * n * (formation.horizon + plan)),
             gain_scale=settings.noise.share_ratio * scales["g"],
             deal_scale=zero_mask_scale(settings, scales),
+            refresh_blocks=refresh_blocks,
         )
 
     @property
@@ -159,16 +175,28 @@ class Items:
         """One plan of every agent: D inputs each."""
         return self.gain_shape[0]
 
+    def epoch(self, block: int) -> int:
+        """The refresh epoch ``block`` lies in: the first block of it."""
+        every = self.refresh_blocks
+        return block - block % every if every else 0
+
+    def refreshes(self, epoch: int) -> int:
+        """How many refreshes the gain shares of ``epoch`` went through."""
+        return epoch // self.refresh_blocks if self.refresh_blocks else 0
+
     def shape(self, item: str) -> tuple[int, ...]:
-        return self.gain_shape if item == "gain" else (MASK_BLOCK, self.mask_width)
+        return self.gain_shape if gain_epoch(item) is not None else (MASK_BLOCK, self.mask_width)
 
     def degree(self, item: str) -> int | None:
-        """The item's sharing degree (None: not an item)."""
-        if item == "gain":
-            return self.threshold
+        """The item's sharing degree (None: not an item, or an epoch that never starts)."""
+        epoch = gain_epoch(item)
+        if epoch is not None:
+            return self.threshold if epoch == self.epoch(epoch) else None
         return 2 * self.threshold if mask_block(item) is not None else None
 
     def scale(self, item: str) -> float:
-        if item == "gain":
-            return self.gain_scale
+        epoch = gain_epoch(item)
+        if epoch is not None:  # every refresh adds t + 1 dealers' sharings of that scale
+            dealt = (self.threshold + 1) * self.refreshes(epoch)
+            return self.gain_scale * float(np.sqrt(1 + dealt))
         return self.deal_scale * float(np.sqrt(self.threshold + 1))

@@ -47,6 +47,7 @@ from swarmshare.services.config.tree import (
     TlsConfig,
     VehicleConfig,
     formation_of,
+    refresh_blocks,
 )
 from swarmshare.services.config.writing import config_to_toml
 
@@ -74,4 +75,5 @@ __all__ = [
     "neighbour_floor",
     "parse_config",
     "parse_override",
+    "refresh_blocks",
 ]

@@ -16,6 +16,7 @@ from swarmshare.protocol.errors import ConfigError
 from swarmshare.protocol.faults import Partition, Rule, key_expr_error
 from swarmshare.protocol.parties import agent_name, server_name
 from swarmshare.protocol.settings import (
+    MASK_BLOCK,
     MODEL_THRESHOLD,
     MULT,
     PRECISION_BITS,
@@ -69,6 +70,7 @@ def read_sections(raw: Mapping[str, object], source: str, base_dir: Path | None)
     protocol = _protocol(_section(raw, "protocol"))
     _check_separation(control, protocol)
     _check_precision(control, protocol)
+    _check_refresh(mission, protocol)
     timing = _timing(_section(raw, "timing"), mission.dt_s)
     return Config(
         mission=mission,
@@ -281,6 +283,26 @@ def _check_precision(control: ControlConfig, protocol: ProtocolConfig) -> None:
             )
 
 
+def _check_refresh(mission: MissionConfig, protocol: ProtocolConfig) -> None:
+    every, block_s = protocol.refresh_every_s, MASK_BLOCK * mission.dt_s
+    if not every:
+        return
+    key = "protocol.refresh_every_s"
+    if every < block_s - 1e-9:
+        raise ConfigError(
+            key,
+            f"must be 0 (never) or at least one mask block, 64 steps of mission.dt_s = "
+            f"{block_s:g} s (shares are refreshed at block starts), got {every!r}",
+        )
+    if protocol.riccati == "per-step":
+        raise ConfigError(
+            key,
+            'riccati = "per-step" computes the gains again every step, from model shares '
+            "that a refresh would have to change between two steps on every server at "
+            'once; refresh with riccati = "cached", or set it to 0',
+        )
+
+
 def _check_cruise(mission: MissionConfig, control: ControlConfig) -> None:
     if mission.cruise_speed_m_s > control.speed_limit_m_s:
         raise ConfigError(
@@ -308,6 +330,7 @@ def _protocol(t: Table) -> ProtocolConfig:
         mult=mult,
         prediction_steps=t.integer("prediction_steps"),
         separation_mask_log_std=t.number("separation_mask_log_std"),
+        refresh_every_s=t.number("refresh_every_s"),
     )
 
 

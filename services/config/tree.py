@@ -19,7 +19,16 @@ from typing import Any, Final
 from swarmshare.protocol.arithmetic import Noise
 from swarmshare.protocol.control import Formation, Scales
 from swarmshare.protocol.faults import Partition, Rule
-from swarmshare.protocol.settings import MULT, PRIVACY, RICCATI, Mult, Privacy, Riccati, Settings
+from swarmshare.protocol.settings import (
+    MASK_BLOCK,
+    MULT,
+    PRIVACY,
+    RICCATI,
+    Mult,
+    Privacy,
+    Riccati,
+    Settings,
+)
 from swarmshare.protocol.sharing import Scheme, default_points
 
 MAX_AGENTS: Final = 64
@@ -45,7 +54,7 @@ ORIGINS: Final = ("mission", "start")
 CONNECTION_SCHEMES: Final = ("udpin", "udpout", "tcpin", "tcpout", "serial", "serial_flowcontrol")
 #: How a Byzantine test server corrupts its shares, and where.
 BYZANTINE_MODES: Final = ("random", "scaled", "offset", "subtle")
-BYZANTINE_TARGETS: Final = ("outputs", "rounds", "masks", "resharing", "recovery")
+BYZANTINE_TARGETS: Final = ("outputs", "rounds", "masks", "refresh", "resharing", "recovery")
 MISSION_NAME: Final = re.compile(r"[a-z0-9_-]{1,40}")
 #: ``mission.formation_radius_m = "auto"``: the smallest radius, and how far beyond the
 #: separation floor (see :func:`services.config.sections.neighbour_floor`) neighbours then
@@ -291,6 +300,14 @@ class ProtocolConfig:
     separation_mask_log_std: float = setting(
         5.0, "Std of ln rho, the separation test's secret positive masks.", low=0.0, high=10.0
     )
+    refresh_every_s: float = setting(
+        0.0,
+        "How often the servers refresh their gain shares (model privacy): new shares of the "
+        "same gains, worthless with those of before; 0: never. Rounded down to whole mask "
+        "blocks of 64 steps; in state privacy the servers hold nothing long-lived.",
+        low=0.0,
+        rule='0 or at least 64 * mission.dt_s; not with riccati = "per-step"',
+    )
 
     def scheme(self) -> Scheme:
         """The sharing scheme: the configured or default points, degree ``threshold``."""
@@ -439,7 +456,7 @@ class FaultsConfig:
     byzantine_in: tuple[str, ...] = setting(
         ("outputs", "rounds"),
         "Where: answers to agents, the gain computation's messages, zero-mask deals, "
-        "re-sharings, recovery answers.",
+        "refresh deals, re-sharings, recovery answers.",
         rule="any of " + ", ".join(f'"{t}"' for t in BYZANTINE_TARGETS),
     )
 
@@ -527,6 +544,12 @@ SECTION_TYPES: Final[dict[str, type[Any]]] = {
     "faults": FaultsConfig,
     "vehicle": VehicleConfig,
 }
+
+
+def refresh_blocks(cfg: Config) -> int:
+    """How many mask blocks a refresh epoch lasts (0: no refresh)."""
+    every = cfg.protocol.refresh_every_s
+    return int(every // (MASK_BLOCK * cfg.mission.dt_s)) if every else 0
 
 
 def formation_of(cfg: Config) -> Formation:

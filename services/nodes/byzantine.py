@@ -7,6 +7,8 @@ where ``faults.byzantine_in`` says, as ``faults.byzantine_mode`` says
 - ``"outputs"``: every float64 array of its answers to the agents, tampered;
 - ``"rounds"``: its gain computation's messages to the other servers, tampered;
 - ``"masks"``: as a zero-mask dealer, a sharing of :data:`protocol.faults.MASK_BIAS`;
+- ``"refresh"``: as a dealer of a gain refresh, a sharing of zero one degree too high
+  (:func:`protocol.faults.raised_degree_deal`);
 - ``"resharing"``: as a combiner of the gain computation's and the triples' re-sharings,
   ``h +`` :data:`protocol.faults.RESHARE_SHIFT` instead of its share h;
 - ``"recovery"``: as a helper of a restarted server, its gain and mask shares tampered.
@@ -25,11 +27,19 @@ from numpy.typing import NDArray
 
 from swarmshare.protocol.errors import SwarmshareError
 from swarmshare.protocol.exact import DoubleDouble
-from swarmshare.protocol.faults import biased_zero_deal, shifted_resharing, tamper
+from swarmshare.protocol.faults import (
+    biased_zero_deal,
+    raised_degree_deal,
+    shifted_resharing,
+    tamper,
+)
 from swarmshare.services.config import Config
 from swarmshare.services.nodes.conduct import Conduct
+from swarmshare.services.nodes.refresh import REFRESH
 
 FloatArray = NDArray[np.float64]
+#: The size of the raised term: about a gain share's coefficient scale.
+REFRESH_SCALE = 10.0
 
 
 class Byzantine(Conduct):
@@ -40,6 +50,8 @@ class Byzantine(Conduct):
         self.lies_in = frozenset(cfg.faults.byzantine_in)
         self.mode = cfg.faults.byzantine_mode
         self.rng = np.random.default_rng([cfg.faults.seed, index])
+        self.points = cfg.protocol.scheme().points
+        self.t = cfg.protocol.threshold
 
     def helping(self, share: DoubleDouble) -> DoubleDouble:
         if "recovery" not in self.lies_in:
@@ -54,6 +66,8 @@ class Byzantine(Conduct):
             arrays = {k: tamper(v, self.mode, self.rng) for k, v in arrays.items()}
         if "masks" in self.lies_in and tag == "zero":
             arrays = biased_zero_deal(arrays)
+        if "refresh" in self.lies_in and tag == REFRESH:
+            arrays = raised_degree_deal(arrays, self.points[recipient], self.t, REFRESH_SCALE)
         if "resharing" in self.lies_in and tag in ("gains", "triples"):
             arrays = shifted_resharing(arrays)
         return arrays

@@ -17,16 +17,18 @@ import time
 from collections.abc import Callable
 
 from swarmshare.protocol.control import SharedModel
+from swarmshare.protocol.errors import SwarmshareError
 from swarmshare.protocol.exact import DoubleDouble
 from swarmshare.protocol.parties import server_name
 from swarmshare.protocol.recovery import Share
-from swarmshare.protocol.settings import mask_block
+from swarmshare.protocol.settings import gain_epoch, mask_block
 from swarmshare.services.network.messaging import Tokens
 from swarmshare.services.nodes.conduct import Conduct
 from swarmshare.services.nodes.gains import Gains
 from swarmshare.services.nodes.liveness import LiveView, parties
 from swarmshare.services.nodes.masks import Masks
 from swarmshare.services.nodes.node import SETUP_LOST_S, Node, too_few_servers
+from swarmshare.services.nodes.refresh import Refresh
 from swarmshare.services.nodes.rejoin import Recovery, RejoinError, rejoin
 
 #: How long a server waits for every other server to be up before its setup.
@@ -67,6 +69,7 @@ class Lifecycle:
         live: LiveView,
         gains: Gains,
         masks: Masks,
+        refresh: Refresh,
         conduct: Conduct,
         model: Callable[[], SharedModel],
         latest_step: Callable[[], int],
@@ -77,6 +80,7 @@ class Lifecycle:
         self.live = live
         self.gains = gains
         self.masks = masks
+        self.refresh = refresh
         self.conduct = conduct
         self.model = model
         self.model_ready = asyncio.Event()  # every agent's model shares are in
@@ -89,8 +93,6 @@ class Lifecycle:
         self.phase = Phase.STARTING
         self.live_declared = False
         self.rejoined = False  # it went through Phase.REJOINING (reported in its result)
-        #: This server's share of the plan gain (``model`` privacy, once computed).
-        self.gain_share: DoubleDouble | None = None
 
     def enter(self, phase: Phase) -> None:
         """Move to ``phase`` (logged); a move :data:`NEXT` does not allow is a bug."""
@@ -160,7 +162,7 @@ class Lifecycle:
         while len(self.live.servers) < self.n and time.monotonic() < deadline:
             await asyncio.sleep(0.05)
         if protocol.riccati == "cached":
-            self.gain_share = await self.gains.setup(self.model())
+            self.refresh.hold(0, await self.gains.setup(self.model()))
         elif protocol.mult == "beaver":
             self.gains.start_triples(0, setup=True)
         await self.masks.ensure_first()
@@ -185,34 +187,58 @@ class Lifecycle:
         self.rejoined = True
         self.node.log("rejoining", ready=sorted(self.ready))
 
-        def serving(gain: DoubleDouble) -> None:
-            self.gain_share = gain
+        def serving(epoch: int, gain: DoubleDouble) -> None:
+            self.refresh.hold(epoch, gain)
             self.declare_live()
             self.enter(Phase.SERVING)  # it serves and helps others
 
         await rejoin(
             self.recovery,
             self.masks,
-            helpers=lambda: sorted(self.ready & self.live.servers),
+            self.refresh,
+            helpers=self.helpers,
             announced=lambda: len(self.ready_tokens.held),
             latest_step=self.latest_step,
             serving=serving,
         )
 
+    def helpers(self) -> list[int]:
+        """The servers a recovery may ask: ready, and up."""
+        return sorted(self.ready & self.live.servers)
+
+    async def recover_gain(self, epoch: int) -> DoubleDouble | None:
+        """This server's gain share of refresh ``epoch``, recovered from the others
+        (checked: helper sets with no helper in common must agree); None if it could not."""
+        item = f"gain.{epoch}"
+        try:
+            got, chosen = await self.recovery.recover_checked(
+                [item],
+                candidates=self.helpers,
+                announced=lambda: len(self.ready_tokens.held),
+                unchecked=False,
+            )
+        except SwarmshareError as error:
+            self.node.log("gain_not_recovered", epoch=epoch, error=str(error))
+            return None
+        self.node.log("gain_recovered", epoch=epoch, helpers=list(chosen))
+        return got[item]
+
     async def holding(self, item: str) -> Share | str:
         """This server's share of a recoverable item, or why it cannot give it."""
         if self.phase is not Phase.SERVING:
             return "not serving yet"
-        if item == "gain":
+        epoch = gain_epoch(item)
+        if epoch is not None:
             unchecked = self.gains.unchecked_by
-            if self.cfg.protocol.riccati != "cached" or self.gain_share is None:
+            if self.cfg.protocol.riccati != "cached":
                 return "no long-lived gain share (riccati is not 'cached')"
             if unchecked is not None:
                 return (
                     f"the gains were computed by only {len(unchecked)} servers "
                     f"{sorted(unchecked)}, without redundancy to check them"
                 )
-            return self.conduct.helping(self.gain_share)
-        block = mask_block(item)
-        held = "no such item" if block is None else await self.masks.held(block)
+            held = await self.refresh.held(epoch)
+        else:
+            block = mask_block(item)
+            held = "no such item" if block is None else await self.masks.held(block)
         return held if isinstance(held, str) else self.conduct.helping(held)

@@ -7,9 +7,9 @@ the round topics, as requester and as helper.
 The math is :mod:`protocol.recovery`; this module carries it on the round topics. The
 requester r picks helpers H among the servers that announced themselves ready and sends each
 an authenticated, encrypted ``round`` message tagged ``recover_request`` whose step is a random
-nonce, listing H and the items it wants (``gain``, ``zero.<block>``). Every helper answers r
-alone (``recover_answer``: each item in three words, ``<item>.hi``, ``.mid`` and ``.lo``) or
-says why it cannot (``recover_refused``). r sums a complete set of answers; a silent or
+nonce, listing H and the items it wants (``gain.<epoch>``, ``zero.<block>``). Every helper
+answers r alone (``recover_answer``: each item in three words, ``<item>.hi``, ``.mid`` and
+``.lo``) or says why it cannot (``recover_refused``). r sums a complete set of answers; a silent or
 refusing helper is avoided in the next attempt. :meth:`Recovery.recover_checked` takes shares
 only once a group of helper sets with no helper in common gave the same ones
 (:func:`protocol.recovery.confirmed`).
@@ -48,6 +48,7 @@ from swarmshare.protocol.sharing import Scheme
 from swarmshare.protocol.wire import Payload
 from swarmshare.services.nodes.masks import Masks
 from swarmshare.services.nodes.node import Node
+from swarmshare.services.nodes.refresh import Refresh
 
 FloatArray = NDArray[np.float64]
 
@@ -401,19 +402,23 @@ class Recovery:
 async def rejoin(
     recovery: Recovery,
     masks: Masks,
+    refresh: Refresh,
     *,
     helpers: Callable[[], list[int]],
     announced: Callable[[], int],
     latest_step: Callable[[], int],
-    serving: Callable[[DoubleDouble], None],
+    serving: Callable[[int, DoubleDouble], None],
 ) -> None:
     """Recover a restarted server's shares from the others; it serves again meanwhile.
 
-    1. Its share of G from ready servers (``helpers``): helper sets of t + 1 with no
-       helper in common must agree (no live token yet: nobody waits for it).
-    2. At a step early in a mask block (``latest_step``: the newest input step), it calls
-       ``serving`` with the gain share: it announces itself live, so the next deal (at the
-       next block's start, for the block after it) includes it, and serves.
+    1. Its share of G of the current refresh epoch (that of ``latest_step``, the newest
+       input step) from ready servers (``helpers``): helper sets of t + 1 with no helper in
+       common must agree (no live token yet: nobody waits for it).
+    2. At a step early in a mask block, it calls ``serving`` with the epoch and its gain
+       share: it announces itself live, so the next deals (at the next block's start, for
+       the block after it: zero masks and refresh) include it, and serves. An epoch
+       refreshed without it it recovers when it gets there
+       (:meth:`services.nodes.refresh.Refresh.for_block`).
     3. Its shares of this block's and the next block's zero masks, dealt before it was
        back, checked as the gain share is. Without them it stays silent until the first
        block dealt with it (an output without its mask would reveal G_j x_j to the agent).
@@ -428,16 +433,25 @@ async def rejoin(
     """
     node = recovery.node
     started = time.monotonic()
-    shares, chosen = await recovery.recover_checked(
-        ["gain"], candidates=helpers, announced=announced, unchecked=True
-    )
-    node.log("gain_recovered", helpers=list(chosen))
+    while True:
+        epoch = recovery.items.epoch(max(latest_step(), 0) // MASK_BLOCK)
+        item = f"gain.{epoch}"
+        try:
+            shares, chosen = await recovery.recover_checked(
+                [item], candidates=helpers, announced=announced, unchecked=True
+            )
+            break
+        except RecoveryFailed:
+            # the helpers moved to the next epoch (and forgot this one) meanwhile
+            if recovery.items.epoch(max(latest_step(), 0) // MASK_BLOCK) == epoch:
+                raise
+    node.log("gain_recovered", epoch=epoch, helpers=list(chosen))
     step = await _rejoin_step(node, latest_step)
     if step is None:
         return  # asked to stop
     block = step // MASK_BLOCK
-    masks.first_dealt_block = block + 2
-    serving(shares["gain"])
+    masks.first_dealt_block = refresh.first_dealt_block = block + 2
+    serving(epoch, shares[item])
     recovered = []
     for b in (block, block + 1):  # one request a block: a failed deal costs only its own
         if len(helpers()) < 2 * recovery.items.threshold + 1:

@@ -5,8 +5,9 @@ predicts silent agents in the share domain and computes every agent's output sha
 (:mod:`services.nodes.steps`, the step logic without I/O), and sends each agent its share
 encrypted for that agent alone. Interactive work runs as round programs with the other
 servers (:mod:`services.nodes.round_link`): the gain computation on shares
-(:mod:`services.nodes.gains`) and the zero masks (:mod:`services.nodes.masks`); which servers
-those wait for is the live view (:mod:`services.nodes.liveness`). How a server gets from
+(:mod:`services.nodes.gains`), the zero masks (:mod:`services.nodes.masks`) and the refresh
+of the gain shares (:mod:`services.nodes.refresh`); which servers those wait for is the live
+view (:mod:`services.nodes.liveness`). How a server gets from
 starting to serving, and how a restarted one rejoins a running mission, is
 :mod:`services.nodes.lifecycle`.
 
@@ -29,9 +30,9 @@ from swarmshare.protocol.exact import DoubleDouble
 from swarmshare.protocol.messages import HEARTBEAT, RECOVERY_TAGS, Input, parse_model, round_tag
 from swarmshare.protocol.parties import AGENT_BASE, agent_name, node_of, server_name
 from swarmshare.protocol.rng import ChaChaGaussian
-from swarmshare.protocol.settings import Items
+from swarmshare.protocol.settings import MASK_BLOCK, Items
 from swarmshare.protocol.wire import Payload
-from swarmshare.services.config import Config
+from swarmshare.services.config import Config, refresh_blocks
 from swarmshare.services.mission import public_gain
 from swarmshare.services.nodes.conduct import Conduct
 from swarmshare.services.nodes.gains import Gains
@@ -40,6 +41,7 @@ from swarmshare.services.nodes.liveness import LiveView
 from swarmshare.services.nodes.masks import Masks
 from swarmshare.services.nodes.node import Node, private_files
 from swarmshare.services.nodes.records import write_inputs
+from swarmshare.services.nodes.refresh import Refresh
 from swarmshare.services.nodes.round_link import RoundLink
 from swarmshare.services.nodes.steps import Arrival, Steps
 
@@ -64,13 +66,24 @@ class Server:
         # canonical sets) must change only between its own rounds, alike on every server.
         scheme, noise = cfg.protocol.scheme(), cfg.protocol.noise()
         self.contexts = [
-            Context(index, scheme, ChaChaGaussian(os.urandom(32)), noise) for _ in range(3)
+            Context(index, scheme, ChaChaGaussian(os.urandom(32)), noise) for _ in range(4)
         ]
-        gains_ctx, triple_ctx, mask_ctx = self.contexts
+        gains_ctx, triple_ctx, mask_ctx, refresh_ctx = self.contexts
         self.link = RoundLink(node, index, n, sending=conduct.sending)
         self.live = LiveView(node, index, n, self.link.set_live)
-        self.items = items = Items.of(settings, formation, scales)
+        self.items = items = Items.of(
+            settings, formation, scales, refresh_blocks=refresh_blocks(cfg)
+        )
         self.masks = Masks(node, self.link, mask_ctx, items, live=self.live, liars=self.liars)
+        self.refresh = Refresh(
+            node,
+            self.link,
+            refresh_ctx,
+            items,
+            live=self.live,
+            liars=self.liars,
+            recover=lambda epoch: self.life.recover_gain(epoch),
+        )
         self.gains = Gains(
             node,
             self.link,
@@ -84,12 +97,16 @@ class Server:
             instead=self.without_gains,
         )
         self.model_parts: dict[int, dict[str, DoubleDouble]] = {}
+        #: The model shares are forgotten once the cached gains are computed (nothing needs
+        #: them after; kept, they would outlive every refresh of the gain shares).
+        self.model_forgotten = False
         self.life = Lifecycle(
             node,
             index,
             live=self.live,
             gains=self.gains,
             masks=self.masks,
+            refresh=self.refresh,
             conduct=conduct,
             model=self.model,
             latest_step=lambda: self.steps.latest_step,
@@ -149,6 +166,9 @@ class Server:
                 if life.phase is not Phase.SERVING:
                     life.enter(Phase.SERVING)
                 node.mark_setup_done()
+                if self.cfg.protocol.riccati == "cached":
+                    self.model_parts.clear()
+                    self.model_forgotten = True
                 self.setup_rounds = self.link.rounds
                 node.transport.declare_token(node.token("ready"))
                 node.log("ready", privacy=self.cfg.protocol.privacy)
@@ -232,7 +252,7 @@ class Server:
         """Model shares of one agent (its A_i, B_i; the owner also Q, R, P_f)."""
         owner = agent == self.cfg.mission.owner
         parts = parse_model(payload, agents=self.agents, owner=owner)
-        if agent in self.model_parts:
+        if agent in self.model_parts or self.model_forgotten:
             return  # agents resend until every server is ready; a repeat is expected
         self.model_parts[agent] = parts
         if len(self.model_parts) == self.agents:
@@ -268,17 +288,22 @@ class Server:
             self.node.counters["step_without_inputs"] += 1
             return False
         mask = None
+        gain: FloatArray | DoubleDouble | None = self.public_gain
         if self.cfg.protocol.privacy == "model":
             if self.cfg.protocol.riccati == "per-step":
                 # servers reach a step up to an input deadline apart, and the gains
                 # take seconds anyway: its rounds wait like setup rounds
-                life.gain_share = await self.gains.compute(step, self.model(), setup=True)
+                gain = await self.gains.compute(step, self.model(), setup=True)
+            else:
+                gain = await self.refresh.for_block(step // MASK_BLOCK)
+            if gain is None:  # this epoch's share is being recovered from the others
+                self.node.counters["steps_without_gain"] += 1
+                return True
             mask = await self.masks.for_step(step)
             mask = mask or self.conduct.without_mask(self.items.mask_width)
             if mask is None:  # never an output without its mask
                 self.node.counters["steps_without_mask"] += 1
                 return True
-        gain = self.public_gain if life.gain_share is None else life.gain_share
         if gain is None:
             raise RuntimeError("no gains: setup did not finish")
         answers = self.steps.answers(step, basis, gain, mask)

@@ -20,15 +20,29 @@ def test_items_are_the_plan_gain_of_degree_t_and_mask_blocks_of_degree_2t() -> N
     scales = Scales.nominal(formation)
     settings = Settings(threshold=4)
     items = Items.of(settings, formation, scales)
-    assert items.shape("gain") == (2 * 6 * 4, 4 * 6 * (10 + 4))
+    assert items.shape("gain.0") == (2 * 6 * 4, 4 * 6 * (10 + 4))
     assert items.shape("zero.7") == (MASK_BLOCK, 2 * 6 * 4) == (MASK_BLOCK, items.mask_width)
-    assert (items.degree("gain"), items.degree("zero.0"), items.degree("zero.12")) == (4, 8, 8)
+    assert (items.degree("gain.0"), items.degree("zero.0"), items.degree("zero.12")) == (4, 8, 8)
     # a mask is the sum of t + 1 dealers' sharings
     assert items.scale("zero.3") == pytest.approx(zero_mask_scale(settings, scales) * np.sqrt(5))
-    assert items.scale("gain") == settings.noise.share_ratio * scales["g"]
+    assert items.scale("gain.0") == settings.noise.share_ratio * scales["g"]
+    assert items.degree("gain.1") is None  # without refresh the mission is one epoch
 
 
-@pytest.mark.parametrize("item", ["zero.", "zero.01", "zero.-1", "zero.²", "zero.1.5", "gains", ""])
+def test_refresh_epochs_are_whole_mask_blocks_and_each_adds_t_plus_1_dealers_sharings() -> None:
+    formation = Formation(agents=6, plan_steps=4, horizon=10)
+    settings = Settings(threshold=4)
+    items = Items.of(settings, formation, Scales.nominal(formation), refresh_blocks=3)
+    assert [items.epoch(b) for b in range(8)] == [0, 0, 0, 3, 3, 3, 6, 6]
+    assert [items.degree(f"gain.{e}") for e in (0, 3, 6, 1, 4)] == [4, 4, 4, None, None]
+    # every dealer's sharing of zero is of the gain's own scale, so that one honest dealer
+    # hides as much as the gain's sharing did
+    assert items.scale("gain.6") == pytest.approx(items.gain_scale * np.sqrt(1 + 2 * 5))
+
+
+@pytest.mark.parametrize(
+    "item", ["zero.", "zero.01", "zero.-1", "zero.²", "zero.1.5", "gains", "gain", "gain.x", ""]
+)
 def test_anything_but_a_canonical_block_is_not_an_item(item: str) -> None:
     assert mask_block(item) is None
     assert Items(4, (8, 8), 1.0, 1.0).degree(item) is None

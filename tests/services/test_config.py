@@ -29,6 +29,7 @@ from swarmshare.services.config import (
     load_config,
     parse_config,
     parse_override,
+    refresh_blocks,
 )
 from swarmshare.services.config.tree import SECTION_TYPES, Setting, range_text
 from swarmshare.services.config.writing import BEGIN, END, reference
@@ -107,6 +108,20 @@ def test_numbers_with_units_are_floats() -> None:
     assert all(type(v) is float for v in cfg.mission.start_m)
     assert cfg.mission.obstacles == (Obstacle((3.0, 4.0), 1.0),)
     assert type(cfg.mission.obstacles[0].radius_m) is float
+
+
+@pytest.mark.parametrize(
+    ("every_s", "dt_s", "blocks"), [(0.0, 0.1, 0), (6.4, 0.1, 1), (10.0, 0.1, 1), (30.0, 0.05, 9)]
+)
+def test_a_refresh_epoch_is_the_whole_mask_blocks_within_the_interval(
+    every_s: float, dt_s: float, blocks: int
+) -> None:
+    """At least as often as asked: 10 s at 6.4 s a block is every block."""
+    cfg = parse(
+        {"protocol": {"refresh_every_s": every_s}, "mission": {"dt_s": dt_s}},
+        **{"timing.speed": "max"},
+    )
+    assert refresh_blocks(cfg) == blocks
 
 
 def test_source_is_not_part_of_equality() -> None:
@@ -449,6 +464,19 @@ BAD: list[tuple[str, dict[str, Any], str, str]] = [
     ("privacy", {"protocol": {"privacy": "secret"}}, "protocol.privacy", '"state" or "model"'),
     ("riccati", {"protocol": {"riccati": "never"}}, "protocol.riccati", '"per-step"'),
     ("mult", {"protocol": {"mult": "gmw"}}, "protocol.mult", '"beaver" or "reshare"'),
+    ("refresh-negative", {"protocol": {"refresh_every_s": -1}}, "protocol.refresh_every_s", ">= 0"),
+    (
+        "refresh-within-a-block",
+        {"protocol": {"refresh_every_s": 6.3}},
+        "protocol.refresh_every_s",
+        "at least one mask block, 64 steps of mission.dt_s = 6.4 s",
+    ),
+    (
+        "refresh-per-step",
+        {"protocol": {"refresh_every_s": 10, "riccati": "per-step"}},
+        "protocol.refresh_every_s",
+        'riccati = "per-step" computes the gains again every step',
+    ),
     (
         "prediction",
         {"protocol": {"prediction_steps": 601}},

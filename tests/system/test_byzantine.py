@@ -116,3 +116,41 @@ def test_a_combiner_resharing_a_shifted_value_is_named_and_the_gains_computed_wi
         log = [json.loads(line) for line in (run.out / "logs" / f"server-{j}.log").open()]
         again = [e for e in log if e["event"] == "gains_again"]
         assert [e["named"] for e in again] == [[6]]
+
+
+def test_gain_shares_are_refreshed_and_a_refresh_dealer_of_the_wrong_degree_is_named(
+    tmp_path: Path,
+) -> None:
+    """model/reshare, n = 13, the gain shares refreshed every mask block (6.4 s), at half
+    real time (at speed max the servers reach a deal seconds apart, and a deal whose
+    rounds time out is skipped by all): server 3, one of the t + 1 canonical dealers, deals
+    its sharings of zero one degree too high (blinding included), so no check of its deal
+    can be read. Unnamed, it would fail every refresh it is a dealer of. The 13 answers
+    correct any t lying openers, so the unreadable check is the dealer's: it is named, its
+    deal left out, and the servers refresh; each epoch is settled alike on every server,
+    and every control is exact."""
+    run = run_mission(
+        tmp_path / "refresh",
+        "--speed", "0.5", "--duration", "13", "--set", "mission.failure_window_s=[]",
+        "--privacy", "model", "--mult", "reshare", "--set", "protocol.refresh_every_s=6.4",
+        "--set", "faults.byzantine=[3]", "--set", 'faults.byzantine_in=["refresh"]',
+    )  # fmt: skip
+    assert run.returncode == 0, run.tail
+    m = run.metrics
+    # (deadline misses are not this test's: a real-time run on 2 loaded cores misses some)
+    assert m["secure_steps"] > 0.5 * m["steps"] * m["agents"], m["fallback_reasons"]
+    assert m["control_nmse"] <= 1e-12
+    assert m["collisions"] == 0
+    settled = {}
+    for j in range(13):
+        log = [json.loads(line) for line in (run.out / "logs" / f"server-{j}.log").open()]
+        settled[j] = {
+            e["epoch"]: e["event"] for e in log if e["event"] in ("refreshed", "refresh_skipped")
+        }
+        assert not [e for e in log if e["event"] == "gain_recovered"], j
+        if j != 3:
+            result = json.loads((run.out / "nodes" / f"server-{j}.json").read_text())
+            assert result["wrong_servers"] == [3], j
+    assert all(epochs == settled[0] for epochs in settled.values()), settled
+    assert sorted(settled[0]) == [1, 2], settled[0]
+    assert "refreshed" in settled[0].values(), settled[0]

@@ -124,27 +124,34 @@ def _check_mission(got: dict[str, Any], steps: int) -> dict[str, Any]:
 
 
 def test_killed_server_recovers_its_shares_and_serves_again(tmp_path: Path) -> None:
-    """Model privacy, cached gains, Beaver: the restarted server gets its gain share and its
-    current zero-mask shares back from the others, declares ready and answers again; the
-    agents never flag it, and the control stays exact."""
+    """Model privacy, cached gains, Beaver, the gain shares refreshed every mask block: the
+    restarted server gets its gain share of the current epoch and its current zero-mask
+    shares back from the others, declares ready and answers again; an epoch refreshed
+    without it it recovers too, and the next it refreshes with the others. The agents never
+    flag it, and the control stays exact."""
     duration_s = 20.0
     got = _fly_and_restart_a_server(
         tmp_path / "run",
-        "--privacy",
-        "model",
-        "--riccati",
-        "cached",
-        "--mult",
-        "beaver",
+        "--privacy", "model", "--riccati", "cached", "--mult", "beaver",
+        "--set", "protocol.refresh_every_s=6.4",
         duration_s=duration_s,
-    )
+    )  # fmt: skip
     m = _check_mission(got, round(duration_s / DT_S))
     events = got["events"]
     for name in ("rejoining", "gain_recovered", "recovered", "ready", "serving_again"):
         assert name in events, f"restarted server never logged {name!r}: {sorted(events)}"
+    # it held a gain share of every epoch from its rejoin on (epochs start at blocks 1-3)
+    victim = log_events(got["log"])
+    held = {e["epoch"] for e in victim if e.get("event") == "gain_recovered"}
+    held |= {e["epoch"] for e in victim if e.get("event") in ("refresh_recovered", "refreshed")}
+    assert held == set(range(min(held), 4)), victim
+    logs = got["log"].parent
+    for j in (0, 7, 12):
+        refreshed = [e["epoch"] for e in log_events(logs / f"server-{j}.log")
+                     if e.get("event") == "refreshed"]  # fmt: skip
+        assert refreshed == [1, 2, 3], (j, refreshed)
     # No false rejoin: the servers that started with the mission (and the victim's first
     # run) computed their gains themselves.
-    logs = got["log"].parent
     assert [j for j in range(SERVERS) if event(logs / f"server-{j}.log", "rejoining")] == []
     assert all(event(logs / f"server-{j}.log", "gains") for j in range(SERVERS))
     recovered = events["recovered"]
