@@ -26,6 +26,7 @@ it recovers the share from the others, checked as a restarted server's gain shar
 from __future__ import annotations
 
 import asyncio
+import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
@@ -123,6 +124,8 @@ class Refresh:
         for old in [e for e in self.zeros if e <= epoch]:
             del self.zeros[old]
         self.dealt -= {e for e in self.dealt if e < epoch}
+        for old in [e for e in self.recovering if e < epoch]:
+            del self.recovering[old]
         return share
 
     async def held(self, epoch: int) -> DoubleDouble | str:
@@ -165,6 +168,7 @@ class Refresh:
     async def _deal(self, epoch: int) -> Settled | None:
         """Deal the zero of ``epoch`` and agree with the others whether to add it (None: the
         agreement failed here)."""
+        started = time.monotonic()
         live = frozenset(self.live.servers) - self.liars()
         items, ctx = self.items, self.ctx
         ctx.live = live
@@ -191,6 +195,8 @@ class Refresh:
         except SwarmshareError as error:
             self.node.log("refresh_unsettled", epoch=epoch, error=str(error))
             return None
+        seconds = round(time.monotonic() - started, 3)
+        self.node.log("refresh_settled", epoch=epoch, add=agreed["dealt"], seconds=seconds)
         return Settled(agreed["dealt"], zero if agreed["dealt"] else None)
 
 
