@@ -36,7 +36,7 @@ check: static
 	$(BIN)/pytest -q -n auto -m "not system and not compose and not slow"
 
 # `check`, then the system tests one at a time (they time real missions), but those marked
-# slow (about 7 minutes more here: with the install, 12.5 minutes on a fresh clone).
+# slow (about 7.5 minutes more here: with the install, 13.7 minutes on a fresh clone).
 test: check
 	$(BIN)/pytest -q -m "system and not slow"
 

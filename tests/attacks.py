@@ -1,4 +1,5 @@
-"""The strongest corruption a parity check still accepts, for the adversarial tests.
+"""The strongest corruption a parity check still accepts, for the adversarial tests; and a
+dealer that changes what it deals (:func:`dealing`).
 
 An attacker controlling some servers knows the honest shares and the check's tolerance. Its
 best move is the error vector, on its own shares only, that moves a decoded value the most
@@ -8,11 +9,30 @@ check's own relations and tolerance.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Generator
+from typing import Any
+
 import numpy as np
 from scipy.optimize import linprog
 
 from swarmshare.protocol.decoding import relations, residuals
 from swarmshare.protocol.exact import exact_zero_weights
+from swarmshare.protocol.rounds import Exchange, Received
+
+Deal = Generator[Exchange, Received, Any]
+
+
+def dealing(program: Deal, change: Callable[[dict[str, Any], int], dict[str, Any]]) -> Deal:
+    """``program`` (a dealer's deal) with ``change(arrays, recipient)`` applied to what it
+    deals to each server; every later round as the program says."""
+    first = next(program)
+    outgoing = {p: change(dict(a), p) for p, a in first.outgoing.items()}
+    received = yield Exchange(outgoing, first.quorum, first.senders)
+    try:
+        while True:
+            received = yield program.send(received)
+    except StopIteration as done:
+        return done.value
 
 
 def best_attack(

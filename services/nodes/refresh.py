@@ -34,7 +34,7 @@ from swarmshare.protocol.arithmetic import Context, agree
 from swarmshare.protocol.dealing import deal_zero
 from swarmshare.protocol.errors import SwarmshareError
 from swarmshare.protocol.exact import DoubleDouble, sum_dd
-from swarmshare.protocol.settings import Items
+from swarmshare.protocol.settings import MASK_BLOCK, Items
 from swarmshare.services.nodes.liveness import LiveView
 from swarmshare.services.nodes.masks import HELD_WAIT_S
 from swarmshare.services.nodes.node import Node
@@ -98,10 +98,12 @@ class Refresh:
 
     def start(self, block: int) -> None:
         """Deal the zeros of the epochs that start at ``block`` or ``block + 1`` (unless
-        dealt, or dealt before this server rejoined)."""
+        dealt, dealt before this server rejoined, or past the mission's end: a deal is a
+        burst of traffic at a block's start that costs late answers on a loaded machine)."""
         every = self.items.refresh_blocks
         for b in (block, block + 1):
             due = every and b > 0 and b % every == 0 and b >= self.first_dealt_block
+            due = due and b * MASK_BLOCK < self.node.cfg.mission.steps
             if due and b not in self.dealt:
                 self.dealt.add(b)
                 task = self.node.loop.create_task(self._deal(b))

@@ -21,6 +21,7 @@ from swarmshare.protocol.rng import SeededGaussian
 from swarmshare.protocol.rounds import Exchange, Machine, Program, Received
 from swarmshare.protocol.sharing import Scheme, default_points
 from swarmshare.protocol.simulation import Bus, Faults
+from tests.attacks import Deal, dealing
 
 N, T = 13, 4
 SCHEME = Scheme(default_points(N), T)
@@ -283,22 +284,6 @@ def test_masked_solve_refuses_a_singular_matrix() -> None:
 # -- zero masks: a dealer that shares something other than zero ---------------------------
 
 
-Deal = Generator[Exchange, Received, Any]
-
-
-def _dealing(program: Deal, change: Callable[[dict[str, Any]], dict[str, Any]]) -> Deal:
-    """``program`` (a dealer's deal_zero) with ``change`` applied to what it deals to each
-    server; every later round as the program says."""
-    first = next(program)
-    outgoing = {p: change(dict(a)) for p, a in first.outgoing.items()}
-    received = yield Exchange(outgoing, first.quorum, first.senders)
-    try:
-        while True:
-            received = yield program.send(received)
-    except StopIteration as done:
-        return done.value
-
-
 def _random_deal(
     change: dict[int, Callable[[int, dict[str, Any]], dict[str, Any]]], *, lie_in_checks: int = -1
 ) -> tuple[list[Context], dict[int, dict[str, DoubleDouble]]]:
@@ -382,7 +367,7 @@ def test_a_dealer_sharing_a_nonzero_mask_is_named_and_left_out(bias: float) -> N
 
     def deal(j: int) -> Deal:
         program = deal_zero(contexts[j], (64, 8), degree=2 * t, scale=1e5)
-        return _dealing(program, lambda a: biased_zero_deal(a, bias)) if j == 2 else program
+        return dealing(program, lambda a, _: biased_zero_deal(a, bias)) if j == 2 else program
 
     masks = bus.run("zero", 0, deal)
     assert all(ctx.flagged == {2} for ctx in contexts)
@@ -412,7 +397,7 @@ def test_zero_masks_on_only_2t_plus_1_servers_are_checked_without_redundancy(
 
     def deal(j: int) -> Deal:
         program = deal_zero(contexts[j], (64, 8), degree=2 * t, scale=1e5)
-        return _dealing(program, lambda a: biased_zero_deal(a, bias)) if j == 2 else program
+        return dealing(program, lambda a, _: biased_zero_deal(a, bias)) if j == 2 else program
 
     if bias:
         with pytest.raises(LocalError, match=r"dealer 2 is not zero.*no redundancy"):
@@ -452,12 +437,12 @@ def test_a_dealer_whose_sharing_is_inconsistent_fails_the_deal() -> None:
     bus = Bus([Machine(j, n) for j in range(n)])
     gen = np.random.default_rng(1)
 
-    def scramble(a: dict[str, Any]) -> dict[str, Any]:
+    def scramble(a: dict[str, Any], _: int) -> dict[str, Any]:
         return {**a, "z": gen.normal(0.0, 1e9, a["z"].shape)}
 
     def deal(j: int) -> Deal:
         program = deal_zero(contexts[j], (64, 8), degree=2 * t, scale=1e5)
-        return _dealing(program, scramble) if j == 2 else program
+        return dealing(program, scramble) if j == 2 else program
 
     with pytest.raises(LocalError, match="checks of dealer 2 cannot be read"):
         bus.run("zero", 0, deal)

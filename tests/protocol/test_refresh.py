@@ -4,7 +4,6 @@ so a share taken before the refresh does not fit with the shares after it."""
 
 from __future__ import annotations
 
-from collections.abc import Generator
 from typing import Any
 
 import numpy as np
@@ -17,17 +16,16 @@ from swarmshare.protocol.errors import LocalError
 from swarmshare.protocol.exact import DoubleDouble, reconstruct_dd, share_dd, sum_dd
 from swarmshare.protocol.faults import biased_zero_deal
 from swarmshare.protocol.rng import SeededGaussian
-from swarmshare.protocol.rounds import Exchange, Machine, Received
+from swarmshare.protocol.rounds import Machine
 from swarmshare.protocol.sharing import Scheme, default_points
 from swarmshare.protocol.simulation import Bus
+from tests.attacks import Deal, dealing
 
 N, T = 13, 4
 SCHEME = Scheme(default_points(N), T)
 #: The paper mission's gain shares: entries up to ~50, coefficient scale ~7.5.
 GAIN_SCALE = 7.5
 DEPARTED = 0
-
-Deal = Generator[Exchange, Received, Any]
 
 
 def _gain() -> tuple[np.ndarray, dict[int, DoubleDouble]]:
@@ -46,22 +44,10 @@ def _refresh(
 
     def program(j: int) -> Deal:
         inner = deal_zero(contexts[j], (48,), degree=T, scale=GAIN_SCALE)
-        return inner if lying is None or j not in lying else _dealing(inner, lying[j])
+        return inner if lying is None or j not in lying else dealing(inner, lying[j])
 
     zeros = bus.run("refresh", 1, program)
     return {j: sum_dd(shares[j], zeros[j]) for j in range(N)}, contexts
-
-
-def _dealing(program: Deal, change: Any) -> Deal:
-    """``program`` with ``change(arrays, recipient)`` applied to its deal."""
-    first = next(program)
-    outgoing = {p: change(dict(a), p) for p, a in first.outgoing.items()}
-    received = yield Exchange(outgoing, first.quorum, first.senders)
-    try:
-        while True:
-            received = yield program.send(received)
-    except StopIteration as done:
-        return done.value
 
 
 def _value(shares: dict[int, DoubleDouble], parties: tuple[int, ...]) -> np.ndarray:
@@ -162,7 +148,7 @@ def test_with_too_few_answers_to_blame_an_unreadable_deal_the_refresh_fails() ->
 
     def program(j: int) -> Deal:
         inner = deal_zero(contexts[j], (48,), degree=T, scale=GAIN_SCALE)
-        return _dealing(inner, higher) if j == 2 else inner
+        return dealing(inner, higher) if j == 2 else inner
 
     with pytest.raises(LocalError, match="checks of dealer 2 cannot be read"):
         bus.run("refresh", 1, program)

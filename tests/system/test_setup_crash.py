@@ -210,7 +210,7 @@ def test_four_servers_crashing_leave_2t_plus_1_that_finish_but_fly_nothing_unche
         ]
         assert all("without redundancy" in e["reason"] for e in refusals), refusals
     last = log.read_text().strip().splitlines()[-1]
-    assert last.startswith("swarmshare server: no helper set gave ['gain']"), last
+    assert last.startswith("swarmshare server: no helper set gave ['gain.0']"), last
     assert "computed by only 9 servers" in last and "without redundancy" in last, last
 
 
