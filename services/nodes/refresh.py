@@ -117,8 +117,7 @@ class Refresh:
         epoch = self.items.epoch(block)
         share = await self._share(epoch)
         if share is None:
-            if epoch not in self.recovering:
-                self.recovering[epoch] = self.node.loop.create_task(self._recover(epoch))
+            self.prefetch(epoch)
             return None
         # an old share, or a zero once added (the new share less it is the old one)
         for old in [e for e in self.shares if e < epoch]:
@@ -161,9 +160,17 @@ class Refresh:
             self.node.log("refreshed", epoch=epoch)
         return self.shares.get(epoch)
 
+    def prefetch(self, epoch: int) -> None:
+        """Recover the share of ``epoch`` now, before it starts (a rejoined server's epoch
+        refreshed without it), so that its first step is served."""
+        if epoch not in self.shares and epoch not in self.recovering:
+            self.recovering[epoch] = self.node.loop.create_task(self._recover(epoch))
+
     async def _recover(self, epoch: int) -> None:
         share = await self.recover(epoch)
-        if share is not None and epoch not in self.shares:
+        if share is None:  # asked again at the epoch's next step
+            self.recovering.pop(epoch, None)
+        elif epoch not in self.shares:
             self.shares[epoch] = share
             self.node.log("refresh_recovered", epoch=epoch)
 

@@ -416,9 +416,9 @@ async def rejoin(
        common must agree (no live token yet: nobody waits for it).
     2. At a step early in a mask block, it calls ``serving`` with the epoch and its gain
        share: it announces itself live, so the next deals (at the next block's start, for
-       the block after it: zero masks and refresh) include it, and serves. An epoch
-       refreshed without it it recovers when it gets there
-       (:meth:`services.nodes.refresh.Refresh.for_block`).
+       the block after it: zero masks and refresh) include it, and serves. The epochs
+       refreshed without it (starting at this block or the next) it recovers at once
+       (:meth:`services.nodes.refresh.Refresh.prefetch`).
     3. Its shares of this block's and the next block's zero masks, dealt before it was
        back, checked as the gain share is. Without them it stays silent until the first
        block dealt with it (an output without its mask would reveal G_j x_j to the agent).
@@ -452,6 +452,9 @@ async def rejoin(
     block = step // MASK_BLOCK
     masks.first_dealt_block = refresh.first_dealt_block = block + 2
     serving(epoch, shares[item])
+    for later in (block, block + 1):  # refreshed without it: recovered before they start
+        if later > epoch and refresh.items.epoch(later) == later:
+            refresh.prefetch(later)
     recovered = []
     for b in (block, block + 1):  # one request a block: a failed deal costs only its own
         if len(helpers()) < 2 * recovery.items.threshold + 1:
