@@ -58,6 +58,7 @@ from swarmshare.services.config.tree import (
     TimingConfig,
     TlsConfig,
     VehicleConfig,
+    blocks_within,
 )
 from swarmshare.services.config.writing import default_data
 
@@ -288,7 +289,7 @@ def _check_refresh(mission: MissionConfig, protocol: ProtocolConfig) -> None:
     if not every:
         return
     key = "protocol.refresh_every_s"
-    if every < block_s - 1e-9:
+    if blocks_within(every, mission.dt_s) < 1:
         raise ConfigError(
             key,
             f"must be 0 (never) or at least one mask block, 64 steps of mission.dt_s = "

@@ -11,6 +11,7 @@ where the section is read (:mod:`services.config.sections`) and described in ``r
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -548,8 +549,13 @@ SECTION_TYPES: Final[dict[str, type[Any]]] = {
 
 def refresh_blocks(cfg: Config) -> int:
     """How many mask blocks a refresh epoch lasts (0: no refresh)."""
-    every = cfg.protocol.refresh_every_s
-    return int(every // (MASK_BLOCK * cfg.mission.dt_s)) if every else 0
+    return blocks_within(cfg.protocol.refresh_every_s, cfg.mission.dt_s)
+
+
+def blocks_within(seconds: float, dt_s: float) -> int:
+    """How many whole mask blocks of ``dt_s`` steps ``seconds`` holds (up to rounding: 64
+    steps of a dt that is not a binary fraction can come out a hair above the interval)."""
+    return math.floor(seconds / (MASK_BLOCK * dt_s) + 1e-9)
 
 
 def formation_of(cfg: Config) -> Formation:

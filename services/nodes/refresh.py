@@ -106,7 +106,7 @@ class Refresh:
             due = due and b * MASK_BLOCK < self.node.cfg.mission.steps
             if due and b not in self.dealt:
                 self.dealt.add(b)
-                task = self.node.loop.create_task(self._deal(b))
+                task = self.node.loop.create_task(self._settle(b))
                 task.add_done_callback(_seen)
                 self.zeros[b] = task
 
@@ -174,7 +174,7 @@ class Refresh:
             self.shares[epoch] = share
             self.node.log("refresh_recovered", epoch=epoch)
 
-    async def _deal(self, epoch: int) -> Settled | None:
+    async def _settle(self, epoch: int) -> Settled | None:
         """Deal the zero of ``epoch`` and agree with the others whether to add it (None: the
         agreement failed here)."""
         started = time.monotonic()

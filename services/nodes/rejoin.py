@@ -433,8 +433,12 @@ async def rejoin(
     """
     node = recovery.node
     started = time.monotonic()
+
+    def current_epoch() -> int:
+        return recovery.items.epoch(max(latest_step(), 0) // MASK_BLOCK)
+
     while True:
-        epoch = recovery.items.epoch(max(latest_step(), 0) // MASK_BLOCK)
+        epoch = current_epoch()
         item = f"gain.{epoch}"
         try:
             shares, chosen = await recovery.recover_checked(
@@ -443,7 +447,7 @@ async def rejoin(
             break
         except RecoveryFailed:
             # the helpers moved to the next epoch (and forgot this one) meanwhile
-            if recovery.items.epoch(max(latest_step(), 0) // MASK_BLOCK) == epoch:
+            if current_epoch() == epoch:
                 raise
     node.log("gain_recovered", epoch=epoch, helpers=list(chosen))
     step = await _rejoin_step(node, latest_step)
