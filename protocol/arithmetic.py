@@ -14,7 +14,8 @@ servers deal are :mod:`protocol.dealing`; multiplication and the masked solve ar
 
 from __future__ import annotations
 
-from collections.abc import Generator, Mapping
+from collections import Counter
+from collections.abc import Generator, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -229,17 +230,44 @@ def coin_parts(parts: list[tuple[Any, Any]]) -> DoubleDouble:
     return hi, lo
 
 
-def open_coin(ctx: Context, shares: Mapping[int, tuple[Any, Any]]) -> np.random.Generator:
-    """The public generator seeded by a coin, from every server's shares ``(hi, lo)`` of
-    the dealers' parts (:func:`coin_parts`).
+@dataclass(frozen=True)
+class Coin:
+    """An opened coin: the public generator it seeds, and which dealers' parts made it (a
+    server that could not read a part opened another coin than one that could)."""
+
+    gen: np.random.Generator
+    parts: FloatArray  # 1.0 for each part summed, 0.0 for one that could not be read
+
+    def made_of(self, dealers: Sequence[int]) -> FloatArray:
+        """The ids of the dealers (of ``dealers``, one per part) whose parts it sums: what a
+        check answer says of the coin it was made with."""
+        ids: FloatArray = np.asarray(dealers, dtype=np.float64)[self.parts == 1.0]
+        return ids
+
+
+def suspect_wrong_in_many(ctx: Context, wrong: Iterable[Iterable[int]]) -> set[int]:
+    """Suspect (and return) the senders found wrong in more than t of the dealers' sharings
+    (``wrong``: one collection per dealer). One of those dealers is honest, so the sender
+    lied; one wrong in fewer may only have been dealt wrong shares."""
+    times = Counter(p for senders in wrong for p in senders)
+    liars = {p for p, count in times.items() if count > ctx.t}
+    ctx.suspects.update(liars)
+    return liars
+
+
+def open_coin(ctx: Context, shares: Mapping[int, tuple[Any, Any]]) -> Coin:
+    """The coin from every server's shares ``(hi, lo)`` of the dealers' parts
+    (:func:`coin_parts`).
 
     Each part is decoded on its own, and the coin is the sum of the parts that decode: a
-    dealer whose part is no sharing (the same for every server that reads it) cannot make
-    the coin unreadable, and one honest part keeps it secret. The parts are double-doubles
-    decoded at :data:`EXACT`, so every server opens each one to ~2^-60 of its size whatever
-    shares it decoded from (and whatever a liar sent it alone, inside the tolerance):
-    rounded to an integer, the coin is the same on every server but with probability
-    ~2^-29. Senders of wrong shares are suspected.
+    dealer whose part is no sharing cannot make the coin unreadable, and one honest part
+    keeps it secret. The parts are double-doubles decoded at :data:`EXACT`, so every server
+    opens each one to ~2^-60 of its size whatever shares it decoded from (and whatever a
+    liar sent it alone, inside the tolerance): rounded to an integer, the coin is the same
+    on every server that read the same parts but with probability ~2^-29. Which parts a
+    server reads can differ (a dealer's part with t wrong shares, and liars sending one
+    server more wrong ones), so the coin says which it summed (:attr:`Coin.parts`). Senders
+    wrong in more than t parts are suspected (:func:`suspect_wrong_in_many`).
 
     Raises
     ------
@@ -252,27 +280,32 @@ def open_coin(ctx: Context, shares: Mapping[int, tuple[Any, Any]]) -> np.random.
         los = np.stack([np.asarray(shares[p][1], dtype=np.float64).reshape(-1) for p in parties])
     except (TypeError, ValueError) as error:
         raise SchemeError(f"the coin's shares are malformed: {error!r}") from error
+    count = his.shape[1]
     if len(parties) == ctx.scheme.n == ctx.t + 1:  # a single server's dry run: no check
-        parts = list(reconstruct_dd(his, los, ctx.scheme, parties, degree=ctx.t))
-    else:
-        parts = []
-        for k in range(his.shape[1]):
-            try:
-                decoded = decode(
-                    his[:, k : k + 1], los[:, k : k + 1], ctx.scheme, parties, degree=ctx.t
-                )
-            except ReconstructionError:
-                continue
-            ctx.suspects.update(decoded.wrong)
-            parts.append(decoded.value[0])
-    if not parts:
-        raise SchemeError(f"none of the coin's {his.shape[1]} parts can be opened")
-    return np.random.default_rng(int(abs(round(float(np.sum(parts))))))
+        values = list(reconstruct_dd(his, los, ctx.scheme, parties, degree=ctx.t))
+        return Coin(_seeded(values), np.ones(count))
+    values, read, wrong = [], np.zeros(count), []
+    for k in range(count):
+        try:
+            decoded = decode(
+                his[:, k : k + 1], los[:, k : k + 1], ctx.scheme, parties, degree=ctx.t
+            )
+        except ReconstructionError:
+            continue
+        wrong.append(decoded.wrong)
+        values.append(decoded.value[0])
+        read[k] = 1.0
+    suspect_wrong_in_many(ctx, wrong)
+    if not values:
+        raise SchemeError(f"none of the coin's {count} parts can be opened")
+    return Coin(_seeded(values), read)
 
 
-def coin_round(
-    ctx: Context, parts: DoubleDouble
-) -> Generator[Exchange, Received, np.random.Generator]:
+def _seeded(values: list[Any]) -> np.random.Generator:
+    return np.random.default_rng(int(abs(round(float(np.sum(values))))))
+
+
+def coin_round(ctx: Context, parts: DoubleDouble) -> Generator[Exchange, Received, Coin]:
     """Open a coin from this server's shares of its parts (one round, see :func:`open_coin`)."""
     heard = ctx.available()
     arrays = {"coin": parts[0], "coin.lo": parts[1]}
@@ -613,7 +646,7 @@ def _advance(ctx: Context, pending: list[ReshareCheck], received: Received) -> l
         try:
             gen = open_coin(
                 ctx, {p: (got[f"coin{k}"], got[f"coin{k}.lo"]) for p, got in received.items()}
-            )
+            ).gen
         except KeyError as error:
             raise SchemeError(f"the re-sharing checks lack a coin: {error}") from error
         combined, sizes = [], []

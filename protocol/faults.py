@@ -297,20 +297,43 @@ def shifted_resharing(
     return out
 
 
-#: What a Byzantine dealer shares instead of zero (``faults.byzantine_in = ["masks"]``).
+#: What a Byzantine zero dealer adds to every share of the parts it deals.
 MASK_BIAS = 1.5
 
 
 def biased_zero_deal(
     arrays: Mapping[str, NDArray[np.float64]], bias: float = MASK_BIAS
 ) -> dict[str, NDArray[np.float64]]:
-    """A Byzantine dealer's zero-mask deal to one server: its share of a sharing of ``bias``
-    instead of zero, exactly (the shifted polynomial, so every share stays consistent):
-    unchecked, it would add the bias to every control."""
+    """A Byzantine dealer's zero deal to one server with every part R_k a sharing of its
+    value plus ``bias`` (exactly: every share consistent, every check passes). A sharing of
+    zero dealt whole so shifted would add the bias to every control; the deal's
+    ``sum x^k R_k`` is zero at 0 whatever the R_k share."""
+    return _shifted(arrays, "r", bias)
+
+
+#: How far a Byzantine zero-mask dealer moves the parts it deals to t servers
+#: (``faults.byzantine_in = ["masks"]``), times the deal's coefficient scale.
+WRONG_SHARE = 1.0
+
+
+def wrong_share_deal(
+    arrays: Mapping[str, NDArray[np.float64]], scale: float
+) -> dict[str, NDArray[np.float64]]:
+    """A Byzantine dealer's zero deal to one of t servers it picks: the parts' shares moved
+    off their polynomials by :data:`WRONG_SHARE` times ``scale``. The strongest deal the
+    check still keeps: t wrong shares are read past, so the dealer is not named, and each
+    of the t holds a share of no sharing (unless it knows, it would answer the agents with
+    a wrong share)."""
+    return _shifted(arrays, "r", WRONG_SHARE * scale)
+
+
+def _shifted(
+    arrays: Mapping[str, NDArray[np.float64]], name: str, shift: float
+) -> dict[str, NDArray[np.float64]]:
     out = dict(arrays)
-    if "z" in out and "z.lo" in out:
-        hi, err = two_sum(out["z"], np.full_like(out["z"], bias))
-        out["z"], out["z.lo"] = hi, out["z.lo"] + err
+    if name in out and name + ".lo" in out:
+        hi, err = two_sum(out[name], np.full_like(out[name], shift))
+        out[name], out[name + ".lo"] = hi, out[name + ".lo"] + err
     return out
 
 
@@ -322,14 +345,9 @@ RAISED_DEGREE = 1.0
 def raised_degree_deal(
     arrays: Mapping[str, NDArray[np.float64]], point: float, degree: int, scale: float
 ) -> dict[str, NDArray[np.float64]]:
-    """A Byzantine dealer's deal of zero to the server at ``point``: still a sharing of
-    zero, blinding included, but of degree ``degree + 1`` (``RAISED_DEGREE * scale *
-    x^(degree + 1)`` added, the same polynomial for every recipient), so no check of it
+    """A Byzantine dealer's deal of zero to the server at ``point``: its parts R_k and
+    their blinding of degree ``degree + 1`` instead of ``degree`` (``RAISED_DEGREE * scale
+    * x^(degree + 1)`` added, the same polynomial for every recipient), so no check of it
     reads at ``degree``: unnamed, such a dealer would fail every deal it deals in."""
-    out = dict(arrays)
     term = RAISED_DEGREE * scale * point ** (degree + 1)
-    for name in ("z", "k"):
-        if name in out and name + ".lo" in out:
-            hi, err = two_sum(out[name], np.full_like(out[name], term))
-            out[name], out[name + ".lo"] = hi, out[name + ".lo"] + err
-    return out
+    return _shifted(_shifted(arrays, "r", term), "k", term)

@@ -20,6 +20,7 @@ from swarmshare.protocol.control import (
     formation_model,
     secure_plan_gains,
 )
+from swarmshare.protocol.dealing import zero_parts, zero_spread
 from swarmshare.protocol.errors import LocalError, SchemeError
 from swarmshare.protocol.exact import exact_zero_weights
 from swarmshare.protocol.rng import SeededGaussian
@@ -131,6 +132,14 @@ def mask_block(item: str) -> int | None:
     return _numbered(item, "zero")
 
 
+def mask_part(item: str) -> tuple[int, int] | None:
+    """The block and dealer of a ``part.<block>.<dealer>`` item, else None."""
+    head, _, tail = item.partition(".")
+    block, _, dealer = tail.partition(".")
+    b, d = decimal(block), decimal(dealer)
+    return (b, d) if head == "part" and b is not None and d is not None else None
+
+
 def gain_epoch(item: str) -> int | None:
     """The epoch of a ``gain.<epoch>`` item, else None."""
     return _numbered(item, "gain")
@@ -148,8 +157,9 @@ class Items:
     (``gain.<epoch>``: degree t; an epoch is named by its first mask block, and each adds
     t + 1 dealers' sharings of zero of the gain's scale to the last) and each block of zero masks
     (``zero.<block>``: degree 2t, a row of one plan's width per step, each the sum of t + 1
-    dealers' sharings). ``refresh_blocks`` is an epoch's length in mask blocks (0: the
-    whole mission is epoch 0)."""
+    dealers' sharings), and each dealer's parts of a block's masks (``part.<block>.<dealer>``:
+    degree t, what a server dealt a wrong share recovers). ``refresh_blocks`` is an epoch's
+    length in mask blocks (0: the whole mission is epoch 0)."""
 
     threshold: int
     gain_shape: tuple[int, int]
@@ -185,13 +195,24 @@ class Items:
         return epoch // self.refresh_blocks if self.refresh_blocks else 0
 
     def shape(self, item: str) -> tuple[int, ...]:
-        return self.gain_shape if gain_epoch(item) is not None else (MASK_BLOCK, self.mask_width)
+        if gain_epoch(item) is not None:
+            return self.gain_shape
+        if mask_part(item) is not None:  # flat, as dealt
+            return (self.mask_parts[0] * MASK_BLOCK * self.mask_width,)
+        return (MASK_BLOCK, self.mask_width)
+
+    @property
+    def mask_parts(self) -> tuple[int, int]:
+        """How many parts each dealer deals of a block's zero masks, and their degree."""
+        return zero_parts(2 * self.threshold, self.threshold)
 
     def degree(self, item: str) -> int | None:
         """The item's sharing degree (None: not an item, or an epoch that never starts)."""
         epoch = gain_epoch(item)
         if epoch is not None:
             return self.threshold if epoch == self.epoch(epoch) else None
+        if mask_part(item) is not None:
+            return self.mask_parts[1]
         return 2 * self.threshold if mask_block(item) is not None else None
 
     def scale(self, item: str) -> float:
@@ -199,4 +220,7 @@ class Items:
         if epoch is not None:  # every refresh adds t + 1 dealers' sharings of that scale
             dealt = (self.threshold + 1) * self.refreshes(epoch)
             return self.gain_scale * float(np.sqrt(1 + dealt))
-        return self.deal_scale * float(np.sqrt(self.threshold + 1))
+        if mask_part(item) is not None:
+            return self.deal_scale
+        t = self.threshold  # t + 1 dealers' sharings, each as :func:`deal_zero` spreads it
+        return self.deal_scale * zero_spread(2 * t, t) * float(np.sqrt(t + 1))

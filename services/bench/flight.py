@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from swarmshare.protocol.control import INPUT, Scales
+from swarmshare.protocol.dealing import zero_spread
 from swarmshare.protocol.errors import ConfigError
 from swarmshare.protocol.exact import DoubleDouble, share_dd
 from swarmshare.protocol.messages import Answer
@@ -114,7 +115,8 @@ def fly(
 
 class ZeroMasks:
     """Each step's degree-2t zero sharing of the outputs, as large as the servers' dealt
-    ones: the sum of t + 1 dealers' sharings of :func:`protocol.settings.zero_mask_scale`."""
+    ones: the sum of t + 1 dealers' sharings, each of :func:`protocol.settings.zero_mask_scale`
+    spread as :func:`protocol.dealing.deal_zero` spreads it."""
 
     def __init__(self, cfg: Config, seed: int) -> None:
         p = cfg.protocol
@@ -123,7 +125,7 @@ class ZeroMasks:
         self.size = INPUT * cfg.mission.agents * formation.plan_steps
         dealers = p.threshold + 1
         scale = zero_mask_scale(p.settings(), Scales.nominal(formation))
-        self.scale = scale * float(np.sqrt(dealers))
+        self.scale = scale * zero_spread(2 * p.threshold, p.threshold) * float(np.sqrt(dealers))
         self.rng = SeededGaussian(seed * 1000 + 999)
 
     def next(self) -> tuple[np.ndarray, np.ndarray]:

@@ -6,7 +6,8 @@ where ``faults.byzantine_in`` says, as ``faults.byzantine_mode`` says
 
 - ``"outputs"``: every float64 array of its answers to the agents, tampered;
 - ``"rounds"``: its gain computation's messages to the other servers, tampered;
-- ``"masks"``: as a zero-mask dealer, a sharing of :data:`protocol.faults.MASK_BIAS`;
+- ``"masks"``: as a zero-mask dealer, wrong shares to the t highest-numbered other servers
+  (:func:`protocol.faults.wrong_share_deal`), the strongest deal its check keeps;
 - ``"refresh"``: as a dealer of a gain refresh, a sharing of zero one degree too high
   (:func:`protocol.faults.raised_degree_deal`);
 - ``"resharing"``: as a combiner of the gain computation's and the triples' re-sharings,
@@ -25,21 +26,23 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from swarmshare.protocol.dealing import zero_parts
 from swarmshare.protocol.errors import SwarmshareError
 from swarmshare.protocol.exact import DoubleDouble
 from swarmshare.protocol.faults import (
-    biased_zero_deal,
     raised_degree_deal,
     shifted_resharing,
     tamper,
+    wrong_share_deal,
 )
 from swarmshare.services.config import Config
 from swarmshare.services.nodes.conduct import Conduct
 from swarmshare.services.nodes.refresh import REFRESH
 
 FloatArray = NDArray[np.float64]
-#: The size of the raised term: about a gain share's coefficient scale.
-REFRESH_SCALE = 10.0
+#: The size of the raised term and of a wrong share's shift: about a gain share's
+#: coefficient scale (a zero mask's is larger, but any shift off the polynomial is wrong).
+DEAL_LIE_SCALE = 10.0
 
 
 class Byzantine(Conduct):
@@ -52,6 +55,8 @@ class Byzantine(Conduct):
         self.rng = np.random.default_rng([cfg.faults.seed, index])
         self.points = cfg.protocol.scheme().points
         self.t = cfg.protocol.threshold
+        others = [k for k in range(cfg.protocol.servers) if k != index]
+        self.shorted = frozenset(others[-self.t :])  # the servers its mask deals wrong
 
     def helping(self, share: DoubleDouble) -> DoubleDouble:
         if "recovery" not in self.lies_in:
@@ -64,10 +69,11 @@ class Byzantine(Conduct):
     ) -> dict[str, FloatArray]:
         if "rounds" in self.lies_in and tag == "gains" and recipient != self.j:
             arrays = {k: tamper(v, self.mode, self.rng) for k, v in arrays.items()}
-        if "masks" in self.lies_in and tag == "zero":
-            arrays = biased_zero_deal(arrays)
+        if "masks" in self.lies_in and tag == "zero" and recipient in self.shorted:
+            arrays = wrong_share_deal(arrays, DEAL_LIE_SCALE)
         if "refresh" in self.lies_in and tag == REFRESH:
-            arrays = raised_degree_deal(arrays, self.points[recipient], self.t, REFRESH_SCALE)
+            inner = zero_parts(self.t, self.t)[1]  # the degree of a refresh's parts
+            arrays = raised_degree_deal(arrays, self.points[recipient], inner, DEAL_LIE_SCALE)
         if "resharing" in self.lies_in and tag in ("gains", "triples"):
             arrays = shifted_resharing(arrays)
         return arrays

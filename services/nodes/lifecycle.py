@@ -21,7 +21,7 @@ from swarmshare.protocol.errors import SwarmshareError
 from swarmshare.protocol.exact import DoubleDouble
 from swarmshare.protocol.parties import server_name
 from swarmshare.protocol.recovery import Share
-from swarmshare.protocol.settings import gain_epoch, mask_block
+from swarmshare.protocol.settings import gain_epoch, mask_block, mask_part
 from swarmshare.services.network.messaging import Tokens
 from swarmshare.services.nodes.conduct import Conduct
 from swarmshare.services.nodes.gains import Gains
@@ -206,10 +206,11 @@ class Lifecycle:
         """The servers a recovery may ask: ready, and up."""
         return sorted(self.ready & self.live.servers)
 
-    async def recover_gain(self, epoch: int) -> DoubleDouble | None:
-        """This server's gain share of refresh ``epoch``, recovered from the others
-        (checked: helper sets with no helper in common must agree); None if it could not."""
-        item = f"gain.{epoch}"
+    async def recover(self, item: str) -> DoubleDouble | None:
+        """This server's share of ``item`` (a refresh epoch's gain share, a block's zero
+        masks), recovered from the others while it serves (checked: helper sets with no
+        helper in common must agree); None if it could not. Logged as a rejoin's are."""
+        kind, which = _described(item)
         try:
             got, chosen = await self.recovery.recover_checked(
                 [item],
@@ -218,9 +219,9 @@ class Lifecycle:
                 unchecked=False,
             )
         except SwarmshareError as error:
-            self.node.log("gain_not_recovered", epoch=epoch, error=str(error))
+            self.node.log(f"{kind}_not_recovered", **which, error=str(error))
             return None
-        self.node.log("gain_recovered", epoch=epoch, helpers=list(chosen))
+        self.node.log(f"{kind}_recovered", **which, helpers=list(chosen))
         return got[item]
 
     async def holding(self, item: str) -> Share | str:
@@ -238,7 +239,19 @@ class Lifecycle:
                     f"{sorted(unchecked)}, without redundancy to check them"
                 )
             held = await self.refresh.held(epoch)
+        elif (part := mask_part(item)) is not None:
+            held = await self.masks.held_part(*part)
         else:
             block = mask_block(item)
             held = "no such item" if block is None else await self.masks.held(block)
         return held if isinstance(held, str) else self.conduct.helping(held)
+
+
+def _described(item: str) -> tuple[str, dict[str, int | None]]:
+    """What a recovered item is, for the log (as a rejoin logs it)."""
+    epoch, part = gain_epoch(item), mask_part(item)
+    if epoch is not None:
+        return "gain", {"epoch": epoch}
+    if part is not None:
+        return "mask_part", {"block": part[0], "dealer": part[1]}
+    return "masks", {"block": mask_block(item)}

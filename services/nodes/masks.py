@@ -5,16 +5,19 @@ zero (degree 2t), so an agent's t + 1 answers reveal nothing beyond its control.
 servers deal :data:`MASK_BLOCK` steps of masks in one round program
 (:func:`protocol.dealing.deal_zero`) and the next block while the current one is used.
 A server that rejoined recovers the blocks dealt without it (:mod:`services.nodes.rejoin`) and
-deals again from :attr:`Masks.first_dealt_block`.
+deals again from :attr:`Masks.first_dealt_block`. A server that a kept dealer dealt no share or
+a wrong one (:attr:`protocol.dealing.ZeroDeal.lacking`) recovers that dealer's parts
+(``part.<block>.<dealer>``, degree t) from the others the same way, in the background of
+the block before; each server keeps every dealt block's parts for that.
 """
 
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 
 from swarmshare.protocol.arithmetic import Context
-from swarmshare.protocol.dealing import deal_zero
+from swarmshare.protocol.dealing import ZeroDeal, deal_zero_parts
 from swarmshare.protocol.errors import SwarmshareError
 from swarmshare.protocol.exact import DoubleDouble
 from swarmshare.protocol.settings import MASK_BLOCK, Items
@@ -33,12 +36,17 @@ MASK_ROUND_TIMEOUT_S = 2.0
 MASK_RESEND_S = MASK_ROUND_TIMEOUT_S / 4
 #: How long a helper waits for a block still being dealt before it refuses to hand it on.
 HELD_WAIT_S = 1.5
+#: How often, and how far apart, a server dealt a wrong share asks the others for its
+#: masks (a first block's helpers are still setting up, and serve only after it).
+RECOVERY_TRIES = 10
+RECOVERY_PAUSE_S = 1.0
 
 
 class Masks:
     """This server's zero-mask blocks (see the module docstring).
 
-    A deal is dealt by the servers in the ``live`` view but ``liars``.
+    A deal is dealt by the servers in the ``live`` view but ``liars``; ``recover`` fetches
+    this server's share of an item from the others (None if it could not).
     """
 
     def __init__(
@@ -50,6 +58,7 @@ class Masks:
         *,
         live: LiveView,
         liars: Callable[[], set[int]],
+        recover: Callable[[str], Awaitable[DoubleDouble | None]],
     ) -> None:
         self.node = node
         self.link = link
@@ -57,7 +66,9 @@ class Masks:
         self.items = items
         self.live = live
         self.liars = liars
+        self.recover = recover
         self.deals: dict[int, asyncio.Future[DoubleDouble]] = {}
+        self.parts: dict[int, ZeroDeal] = {}  # each dealt block's parts, by dealer
         self.failed: set[int] = set()
         #: A rejoined server's first block dealt with it (earlier ones are recovered).
         self.first_dealt_block = 0
@@ -91,6 +102,7 @@ class Masks:
                 self.deals[b] = task
         for old in [b for b in self.deals if b < block - 1]:
             del self.deals[old]
+            self.parts.pop(old, None)
 
     def failed_block(self, block: int, error: SwarmshareError) -> None:
         """Note (and log, once) that ``block`` has no masks."""
@@ -131,20 +143,60 @@ class Masks:
         except SwarmshareError as error:
             return f"masks of block {block} failed: {error}"
 
+    async def held_part(self, block: int, dealer: int) -> DoubleDouble | str:
+        """``dealer``'s parts of ``block`` for a server it dealt a wrong share, or why this
+        one cannot give them."""
+        held = await self.held(block)
+        if isinstance(held, str):
+            return held
+        dealt = self.parts.get(block)
+        if dealt is None or dealer not in dealt.parts:
+            return f"holds no parts of dealer {dealer} in block {block}"
+        return dealt.parts[dealer]
+
     async def _deal(self, block: int, setup: bool) -> DoubleDouble:
+        """This server's masks of ``block``.
+
+        Raises
+        ------
+        DealtWrong
+            If a dealer dealt it wrong and its parts could not be recovered.
+        SchemeError
+            As :func:`protocol.dealing.deal_zero_parts`.
+        """
         self.ctx.live = frozenset(self.live.servers) - self.liars()
         items = self.items
         shape, degree = (MASK_BLOCK, items.mask_width), 2 * items.threshold
-        program = deal_zero(self.ctx, shape, degree=degree, scale=items.deal_scale)
-        masks: DoubleDouble = await self.link.run(
+        dealt: ZeroDeal = await self.link.run(
             "zero",
             block,
-            program,
+            deal_zero_parts(self.ctx, shape, degree=degree, scale=items.deal_scale),
             setup=setup,
             timeout_s=MASK_ROUND_TIMEOUT_S,
             resend_after_s=None if setup else MASK_RESEND_S,
         )
-        return masks
+        if dealt.lacking:
+            self.node.log("masks_dealt_wrong", block=block, dealers=list(dealt.lacking))
+            dealt = await self._recover_parts(block, dealt)
+        self.parts[block] = dealt
+        return dealt.share()
+
+    async def _recover_parts(self, block: int, dealt: ZeroDeal) -> ZeroDeal:
+        """``dealt`` with the parts of the dealers that dealt this server wrong recovered
+        from the others (each a degree-t sharing: t + 1 helpers a set); asked until they
+        are (a first block's helpers are still setting up), or as many times as
+        :data:`RECOVERY_TRIES` allows."""
+        for _ in range(RECOVERY_TRIES):
+            got = {}
+            for d in dealt.lacking:
+                part = await self.recover(f"part.{block}.{d}")
+                if part is not None:
+                    got[d] = part
+            dealt = dealt.with_parts(got)
+            if not dealt.lacking:
+                break
+            await asyncio.sleep(RECOVERY_PAUSE_S)
+        return dealt
 
 
 def _seen(task: asyncio.Future[DoubleDouble]) -> None:

@@ -3,8 +3,9 @@
 With ``protocol.refresh_every_s`` the mission is cut into epochs of whole mask blocks
 (:attr:`protocol.settings.Items.refresh_blocks`), and every server's gain share of epoch e
 is its share of epoch e - K plus its share of a fresh sharing of zero of degree t
-(:func:`protocol.dealing.deal_zero`: t + 1 canonical dealers, each deal checked to be a
-degree-t sharing of zero, a dealer that shared anything else named and left out). The
+(:func:`protocol.dealing.deal_zero`: t + 1 canonical dealers, each deal zero at 0 by its
+construction and checked for its degree, a dealer whose deal is not of it named and left
+out). The
 shares are new shares of the same gain, so the outputs are unchanged; the polynomial they
 lie on is not, so shares of different epochs do not fit together: a server that leaves (or
 is broken into) after epoch e holds shares worthless with those of every later epoch, and

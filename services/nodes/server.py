@@ -74,7 +74,15 @@ class Server:
         self.items = items = Items.of(
             settings, formation, scales, refresh_blocks=refresh_blocks(cfg)
         )
-        self.masks = Masks(node, self.link, mask_ctx, items, live=self.live, liars=self.liars)
+        self.masks = Masks(
+            node,
+            self.link,
+            mask_ctx,
+            items,
+            live=self.live,
+            liars=self.liars,
+            recover=lambda item: self.life.recover(item),
+        )
         self.refresh = Refresh(
             node,
             self.link,
@@ -82,7 +90,7 @@ class Server:
             items,
             live=self.live,
             liars=self.liars,
-            recover=lambda epoch: self.life.recover_gain(epoch),
+            recover=lambda epoch: self.life.recover(f"gain.{epoch}"),
         )
         self.gains = Gains(
             node,

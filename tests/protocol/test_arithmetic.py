@@ -11,11 +11,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from swarmshare.protocol.arithmetic import Context, Noise, agree, flush_checks, open_values
-from swarmshare.protocol.dealing import ZERO_CHECKS, deal_random, deal_zero
+from swarmshare.protocol.dealing import ZERO_CHECKS, DealtWrong, deal_random, deal_zero
 from swarmshare.protocol.decoding import EXACT, decode, relations, residuals
 from swarmshare.protocol.errors import LocalError, SchemeError, SwarmshareError
 from swarmshare.protocol.exact import DoubleDouble, reconstruct_dd, share_dd
-from swarmshare.protocol.faults import biased_zero_deal
+from swarmshare.protocol.faults import biased_zero_deal, raised_degree_deal, wrong_share_deal
 from swarmshare.protocol.multiplication import generate_triples, masked_solve, multiply, take_triple
 from swarmshare.protocol.rng import SeededGaussian
 from swarmshare.protocol.rounds import Exchange, Machine, Program, Received
@@ -355,40 +355,22 @@ def test_a_server_lying_in_every_check_is_suspected_and_the_deal_kept() -> None:
     _consistent(dealt)
 
 
-@pytest.mark.parametrize("bias", [1.5, 1e-6])
-def test_a_dealer_sharing_a_nonzero_mask_is_named_and_left_out(bias: float) -> None:
-    """Dealer 2 of the canonical five shares ``bias`` instead of zero (which would add it to
-    every control): the checks name it, every server leaves it out, and the masks are a
-    sharing of zero again."""
+SCHEME_13_4 = Scheme(default_points(13), 4)
+
+
+def _zero_deal(
+    lying: Mapping[int, Callable[[dict[str, Any], int], dict[str, Any]]],
+    *,
+    seed: int,
+    up: frozenset[int] = frozenset(range(13)),
+    coin_liar: tuple[int, int] | None = None,
+) -> tuple[list[Context], dict[int, Any]]:
+    """A zero-mask deal (degree 2t, t = 4) on the ``up`` servers of 13, ``lying[d]``
+    changing what dealer d deals to each recipient, and ``coin_liar = (liar, target)``
+    sending ``target`` alone a wrong share of dealer 2's coin part: every server's masks,
+    or the error its deal ended with."""
     n, t = 13, 4
-    scheme = Scheme(default_points(n), t)
-    contexts = [Context(j, scheme, SeededGaussian(40 + j), Noise()) for j in range(n)]
-    bus = Bus([Machine(j, n) for j in range(n)])
-
-    def deal(j: int) -> Deal:
-        program = deal_zero(contexts[j], (64, 8), degree=2 * t, scale=1e5)
-        return dealing(program, lambda a, _: biased_zero_deal(a, bias)) if j == 2 else program
-
-    masks = bus.run("zero", 0, deal)
-    assert all(ctx.flagged == {2} for ctx in contexts)
-    parties = tuple(range(n))
-    hi = np.stack([masks[j][0].reshape(-1) for j in parties])
-    lo = np.stack([masks[j][1].reshape(-1) for j in parties])
-    value = decode(hi, lo, scheme, parties, degree=2 * t, bound=EXACT).value
-    assert np.max(np.abs(value)) < 1e-12
-
-
-@pytest.mark.parametrize("bias", [0.0, 1.5])
-def test_zero_masks_on_only_2t_plus_1_servers_are_checked_without_redundancy(
-    bias: float,
-) -> None:
-    """4 of 13 servers down (t = 4): the 9 left deal masks whose checks have no redundancy.
-    Honest deals are sums of zero; a dealer sharing ``bias`` instead fails the deal (nobody
-    is named: who lied, the dealer or a server reporting its check, cannot be told)."""
-    n, t = 13, 4
-    scheme = Scheme(default_points(n), t)
-    up = frozenset(range(2 * t + 1))
-    contexts = [Context(j, scheme, SeededGaussian(70 + j), Noise()) for j in range(n)]
+    contexts = [Context(j, SCHEME_13_4, SeededGaussian(seed + j), Noise()) for j in range(n)]
     machines = [Machine(j, n) for j in range(n)]
     for j in up:
         contexts[j].live = up
@@ -397,55 +379,168 @@ def test_zero_masks_on_only_2t_plus_1_servers_are_checked_without_redundancy(
 
     def deal(j: int) -> Deal:
         program = deal_zero(contexts[j], (64, 8), degree=2 * t, scale=1e5)
-        return dealing(program, lambda a, _: biased_zero_deal(a, bias)) if j == 2 else program
+        if j in lying:
+            program = dealing(program, lying[j])
+        try:
+            exchange = next(program)
+            while True:
+                mine = exchange.outgoing[j]
+                if coin_liar and j == coin_liar[0] and "coin" in mine and "r" not in mine:
+                    target = coin_liar[1]
+                    coin = np.array(exchange.outgoing[target]["coin"], dtype=np.float64)
+                    coin[2] += 1e3
+                    outgoing = {
+                        **exchange.outgoing,
+                        target: {**exchange.outgoing[target], "coin": coin},
+                    }
+                    exchange = Exchange(outgoing, exchange.quorum, exchange.senders)
+                exchange = program.send((yield exchange))
+        except StopIteration as done:
+            return done.value
+        except SwarmshareError as error:
+            return error
 
-    if bias:
-        with pytest.raises(LocalError, match=r"dealer 2 is not zero.*no redundancy"):
-            bus.run("zero", 0, deal)
-        assert all(not ctx.flagged for ctx in contexts)
-        return
-    masks = bus.run("zero", 0, deal)
-    parties = tuple(sorted(up))
+    return contexts, bus.run("zero", 0, deal)
+
+
+def _zero(masks: dict[int, Any], scheme: Scheme) -> np.ndarray:
+    """The value of the masks the servers hold, decoded (nobody wrong) from every server
+    that holds some: must be a sharing of zero of degree 2t."""
+    parties = tuple(j for j in sorted(masks) if not isinstance(masks[j], SwarmshareError))
     hi = np.stack([masks[j][0].reshape(-1) for j in parties])
     lo = np.stack([masks[j][1].reshape(-1) for j in parties])
-    value = reconstruct_dd(hi, lo, scheme, parties, degree=2 * t)
-    assert np.max(np.abs(value)) < 1e-12 and np.std(hi) > 1e5
+    degree = 2 * scheme.threshold
+    assert np.std(hi) > 1e5  # and they mask something
+    if len(parties) == degree + 1:
+        return reconstruct_dd(hi, lo, scheme, parties, degree=degree)
+    decoded = decode(hi, lo, scheme, parties, degree=degree, bound=EXACT)
+    assert decoded.wrong == ()
+    return decoded.value
 
 
 def test_honest_zero_masks_pass_their_checks() -> None:
-    n, t = 13, 4
-    scheme = Scheme(default_points(n), t)
-    contexts = [Context(j, scheme, SeededGaussian(60 + j), Noise()) for j in range(n)]
-    bus = Bus([Machine(j, n) for j in range(n)])
-    masks = bus.run("zero", 0, lambda j: deal_zero(contexts[j], (64, 8), degree=2 * t, scale=1e5))
+    contexts, masks = _zero_deal({}, seed=60)
+    assert all(not ctx.flagged and not ctx.suspects for ctx in contexts)
+    assert np.max(np.abs(_zero(masks, SCHEME_13_4))) < 1e-12
+
+
+@pytest.mark.parametrize("bias", [1.5, 1e-6])
+def test_a_dealer_cannot_move_the_masks_off_zero(bias: float) -> None:
+    """Dealer 2 of the canonical five deals every part R_k a sharing of its value plus
+    ``bias`` (exactly, every share consistent: dealt whole, a sharing of zero so shifted
+    would add ``bias`` to every control, where no agent could see it). The masks are
+    ``sum x^k R_k``, zero at 0 whatever the R_k share: nobody is named, and they are a
+    sharing of zero."""
+    contexts, masks = _zero_deal({2: lambda a, _: biased_zero_deal(a, bias)}, seed=40)
     assert all(not ctx.flagged for ctx in contexts)
-    parties = tuple(range(n))
-    hi = np.stack([masks[j][0].reshape(-1) for j in parties])
-    lo = np.stack([masks[j][1].reshape(-1) for j in parties])
-    decoded = decode(hi, lo, scheme, parties, degree=2 * t, bound=EXACT)
-    assert decoded.wrong == () and np.max(np.abs(decoded.value)) < 1e-12
-    assert np.std(hi) > 1e5  # and they mask something
+    assert np.max(np.abs(_zero(masks, SCHEME_13_4))) < 1e-12
 
 
-def test_a_dealer_whose_sharing_is_inconsistent_fails_the_deal() -> None:
-    """Dealer 2 sends every server an unrelated share: its check cannot be read, and no
-    server uses masks that are not one sharing of zero (the step flies without an output
-    rather than with a wrong one)."""
-    n, t = 13, 4
-    scheme = Scheme(default_points(n), t)
-    contexts = [Context(j, scheme, SeededGaussian(80 + j), Noise()) for j in range(n)]
-    bus = Bus([Machine(j, n) for j in range(n)])
+@pytest.mark.parametrize("attack", ["raised degree", "scrambled"])
+def test_a_dealer_whose_parts_are_not_of_their_degree_is_named_on_13_servers(
+    attack: str,
+) -> None:
+    """n = 13, t = 4. Dealer 2 deals its parts (blinding included) one degree too high, or
+    sends every server an unrelated share: no check of its deal reads at degree t. The 13
+    answers correct any 4 lying openers, so the check is the dealer's doing: it is named by
+    every server, left out, and the masks are a sharing of zero. (Dealt whole at degree 2t,
+    13 answers corrected only 2, and such a dealer stopped every block it dealt in.)"""
+    points = SCHEME_13_4.points
     gen = np.random.default_rng(1)
 
-    def scramble(a: dict[str, Any], _: int) -> dict[str, Any]:
-        return {**a, "z": gen.normal(0.0, 1e9, a["z"].shape)}
+    def lie(a: dict[str, Any], p: int) -> dict[str, Any]:
+        if attack == "scrambled":
+            return {**a, "r": gen.normal(0.0, 1e9, a["r"].shape)}
+        return raised_degree_deal(a, points[p], 4, 1e5)
 
-    def deal(j: int) -> Deal:
-        program = deal_zero(contexts[j], (64, 8), degree=2 * t, scale=1e5)
-        return dealing(program, scramble) if j == 2 else program
+    contexts, masks = _zero_deal({2: lie}, seed=80)
+    assert all(ctx.flagged == {2} for ctx in contexts)
+    assert not any(isinstance(m, DealtWrong) for m in masks.values())
+    assert np.max(np.abs(_zero(masks, SCHEME_13_4))) < 1e-12
 
-    with pytest.raises(LocalError, match="checks of dealer 2 cannot be read"):
-        bus.run("zero", 0, deal)
+
+def test_a_dealer_giving_t_servers_wrong_shares_is_kept_and_they_know() -> None:
+    """The strongest deal the check keeps: dealer 2 moves the shares it deals servers 9 to
+    12 off their polynomials (4 = t of them: its check reads past them). It is not named
+    and nobody is suspected (one dealer's check cannot tell a dealer's wrong share from a
+    lying opener); each of the four sees that its own answer was read past, so it knows it
+    holds no share (it recovers the block from the others) instead of answering the
+    agents with a wrong one. The others hold a sharing of zero."""
+    wronged = {9, 10, 11, 12}
+
+    def lie(a: dict[str, Any], p: int) -> dict[str, Any]:
+        return wrong_share_deal(a, 10.0) if p in wronged else a
+
+    contexts, masks = _zero_deal({2: lie}, seed=20)
+    assert all(not ctx.flagged and not ctx.suspects for ctx in contexts)
+    assert {j for j, m in masks.items() if isinstance(m, DealtWrong)} == wronged
+    assert np.max(np.abs(_zero(masks, SCHEME_13_4))) < 1e-12
+
+
+@pytest.mark.parametrize("shorted", [1, 5])
+def test_a_dealer_leaving_servers_out_of_its_deal_is_named_past_t_of_them(shorted: int) -> None:
+    """Dealer 2 deals ``shorted`` servers no part (an incomplete deal). Up to t, the check
+    reads from the rest and those servers know they hold nothing; past t the check cannot
+    be read, with answers enough to blame the dealer (the shorted say so), and every server
+    names it and leaves it out. Either way no deal fails."""
+    left_out = set(range(13 - shorted, 13))
+
+    def lie(a: dict[str, Any], p: int) -> dict[str, Any]:
+        return {k: v for k, v in a.items() if k not in ("r", "r.lo")} if p in left_out else a
+
+    contexts, masks = _zero_deal({2: lie}, seed=30)
+    failed = {j for j, m in masks.items() if isinstance(m, DealtWrong)}
+    if shorted <= 4:
+        assert all(not ctx.flagged for ctx in contexts) and failed == left_out
+    else:
+        assert all(ctx.flagged == {2} for ctx in contexts) and not failed
+    assert np.max(np.abs(_zero(masks, SCHEME_13_4))) < 1e-12
+
+
+def test_a_dealer_naming_another_dealer_set_is_named_instead_of_stopping_the_deal() -> None:
+    """Dealer 2 tells every server it dealt for another dealer set (which made every server
+    fail the deal, for every block it dealt in): each counts it as having left it out, so
+    it is named, and the masks are a sharing of zero."""
+    contexts, masks = _zero_deal({2: lambda a, _: {**a, "dealers": np.arange(5.0) + 1}}, seed=35)
+    assert all(ctx.flagged == {2} for ctx in contexts)
+    assert np.max(np.abs(_zero(masks, SCHEME_13_4))) < 1e-12
+
+
+def test_an_opener_splitting_the_coin_frames_no_dealer() -> None:
+    """Dealer 2 deals servers 9 to 12 wrong shares of its coin part (t of them: every server
+    can read the part past them) and server 3, an opener, sends server 0 alone a wrong share
+    of that part too: server 0 cannot read it, and opens another coin than the rest. Its
+    checks, and everyone's of its answers, are then of other combinations: read together
+    with the rest they would look unreadable, and name honest dealers. Answers are read only
+    with the same coin's: nobody is named or suspected, and the masks are a sharing of
+    zero."""
+    wronged = {9, 10, 11, 12}
+
+    def coin_lie(a: dict[str, Any], p: int) -> dict[str, Any]:
+        return {**a, "coin": a["coin"] + 1e3} if p in wronged else a
+
+    contexts, masks = _zero_deal({2: coin_lie}, seed=50, coin_liar=(3, 0))
+    assert isinstance(masks[0], SchemeError)  # it sits the block out
+    assert all(not ctx.flagged for ctx in contexts)
+    assert all(not ctx.suspects for ctx in contexts)
+    assert np.max(np.abs(_zero(masks, SCHEME_13_4))) < 1e-12
+
+
+def test_zero_masks_on_only_2t_plus_1_servers_cannot_blame_a_dealer() -> None:
+    """4 of 13 servers down (t = 4): 9 answers correct only 2 lying openers, so a dealer
+    whose check cannot be read might be the victim of liars: the deal fails, nobody named.
+    Honest deals on the 9 are still checked (with redundancy) and summed."""
+    up = frozenset(range(9))
+    contexts, masks = _zero_deal({}, seed=70, up=up)
+    assert np.max(np.abs(_zero(masks, SCHEME_13_4))) < 1e-12
+    points = SCHEME_13_4.points
+    lying = {2: lambda a, p: raised_degree_deal(a, points[p], 4, 1e5)}
+    contexts, masks = _zero_deal(lying, seed=70, up=up)
+    assert all(not ctx.flagged for ctx in contexts)
+    assert all(
+        isinstance(masks[j], SchemeError) and "checks of dealer 2 cannot be read" in str(masks[j])
+        for j in up
+    )
 
 
 def _lockstep(programs: dict[int, Program]) -> dict[int, Any]:

@@ -343,7 +343,7 @@ def test_a_server_whose_dealer_set_differs_fails_instead_of_mixing_sharings() ->
     ]
     results = _run(machines, outputs)
     assert isinstance(results[0], SchemeError)
-    assert "picked [0, 1, 2]" in str(results[0])
+    assert "this server picked [0, 1, 2]" in str(results[0])
     others = tuple(range(1, n))
     masks = np.stack([np.asarray(results[j])[0] for j in others])  # (hi, lo): the hi parts
     assert np.allclose(reconstruct(masks, scheme, others, degree=2 * t), 0.0, atol=1e-9)

@@ -99,28 +99,31 @@ def test_a_departed_servers_share_is_worthless_with_the_current_ones() -> None:
 
 
 @pytest.mark.parametrize("bias", [1.5, 1e-12])
-def test_a_dealer_that_deals_a_non_zero_is_named_and_the_gain_unchanged(bias: float) -> None:
-    """Dealer 2 deals a consistent sharing of ``bias`` instead of zero: unchecked, it would
-    move the gain, and so every control, alike on every server (no agent could see it)."""
+def test_a_dealer_cannot_move_the_gain(bias: float) -> None:
+    """Dealer 2 deals its part R a consistent sharing of its value plus ``bias``: a sharing
+    of zero dealt whole so shifted would move the gain, and so every control, alike on
+    every server (no agent could see it). The refresh adds ``x R(x)``, zero at 0 whatever R
+    shares: nobody is named, the gain is unchanged."""
     gain, old = _gain()
     new, contexts = _refresh(
         old, seed=40, lying={2: lambda arrays, _: biased_zero_deal(arrays, bias)}
     )
-    assert all(ctx.flagged == {2} for ctx in contexts)
+    assert all(not ctx.flagged for ctx in contexts)
     np.testing.assert_allclose(_value(new, tuple(range(T + 1))), gain, atol=1e-24)
 
 
 def test_a_dealer_that_deals_too_high_a_degree_is_named_instead_of_stopping_every_refresh() -> None:
-    """Dealer 2 deals a sharing of zero of degree t + 1, blinding included: no check of it
-    can be read. Left unnamed, it would stay a canonical dealer and fail every refresh (and
-    every zero-mask deal) it deals in; 13 answers correct t lying openers, so the unreadable
-    check is the dealer's, and it is named and left out."""
+    """Dealer 2 deals its part R (and the blinding) of degree t instead of t - 1, a sharing
+    of zero of degree t + 1: no check of it can be read. Left unnamed, it would stay a
+    canonical dealer and fail every refresh (and every zero-mask deal) it deals in; 13
+    answers correct t lying openers, so the unreadable check is the dealer's, and it is
+    named and left out."""
     gain, old = _gain()
 
     def higher(arrays: dict[str, Any], recipient: int) -> dict[str, Any]:
         out = dict(arrays)
-        for name, size, sigma in (("z", 48, GAIN_SCALE), ("k", 8, GAIN_SCALE * 1e3)):
-            hi, lo = share_dd(np.zeros(size), SCHEME, SeededGaussian(7), sigma=sigma, degree=T + 1)
+        for name, size, sigma in (("r", 48, GAIN_SCALE), ("k", 8, GAIN_SCALE * 1e3)):
+            hi, lo = share_dd(np.zeros(size), SCHEME, SeededGaussian(7), sigma=sigma, degree=T)
             out[name], out[name + ".lo"] = hi[recipient], lo[recipient]
         return out
 
@@ -132,7 +135,8 @@ def test_a_dealer_that_deals_too_high_a_degree_is_named_instead_of_stopping_ever
 
 
 def test_with_too_few_answers_to_blame_an_unreadable_deal_the_refresh_fails() -> None:
-    """Seven servers answer a degree-4 check: two lying openers could already make an honest
+    """Seven servers answer a refresh's check (its parts are of degree t - 1 = 3): two lying
+    openers could already make an honest
     dealer's check unreadable, so an unreadable check names nobody and fails the deal
     (rather than leave out dealers that liars chose)."""
     contexts = [Context(j, SCHEME, SeededGaussian(60 + j), Noise()) for j in range(N)]

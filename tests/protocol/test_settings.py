@@ -23,8 +23,10 @@ def test_items_are_the_plan_gain_of_degree_t_and_mask_blocks_of_degree_2t() -> N
     assert items.shape("gain.0") == (2 * 6 * 4, 4 * 6 * (10 + 4))
     assert items.shape("zero.7") == (MASK_BLOCK, 2 * 6 * 4) == (MASK_BLOCK, items.mask_width)
     assert (items.degree("gain.0"), items.degree("zero.0"), items.degree("zero.12")) == (4, 8, 8)
-    # a mask is the sum of t + 1 dealers' sharings
-    assert items.scale("zero.3") == pytest.approx(zero_mask_scale(settings, scales) * np.sqrt(5))
+    # a mask is the sum of t + 1 dealers' sharings, each sum_k x^k R_k of t parts R_k: its
+    # middle coefficients sum t of theirs
+    spread = np.sqrt(5) * np.sqrt(4)
+    assert items.scale("zero.3") == pytest.approx(zero_mask_scale(settings, scales) * spread)
     assert items.scale("gain.0") == settings.noise.share_ratio * scales["g"]
     assert items.degree("gain.1") is None  # without refresh the mission is one epoch
 

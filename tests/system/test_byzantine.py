@@ -65,14 +65,18 @@ def test_too_many_byzantine_servers_make_agents_fall_back(tmp_path: Path) -> Non
     assert all(r.secure is None and r.shares > 0 for recs in steps for r in recs)
 
 
-def test_subtle_liars_are_named_at_once_and_a_biased_dealer_is_left_out(tmp_path: Path) -> None:
+def test_subtle_liars_are_named_at_once_and_a_wrong_share_dealer_costs_nothing(
+    tmp_path: Path,
+) -> None:
     """model/reshare, n = 13: servers 4 and 9 add 0.99e-9 of each output share's size to it,
     just inside what the former relative check (1e-9) accepted, where the control moved by
-    about 3 m/s^2; and server 4, one of the canonical zero-mask dealers, shares 1.5 instead
-    of zero in every deal (exactly: every share consistent, so no agent could see it, and
-    every control would be off by 1.5 m/s^2). The agents' exact check names both liars at
-    the first step and corrects them; the deals' checks name 4 and every server leaves its
-    sharing out; every control stays exact."""
+    about 3 m/s^2; and server 4, one of the canonical zero-mask dealers, deals the strongest
+    deal its check keeps: wrong shares to the t = 4 servers 9 to 12 (read past, so it is
+    not named). Each of them sees that its own check answer was read past, so it knows its
+    masks are wrong and recovers them from the others before it answers (unwarned, three
+    honest servers would answer every agent with wrong shares, and with the two liars the
+    agents could not correct them). The agents' exact check names both liars at the first
+    step and corrects them; every control stays exact."""
     run = run_mission(
         tmp_path / "subtle",
         *SHORT,
@@ -87,8 +91,16 @@ def test_subtle_liars_are_named_at_once_and_a_biased_dealer_is_left_out(tmp_path
     assert m["secure_steps"] == m["steps"] * m["agents"]
     assert m["control_nmse"] <= 1e-12
     assert m["collisions"] == 0
-    servers = [run.out / "nodes" / f"server-{j}.json" for j in range(13)]
-    assert {s for p in servers for s in json.loads(p.read_text())["wrong_servers"]} == {4}
+    for j in range(13):
+        if j in (4, 9):
+            continue
+        result = json.loads((run.out / "nodes" / f"server-{j}.json").read_text())
+        assert result["wrong_servers"] == [], j
+        log = [json.loads(line) for line in (run.out / "logs" / f"server-{j}.log").open()]
+        wronged = {e["block"] for e in log if e["event"] == "masks_dealt_wrong"}
+        recovered = {e["block"] for e in log if e["event"] == "mask_part_recovered"}
+        assert all(e["dealer"] == 4 for e in log if e["event"] == "mask_part_recovered")
+        assert (wronged, recovered) == (({0, 1}, {0, 1}) if j >= 10 else (set(), set())), j
 
 
 def test_a_combiner_resharing_a_shifted_value_is_named_and_the_gains_computed_without_it(
