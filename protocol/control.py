@@ -26,7 +26,7 @@ Np stages of Newton inversions (~200).
 
 from __future__ import annotations
 
-from collections.abc import Generator, Mapping
+from collections.abc import Generator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -230,6 +230,26 @@ def plan_matrix(model: Model, horizon: int, steps: int) -> FloatArray:
         rows.append(g_j)
         s_j = model.a @ s_j + model.b @ g_j
     return np.vstack(rows)
+
+
+def embed_plan(gain: FloatArray, members: Sequence[int], agents: int) -> FloatArray:
+    """The plan gain of the team ``members`` (agents of a team of ``agents``) as the whole
+    team's: their rows and columns where the team's have them, zeros for the others (whose
+    states then enter no control and who get none). Linear, so it applies to shares too."""
+    m = len(members)
+    steps, blocks = gain.shape[0] // (INPUT * m), gain.shape[1] // (STATE * m)
+    at = np.asarray(members, dtype=np.intp)
+
+    def index(width: int, count: int) -> NDArray[np.intp]:
+        return (
+            np.arange(count)[:, None, None] * width * agents
+            + width * at[None, :, None]
+            + np.arange(width)[None, None, :]
+        ).ravel()
+
+    out = np.zeros((INPUT * agents * steps, STATE * agents * blocks))
+    out[np.ix_(index(INPUT, steps), index(STATE, blocks))] = gain
+    return out
 
 
 def plan_feed(feed: FloatArray, state: int, j: int, steps: int) -> FloatArray:

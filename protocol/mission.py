@@ -5,11 +5,16 @@ The centre c(t) follows a path from A to B with a trapezoidal speed profile (acc
 cruise, brake) and then holds at B. Agent i's slot is the angle
 ``theta_i = theta0 + 2 pi i / N`` on a circle of radius R, so ``p_i_ref(t) = c(t) + R (cos,
 sin)(theta_i)`` and ``v_i_ref(t) = c'(t)``.
+
+The team may shrink on a public schedule (:class:`Team`): a leaving agent moves out beside
+the formation's lane, brakes and lands there, while the others re-form evenly on the circle
+(:meth:`Plan.without`, :meth:`Timeline.of`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -192,6 +197,9 @@ class Plan:
     theta0_rad: float = 0.0
     swap: bool = False
     squeeze: tuple[Squeeze, ...] | None = None  # per group; None: the radius never changes
+    #: Agents that have left: the others of each group share its circle, spaced evenly and
+    #: turned to stay nearest the slots they had (the left agents' rows are meaningless).
+    left: frozenset[int] = frozenset()
 
     def __post_init__(self) -> None:
         if not 1 <= len(self.paths) <= self.agents:
@@ -213,14 +221,24 @@ class Plan:
     def _slots(self) -> tuple[FloatArray, FloatArray]:
         return self._offsets(final=False), self._offsets(final=True)
 
+    def without(self, left: frozenset[int]) -> Plan:
+        """The plan of the team less the agents ``left``."""
+        return replace(self, left=frozenset(left))
+
     def _offsets(self, *, final: bool) -> FloatArray:
         out = np.zeros((self.agents, 2))
-        for members in self.groups():
-            k = np.arange(len(members))
+        for group in self.groups():
+            stay = np.array([i for i, a in enumerate(group) if a not in self.left], dtype=np.intp)
+            if not len(stay):
+                continue
+            k = np.arange(len(stay))
             if final and self.swap:
-                k = (k + len(members) // 2) % len(members)
-            theta = self.theta0_rad + 2 * np.pi * k / len(members)
-            out[members] = self.radius_m * np.stack([np.cos(theta), np.sin(theta)], axis=1)
+                k = (k + len(stay) // 2) % len(stay)
+            # the turn that keeps the staying agents nearest their slots in the whole group
+            had = 2 * np.pi * stay / len(group) - 2 * np.pi * np.arange(len(stay)) / len(stay)
+            turn = float(np.angle(np.mean(np.exp(1j * had)))) if len(stay) < len(group) else 0.0
+            theta = self.theta0_rad + turn + 2 * np.pi * k / len(stay)
+            out[group[stay]] = self.radius_m * np.stack([np.cos(theta), np.sin(theta)], axis=1)
         return out
 
     def agent_refs(self, t_s: ArrayLike) -> FloatArray:
@@ -270,11 +288,39 @@ class Timeline:
     refs: FloatArray  # (K, N, 4)
 
     @classmethod
-    def of(cls, plan: Plan, dt_s: float, steps: int) -> Timeline:
-        """The table for steps 0 .. ``steps`` - 1 (and on to the plan's end)."""
+    def of(
+        cls, plan: Plan, dt_s: float, steps: int, team: Team | None = None, aside_m: float = 0.0
+    ) -> Timeline:
+        """The table for steps 0 .. ``steps`` - 1 (and on to the plan's end).
+
+        With ``team``, each leave re-forms the others: :data:`REFORM_DELAY_S` after its
+        step their references move to the smaller team's slots over :data:`REFORM_S` (a
+        smooth blend of the two layouts), and the leaving agent's moves out sideways, to
+        ``aside_m`` from its formation's centre line, over :data:`EXIT_S`, then brakes to a
+        stop over :data:`BRAKE_S` and holds there (where it lands), clear of the lane the
+        formation flies on."""
         end = max(p.duration_s for p in plan.paths)
         count = max(steps, int(np.ceil(end / dt_s)) + 2)
-        return cls(plan.agent_refs(np.arange(count) * dt_s))
+        t = np.arange(count, dtype=np.float64) * dt_s
+        refs = plan.agent_refs(t)
+        left: set[int] = set()
+        for leave in () if team is None else team.leaves:
+            left.add(leave.agent)
+            stay = np.array([i for i in range(plan.agents) if i not in left], dtype=np.intp)
+            new = plan.without(frozenset(left)).agent_refs(t)[:, stay]
+            old = refs[:, stay]
+            w, w_rate = _smoothstep((t - leave.step * dt_s - REFORM_DELAY_S) / REFORM_S)
+            w, w_rate = w[:, None, None], w_rate[:, None, None] / REFORM_S
+            blended = (1 - w) * old + w * new
+            blended[:, :, 2:] += w_rate * (new[:, :, :2] - old[:, :, :2])
+            group = next(g for g, members in enumerate(plan.groups()) if leave.agent in members)
+            centre = plan.paths[group].centre(np.array([leave.step * dt_s]))[0][0]
+            tau = t[: count - leave.step]
+            refs[leave.step :, leave.agent] = _exit(
+                refs[leave.step :, leave.agent], centre, aside_m, tau
+            )
+            refs[:, stay] = blended
+        return cls(refs)
 
     def window(self, step: int, count: int) -> FloatArray:
         """References (count, N, 4) at steps ``step`` .. ``step + count - 1``."""
@@ -291,6 +337,109 @@ class Timeline:
     def origins(self, step: int) -> FloatArray:
         """(N, 4) origins of the agents' relative coordinates at ``step``."""
         return origins_of(self.at(step))
+
+
+#: After a leave, the others' slots move to the smaller formation's over this long, s,
+REFORM_S = 2.5
+#: starting this long after it (the leaver is on its way out by then), s.
+REFORM_DELAY_S = 1.0
+#: A leaver near the front (back) of its circle also moves ahead (back) on its way out, by
+#: this fraction of its circle's radius less its offset beside the lane.
+EXIT_ALONG = 0.8
+#: The leaving agent's reference moves out beside the formation's lane over this long, s,
+EXIT_S = 4.0
+#: then brakes to a stop over this long, s,
+BRAKE_S = 1.5
+#: and it lands there over this long, s: out of the team from then on.
+LAND_S = 2.0
+#: From a leave until the leaver has landed, s.
+LEAVE_S = EXIT_S + BRAKE_S + LAND_S
+
+
+@dataclass(frozen=True)
+class Leave:
+    """Agent ``agent`` leaves the formation at ``step``: its slot is dropped, and it flies to
+    its hold point on shares with the others until it has landed, from step ``landed`` on."""
+
+    agent: int
+    step: int
+    landed: int
+
+    @classmethod
+    def at(cls, agent: int, step: int, dt_s: float) -> Leave:
+        """The leave of ``agent`` at ``step``, landed :data:`LEAVE_S` later."""
+        return cls(agent, step, step + math.ceil(LEAVE_S / dt_s - 1e-9))
+
+
+@dataclass(frozen=True)
+class Team:
+    """Who is in the team at every step: ``agents`` at the start, less each agent from the
+    step it has landed after its :class:`Leave` (public: every node derives it alike)."""
+
+    agents: int
+    leaves: tuple[Leave, ...] = ()
+
+    def __post_init__(self) -> None:
+        if sorted(self.leaves, key=lambda v: v.step) != list(self.leaves):
+            raise SchemeError("a team's leaves go in the order of their steps")
+
+    def members(self, step: int) -> tuple[int, ...]:
+        """The agents in the secure loop at ``step``: all but those landed by then."""
+        gone = {v.agent for v in self.leaves if v.landed <= step}
+        return tuple(i for i in range(self.agents) if i not in gone)
+
+    def left(self, step: int) -> frozenset[int]:
+        """The agents whose slots are dropped at ``step`` (left, landed or not)."""
+        return frozenset(v.agent for v in self.leaves if v.step <= step)
+
+    def changes(self) -> tuple[int, ...]:
+        """The steps at which :meth:`members` changes."""
+        return tuple(v.landed for v in self.leaves)
+
+
+def _smoothstep(s: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """From 0 to 1 as ``s`` goes from 0 to 1, with no jump in speed or acceleration at
+    either end (6 s^5 - 15 s^4 + 10 s^3, clipped), and its slope in s."""
+    s = np.clip(s, 0.0, 1.0)
+    return s**3 * (10 - 15 * s + 6 * s**2), 30 * s**2 * (1 - s) ** 2
+
+
+def _exit(slot: FloatArray, centre: FloatArray, aside_m: float, tau_s: FloatArray) -> FloatArray:
+    """A leaving agent's references (T, 4) at ``tau_s`` (0 at the leave) from those of its
+    slot, ``slot`` (T, 4): the slot's, moved out sideways (to the agent's side of its
+    formation's lane) until it is ``aside_m`` from the line through the formation's
+    ``centre`` along the slot's velocity, over :data:`EXIT_S`; then decelerating evenly to a
+    stop over :data:`BRAKE_S`, and holding there."""
+    p, v = slot[0, :2], slot[0, 2:]
+    speed = float(np.linalg.norm(v))
+    offset = p - centre
+    radius = float(np.linalg.norm(offset))
+    if speed > 1e-6:
+        ahead = v / speed
+        side = np.array([-ahead[1], ahead[0]])
+        lateral = float(side @ offset)
+        side = side if lateral >= 0 else -side
+        lateral = abs(lateral)
+        # an agent near the front (back) of its circle also moves ahead (back), off the
+        # neighbours it passes on its way out
+        along = float(ahead @ offset)
+        move = side * max(0.0, aside_m - lateral) + ahead * np.sign(along) * max(
+            0.0, EXIT_ALONG * radius - lateral
+        )
+    else:  # at rest: straight out from the centre
+        side = offset / radius if radius > 1e-9 else np.array([1.0, 0.0])
+        move = side * max(0.0, aside_m - radius)
+    s, s_rate = _smoothstep(tau_s / EXIT_S)
+    out = slot.copy()
+    out[:, :2] += move * s[:, None]
+    out[:, 2:] += move * (s_rate / EXIT_S)[:, None]
+    end = int(np.searchsorted(tau_s, EXIT_S - 1e-9))
+    if end < len(tau_s):
+        p_end, v_end = out[end, :2].copy(), slot[end, 2:].copy()
+        brake = np.minimum(tau_s[end:] - tau_s[end], BRAKE_S)[:, None]
+        out[end:, :2] = p_end + v_end * (brake - brake**2 / (2 * BRAKE_S))
+        out[end:, 2:] = v_end * (1 - brake / BRAKE_S)
+    return out
 
 
 def origins_of(refs: FloatArray) -> FloatArray:

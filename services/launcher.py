@@ -269,7 +269,11 @@ async def _watch(
 
 def _progress_summary(counts: Counter[str], named: set[int], latency: list[float]) -> str:
     """``secure 512 · plan 40 · fallback 8 · p50 41 ms · named: server 3``."""
-    parts = [f"{name} {counts[name]}" for name in STATUSES if counts[name] or name != "offline"]
+    parts = [
+        f"{name} {counts[name]}"
+        for name in STATUSES
+        if counts[name] or name not in ("offline", "landed")
+    ]
     if latency:
         parts.append(f"p50 {sorted(latency)[len(latency) // 2]:.0f} ms")
     if named:

@@ -2,14 +2,24 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 
 import numpy as np
 from numpy.typing import NDArray
 
-from swarmshare.protocol.control import formation_model, plan_matrix
+from swarmshare.protocol.control import embed_plan, formation_model, plan_matrix
 from swarmshare.protocol.errors import ConfigError
-from swarmshare.protocol.mission import Circle, Fallback, Plan, Squeeze, Timeline, plan_path
+from swarmshare.protocol.mission import (
+    Circle,
+    Fallback,
+    Leave,
+    Plan,
+    Squeeze,
+    Team,
+    Timeline,
+    plan_path,
+)
 from swarmshare.protocol.separation import POSITION_SCALE_M, Separation
 from swarmshare.services.config import Config, auto_radius_m, formation_of, neighbour_floor
 
@@ -55,11 +65,26 @@ def plan_of(cfg: Config) -> Plan:
     return Plan(paths, m.agents, m.formation_radius_m, m.theta0_rad, m.swap_slots, squeeze)
 
 
-def timeline_of(cfg: Config, plan: Plan) -> Timeline:
-    """The plan's references on the step grid, far enough for every horizon and prediction
-    of the mission."""
+def team_of(cfg: Config) -> Team:
+    """Who is in the team at every step, from ``mission.events``."""
     m = cfg.mission
-    return Timeline.of(plan, m.dt_s, m.steps + m.horizon + cfg.protocol.prediction_steps + 1)
+    leaves = tuple(Leave.at(e.leave, round(e.at_s / m.dt_s), m.dt_s) for e in m.events)
+    return Team(m.agents, leaves)
+
+
+def timeline_of(cfg: Config, plan: Plan) -> Timeline:
+    """The plan's references on the step grid (re-formed after each leave), far enough for
+    every horizon and prediction of the mission."""
+    m = cfg.mission
+    steps = m.steps + m.horizon + cfg.protocol.prediction_steps + 1
+    return Timeline.of(plan, m.dt_s, steps, team_of(cfg), aside_m(cfg))
+
+
+def aside_m(cfg: Config) -> float:
+    """How far from its formation's centre line a leaving agent stops and lands: the
+    neighbour floor plus half a metre beyond the circle, so the formation passes clear."""
+    floor, _ = neighbour_floor(cfg.control, cfg.mission.cruise_speed_m_s)
+    return cfg.mission.formation_radius_m + floor + 0.5
 
 
 def _shift_right(
@@ -71,11 +96,31 @@ def _shift_right(
     return (a[0] + right[0], a[1] + right[1]), (b[0] + right[0], b[1] + right[1])
 
 
-def public_gain(cfg: Config) -> NDArray[np.float64]:
+def public_gain(cfg: Config, members: Sequence[int] | None = None) -> NDArray[np.float64]:
     """The plan gain in plaintext (``state`` privacy, and for offline evaluation): G when
-    ``control.plan_steps`` is 1, else :func:`protocol.control.plan_matrix`."""
+    ``control.plan_steps`` is 1, else :func:`protocol.control.plan_matrix`; for the team of
+    ``members`` (a changed team, :func:`team_of`), embedded in the whole team's
+    (:func:`protocol.control.embed_plan`)."""
     formation = formation_of(cfg)
-    return plan_matrix(formation_model(formation), formation.horizon, formation.plan_steps)
+    if members is None or len(members) == formation.agents:
+        return plan_matrix(formation_model(formation), formation.horizon, formation.plan_steps)
+    small = replace(formation, agents=len(members))
+    gain = plan_matrix(formation_model(small), small.horizon, small.plan_steps)
+    return embed_plan(gain, members, formation.agents)
+
+
+def public_gains(cfg: Config) -> Callable[[int], NDArray[np.float64]]:
+    """The public plan gain of each step's team (``state`` privacy), each made once."""
+    team = team_of(cfg)
+    made = {team.members(0): public_gain(cfg)}
+
+    def at(step: int) -> NDArray[np.float64]:
+        members = team.members(step)
+        if members not in made:
+            made[members] = public_gain(cfg, members)
+        return made[members]
+
+    return at
 
 
 def fallback_of(cfg: Config) -> Fallback:
@@ -148,6 +193,18 @@ def check_fits(cfg: Config) -> None:
     depth, agent, k, t_s = found
     m = cfg.mission
     centre = m.obstacles[k].center_m
+    for i, leave in enumerate(team_of(cfg).leaves):
+        if leave.agent == agent and round(t_s / m.dt_s) >= leave.step:
+            raise ConfigError(
+                f"mission.events[{i}]",
+                f"agent {agent}'s way out after leaving at {m.events[i].at_s:g} s enters "
+                f"obstacle {k} at ({centre[0]:g}, {centre[1]:g}) by {depth:.2f} m at "
+                f"t = {t_s:.1f} s: a leaver moves out to {aside_m(cfg):.2f} m beside its "
+                "formation's centre line and lands there; leave while the formation is clear "
+                "of the obstacles on that side",
+            )
+    if m.events:  # the slots' own incursion: what fits is a question without the events
+        check_fits(replace(cfg, mission=replace(m, events=())))
     problem = (
         f"a formation of radius {m.formation_radius_m:g} m cannot pass the obstacles: agent "
         f"{agent}'s slot enters obstacle {k} at ({centre[0]:g}, {centre[1]:g}) by {depth:.2f} m "
@@ -182,6 +239,9 @@ def _check_crossings(cfg: Config) -> None:
     t_s, positions = _slot_positions(cfg)
     gaps = np.linalg.norm(positions[:, :, None] - positions[:, None], axis=3)
     gaps[:, np.arange(cfg.mission.agents), np.arange(cfg.mission.agents)] = np.inf
+    landed = ~flying(cfg, len(t_s))
+    gaps[landed] = np.inf  # a landed agent's row
+    gaps.transpose(0, 2, 1)[landed] = np.inf  # and column
     step, a, b = np.unravel_index(int(np.argmin(gaps)), gaps.shape)
     if gaps[step, a, b] < floor - 1e-9:
         raise ConfigError(
@@ -194,8 +254,18 @@ def _check_crossings(cfg: Config) -> None:
 
 def _slot_positions(cfg: Config) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Every step's time (T,) and every agent's reference position there (T, N, 2)."""
-    t_s = np.arange(cfg.mission.steps + 1, dtype=np.float64) * cfg.mission.dt_s
-    return t_s, plan_of(cfg).agent_refs(t_s)[:, :, :2]
+    count = cfg.mission.steps + 1
+    t_s = np.arange(count, dtype=np.float64) * cfg.mission.dt_s
+    return t_s, timeline_of(cfg, plan_of(cfg)).window(0, count)[:, :, :2]
+
+
+def flying(cfg: Config, steps: int) -> NDArray[np.bool_]:
+    """(steps, N): whether each agent is in the air (not yet landed after leaving) at each
+    of the steps 0 .. ``steps`` - 1."""
+    out = np.ones((steps, cfg.mission.agents), dtype=bool)
+    for leave in team_of(cfg).leaves:
+        out[leave.landed :, leave.agent] = False
+    return out
 
 
 def _with_agents(cfg: Config, agents: int) -> Config:

@@ -22,7 +22,7 @@ from matplotlib.ticker import LogLocator, MaxNLocator, NullFormatter, ScalarForm
 from swarmshare.services.analysis.metrics import FloatArray
 from swarmshare.services.analysis.runs import Run
 from swarmshare.services.config import Config
-from swarmshare.services.mission import plan_of
+from swarmshare.services.mission import plan_of, team_of
 from swarmshare.services.vehicles.safety import safety_of
 
 #: Formation snapshots in the trajectory plot, this far apart.
@@ -144,7 +144,11 @@ def fig_trajectories(run: Run) -> Figure:
         ax.plot(fl.pos_m[:, i, 0], fl.pos_m[:, i, 1], color=colours[i], lw=1.2, label=f"agent {i}")
     every = max(1, round(SNAPSHOT_S / run.cfg.mission.dt_s))
     groups = plan_of(run.cfg).groups()
-    for k, g in ((k, g) for k in range(0, len(fl.t_s), every) for g in groups):
+    slotted = ~np.isnan(fl.formation_error_m)
+    for k, whole in ((k, g) for k in range(0, len(fl.t_s), every) for g in groups):
+        g = whole[slotted[k, whole]]  # the agents in formation: leavers drop out
+        if not len(g):
+            continue
         ax.add_patch(
             Polygon(
                 fl.pos_m[k, g],
@@ -152,7 +156,7 @@ def fig_trajectories(run: Run) -> Figure:
                 fill=False,
                 ec="0.25",
                 lw=0.8,
-                label=f"formation every {SNAPSHOT_S:g} s" if k == 0 and g[0] == 0 else None,
+                label=f"formation every {SNAPSHOT_S:g} s" if k == 0 and whole[0] == 0 else None,
             )
         )
         ax.scatter(fl.pos_m[k, g, 0], fl.pos_m[k, g, 1], c=[colours[i] for i in g], s=14, zorder=3)
@@ -167,6 +171,19 @@ def fig_trajectories(run: Run) -> Figure:
             bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.8},
         )
     m = run.cfg.mission
+    for n, leave in enumerate(team_of(run.cfg).leaves):
+        for k, marker, what in ((leave.step, "X", "leaves"), (leave.landed, "v", "lands")):
+            k = min(k, len(fl.t_s) - 1)
+            ax.plot(
+                *fl.pos_m[k, leave.agent],
+                marker=marker,
+                ms=9,
+                color=colours[leave.agent],
+                mec="k",
+                ls="",
+                zorder=4,
+                label=f"an agent {what}" if n == 0 else None,
+            )
     for where, name, colour in ((m.start_m, "A (start)", "tab:green"), (m.goal_m, "B (goal)", "k")):
         ax.plot(*where, marker="*", ms=15, color=colour, mec="white", ls="", label=name, zorder=5)
     ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
@@ -268,8 +285,13 @@ def fig_formation(run: Run) -> Figure:
     top, mid, bottom = fig.subplots(3, 1, sharex=True, height_ratios=[3, 3, 1])
     error = fl.formation_error_m * _MM
     _shade_links(top, run, label=True)
-    top.plot(fl.t_s, np.sqrt(np.mean(error**2, axis=1)), color="tab:blue", label="RMS over agents")
-    top.plot(fl.t_s, np.max(error, axis=1), color="tab:blue", lw=0.8, ls="--", label="worst agent")
+    rms = np.sqrt(np.nanmean(error**2, axis=1))
+    top.plot(fl.t_s, rms, color="tab:blue", label="RMS over the agents in formation")
+    top.plot(
+        fl.t_s, np.nanmax(error, axis=1), color="tab:blue", lw=0.8, ls="--", label="worst agent"
+    )
+    _mark_events(top, run)
+    _mark_events(mid, run, reformed=True)
     top.set_ylabel("formation error\n‖p_i − p_i,ref‖ [mm]")
     top.legend(fontsize=8, loc="upper right")
     _shade_links(mid, run)
@@ -310,6 +332,41 @@ def fig_formation(run: Run) -> Figure:
         ax.grid(alpha=0.3)
     fig.suptitle("Fig. 11: formation quality and communication status")
     return fig
+
+
+def _mark_events(ax: Axes, run: Run, *, reformed: bool = False) -> None:
+    """A line at each leave of ``mission.events`` (and, with ``reformed``, one where the
+    others' shape is back under its level around the smaller team's slots)."""
+    events = run.summary.get("events") or []
+    for n, event in enumerate(events):
+        at = float(event["at_s"])
+        ax.axvline(at, color="tab:red", lw=1, ls="--", label="an agent leaves" if n == 0 else None)
+        ax.annotate(
+            f"agent {event['leave']} leaves",
+            (at, 1),
+            xycoords=("data", "axes fraction"),
+            xytext=(3, -10),
+            textcoords="offset points",
+            fontsize=7,
+            color="tab:red",
+        )
+        back = event.get("reformed_s")
+        if reformed and back is not None:
+            ax.axvline(
+                at + float(back),
+                color="tab:red",
+                lw=1.2,
+                label="re-formed (its time after the leave)" if n == 0 else None,
+            )
+            ax.annotate(
+                f"{float(back):.1f} s",
+                (at + float(back), 0),
+                xycoords=("data", "axes fraction"),
+                xytext=(3, 4),
+                textcoords="offset points",
+                fontsize=7,
+                color="tab:red",
+            )
 
 
 def _team_distance_effort(run: Run) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -363,11 +420,13 @@ def fig_error_map(run: Run) -> Figure:
     ax = fig.add_subplot()
     _draw_map(ax, run)
     error = fl.formation_error_m * _MM
+    slotted = ~np.isnan(error)  # a leaver's way out and landing are not formation flight
+    error = np.where(slotted, error, 0.0)
     norm = Normalize(vmin=0.0, vmax=max(float(np.max(error)), 1e-6))
     dots = ax.scatter(
-        fl.pos_m[:, :, 0].ravel(),
-        fl.pos_m[:, :, 1].ravel(),
-        c=error.ravel(),
+        fl.pos_m[:, :, 0][slotted],
+        fl.pos_m[:, :, 1][slotted],
+        c=error[slotted],
         cmap="plasma",
         norm=norm,
         s=6,

@@ -22,10 +22,11 @@ from numpy.typing import NDArray
 from swarmshare.protocol.control import INPUT, cold_solves, stack_inputs
 from swarmshare.protocol.errors import LocalError
 from swarmshare.protocol.leakage import alert_opening_bits, bearing_bits, mission_ledger
+from swarmshare.protocol.mission import Timeline
 from swarmshare.protocol.parties import agent_name, server_name
 from swarmshare.protocol.separation import BEARING_LOG_STD
 from swarmshare.services.config import Config, config_to_toml, formation_of
-from swarmshare.services.mission import fallback_of, plan_of, public_gain
+from swarmshare.services.mission import fallback_of, plan_of, public_gains, team_of, timeline_of
 from swarmshare.services.network.topics import Topics
 from swarmshare.services.nodes.records import StepRecord
 
@@ -148,9 +149,9 @@ def plaintext_controls(cfg: Config, steps: list[list[StepRecord]]) -> list[dict[
         (for a step flown from the plan of an answer ``ahead`` steps late, that plan's input).
     """
     formation = formation_of(cfg)
-    gain = public_gain(cfg)
-    plan, fallback = plan_of(cfg), fallback_of(cfg)
-    dt, n = cfg.mission.dt_s, cfg.mission.agents
+    gain_at = public_gains(cfg)
+    timeline, fallback = timeline_of(cfg, plan_of(cfg)), fallback_of(cfg)
+    n = cfg.mission.agents
     refs_length = formation.horizon + formation.plan_steps - 1
     states = [{rec.step: rec.x for rec in recs} for recs in steps]
     refs_at: dict[int, FloatArray] = {}  # the same for every agent at a step
@@ -164,14 +165,17 @@ def plaintext_controls(cfg: Config, steps: list[list[StepRecord]]) -> list[dict[
             since = rec.step - ahead  # the step the servers answered
             joint = np.concatenate(
                 [
-                    _used_state(states[m], m, since, b, plan, fallback, cfg)
+                    _used_state(states[m], m, since, b, timeline, fallback, cfg)
                     for m, b in enumerate(rec.basis)
                 ]
             )
             if since not in refs_at:
-                refs_at[since] = plan.horizon_refs(since, dt, refs_length)
+                refs_at[since] = timeline.window(since, refs_length + 1).reshape(
+                    refs_length + 1, -1
+                )
             row = INPUT * (ahead * n + i)
-            wants[rec.step] = (gain @ stack_inputs(joint, refs_at[since]))[row : row + INPUT]
+            plan_u = gain_at(since) @ stack_inputs(joint, refs_at[since])
+            wants[rec.step] = plan_u[row : row + INPUT]
         plain.append(wants)
     return plain
 
@@ -246,16 +250,17 @@ def _used_state(
     agent: int,
     step: int,
     basis: int,
-    plan: Any,
+    timeline: Timeline,
     fallback: Any,
     cfg: Config,
 ) -> np.ndarray:
+    if basis < 0:  # out of the team: a zero its gain does not read
+        return np.zeros(4)
     x = states[basis]
     ahead = min(step - basis, cfg.protocol.prediction_steps)
     if ahead == 0:
         return x
-    times = (basis + np.arange(ahead + fallback.horizon + 1)) * cfg.mission.dt_s
-    refs = plan.agent_refs(times)[:, agent, :]
+    refs = timeline.window(basis, ahead + fallback.horizon + 1)[:, agent, :]
     hi, lo = fallback.predict((x, np.zeros_like(x)), refs, ahead)
     return np.asarray(hi + lo)
 
@@ -348,10 +353,12 @@ class Flight:
     pos_m, vel_m_s, accel_m_s2:
         (T, N, 2) positions, velocities and flown accelerations.
     formation_error_m:
-        (T, N) ``||p_i - p_i_ref||``.
+        (T, N) ``||p_i - p_i_ref||``; NaN once the agent has left the formation.
     shape_error_m:
         (T, N) the same around the actual centroid with the slots' centroid-relative shape,
-        which ignores a common offset of the whole team.
+        which ignores a common offset of the whole team (:func:`shape_error`).
+    airborne:
+        (T, N) the agent has not landed after leaving.
     """
 
     t_s: FloatArray
@@ -360,11 +367,12 @@ class Flight:
     accel_m_s2: FloatArray
     formation_error_m: FloatArray
     shape_error_m: FloatArray
+    airborne: NDArray[np.bool_]
 
     @property
     def team_shape_error_m(self) -> FloatArray:
-        """(T,) RMS of the shape error over the agents."""
-        return np.asarray(np.sqrt(np.mean(self.shape_error_m**2, axis=1)))
+        """(T,) RMS of the shape error over the slotted agents."""
+        return np.asarray(np.sqrt(np.nanmean(self.shape_error_m**2, axis=1)))
 
 
 def read_flight(cfg: Config, trajectory_csv: Path) -> Flight:
@@ -396,17 +404,65 @@ def read_flight(cfg: Config, trajectory_csv: Path) -> Flight:
     if not np.all(data[:, :, 1] == np.arange(n)) or not np.all(np.isfinite(data)):
         raise RunFolderError(trajectory_csv, f"rows are not agents 0..{n - 1} at every step")
     t, pos = data[:, 0, 0], data[:, :, 2:4]
-    plan = plan_of(cfg)
-    refs = plan.agent_refs(t)[:, :, :2]
-    shape_refs = refs - refs.mean(axis=1, keepdims=True)
+    steps = np.rint(t / cfg.mission.dt_s).astype(np.intp)
+    timeline = timeline_of(cfg, plan_of(cfg))
+    refs = timeline.refs[np.minimum(steps, len(timeline.refs) - 1), :, :2]
+    slotted = np.ones(pos.shape[:2], dtype=bool)
+    airborne = np.ones(pos.shape[:2], dtype=bool)
+    for leave in team_of(cfg).leaves:
+        slotted[steps >= leave.step, leave.agent] = False
+        airborne[steps >= leave.landed, leave.agent] = False
     return Flight(
         t_s=t,
         pos_m=pos,
         vel_m_s=data[:, :, 4:6],
         accel_m_s2=data[:, :, 6:8],
-        formation_error_m=np.linalg.norm(pos - refs, axis=2),
-        shape_error_m=np.linalg.norm(pos - pos.mean(axis=1, keepdims=True) - shape_refs, axis=2),
+        formation_error_m=np.where(slotted, np.linalg.norm(pos - refs, axis=2), np.nan),
+        shape_error_m=shape_error(pos, refs, slotted),
+        airborne=airborne,
     )
+
+
+def shape_error(pos_m: FloatArray, refs_m: FloatArray, slotted: NDArray[np.bool_]) -> FloatArray:
+    """(T, N) each slotted agent's distance from its reference, both around the centroid of
+    the slotted agents (NaN for the others)."""
+    weight = slotted[:, :, None]
+    count = np.maximum(weight.sum(axis=1, keepdims=True), 1)
+    centre = (pos_m * weight).sum(axis=1, keepdims=True) / count
+    ref_centre = (refs_m * weight).sum(axis=1, keepdims=True) / count
+    error = np.linalg.norm(pos_m - centre - (refs_m - ref_centre), axis=2)
+    return np.asarray(np.where(slotted, error, np.nan))
+
+
+def reforming(cfg: Config, fl: Flight) -> list[dict[str, Any]]:
+    """Per leave of ``mission.events``: the team's shape error before it (its largest over
+    :data:`RECOVERY_BASELINE_S`, at least :data:`RECOVERY_FLOOR_M`) and how long after it
+    the others' shape error around the smaller team's own slots (not the blend the
+    references move through) is back under that level, for :data:`RECOVERY_HOLD_S` (None if
+    it never is)."""
+    out: list[dict[str, Any]] = []
+    plan = plan_of(cfg)
+    steps = np.rint(fl.t_s / cfg.mission.dt_s).astype(np.intp)
+    left: set[int] = set()
+    for leave in team_of(cfg).leaves:
+        left.add(leave.agent)
+        at_s = leave.step * cfg.mission.dt_s
+        refs = plan.without(frozenset(left)).agent_refs(fl.t_s)[:, :, :2]
+        stay = np.ones(fl.pos_m.shape[:2], dtype=bool)
+        stay[:, sorted(left)] = False
+        new = np.sqrt(np.nanmean(shape_error(fl.pos_m, refs, stay) ** 2, axis=1))
+        team = np.asarray(fl.team_shape_error_m)
+        before = (fl.t_s >= at_s - RECOVERY_BASELINE_S) & (steps < leave.step)
+        level = max(float(np.max(team[before])) if before.any() else 0.0, RECOVERY_FLOOR_M)
+        out.append(
+            {
+                "at_s": round(at_s, 6),
+                "leave": leave.agent,
+                "level_m": level,
+                "reformed_s": _back_under(fl.t_s, new, level, at_s),
+            }
+        )
+    return out
 
 
 def recovery(
@@ -431,13 +487,21 @@ def recovery(
     start, end = window_s
     before = (t_s >= start - RECOVERY_BASELINE_S) & (t_s < start)
     level = max(float(np.max(shape_m[before])) if before.any() else 0.0, RECOVERY_FLOOR_M)
-    under = shape_m <= level
+    return level, _back_under(t_s, shape_m, level, end)
+
+
+def _back_under(
+    t_s: FloatArray, error_m: FloatArray, level_m: float, since_s: float
+) -> float | None:
+    """How long after ``since_s`` ``error_m`` is at or under ``level_m`` and stays there for
+    :data:`RECOVERY_HOLD_S` (or until the run ends); None if it never is."""
+    under = error_m <= level_m
     eps = 1e-9  # times come from a CSV with four decimals
-    for k in np.flatnonzero(t_s >= end - eps):
+    for k in np.flatnonzero(t_s >= since_s - eps):
         hold = (t_s >= t_s[k] - eps) & (t_s < t_s[k] + RECOVERY_HOLD_S - eps)
         if under[hold].all():
-            return level, round(float(t_s[k]) - end, 6)
-    return level, None
+            return round(float(t_s[k]) - since_s, 6)
+    return None
 
 
 def flight(cfg: Config, trajectory_csv: Path) -> dict[str, Any]:
@@ -453,12 +517,15 @@ def flight(cfg: Config, trajectory_csv: Path) -> dict[str, Any]:
     outside = (
         np.ones(t.shape, dtype=bool) if window is None else ~((t >= window[0]) & (t < window[1]))
     )
-    error = fl.formation_error_m[outside]
-    shape = fl.shape_error_m[outside]
+    error = _flat(fl.formation_error_m[outside])
+    shape = _flat(fl.shape_error_m[outside])
     level, recovery_s = recovery(t, fl.team_shape_error_m, window)
     n = cfg.mission.agents
+    up = fl.airborne  # a landed agent is out of the others' way
     pairs = [
-        np.linalg.norm(pos[:, i] - pos[:, j], axis=1) for i in range(n) for j in range(i + 1, n)
+        np.where(up[:, i] & up[:, j], np.linalg.norm(pos[:, i] - pos[:, j], axis=1), np.inf)
+        for i in range(n)
+        for j in range(i + 1, n)
     ]
     min_pair = float(np.min(pairs)) if pairs else None
     clearance = [
@@ -477,9 +544,13 @@ def flight(cfg: Config, trajectory_csv: Path) -> dict[str, Any]:
     )
     incursions = sum(int(np.sum(c < 0)) for c in clearance)
     plan = plan_of(cfg)
-    goals = plan.agent_refs(max(p.duration_s for p in plan.paths))[0, :, :2]
+    stay = ~np.isnan(fl.formation_error_m[-1])
+    goals = plan.without(frozenset(np.flatnonzero(~stay).tolist())).agent_refs(
+        max(p.duration_s for p in plan.paths)
+    )[0, :, :2]
     reached = all(
-        np.linalg.norm(pos[-1, g].mean(axis=0) - goals[g].mean(axis=0)) < 0.5 for g in plan.groups()
+        np.linalg.norm(pos[-1, g[stay[g]]].mean(axis=0) - goals[g[stay[g]]].mean(axis=0)) < 0.5
+        for g in plan.groups()
     )
     return {
         "formation_error_rms_m": float(np.sqrt(np.mean(error**2))),
@@ -491,7 +562,13 @@ def flight(cfg: Config, trajectory_csv: Path) -> dict[str, Any]:
         "reached_goal": bool(reached),
         "recovery_level_m": level,
         "recovery_time_s": recovery_s,
+        "events": reforming(cfg, fl),
     }
+
+
+def _flat(values: FloatArray) -> FloatArray:
+    """The values that are numbers (the slotted agents' errors)."""
+    return np.asarray(values[~np.isnan(values)])
 
 
 def _percentile(values: list[float], q: float) -> float | None:
@@ -505,7 +582,8 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
     plain = plaintext_controls(cfg, steps)
     nodes = {p.stem: read_json(p) for p in (out / "nodes").glob("*.json")}
     latencies = [r.latency_ms for recs in steps for r in recs if r.secure is not None]
-    misses = sum(1 for recs in steps for r in recs if r.link_up and r.secure is None)
+    flown = [[r for r in recs if r.status != "landed"] for recs in steps]
+    misses = sum(1 for recs in flown for r in recs if r.link_up and r.secure is None)
     n_steps = max((len(recs) for recs in steps), default=0)
     servers = [v for k, v in nodes.items() if k.startswith("server-")]
     mission_bytes = sum(v["bytes_sent"] - v.get("setup_bytes", 0) for v in nodes.values())
@@ -515,7 +593,7 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
         for key, count in v.get("faults", {}).items():
             faults[key] = faults.get(key, 0) + int(count)
     wrong = sorted({s for v in nodes.values() for s in v.get("wrong_servers", [])})
-    reasons = Counter(r.why or "unknown" for recs in steps for r in recs if r.secure is None)
+    reasons = Counter(r.why or "unknown" for recs in flown for r in recs if r.secure is None)
     first_named: dict[str, int] = {}
     left_out: Counter[str] = Counter()
     for recs in steps:
@@ -543,6 +621,7 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
         "secure_steps": len(latencies),
         "secure_steps_from_plan": sum(1 for recs in steps for r in recs if r.status == "plan"),
         "deadline_misses": misses,
+        "landed_steps": sum(len(recs) - len(f) for recs, f in zip(steps, flown, strict=True)),
         "rounds_per_step": (
             float(np.mean(mission_rounds)) / n_steps if mission_rounds and n_steps else 0.0
         ),

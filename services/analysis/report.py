@@ -87,6 +87,8 @@ METRIC_INFO: dict[str, tuple[str, str]] = {
     "step_latency_ms": ("secure latency per step (shares sent → control reconstructed)", "ms"),
     "secure_steps": ("agent-steps flown on a secure control", ""),
     "deadline_misses": ("agent-steps with a link but no secure control in time", ""),
+    "landed_steps": ("agent-steps on the ground after leaving the team", ""),
+    "events": ("each leave, and how long after it the others were re-formed", "s"),
     "rounds_per_step": ("server-to-server rounds per step (mission, setup excluded)", ""),
     "bytes_per_step": ("bytes sent by all nodes per step (setup excluded)", "B"),
     "leakage_bits_per_scalar": ("what the worst t servers learn per secret scalar", "bit"),
@@ -111,6 +113,13 @@ _OWN_TABLE = ("control_effort",)
 _EFFORT_KINDS = ("encrypted", "plaintext", "flown")
 
 
+def _event_text(event: dict[str, Any]) -> str:
+    """``agent 4 left at 18 s, the others re-formed 3.3 s later``."""
+    back = event.get("reformed_s")
+    after = "were not re-formed by the end" if back is None else f"re-formed {back:.1f} s later"
+    return f"agent {event['leave']} left at {event['at_s']:g} s, the others {after}"
+
+
 def verdict(summary: dict[str, Any]) -> list[str]:
     """The run in a few sentences, as a person would sum it up: safe or not, how well the
     formation flew, how much of it was secure, who was named."""
@@ -128,9 +137,15 @@ def verdict(summary: dict[str, Any]) -> list[str]:
     if reached is False:
         goal = "; the goal was not reached"
     out = [f"{safe} ({closest}){goal}." if closest else f"{safe}{goal}."]
+    events = summary.get("events") or []
+    if events:
+        text = "; ".join(_event_text(e) for e in events)
+        out.append(text[0].upper() + text[1:] + ".")
     secure = int(summary.get("secure_steps", 0))
     plan = int(summary.get("secure_steps_from_plan", 0))
     misses = int(summary.get("deadline_misses", 0))
+    landed = int(summary.get("landed_steps", 0))
+    agent_steps -= landed  # an agent that left and landed flies nothing
     if agent_steps:
         share = f"{secure:,} of {agent_steps:,} agent-steps ({100 * secure / agent_steps:.0f} %)"
         parts = [f"{share} flew a secure control"]
@@ -141,6 +156,8 @@ def verdict(summary: dict[str, Any]) -> list[str]:
         offline = agent_steps - secure - misses
         if offline > 0:
             parts.append(f"{offline:,} flew offline (link cut)")
+        if landed:
+            parts.append(f"{landed:,} more were on the ground after leaving the team")
         out.append("; ".join(parts) + ".")
     rms, nmse = summary.get("formation_error_rms_m"), summary.get("control_nmse")
     quality = []

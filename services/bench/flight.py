@@ -18,7 +18,7 @@ gain. Randomness is seeded, so a flight is reproducible.
 from __future__ import annotations
 
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -38,7 +38,7 @@ from swarmshare.protocol.sharing import Scheme
 from swarmshare.protocol.simulation import EncryptedLQR
 from swarmshare.services.analysis import metrics
 from swarmshare.services.config import Config, formation_of
-from swarmshare.services.mission import public_gain
+from swarmshare.services.mission import public_gains, team_of
 from swarmshare.services.nodes.pilot import Pilot, record
 from swarmshare.services.nodes.records import StepRecord
 from swarmshare.services.nodes.steps import Steps
@@ -58,12 +58,17 @@ def model_gains(cfg: Config, *, seed: int = 0) -> dict[int, DoubleDouble]:
     return lqr.gain_shares
 
 
-def server_gains(cfg: Config, *, seed: int = 0) -> Mapping[int, FloatArray | DoubleDouble]:
-    """What each server multiplies the states by: its share of the plan gain in ``model``
-    privacy (:func:`model_gains`), the public gain in ``state`` privacy."""
+def server_gains(
+    cfg: Config, *, seed: int = 0
+) -> Callable[[int], Mapping[int, FloatArray | DoubleDouble]]:
+    """What each server multiplies the states by at a step: its share of the plan gain in
+    ``model`` privacy (:func:`model_gains`), the public gain of the step's team in ``state``
+    privacy."""
     if cfg.protocol.privacy == "model":
-        return model_gains(cfg, seed=seed)
-    return dict.fromkeys(range(cfg.protocol.servers), public_gain(cfg))
+        shares = model_gains(cfg, seed=seed)
+        return lambda _: shares
+    public = public_gains(cfg)
+    return lambda step: dict.fromkeys(range(cfg.protocol.servers), public(step))
 
 
 def fly(
@@ -80,7 +85,8 @@ def fly(
     model = cfg.protocol.privacy == "model"
     pilots = [Pilot(cfg, i, SeededGaussian(seed * 1000 + i)) for i in range(n_agents)]
     vehicles = [sim_vehicle(cfg, p.i, p.initial_state()) for p in pilots]
-    shared = gains if model and gains is not None else server_gains(cfg, seed=seed)
+    shared = (lambda _: gains) if model and gains is not None else server_gains(cfg, seed=seed)
+    team = team_of(cfg)
     masks = ZeroMasks(cfg, seed) if model else None
     cores = [Steps(cfg) for _ in range(cfg.protocol.servers)]
     states = [v.state.copy() for v in vehicles]
@@ -89,21 +95,28 @@ def fly(
         t_s = step * dt
         up = pilots[0].link_up(t_s)  # the failure window cuts every agent
         answers: list[dict[int, Answer]] = [{} for _ in pilots]
+        members = team.members(step)
         if up:
-            sent = [p.inputs(step, x) for p, x in zip(pilots, states, strict=True)]
+            sent = {i: pilots[i].inputs(step, states[i]) for i in members}
             mask = None if masks is None else masks.next()
             for j, core in enumerate(cores):
-                for i, shares in enumerate(sent):
+                for i, shares in sent.items():
                     core.receive(i, step, shares[j])
                 core.close(step)
                 basis = core.basis(step)
                 assert basis is not None  # every input of the step is in
                 mask_j = None if mask is None else (mask[0][j], mask[1][j])
-                for i, answer in enumerate(core.answers(step, basis, shared[j], mask_j)):
+                for i, answer in enumerate(core.answers(step, basis, shared(step)[j], mask_j)):
                     answers[i][j] = answer
                 core.served(step)
         for i, (pilot, vehicle) in enumerate(zip(pilots, vehicles, strict=True)):
             x = states[i]
+            if i not in members:  # landed: it stays where it touched down
+                states[i] = np.concatenate([x[:2], np.zeros(2)])
+                records[i].append(
+                    record(step, t_s, states[i], np.zeros(2), pilot.on_ground(), 0.0, up, "")
+                )
+                continue
             decision = pilot.decide(step, x, {step: answers[i]}) if up else pilot.offline(step, x)
             filtered = pilot.safe(step, x, decision)
             records[i].append(
@@ -153,7 +166,9 @@ def write_run(cfg: Config, out: Path, records: list[list[StepRecord]]) -> dict[s
     csv_path = metrics.write_trajectories(out, records)
     result = metrics.flight(cfg, csv_path)
     result["disclosures"] = metrics.disclosures(cfg, records)
-    result["fallback_steps"] = sum(1 for recs in records for r in recs if r.secure is None)
+    result["fallback_steps"] = sum(
+        1 for recs in records for r in recs if r.secure is None and r.status != "landed"
+    )
     return result
 
 

@@ -117,7 +117,10 @@ def step_cost(cfg: Config, *, steps: int = 20, seed: int = 0) -> dict[str, Any]:
                 basis = core.basis(step)
                 assert basis is not None
                 answers = core.answers(
-                    step, basis, gains[j], None if mask is None else (mask[0][j], mask[1][j])
+                    step,
+                    basis,
+                    gains(step)[j],
+                    None if mask is None else (mask[0][j], mask[1][j]),
                 )
                 core.served(step)
             with clock("server_seal"):

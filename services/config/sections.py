@@ -14,6 +14,7 @@ from typing import Final
 
 from swarmshare.protocol.errors import ConfigError
 from swarmshare.protocol.faults import Partition, Rule, key_expr_error
+from swarmshare.protocol.mission import LEAVE_S
 from swarmshare.protocol.parties import agent_name, server_name
 from swarmshare.protocol.settings import (
     MASK_BLOCK,
@@ -49,6 +50,7 @@ from swarmshare.services.config.tree import (
     VEHICLES,
     Config,
     ControlConfig,
+    Event,
     FaultsConfig,
     FilesConfig,
     MissionConfig,
@@ -72,6 +74,7 @@ def read_sections(raw: Mapping[str, object], source: str, base_dir: Path | None)
     _check_separation(control, protocol)
     _check_precision(control, protocol)
     _check_refresh(mission, protocol)
+    _check_events(mission, protocol)
     timing = _timing(_section(raw, "timing"), mission.dt_s)
     return Config(
         mission=mission,
@@ -111,6 +114,7 @@ def _mission(t: Table, control: ControlConfig) -> MissionConfig:
         goal_m=t.pair("goal_m"),
         cruise_speed_m_s=t.number("cruise_speed_m_s"),
         obstacles=_obstacles(t),
+        events=_events(t, agents, groups),
         failure_window_s=_failure_window(t),
         owner=t.integer(
             "owner", 0, agents - 1, hint=f" (an agent index; mission.agents = {agents})"
@@ -184,6 +188,53 @@ def _obstacles(t: Table) -> tuple[Obstacle, ...]:
 def _obstacle(key: str, value: object) -> Obstacle:
     o = Table(key, value, Obstacle)
     return Obstacle(center_m=o.pair("center_m"), radius_m=o.number("radius_m"))
+
+
+#: How far apart events must be, s: the last leaver has landed.
+EVENT_GAP_S: Final = LEAVE_S
+
+
+def _events(t: Table, agents: int, groups: int) -> tuple[Event, ...]:
+    key = t.key("events")
+    items = as_list(key, t.get("events"))
+    events = tuple(_event(f"{key}[{i}]", item, agents) for i, item in enumerate(items))
+    duration = t.number("duration_s")
+    left: set[int] = set()
+    for i, event in enumerate(events):
+        here = f"{key}[{i}]"
+        if not 0 < event.at_s < duration:
+            raise ConfigError(
+                f"{here}.at_s", f"{event.at_s!r} is not inside the mission (0, {duration:g}) s"
+            )
+        if i and event.at_s < events[i - 1].at_s + EVENT_GAP_S - 1e-9:
+            raise ConfigError(
+                f"{here}.at_s",
+                f"{event.at_s!r} s comes less than {EVENT_GAP_S:g} s after the event before "
+                f"({events[i - 1].at_s!r} s): events go in time order, each once the last "
+                "leaver has landed",
+            )
+        if event.leave in left:
+            raise ConfigError(f"{here}.leave", f"agent {event.leave} has left already")
+        left.add(event.leave)
+    first = agents - agents // 2 if groups == 2 else agents  # as protocol.mission.Plan splits
+    for group in (range(first), range(first, agents))[:groups]:
+        if set(group) <= left:
+            raise ConfigError(
+                key,
+                f"every agent of {'the team' if groups == 1 else 'a group'} leaves: "
+                "one must stay to fly the mission",
+            )
+    return events
+
+
+def _event(key: str, value: object, agents: int) -> Event:
+    e = Table(key, value, Event)
+    return Event(
+        at_s=e.number("at_s"),
+        leave=e.integer(
+            "leave", 0, agents - 1, hint=f" (an agent index; mission.agents = {agents})"
+        ),
+    )
 
 
 def _failure_window(t: Table) -> tuple[float, float] | None:
@@ -301,6 +352,16 @@ def _check_refresh(mission: MissionConfig, protocol: ProtocolConfig) -> None:
             'riccati = "per-step" computes the gains again every step, from model shares '
             "that a refresh would have to change between two steps on every server at "
             'once; refresh with riccati = "cached", or set it to 0',
+        )
+
+
+def _check_events(mission: MissionConfig, protocol: ProtocolConfig) -> None:
+    if mission.events and protocol.privacy == "model":
+        raise ConfigError(
+            "mission.events",
+            "a team that changes is flown in state privacy only (protocol.privacy = "
+            '"state"): in model privacy the smaller team\'s weights would have to be shared '
+            "and its gains computed on shares, which is not built yet",
         )
 
 

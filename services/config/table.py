@@ -13,7 +13,7 @@ from typing import Any, TypeVar
 
 from swarmshare.protocol.errors import ConfigError
 from swarmshare.protocol.faults import Partition, Rule
-from swarmshare.services.config.tree import Obstacle, Setting, TlsConfig, range_text
+from swarmshare.services.config.tree import Event, Obstacle, Setting, TlsConfig, range_text
 from swarmshare.services.config.writing import plain_table
 
 #: One of a setting's allowed strings (a mode).
@@ -125,7 +125,7 @@ def show(value: object) -> str:
 
 
 def as_table(key: str, value: object) -> dict[str, object]:
-    if isinstance(value, Obstacle | TlsConfig | Rule | Partition):
+    if isinstance(value, Obstacle | Event | TlsConfig | Rule | Partition):
         return plain_table(key, value)
     if not isinstance(value, Mapping):
         raise ConfigError(key, f"expected a table, got {show(value)}")

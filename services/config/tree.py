@@ -130,6 +130,15 @@ PAPER_OBSTACLES: Final = (Obstacle((8.0, 5.0), 3.0), Obstacle((18.0, 7.0), 3.0))
 
 
 @dataclass(frozen=True)
+class Event:
+    """A change of the team at a mission time (``[[mission.events]]``): agent ``leave``
+    leaves the formation (the others re-form, it brakes, holds and lands)."""
+
+    at_s: float = setting(REQUIRED, "Mission time of the event, s, rounded to a step.")
+    leave: int = setting(REQUIRED, "The agent that leaves.", low=0)
+
+
+@dataclass(frozen=True)
 class MissionConfig:
     """The scenario (``[mission]``)."""
 
@@ -164,6 +173,13 @@ class MissionConfig:
     )
     obstacles: tuple[Obstacle, ...] = setting(
         PAPER_OBSTACLES, "Circular obstacles ([[mission.obstacles]]: center_m, radius_m > 0)."
+    )
+    events: tuple[Event, ...] = setting(
+        (),
+        "Changes of the team ([[mission.events]]: at_s, leave = agent index): the agent "
+        "leaves the formation, the others re-form on the circle without it, and it lands.",
+        rule="in time order, at least 7.5 s apart (the leaver has landed), inside the "
+        "mission; state privacy; every group keeps an agent",
     )
     failure_window_s: tuple[float, float] | None = setting(
         (10.0, 15.0),

@@ -98,6 +98,7 @@ class Agent:
         self.model_payloads: dict[str, Payload] | None = None
         self.rejoining = False
         self.steps_file: IO[str] | None = None
+        self.on_ground = False  # landed after leaving the team
 
     def initial_state(self) -> FloatArray:
         """Where the vehicle starts: the pilot's slot at t = 0."""
@@ -125,7 +126,8 @@ class Agent:
                     first, state = await self.resume(t0)
                 await self.fly(state, t0, first=first)
         finally:
-            await self.vehicle.stop()
+            if not self.on_ground:
+                await self.vehicle.stop()
             self.write_outputs()
             node.close()
 
@@ -404,6 +406,14 @@ class Agent:
             if speed is not None:
                 await asyncio.sleep(max(0.0, t0 + step * dt / speed - time.time()))
             t_s = step * dt
+            if self.pilot.landed(step):  # out of the team: on the ground, sharing nothing
+                state = await self.touch_down(state)
+                self.keep(
+                    record(step, t_s, state, np.zeros(2), self.pilot.on_ground(), 0.0, True, "")
+                )
+                if step % 10 == 0:
+                    self.publish_status(step, 0.0)
+                continue
             sent = time.monotonic()
             up = self.pilot.link_up(t_s)
             if up:
@@ -428,6 +438,16 @@ class Agent:
             for old in [k for k in self.outputs if k <= step + 1 - cfg.control.plan_steps]:
                 del self.outputs[old]  # no plan reaches the next step from these
         self.node.log("finished", steps=len(self.records), wall_s=round(time.time() - wall0, 2))
+
+    async def touch_down(self, state: FloatArray) -> FloatArray:
+        """Land and release the vehicle, the first step after leaving the team; where it
+        stands, at rest."""
+        if not self.on_ground:
+            self.on_ground = True
+            where = [round(float(v), 2) for v in state[:2]]
+            self.node.log("landing", step=self.step, position_m=where)
+            await self.vehicle.stop()
+        return np.concatenate([state[:2], np.zeros(2)])
 
     def open_steps_file(self) -> IO[str]:
         """Start ``steps.jsonl`` with the records so far (a rejoining agent's earlier ones);

@@ -37,9 +37,10 @@ from swarmshare.services.mission import (
     plan_of,
     separation_of,
     start_state,
+    team_of,
     timeline_of,
 )
-from swarmshare.services.nodes.records import StepRecord
+from swarmshare.services.nodes.records import LANDED, StepRecord
 from swarmshare.services.vehicles.safety import Filtered, safety_of
 
 FloatArray = NDArray[np.float64]
@@ -113,6 +114,7 @@ class Pilot:
         self.i = index
         self.formation = formation_of(cfg)
         self.plan = plan_of(cfg)
+        self.team = team_of(cfg)
         self.timeline = timeline_of(cfg, self.plan)
         self.fallback = fallback_of(cfg)
         self.safety = safety_of(cfg)
@@ -144,6 +146,14 @@ class Pilot:
             if control.wind_compensation
             else None
         )
+
+    def landed(self, step: int) -> bool:
+        """This agent has left the team and landed by ``step``: it shares nothing more."""
+        return self.i not in self.team.members(step)
+
+    def on_ground(self) -> Decision:
+        """A step after landing: nothing flown, nothing shared."""
+        return Decision(np.zeros(INPUT), None, None, (), 0, why=LANDED)
 
     def initial_state(self) -> FloatArray:
         """Where this agent starts (:func:`services.mission.start_state`)."""

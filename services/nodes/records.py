@@ -29,9 +29,11 @@ from swarmshare.protocol.separation import Separation
 
 FloatArray = NDArray[np.float64]
 
-Status = Literal["secure", "plan", "fallback", "offline"]
+Status = Literal["secure", "plan", "fallback", "offline", "landed"]
 #: What an agent flew at a step (:attr:`StepRecord.status`).
-STATUSES: Final[tuple[Status, ...]] = ("secure", "plan", "fallback", "offline")
+STATUSES: Final[tuple[Status, ...]] = ("secure", "plan", "fallback", "offline", "landed")
+#: :attr:`StepRecord.why` of a step after the agent left the team and landed.
+LANDED: Final = "landed"
 #: Fields every record carries; the rest were added later and default when absent.
 REQUIRED: Final = ("step", "t_s", "x", "u", "secure", "basis", "latency_ms", "link_up")
 
@@ -98,9 +100,12 @@ class StepRecord:
     @property
     def status(self) -> Status:
         """What flew: this step's secure control, a secure plan made for it earlier, the
-        local fallback with the link up (no answer in time), or offline."""
+        local fallback with the link up (no answer in time), or offline; or nothing, the
+        agent having left and landed."""
         if self.secure is not None:
             return "plan" if self.ahead else "secure"
+        if self.why == LANDED:
+            return "landed"
         return "fallback" if self.link_up else "offline"
 
     def to_json(self) -> dict[str, Any]:
@@ -149,7 +154,7 @@ class StepRecord:
             raise ValueError(f"lacks {', '.join(missing)}")
         step = _count(obj, "step")
         secure = None if obj["secure"] is None else _numbers(obj, "secure", INPUT)
-        basis = None if obj["basis"] is None else _indices(obj, "basis", size=agents)
+        basis = None if obj["basis"] is None else _basis(obj, agents)
         if secure is not None and basis is None:
             raise ValueError("a secure control needs the basis it was computed from")
         ahead = _count(obj, "ahead", 0)  # absent from runs made before plans
@@ -288,6 +293,21 @@ def _count(obj: dict[str, Any], name: str, default: int | None = None) -> int:
     if type(value) is not int or value < 0:
         raise ValueError(f"{name} is not a count, got {value!r}")
     return value
+
+
+def _basis(obj: dict[str, Any], agents: int) -> tuple[int, ...]:
+    """Per agent, the step the servers used, or -1 for an agent out of the team."""
+    value = obj["basis"]
+    if not (
+        isinstance(value, list)
+        and len(value) == agents
+        and all(type(v) is int and v >= -1 for v in value)
+    ):
+        raise ValueError(
+            f"basis is not a list of {agents} steps (non-negative, or -1 for an agent that "
+            "has left)"
+        )
+    return tuple(value)
 
 
 def _indices(obj: dict[str, Any], name: str, size: int | None = None) -> tuple[int, ...]:

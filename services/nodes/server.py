@@ -33,7 +33,7 @@ from swarmshare.protocol.rng import ChaChaGaussian
 from swarmshare.protocol.settings import MASK_BLOCK, Items
 from swarmshare.protocol.wire import Payload
 from swarmshare.services.config import Config, refresh_blocks
-from swarmshare.services.mission import public_gain
+from swarmshare.services.mission import public_gains
 from swarmshare.services.nodes.conduct import Conduct
 from swarmshare.services.nodes.gains import Gains
 from swarmshare.services.nodes.lifecycle import Lifecycle, Phase
@@ -119,7 +119,7 @@ class Server:
             model=self.model,
             latest_step=lambda: self.steps.latest_step,
         )
-        self.public_gain = public_gain(cfg) if cfg.protocol.privacy == "state" else None
+        self.public_gain = public_gains(cfg) if cfg.protocol.privacy == "state" else None
         self.queue: asyncio.Queue[int] = asyncio.Queue()
         self.steps_served = 0
         self.setup_rounds = 0
@@ -296,7 +296,9 @@ class Server:
             self.node.counters["step_without_inputs"] += 1
             return False
         mask = None
-        gain: FloatArray | DoubleDouble | None = self.public_gain
+        gain: FloatArray | DoubleDouble | None = (
+            None if self.public_gain is None else self.public_gain(step)
+        )
         if self.cfg.protocol.privacy == "model":
             if self.cfg.protocol.riccati == "per-step":
                 # servers reach a step up to an input deadline apart, and the gains
@@ -316,7 +318,8 @@ class Server:
             raise RuntimeError("no gains: setup did not finish")
         answers = self.steps.answers(step, basis, gain, mask)
         arrays = self.conduct.answering([answer.arrays() for answer in answers])
-        payloads = {agent_name(i): Payload(arrays=arrays[i]) for i in range(self.agents)}
+        members = self.steps.team.members(step)
+        payloads = {agent_name(i): Payload(arrays=arrays[i]) for i in members}
         data = self.node.endpoint.seal("output", step=step, round=0, payloads=payloads)
         self.node.send(self.node.topics.outputs(self.node.name), data)
         self.steps_served += 1

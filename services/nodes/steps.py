@@ -9,7 +9,10 @@ this is what the unit tests and the in-process flight (:mod:`services.bench.flig
 A step is served once every agent's input for it is in, or when the input deadline passes
 (``timing.input_wait_s`` after its first input): an agent whose input is missing is then
 predicted on its share, from the newest step it sent, through the agents' public fallback
-closed loop (affine, so it runs on a share).
+closed loop (affine, so it runs on a share). Every agent means every member of the step's
+team (:func:`services.mission.team_of`): an agent that has left and landed is waited for no
+more and answered nothing; its state is a public zero that the smaller team's gain does not
+read.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from swarmshare.protocol.control import INPUT, Formation, output_shares
+from swarmshare.protocol.control import INPUT, STATE, Formation, output_shares
 from swarmshare.protocol.exact import DoubleDouble, shift_dd
 from swarmshare.protocol.messages import Answer, Input
 from swarmshare.protocol.mission import Timeline, anchor_of, origins_of
@@ -34,7 +37,13 @@ from swarmshare.protocol.separation import (
     server_outputs,
 )
 from swarmshare.services.config import Config, formation_of
-from swarmshare.services.mission import fallback_of, plan_of, separation_of, timeline_of
+from swarmshare.services.mission import (
+    fallback_of,
+    plan_of,
+    separation_of,
+    team_of,
+    timeline_of,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -70,8 +79,9 @@ class AgentInputs:
 @dataclass
 class StepWindow:
     """Which agents' input steps a server takes: none more than :data:`STEP_WINDOW` ahead of
-    the team's step, the lower median of the newest step each agent has sent (an agent that
-    runs ahead, or claims a step far ahead, moves it by nothing)."""
+    the team's step, the lower median of the newest step each member of the team has sent
+    (an agent that runs ahead, or claims a step far ahead, moves it by nothing; one that has
+    left and landed holds it back by nothing)."""
 
     claimed: list[int]  # per agent, the newest step it sent, taken or not
 
@@ -79,14 +89,15 @@ class StepWindow:
     def of(cls, agents: int) -> StepWindow:
         return cls([-1] * agents)
 
-    @property
-    def team_step(self) -> int:
-        return sorted(self.claimed)[(len(self.claimed) - 1) // 2]
+    def team_step(self, members: Sequence[int] | None = None) -> int:
+        """The lower median of the newest steps of ``members`` (default: every agent)."""
+        claims = sorted(self.claimed if members is None else [self.claimed[i] for i in members])
+        return claims[(len(claims) - 1) // 2]
 
-    def admit(self, agent: int, step: int) -> bool:
+    def admit(self, agent: int, step: int, members: Sequence[int] | None = None) -> bool:
         """Note that ``agent`` sent ``step``; whether to take it."""
         self.claimed[agent] = max(self.claimed[agent], step)
-        return step <= self.team_step + STEP_WINDOW
+        return step <= self.team_step(members) + STEP_WINDOW
 
 
 @dataclass(frozen=True)
@@ -121,6 +132,7 @@ class Arrival(enum.Enum):
     """What became of one input (:meth:`Steps.receive`)."""
 
     FAR = "far_step"  #: more than STEP_WINDOW ahead of the team: refused
+    GONE = "landed_agent_input"  #: from an agent out of the step's team: refused
     DUPLICATE = "duplicate_input"  #: this agent's input for the step is in already
     LATE = "late_input"  #: the step is served: kept only as a basis for predictions
     STARTED = "started"  #: the step's first input: start its deadline
@@ -142,6 +154,7 @@ class Steps:
     def __post_init__(self) -> None:
         cfg = self.cfg
         self.agents = cfg.mission.agents
+        self.team = team_of(cfg)
         self.formation = formation_of(cfg)
         self.timeline = timeline_of(cfg, plan_of(cfg))
         self.fallback = fallback_of(cfg)
@@ -166,8 +179,10 @@ class Steps:
         A late input (its step served) is still kept as the basis of the agent's next
         predictions: dropping it would leave the server predicting from ever older shares.
         """
-        if not self.window.admit(agent, step):
+        if not self.window.admit(agent, step, self.team.members(step)):
             return self._count(Arrival.FAR)
+        if agent not in self.team.members(step):
+            return self._count(Arrival.GONE)
         held = self.inputs[agent]
         self.latest_step = max(self.latest_step, step)
         if step in held.shares:
@@ -182,7 +197,7 @@ class Steps:
         if arrived is None:
             arrived = self.waiting[step] = set()
         arrived.add(agent)
-        if len(arrived) == self.agents:
+        if len(arrived) == len(self.team.members(step)):
             return Arrival.COMPLETE
         return Arrival.STARTED if started else Arrival.WAITING
 
@@ -192,14 +207,16 @@ class Steps:
         arrived = self.waiting.pop(step, None)
         if arrived is None:
             return False
-        if len(arrived) < self.agents:
+        if len(arrived) < len(self.team.members(step)):
             self.counters["steps_with_predicted_agents"] += 1
         return True
 
     def basis(self, step: int) -> list[int] | None:
-        """Per agent, the step whose share stands in for ``step``; None while some agent
-        has sent nothing at all (nothing to predict it from)."""
-        basis = [self.inputs[i].basis_for(step) for i in range(self.agents)]
+        """Per agent, the step whose share stands in for ``step`` (-1 for an agent out of
+        the step's team); None while some member has sent nothing at all (nothing to
+        predict it from)."""
+        members = self.team.members(step)
+        basis = [self.inputs[i].basis_for(step) if i in members else -1 for i in range(self.agents)]
         return None if any(b is None for b in basis) else [b for b in basis if b is not None]
 
     def state_share(self, agent: int, step: int, basis: int) -> DoubleDouble:
@@ -210,7 +227,10 @@ class Steps:
         the high part once, the low part goes through the linear map alone. It continues
         from the last prediction made from the same basis (the same operations in the same
         order as from the basis itself), so a silent agent costs one step of it per step.
+        An agent out of the team (``basis`` -1) is a public zero.
         """
+        if basis < 0:
+            return np.zeros(STATE), np.zeros(STATE)
         hi, lo = self.inputs[agent].shares[basis]
         target = basis + min(step - basis, self.cfg.protocol.prediction_steps)
         if target == basis:

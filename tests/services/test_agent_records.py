@@ -65,7 +65,8 @@ def test_a_record_of_an_older_run_reads_with_defaults() -> None:
         ({"x": [1.0, 2.0]}, "x is not a list of 4 numbers"),
         ({"u": [1.0, True]}, "u is not a list of 2 numbers"),
         ({"secure": [0.0, 0.0]}, "a secure control needs the basis"),
-        ({"basis": [1, 2]}, "basis is not a list of 3 non-negative integers"),
+        ({"basis": [1, 2]}, "basis is not a list of 3 steps"),
+        ({"basis": [1, 2, -2]}, "basis is not a list of 3 steps"),
         ({"step": -1}, "step is not a count"),
         ({"ahead": 9}, "ahead is not a step count in [0, step]"),
         ({"wrong": ["4"]}, "wrong is not a list of non-negative integers"),
@@ -109,7 +110,13 @@ def test_a_line_that_is_not_a_record_ends_the_records(tmp_path: Path) -> None:
 def test_an_agent_s_progress_reads_back_as_published() -> None:
     progress = Progress(2, 30, 400, "plan", 41.257, {"secure": 20, "plan": 3}, (4,))
     back = Progress.parse(progress.encode(), AGENTS)
-    everything: dict[Status, int] = {"secure": 20, "plan": 3, "fallback": 0, "offline": 0}
+    everything: dict[Status, int] = {
+        "secure": 20,
+        "plan": 3,
+        "fallback": 0,
+        "offline": 0,
+        "landed": 0,
+    }
     assert back == replace(progress, latency_ms=41.26, counts=everything)
 
 

@@ -588,6 +588,79 @@ BAD: list[tuple[str, dict[str, Any], str, str]] = [
         "protocol.servers = 13",
     ),
     ("record-twice", {"files": {"record_inputs": [2, 2]}}, "files.record_inputs", "twice"),
+    (
+        "event-not-table",
+        {"mission": {"events": [3]}, "protocol": {"privacy": "state"}},
+        "mission.events[0]",
+        "table",
+    ),
+    (
+        "event-without-leave",
+        {"mission": {"events": [{"at_s": 5.0}]}, "protocol": {"privacy": "state"}},
+        "mission.events[0].leave",
+        "required",
+    ),
+    (
+        "event-unknown-agent",
+        {"mission": {"events": [{"at_s": 5.0, "leave": 6}]}, "protocol": {"privacy": "state"}},
+        "mission.events[0].leave",
+        "mission.agents = 6",
+    ),
+    (
+        "event-after-the-end",
+        {"mission": {"events": [{"at_s": 40.0, "leave": 1}]}, "protocol": {"privacy": "state"}},
+        "mission.events[0].at_s",
+        "not inside the mission (0, 40) s",
+    ),
+    (
+        "events-too-close",
+        {
+            "mission": {"events": [{"at_s": 20.0, "leave": 1}, {"at_s": 25.0, "leave": 4}]},
+            "protocol": {"privacy": "state"},
+        },
+        "mission.events[1].at_s",
+        "less than 7.5 s after the event before (20.0 s)",
+    ),
+    (
+        "event-twice",
+        {
+            "mission": {"events": [{"at_s": 10.0, "leave": 1}, {"at_s": 20.0, "leave": 1}]},
+            "protocol": {"privacy": "state"},
+        },
+        "mission.events[1].leave",
+        "agent 1 has left already",
+    ),
+    (
+        "events-empty-the-team",
+        {
+            "mission": {
+                "agents": 2,
+                "events": [{"at_s": 5.0, "leave": 0}, {"at_s": 15.0, "leave": 1}],
+            },
+            "protocol": {"privacy": "state"},
+        },
+        "mission.events",
+        "one must stay",
+    ),
+    (
+        "events-empty-a-group",
+        {
+            "mission": {
+                "agents": 4,
+                "groups": 2,
+                "events": [{"at_s": 5.0, "leave": 2}, {"at_s": 15.0, "leave": 3}],
+            },
+            "protocol": {"privacy": "state"},
+        },
+        "mission.events",
+        "every agent of a group leaves",
+    ),
+    (
+        "events-in-model-privacy",
+        {"mission": {"events": [{"at_s": 5.0, "leave": 1}]}},
+        "mission.events",
+        'state privacy only (protocol.privacy = "state")',
+    ),
 ]
 
 

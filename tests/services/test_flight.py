@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from swarmshare.services import cli
+from swarmshare.services.analysis import metrics
 from swarmshare.services.bench import flight, stress
 from swarmshare.services.config import load_config
 
@@ -91,3 +92,28 @@ def test_bearings_are_held_while_the_separation_test_cannot_be_read(tmp_path: Pa
         assert last_read.bearings  # alerted when the links went down
         assert all(r.held_bearings == last_read.bearings for r in cut)
         assert all(r.held_bearings == () for r in recs if r.link_up)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_in_process_the_shipped_leaves_land_clear_and_the_others_re_form(
+    tmp_path: Path, seed: int
+) -> None:
+    """``scenarios/leave.toml`` on shares in process: two agents leave and land, the others
+    re-form within 5 s of each leave, exactly as the plaintext controller of each step's
+    team would fly them, and nobody comes near anybody."""
+    cfg = load_config(REPO / "scenarios" / "leave.toml", {"timing.speed": "max"})
+    records = flight.fly(cfg, seed=seed)
+    result = flight.write_run(cfg, tmp_path, records)
+    assert result["collisions"] == 0
+    assert result["min_pair_distance_m"] > cfg.control.alert_radius_m
+    assert result["reached_goal"]
+    assert [e["leave"] for e in result["events"]] == [4, 1]
+    assert all(e["reformed_s"] is not None and e["reformed_s"] <= 5.0 for e in result["events"])
+    assert result["formation_error_rms_m"] < 0.05
+    nmse = metrics.control_nmse(records, metrics.plaintext_controls(cfg, records))
+    assert nmse is not None and nmse <= 1e-12
+    assert result["fallback_steps"] == 0
+    landed = {i: [r.step for r in recs if r.status == "landed"] for i, recs in enumerate(records)}
+    assert {i: len(steps) > 0 for i, steps in landed.items()} == {
+        0: False, 1: True, 2: False, 3: False, 4: True, 5: False
+    }  # fmt: skip

@@ -12,11 +12,26 @@ from swarmshare.services.config import load_config
 from swarmshare.services.mission import check_fits, obstacle_incursion
 
 PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
+LEAVE = PAPER.with_name("leave.toml")
 
 
-@pytest.mark.parametrize("path", [PAPER, *scenarios()], ids=lambda p: p.stem)
+@pytest.mark.parametrize("path", [PAPER, LEAVE, *scenarios()], ids=lambda p: p.stem)
 def test_every_shipped_scenario_fits_its_map(path: Path) -> None:
     check_fits(load_config(path))
+
+
+def test_a_leaver_whose_way_out_crosses_an_obstacle_is_refused_naming_the_event() -> None:
+    """Agent 1 sits on the obstacles' side of the lane: leaving at 5 s, it would move out
+    into the first obstacle; at 25 s the formation is past both."""
+    events = [{"at_s": 25.0, "leave": 4}, {"at_s": 5.0, "leave": 1}][::-1]
+    cfg = load_config(PAPER, {"mission.events": events, "protocol.privacy": "state"})
+    with pytest.raises(ConfigError) as caught:
+        check_fits(cfg)
+    assert caught.value.key == "mission.events[0]"
+    assert "agent 1's way out after leaving at 5 s enters obstacle 0 at (8, 5)" in str(caught.value)
+    assert "moves out to 4.00 m beside its formation's centre line" in str(caught.value)
+    later = [{"at_s": 25.0, "leave": 1}, {"at_s": 33.0, "leave": 4}]
+    check_fits(load_config(PAPER, {"mission.events": later, "protocol.privacy": "state"}))
 
 
 @pytest.mark.parametrize("agents", range(1, 19))

@@ -295,6 +295,17 @@ def test_the_page_leads_with_the_verdict_then_the_figures_then_every_metric(
     assert first[-1] < page.index("<figure>") < page.index("Appendix: every metric")
     named = report.verdict({**m, "servers_flagged": [3, 7], "collisions": 2})
     assert named[0].startswith("2 collision(s)") and named[-1].endswith(": 3, 7.")
+    events = [
+        {"at_s": 18.0, "leave": 4, "level_m": 0.01, "reformed_s": 3.3},
+        {"at_s": 28.0, "leave": 1, "level_m": 0.01, "reformed_s": None},
+    ]
+    left = report.verdict({**m, "events": events, "landed_steps": 100})
+    assert left[1] == (
+        "Agent 4 left at 18 s, the others re-formed 3.3 s later; "
+        "agent 1 left at 28 s, the others were not re-formed by the end."
+    )
+    assert f"of {agent_steps - 100:,} agent-steps" in left[2]
+    assert left[2].endswith("; 100 more were on the ground after leaving the team.")
 
 
 # -- the command line -------------------------------------------------------------------------

@@ -3,16 +3,19 @@ held, how a silent agent is predicted on its share, and what is answered."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from swarmshare.protocol.control import formation_model, plan_matrix
 from swarmshare.protocol.exact import reconstruct_dd
 from swarmshare.protocol.messages import Input
 from swarmshare.protocol.rng import SeededGaussian
-from swarmshare.services.config import Config, load_config
-from swarmshare.services.mission import public_gain
+from swarmshare.services.config import Config, formation_of, load_config
+from swarmshare.services.config.tree import Event
+from swarmshare.services.mission import public_gain, public_gains, team_of
 from swarmshare.services.nodes.pilot import Pilot
 from swarmshare.services.nodes.steps import (
     STEP_WINDOW,
@@ -155,19 +158,32 @@ def test_one_agent_claiming_a_far_step_moves_the_team_by_nothing() -> None:
     for agent in range(6):
         assert window.admit(agent, 0)
     assert not window.admit(3, 10**9)  # refused: the server would skip everybody's steps
-    assert window.team_step == 0
+    assert window.team_step() == 0
     for agent in range(6):
         assert window.admit(agent, 1)
-    assert window.team_step == 1
+    assert window.team_step() == 1
     assert not window.admit(3, 2 + STEP_WINDOW)  # still refused once the team moves on
     assert window.admit(3, 1 + STEP_WINDOW)  # running ahead within the window is fine
+
+
+def test_agents_that_have_left_hold_the_team_step_back_by_nothing() -> None:
+    window = StepWindow.of(6)
+    for agent in range(6):
+        window.admit(agent, 100)
+    assert window.team_step() == 100
+    stay = (0, 1, 2)  # three have landed after step 100
+    for agent in stay:
+        assert window.admit(agent, 100 + STEP_WINDOW, stay)
+    assert window.team_step(stay) == 100 + STEP_WINDOW
+    assert window.admit(0, 100 + 2 * STEP_WINDOW, stay)
+    assert not window.admit(0, 101 + 2 * STEP_WINDOW, stay)
 
 
 def test_a_server_that_starts_late_follows_the_team_once_half_have_sent() -> None:
     """A restarted server sees step 3000 first: taken once the lower median reaches it."""
     window = StepWindow.of(6)
     assert [window.admit(agent, 3000) for agent in range(6)] == [False] * 3 + [True] * 3
-    assert window.team_step == 3000
+    assert window.team_step() == 3000
     assert all(window.admit(agent, 3001) for agent in range(6))
 
 
@@ -175,4 +191,47 @@ def test_two_agents_one_running_away() -> None:
     window = StepWindow.of(2)
     assert window.admit(0, 5) is True  # the lower median is agent 1's -1: 5 is in the window
     assert window.admit(1, 10**6) is False
-    assert window.team_step == 5
+    assert window.team_step() == 5
+
+
+def test_after_a_leaver_has_landed_a_step_is_due_without_it_and_answered_as_the_smaller_team(
+    cfg: Config,
+) -> None:
+    """Agent 4 leaves at 18 s and has landed 7.5 s later: from then its input is refused,
+    the step is complete with the other five, and their controls are the five-agent team's
+    plan on their states (the leaver's state a public zero its gain does not read)."""
+    left = replace(cfg, mission=replace(cfg.mission, events=(Event(18.0, 4),)))
+    landed = team_of(left).leaves[0].landed
+    stay = [0, 1, 2, 3, 5]
+    sent = _inputs(left, landed)
+    servers = left.protocol.servers
+    cores = [Steps(left) for _ in range(servers)]
+    for core in cores:  # the servers have followed the team so far
+        for i, shares in enumerate(_inputs(left, landed - 1)):
+            core.receive(i, landed - 1, shares[0])
+    assert cores[0].receive(4, landed, sent[4][0]) is Arrival.GONE
+    arrivals = [cores[0].receive(i, landed, sent[i][0]) for i in stay]
+    assert arrivals == [Arrival.STARTED] + [Arrival.WAITING] * 3 + [Arrival.COMPLETE]
+    for j, core in enumerate(cores[1:], start=1):
+        for i in stay:
+            core.receive(i, landed, sent[i][j])
+    gain = public_gains(left)(landed)
+    assert np.array_equal(gain, public_gain(left, stay))
+    answers = []
+    for core in cores:
+        assert core.close(landed)
+        basis = core.basis(landed)
+        assert basis == [landed] * 4 + [-1, landed]
+        answers.append(core.answers(landed, basis, gain, None))
+    frame = Frame.at(cores[0].timeline, cores[0].formation, landed)
+    states = (_truth(left, landed) - frame.origins)[stay]
+    small = replace(formation_of(left), agents=5)
+    plan = plan_matrix(formation_model(small), small.horizon, small.plan_steps)
+    refs = frame.refs.reshape(len(frame.refs), 6, 4)[1:, stay].reshape(-1)
+    want = (plan @ np.concatenate([states.reshape(-1), refs])).reshape(-1, 5, 2)
+    scheme = left.protocol.scheme()
+    for m, i in enumerate(stay):
+        hi = np.stack([a[i].u[0] for a in answers])
+        lo = np.stack([a[i].u[1] for a in answers])
+        u = reconstruct_dd(hi, lo, scheme, tuple(range(servers)), degree=scheme.threshold)
+        np.testing.assert_allclose(u, want[:, m].reshape(-1), rtol=0, atol=1e-9)

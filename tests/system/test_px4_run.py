@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 
+from swarmshare.protocol.mission import LEAVE_S
 from tests.system.helpers import (
     AGENTS,
     DT_S,
@@ -116,6 +117,48 @@ def test_mission_flies_through_mavsdk(tmp_path: Path) -> None:
         seen = vehicle_events(out, i)
         for name in ("armed", "mode", "landed", "disarmed", "stopped"):
             assert name in seen, f"vehicle {i} never logged {name!r}: {seen}"
+
+
+def test_a_leaver_lands_through_mavsdk_while_the_others_fly_on(tmp_path: Path) -> None:
+    """Agent 4 leaves at 1 s: its vehicle lands (MAVSDK's land, touchdown, disarm) once it
+    has reached its spot beside the lane, while the other five fly the rest of the mission
+    and land at its end."""
+    base = free_udp_block(AGENTS)
+    out = tmp_path / "run"
+    duration_s = 12.0
+    try:
+        done = run_mission(
+            out,
+            *FLAGS,
+            "--duration",
+            str(duration_s),
+            "--set",
+            f"vehicle.base_port={base}",
+            "--set",
+            "mission.events=[{at_s = 1.0, leave = 4}]",
+        )
+        left = emulators(base)
+    finally:
+        kill_emulators(base)
+    assert done.returncode == 0, done.tail
+    assert tracebacks(out) == []
+    assert done.leftovers == {} and left == {}, describe({**done.leftovers, **left})
+    m = done.metrics
+    assert m["collisions"] == 0, m
+    assert m["control_nmse"] is not None and m["control_nmse"] <= NMSE_TOL, m
+    landed_step = round((1.0 + LEAVE_S) / DT_S)
+    leaver = out / "logs" / "agent-4.log"
+    landing = event(leaver, "landing")
+    assert landing is not None and landing["step"] == landed_step
+    touchdown = event(leaver, "vehicle_landed")
+    assert touchdown is not None and touchdown["t"] > landing["t"]
+    for name in ("landed", "disarmed"):
+        assert name in vehicle_events(out, 4)
+    for i in (0, 1, 2, 3, 5):
+        finished = event(out / "logs" / f"agent-{i}.log", "finished")
+        assert finished is not None and finished["steps"] == round(duration_s / DT_S)
+        # the others flew on for the rest of the mission when the leaver began to land
+        assert finished["t"] > landing["t"] + 1.0
 
 
 @pytest.mark.slow
