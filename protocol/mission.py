@@ -298,28 +298,37 @@ class Timeline:
         smooth blend of the two layouts), and the leaving agent's moves out sideways, to
         ``aside_m`` from its formation's centre line, over :data:`EXIT_S`, then brakes to a
         stop over :data:`BRAKE_S` and holds there (where it lands), clear of the lane the
-        formation flies on."""
+        formation flies on. A joining agent's reference is its standby spot until it joins,
+        then blends into its slot (over :meth:`Join.approach_s`) while the others make room
+        at once, over :data:`REFORM_S`."""
         end = max(p.duration_s for p in plan.paths)
         count = max(steps, int(np.ceil(end / dt_s)) + 2)
         t = np.arange(count, dtype=np.float64) * dt_s
-        refs = plan.agent_refs(t)
-        left: set[int] = set()
-        for leave in () if team is None else team.leaves:
-            left.add(leave.agent)
-            stay = np.array([i for i in range(plan.agents) if i not in left], dtype=np.intp)
-            new = plan.without(frozenset(left)).agent_refs(t)[:, stay]
-            old = refs[:, stay]
-            w, w_rate = _smoothstep((t - leave.step * dt_s - REFORM_DELAY_S) / REFORM_S)
-            w, w_rate = w[:, None, None], w_rate[:, None, None] / REFORM_S
-            blended = (1 - w) * old + w * new
-            blended[:, :, 2:] += w_rate * (new[:, :, :2] - old[:, :, :2])
-            group = next(g for g, members in enumerate(plan.groups()) if leave.agent in members)
-            centre = plan.paths[group].centre(np.array([leave.step * dt_s]))[0][0]
-            tau = t[: count - leave.step]
-            refs[leave.step :, leave.agent] = _exit(
-                refs[leave.step :, leave.agent], centre, aside_m, tau
-            )
-            refs[:, stay] = blended
+        team = team or Team(plan.agents)
+        out = {j.agent for j in team.joins}  # the agents without a slot
+        refs = plan.without(frozenset(out)).agent_refs(t)
+        for join in team.joins:
+            refs[:, join.agent] = [*join.spot_m, 0.0, 0.0]
+        for event in team.events():
+            joining = isinstance(event, Join)
+            (out.discard if joining else out.add)(event.agent)
+            at_s = event.step * dt_s
+            stay = [i for i in range(plan.agents) if i not in out and i != event.agent]
+            new = plan.without(frozenset(out)).agent_refs(t)
+            delay = 0.0 if joining else REFORM_DELAY_S  # a leaver first moves out of the way
+            refs[:, stay] = _blend(refs[:, stay], new[:, stay], t, at_s + delay, REFORM_S)
+            if isinstance(event, Join):
+                spot = np.broadcast_to(refs[event.step, event.agent], (count, 4))
+                slot = new[:, event.agent]
+                took = event.approach_s(float(np.linalg.norm(slot[event.step, :2] - spot[0, :2])))
+                refs[:, event.agent] = _blend(spot, slot, t, at_s, took)
+            else:
+                group = next(g for g, members in enumerate(plan.groups()) if event.agent in members)
+                centre = plan.paths[group].centre(np.array([at_s]))[0][0]
+                tau = t[: count - event.step]
+                refs[event.step :, event.agent] = _exit(
+                    refs[event.step :, event.agent], centre, aside_m, tau
+                )
         return cls(refs)
 
     def window(self, step: int, count: int) -> FloatArray:
@@ -354,6 +363,10 @@ BRAKE_S = 1.5
 LAND_S = 2.0
 #: From a leave until the leaver has landed, s.
 LEAVE_S = EXIT_S + BRAKE_S + LAND_S
+#: A joining agent's way in from its standby spot to its slot takes at least this long, s,
+APPROACH_MIN_S = 3.0
+#: and this long per metre of it, s/m (peak speed ~1.9 m/s on top of the formation's).
+APPROACH_S_PER_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -372,29 +385,72 @@ class Leave:
 
 
 @dataclass(frozen=True)
+class Join:
+    """Agent ``agent`` joins the formation at ``step``: until then it holds at its standby
+    spot ``spot_m``, outside the team (it shares nothing); from then on it is a member and
+    flies in to its slot while the others make room."""
+
+    agent: int
+    step: int
+    spot_m: tuple[float, float]
+
+    @staticmethod
+    def approach_s(distance_m: float) -> float:
+        """How long the way in from the standby spot takes, s: at least
+        :data:`APPROACH_MIN_S`, and :data:`APPROACH_S_PER_M` per metre to the slot."""
+        return max(APPROACH_MIN_S, APPROACH_S_PER_M * distance_m)
+
+
+@dataclass(frozen=True)
 class Team:
-    """Who is in the team at every step: ``agents`` at the start, less each agent from the
-    step it has landed after its :class:`Leave` (public: every node derives it alike)."""
+    """Who is in the team at every step: ``agents`` at the start but those that join later
+    (:class:`Join`), each from its join on, less each agent from the step it has landed
+    after its :class:`Leave` (public: every node derives it alike)."""
 
     agents: int
     leaves: tuple[Leave, ...] = ()
+    joins: tuple[Join, ...] = ()
 
     def __post_init__(self) -> None:
-        if sorted(self.leaves, key=lambda v: v.step) != list(self.leaves):
-            raise SchemeError("a team's leaves go in the order of their steps")
+        for kind in (self.leaves, self.joins):
+            if sorted(kind, key=lambda e: e.step) != list(kind):
+                raise SchemeError("a team's leaves and joins go in the order of their steps")
 
     def members(self, step: int) -> tuple[int, ...]:
-        """The agents in the secure loop at ``step``: all but those landed by then."""
+        """The agents in the secure loop at ``step``: all but those landed by then and those
+        that have not joined yet."""
         gone = {v.agent for v in self.leaves if v.landed <= step}
+        gone |= {j.agent for j in self.joins if j.step > step}
         return tuple(i for i in range(self.agents) if i not in gone)
 
-    def left(self, step: int) -> frozenset[int]:
-        """The agents whose slots are dropped at ``step`` (left, landed or not)."""
-        return frozenset(v.agent for v in self.leaves if v.step <= step)
+    def standby(self, step: int) -> frozenset[int]:
+        """The agents waiting at their standby spots to join at ``step``."""
+        return frozenset(j.agent for j in self.joins if j.step > step)
+
+    def out(self, step: int) -> frozenset[int]:
+        """The agents without a slot at ``step``: left (landed or not), or not joined yet."""
+        return frozenset(v.agent for v in self.leaves if v.step <= step) | self.standby(step)
+
+    def events(self) -> list[Leave | Join]:
+        """The leaves and joins in the order of their steps."""
+        return sorted([*self.leaves, *self.joins], key=lambda e: e.step)
 
     def changes(self) -> tuple[int, ...]:
         """The steps at which :meth:`members` changes."""
-        return tuple(v.landed for v in self.leaves)
+        return tuple(sorted([v.landed for v in self.leaves] + [j.step for j in self.joins]))
+
+
+def _blend(
+    old: FloatArray, new: FloatArray, t_s: FloatArray, start_s: float, duration_s: float
+) -> FloatArray:
+    """References (T, ..., 4) going from ``old`` to ``new`` over ``duration_s`` from
+    ``start_s`` (:func:`_smoothstep`); the velocities include the blend's own rate."""
+    w, w_rate = _smoothstep((t_s - start_s) / duration_s)
+    shape = (-1,) + (1,) * (old.ndim - 1)
+    w, w_rate = w.reshape(shape), (w_rate / duration_s).reshape(shape)
+    out = (1 - w) * old + w * new
+    out[..., 2:] += w_rate * (new[..., :2] - old[..., :2])
+    return np.asarray(out)
 
 
 def _smoothstep(s: FloatArray) -> tuple[FloatArray, FloatArray]:

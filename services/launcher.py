@@ -272,7 +272,7 @@ def _progress_summary(counts: Counter[str], named: set[int], latency: list[float
     parts = [
         f"{name} {counts[name]}"
         for name in STATUSES
-        if counts[name] or name not in ("offline", "landed")
+        if counts[name] or name not in ("offline", "standby", "landed")
     ]
     if latency:
         parts.append(f"p50 {sorted(latency)[len(latency) // 2]:.0f} ms")

@@ -13,6 +13,7 @@ from swarmshare.protocol.errors import ConfigError
 from swarmshare.protocol.mission import (
     Circle,
     Fallback,
+    Join,
     Leave,
     Plan,
     Squeeze,
@@ -68,8 +69,15 @@ def plan_of(cfg: Config) -> Plan:
 def team_of(cfg: Config) -> Team:
     """Who is in the team at every step, from ``mission.events``."""
     m = cfg.mission
-    leaves = tuple(Leave.at(e.leave, round(e.at_s / m.dt_s), m.dt_s) for e in m.events)
-    return Team(m.agents, leaves)
+    leaves = tuple(
+        Leave.at(e.leave, round(e.at_s / m.dt_s), m.dt_s) for e in m.events if e.leave is not None
+    )
+    joins = tuple(
+        Join(e.join, round(e.at_s / m.dt_s), e.from_m)
+        for e in m.events
+        if e.join is not None and e.from_m is not None
+    )
+    return Team(m.agents, leaves, joins)
 
 
 def timeline_of(cfg: Config, plan: Plan) -> Timeline:
@@ -112,7 +120,7 @@ def public_gain(cfg: Config, members: Sequence[int] | None = None) -> NDArray[np
 def public_gains(cfg: Config) -> Callable[[int], NDArray[np.float64]]:
     """The public plan gain of each step's team (``state`` privacy), each made once."""
     team = team_of(cfg)
-    made = {team.members(0): public_gain(cfg)}
+    made: dict[tuple[int, ...], NDArray[np.float64]] = {}
 
     def at(step: int) -> NDArray[np.float64]:
         members = team.members(step)
@@ -143,12 +151,14 @@ def separation_of(cfg: Config) -> Separation | None:
 
 
 def start_state(cfg: Config, index: int, plan: Plan | None = None) -> NDArray[np.float64]:
-    """Agent ``index``'s start (px, py, vx, vy): its slot at t = 0, at rest; perturbed by the
-    public seed when ``mission.start_jitter_m`` > 0, by at most what keeps every pair of
-    starts more than ``d_min`` apart (a start inside ``d_min`` would be a collision before the
-    first step)."""
-    slots = (plan or plan_of(cfg)).agent_refs(np.array([0.0]))[0, :, :2]
+    """Agent ``index``'s start (px, py, vx, vy): its slot at t = 0 (a joiner's standby
+    spot), at rest; perturbed by the public seed when ``mission.start_jitter_m`` > 0, by at
+    most what keeps every pair of starts more than ``d_min`` apart (a start inside ``d_min``
+    would be a collision before the first step)."""
+    slots = timeline_of(cfg, plan or plan_of(cfg)).at(0)[:, :2]  # a joiner's: where it waits
     start = slots[index]
+    if index in team_of(cfg).standby(0):
+        return np.concatenate([start, np.zeros(2)])
     jitter = cfg.mission.start_jitter_m
     if jitter > 0:
         gen = np.random.default_rng([cfg.mission.seed, index])
@@ -187,6 +197,7 @@ def check_fits(cfg: Config) -> None:
         and the largest team (or radius) that fits this map.
     """
     _check_crossings(cfg)
+    _check_standby(cfg)
     found = obstacle_incursion(cfg)
     if found is None:
         return
@@ -230,6 +241,32 @@ def check_fits(cfg: Config) -> None:
     raise ConfigError(
         "mission.agents", f"{m.agents} agents: {problem}; {advice} (or move the obstacles)"
     )
+
+
+def _check_standby(cfg: Config) -> None:
+    """A joiner waits outside the separation test: the others' references must keep the
+    neighbour floor plus half a metre from its standby spot while it waits."""
+    floor, why = neighbour_floor(cfg.control, cfg.mission.cruise_speed_m_s)
+    t_s, positions = _slot_positions(cfg)
+    team = team_of(cfg)
+    for i, event in enumerate(cfg.mission.events):
+        join = next((j for j in team.joins if j.agent == event.join), None)
+        if join is None:
+            continue
+        waiting = slice(0, min(join.step, len(t_s)))
+        others = [a for a in range(cfg.mission.agents) if a != join.agent]
+        gaps = np.linalg.norm(positions[waiting, others] - np.asarray(join.spot_m), axis=2)
+        landed = ~flying(cfg, len(t_s))[waiting][:, others]
+        gaps[landed] = np.inf
+        if gaps.size and float(np.min(gaps)) < floor + 0.5 - 1e-9:
+            step, k = np.unravel_index(int(np.argmin(gaps)), gaps.shape)
+            raise ConfigError(
+                f"mission.events[{i}].from_m",
+                f"agent {others[k]}'s reference passes {float(gaps[step, k]):.2f} m from where "
+                f"agent {join.agent} waits at t = {t_s[step]:.1f} s, inside {why} plus 0.5 m "
+                f"({floor + 0.5:.2f} m): a waiting agent is outside the separation test; wait "
+                "farther from the formation's lane",
+            )
 
 
 def _check_crossings(cfg: Config) -> None:

@@ -171,19 +171,24 @@ def fig_trajectories(run: Run) -> Figure:
             bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.8},
         )
     m = run.cfg.mission
-    for n, leave in enumerate(team_of(run.cfg).leaves):
-        for k, marker, what in ((leave.step, "X", "leaves"), (leave.landed, "v", "lands")):
-            k = min(k, len(fl.t_s) - 1)
-            ax.plot(
-                *fl.pos_m[k, leave.agent],
-                marker=marker,
-                ms=9,
-                color=colours[leave.agent],
-                mec="k",
-                ls="",
-                zorder=4,
-                label=f"an agent {what}" if n == 0 else None,
-            )
+    team = team_of(run.cfg)
+    marks = [(v.agent, v.step, "X", "leaves") for v in team.leaves]
+    marks += [(v.agent, v.landed, "v", "lands") for v in team.leaves]
+    marks += [(j.agent, j.step, "P", "joins") for j in team.joins]
+    labelled: set[str] = set()
+    for agent, k, marker, what in marks:
+        k = min(k, len(fl.t_s) - 1)
+        ax.plot(
+            *fl.pos_m[k, agent],
+            marker=marker,
+            ms=9,
+            color=colours[agent],
+            mec="k",
+            ls="",
+            zorder=4,
+            label=None if what in labelled else f"an agent {what}",
+        )
+        labelled.add(what)
     for where, name, colour in ((m.start_m, "A (start)", "tab:green"), (m.goal_m, "B (goal)", "k")):
         ax.plot(*where, marker="*", ms=15, color=colour, mec="white", ls="", label=name, zorder=5)
     ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
@@ -335,14 +340,17 @@ def fig_formation(run: Run) -> Figure:
 
 
 def _mark_events(ax: Axes, run: Run, *, reformed: bool = False) -> None:
-    """A line at each leave of ``mission.events`` (and, with ``reformed``, one where the
-    others' shape is back under its level around the smaller team's slots)."""
+    """A line at each leave or join of ``mission.events`` (and, with ``reformed``, one where
+    the new team's shape is back under its level around its own slots)."""
     events = run.summary.get("events") or []
     for n, event in enumerate(events):
         at = float(event["at_s"])
-        ax.axvline(at, color="tab:red", lw=1, ls="--", label="an agent leaves" if n == 0 else None)
+        ax.axvline(at, color="tab:red", lw=1, ls="--", label="the team changes" if n == 0 else None)
+        what = (
+            f"agent {event['join']} joins" if "join" in event else f"agent {event['leave']} leaves"
+        )
         ax.annotate(
-            f"agent {event['leave']} leaves",
+            what,
             (at, 1),
             xycoords=("data", "axes fraction"),
             xytext=(3, -10),

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from swarmshare.protocol.control import INPUT, cold_solves, stack_inputs
 from swarmshare.protocol.errors import LocalError
 from swarmshare.protocol.leakage import alert_opening_bits, bearing_bits, mission_ledger
-from swarmshare.protocol.mission import Timeline
+from swarmshare.protocol.mission import Join, Timeline
 from swarmshare.protocol.parties import agent_name, server_name
 from swarmshare.protocol.separation import BEARING_LOG_STD
 from swarmshare.services.config import Config, config_to_toml, formation_of
@@ -409,9 +409,12 @@ def read_flight(cfg: Config, trajectory_csv: Path) -> Flight:
     refs = timeline.refs[np.minimum(steps, len(timeline.refs) - 1), :, :2]
     slotted = np.ones(pos.shape[:2], dtype=bool)
     airborne = np.ones(pos.shape[:2], dtype=bool)
-    for leave in team_of(cfg).leaves:
+    team = team_of(cfg)
+    for leave in team.leaves:
         slotted[steps >= leave.step, leave.agent] = False
         airborne[steps >= leave.landed, leave.agent] = False
+    for join in team.joins:
+        slotted[steps < join.step, join.agent] = False
     return Flight(
         t_s=t,
         pos_m=pos,
@@ -435,34 +438,35 @@ def shape_error(pos_m: FloatArray, refs_m: FloatArray, slotted: NDArray[np.bool_
 
 
 def reforming(cfg: Config, fl: Flight) -> list[dict[str, Any]]:
-    """Per leave of ``mission.events``: the team's shape error before it (its largest over
-    :data:`RECOVERY_BASELINE_S`, at least :data:`RECOVERY_FLOOR_M`) and how long after it
-    the others' shape error around the smaller team's own slots (not the blend the
-    references move through) is back under that level, for :data:`RECOVERY_HOLD_S` (None if
-    it never is)."""
-    out: list[dict[str, Any]] = []
-    plan = plan_of(cfg)
+    """Per leave or join of ``mission.events``: the team's shape error before it (its
+    largest over :data:`RECOVERY_BASELINE_S`, at least :data:`RECOVERY_FLOOR_M`) and how
+    long after it the new team's shape error around its own slots (not the blend the
+    references move through, nor a joiner's way in) is back under that level, for
+    :data:`RECOVERY_HOLD_S` (None if it never is)."""
+    results: list[dict[str, Any]] = []
+    plan, team = plan_of(cfg), team_of(cfg)
     steps = np.rint(fl.t_s / cfg.mission.dt_s).astype(np.intp)
-    left: set[int] = set()
-    for leave in team_of(cfg).leaves:
-        left.add(leave.agent)
-        at_s = leave.step * cfg.mission.dt_s
-        refs = plan.without(frozenset(left)).agent_refs(fl.t_s)[:, :, :2]
+    out = set(team.standby(-1))
+    for event in team.events():
+        joining = isinstance(event, Join)
+        (out.discard if joining else out.add)(event.agent)
+        at_s = event.step * cfg.mission.dt_s
+        refs = plan.without(frozenset(out)).agent_refs(fl.t_s)[:, :, :2]
         stay = np.ones(fl.pos_m.shape[:2], dtype=bool)
-        stay[:, sorted(left)] = False
+        stay[:, sorted(out)] = False
         new = np.sqrt(np.nanmean(shape_error(fl.pos_m, refs, stay) ** 2, axis=1))
-        team = np.asarray(fl.team_shape_error_m)
-        before = (fl.t_s >= at_s - RECOVERY_BASELINE_S) & (steps < leave.step)
-        level = max(float(np.max(team[before])) if before.any() else 0.0, RECOVERY_FLOOR_M)
-        out.append(
+        shape = np.asarray(fl.team_shape_error_m)
+        before = (fl.t_s >= at_s - RECOVERY_BASELINE_S) & (steps < event.step)
+        level = max(float(np.max(shape[before])) if before.any() else 0.0, RECOVERY_FLOOR_M)
+        results.append(
             {
                 "at_s": round(at_s, 6),
-                "leave": leave.agent,
+                "join" if joining else "leave": event.agent,
                 "level_m": level,
                 "reformed_s": _back_under(fl.t_s, new, level, at_s),
             }
         )
-    return out
+    return results
 
 
 def recovery(
@@ -582,7 +586,7 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
     plain = plaintext_controls(cfg, steps)
     nodes = {p.stem: read_json(p) for p in (out / "nodes").glob("*.json")}
     latencies = [r.latency_ms for recs in steps for r in recs if r.secure is not None]
-    flown = [[r for r in recs if r.status != "landed"] for recs in steps]
+    flown = [[r for r in recs if r.status not in ("landed", "standby")] for recs in steps]
     misses = sum(1 for recs in flown for r in recs if r.link_up and r.secure is None)
     n_steps = max((len(recs) for recs in steps), default=0)
     servers = [v for k, v in nodes.items() if k.startswith("server-")]
@@ -621,7 +625,8 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
         "secure_steps": len(latencies),
         "secure_steps_from_plan": sum(1 for recs in steps for r in recs if r.status == "plan"),
         "deadline_misses": misses,
-        "landed_steps": sum(len(recs) - len(f) for recs, f in zip(steps, flown, strict=True)),
+        "landed_steps": sum(r.status == "landed" for recs in steps for r in recs),
+        "standby_steps": sum(r.status == "standby" for recs in steps for r in recs),
         "rounds_per_step": (
             float(np.mean(mission_rounds)) / n_steps if mission_rounds and n_steps else 0.0
         ),

@@ -88,7 +88,8 @@ METRIC_INFO: dict[str, tuple[str, str]] = {
     "secure_steps": ("agent-steps flown on a secure control", ""),
     "deadline_misses": ("agent-steps with a link but no secure control in time", ""),
     "landed_steps": ("agent-steps on the ground after leaving the team", ""),
-    "events": ("each leave, and how long after it the others were re-formed", "s"),
+    "standby_steps": ("agent-steps waiting at the standby spot to join the team", ""),
+    "events": ("each leave or join, and how long after it the team was re-formed", "s"),
     "rounds_per_step": ("server-to-server rounds per step (mission, setup excluded)", ""),
     "bytes_per_step": ("bytes sent by all nodes per step (setup excluded)", "B"),
     "leakage_bits_per_scalar": ("what the worst t servers learn per secret scalar", "bit"),
@@ -117,6 +118,8 @@ def _event_text(event: dict[str, Any]) -> str:
     """``agent 4 left at 18 s, the others re-formed 3.3 s later``."""
     back = event.get("reformed_s")
     after = "were not re-formed by the end" if back is None else f"re-formed {back:.1f} s later"
+    if event.get("join") is not None:
+        return f"agent {event['join']} joined at {event['at_s']:g} s, the team {after}"
     return f"agent {event['leave']} left at {event['at_s']:g} s, the others {after}"
 
 
@@ -145,7 +148,8 @@ def verdict(summary: dict[str, Any]) -> list[str]:
     plan = int(summary.get("secure_steps_from_plan", 0))
     misses = int(summary.get("deadline_misses", 0))
     landed = int(summary.get("landed_steps", 0))
-    agent_steps -= landed  # an agent that left and landed flies nothing
+    standby = int(summary.get("standby_steps", 0))
+    agent_steps -= landed + standby  # out of the team: on the ground, or waiting to join
     if agent_steps:
         share = f"{secure:,} of {agent_steps:,} agent-steps ({100 * secure / agent_steps:.0f} %)"
         parts = [f"{share} flew a secure control"]
@@ -156,6 +160,8 @@ def verdict(summary: dict[str, Any]) -> list[str]:
         offline = agent_steps - secure - misses
         if offline > 0:
             parts.append(f"{offline:,} flew offline (link cut)")
+        if standby:
+            parts.append(f"{standby:,} more were waiting to join the team")
         if landed:
             parts.append(f"{landed:,} more were on the ground after leaving the team")
         out.append("; ".join(parts) + ".")

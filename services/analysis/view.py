@@ -71,12 +71,14 @@ FRAME = "mission"
 ATTACHED = {"run.toml": "application/toml", "run.json": "application/json",
             "metrics.json": "application/json"}  # fmt: skip
 #: Status colours (r, g, b) of :data:`services.nodes.records.STATUSES`: secure green, plan blue,
-#: fallback orange, offline grey, landed (left the team) dark grey.
+#: fallback orange, offline grey, standby (waiting to join) light grey, landed (left the team)
+#: dark grey.
 COLOURS = {
     "secure": (0.18, 0.63, 0.17),
     "plan": (0.12, 0.47, 0.71),
     "fallback": (1.0, 0.5, 0.05),
     "offline": (0.5, 0.5, 0.5),
+    "standby": (0.75, 0.75, 0.75),
     "landed": (0.25, 0.25, 0.25),
 }
 AGENT_RADIUS_M = 0.15

@@ -111,13 +111,18 @@ def fly(
                 core.served(step)
         for i, (pilot, vehicle) in enumerate(zip(pilots, vehicles, strict=True)):
             x = states[i]
-            if i not in members:  # landed: it stays where it touched down
+            if pilot.landed(step):  # it stays where it touched down
                 states[i] = np.concatenate([x[:2], np.zeros(2)])
                 records[i].append(
                     record(step, t_s, states[i], np.zeros(2), pilot.on_ground(), 0.0, up, "")
                 )
                 continue
-            decision = pilot.decide(step, x, {step: answers[i]}) if up else pilot.offline(step, x)
+            if i not in members:
+                decision = pilot.standing_by(step, x)
+            elif up:
+                decision = pilot.decide(step, x, {step: answers[i]})
+            else:
+                decision = pilot.offline(step, x)
             filtered = pilot.safe(step, x, decision)
             records[i].append(
                 record(step, t_s, x, filtered.accel_m_s2, decision, 0.0, up, filtered.status)
@@ -167,7 +172,10 @@ def write_run(cfg: Config, out: Path, records: list[list[StepRecord]]) -> dict[s
     result = metrics.flight(cfg, csv_path)
     result["disclosures"] = metrics.disclosures(cfg, records)
     result["fallback_steps"] = sum(
-        1 for recs in records for r in recs if r.secure is None and r.status != "landed"
+        1
+        for recs in records
+        for r in recs
+        if r.secure is None and r.status not in ("landed", "standby")
     )
     return result
 

@@ -199,7 +199,12 @@ def _events(t: Table, agents: int, groups: int) -> tuple[Event, ...]:
     items = as_list(key, t.get("events"))
     events = tuple(_event(f"{key}[{i}]", item, agents) for i, item in enumerate(items))
     duration = t.number("duration_s")
-    left: set[int] = set()
+    joiners = {e.join for e in events if e.join is not None}
+    out, left, joined = set(joiners), set(), set()
+    first = agents - agents // 2 if groups == 2 else agents  # as protocol.mission.Plan splits
+    split = (range(first), range(first, agents))[:groups]
+    if any(set(group) <= out for group in split):
+        raise ConfigError(key, "every agent of a group joins later: one must fly from the start")
     for i, event in enumerate(events):
         here = f"{key}[{i}]"
         if not 0 < event.at_s < duration:
@@ -213,28 +218,43 @@ def _events(t: Table, agents: int, groups: int) -> tuple[Event, ...]:
                 f"({events[i - 1].at_s!r} s): events go in time order, each once the last "
                 "leaver has landed",
             )
+        if event.join is not None:
+            if event.join in joined:
+                raise ConfigError(f"{here}.join", f"agent {event.join} joins twice")
+            joined.add(event.join)
+            out.discard(event.join)
+            continue
+        assert event.leave is not None
         if event.leave in left:
             raise ConfigError(f"{here}.leave", f"agent {event.leave} has left already")
+        if event.leave in out:
+            raise ConfigError(f"{here}.leave", f"agent {event.leave} has not joined yet")
         left.add(event.leave)
-    first = agents - agents // 2 if groups == 2 else agents  # as protocol.mission.Plan splits
-    for group in (range(first), range(first, agents))[:groups]:
-        if set(group) <= left:
+        out.add(event.leave)
+        if any(set(group) <= out for group in split):
             raise ConfigError(
                 key,
-                f"every agent of {'the team' if groups == 1 else 'a group'} leaves: "
-                "one must stay to fly the mission",
+                f"every agent of {'the team' if groups == 1 else 'a group'} is out after "
+                f"{here}: one must stay to fly the mission",
             )
     return events
 
 
 def _event(key: str, value: object, agents: int) -> Event:
     e = Table(key, value, Event)
-    return Event(
-        at_s=e.number("at_s"),
-        leave=e.integer(
-            "leave", 0, agents - 1, hint=f" (an agent index; mission.agents = {agents})"
-        ),
-    )
+    hint = f" (an agent index; mission.agents = {agents})"
+    given = {name for name in ("leave", "join", "from_m") if e.values.get(name) is not None}
+    leave = e.integer("leave", 0, agents - 1, hint=hint) if "leave" in given else None
+    join = e.integer("join", 0, agents - 1, hint=hint) if "join" in given else None
+    if (leave is None) == (join is None):
+        raise ConfigError(key, "an event is either leave = <agent> or join = <agent>, not both")
+    spot = e.pair("from_m") if "from_m" in given else None
+    if (join is None) != (spot is None):
+        raise ConfigError(
+            f"{key}.from_m",
+            "a join needs from_m, where the agent waits" if spot is None else "is for a join",
+        )
+    return Event(at_s=e.number("at_s"), leave=leave, join=join, from_m=spot)
 
 
 def _failure_window(t: Table) -> tuple[float, float] | None:

@@ -132,10 +132,18 @@ PAPER_OBSTACLES: Final = (Obstacle((8.0, 5.0), 3.0), Obstacle((18.0, 7.0), 3.0))
 @dataclass(frozen=True)
 class Event:
     """A change of the team at a mission time (``[[mission.events]]``): agent ``leave``
-    leaves the formation (the others re-form, it brakes, holds and lands)."""
+    leaves the formation (it moves out beside the lane and lands, the others re-form), or
+    agent ``join``, waiting at ``from_m`` until then, flies in to a slot (the others make
+    room)."""
 
     at_s: float = setting(REQUIRED, "Mission time of the event, s, rounded to a step.")
-    leave: int = setting(REQUIRED, "The agent that leaves.", low=0)
+    leave: int | None = setting(None, "The agent that leaves.", rule="leave or join")
+    join: int | None = setting(None, "The agent that joins.", rule="leave or join")
+    from_m: tuple[float, float] | None = setting(
+        None,
+        "Where a joining agent waits (x, y) in metres, hovering outside the team, until it joins.",
+        rule="with join only; clear of the formation while it waits",
+    )
 
 
 @dataclass(frozen=True)
@@ -176,10 +184,11 @@ class MissionConfig:
     )
     events: tuple[Event, ...] = setting(
         (),
-        "Changes of the team ([[mission.events]]: at_s, leave = agent index): the agent "
-        "leaves the formation, the others re-form on the circle without it, and it lands.",
-        rule="in time order, at least 7.5 s apart (the leaver has landed), inside the "
-        "mission; state privacy; every group keeps an agent",
+        "Changes of the team ([[mission.events]]: at_s, and leave = agent, or join = agent "
+        "with from_m): a leaver moves out beside the lane and lands, a joiner flies in from "
+        "where it waits; the others re-form on the circle.",
+        rule="in time order, at least 7.5 s apart, inside the mission; each agent joins and "
+        "leaves once at most, in that order; state privacy; every group keeps an agent",
     )
     failure_window_s: tuple[float, float] | None = setting(
         (10.0, 15.0),

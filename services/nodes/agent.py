@@ -416,7 +416,9 @@ class Agent:
                 continue
             sent = time.monotonic()
             up = self.pilot.link_up(t_s)
-            if up:
+            if not self.pilot.member(step):
+                decision = self.pilot.standing_by(step, state)
+            elif up:
                 self.send_input(step, state)
                 wait = cfg.timing.max_wait_s if speed is None else cfg.timing.output_wait_s / speed
                 deadline = sent + wait

@@ -40,7 +40,7 @@ from swarmshare.services.mission import (
     team_of,
     timeline_of,
 )
-from swarmshare.services.nodes.records import LANDED, StepRecord
+from swarmshare.services.nodes.records import LANDED, STANDBY, StepRecord
 from swarmshare.services.vehicles.safety import Filtered, safety_of
 
 FloatArray = NDArray[np.float64]
@@ -147,13 +147,24 @@ class Pilot:
             else None
         )
 
+    def member(self, step: int) -> bool:
+        """This agent is in the team at ``step`` (it shares and is answered)."""
+        return self.i in self.team.members(step)
+
     def landed(self, step: int) -> bool:
         """This agent has left the team and landed by ``step``: it shares nothing more."""
-        return self.i not in self.team.members(step)
+        return not self.member(step) and self.i not in self.team.standby(step)
 
     def on_ground(self) -> Decision:
         """A step after landing: nothing flown, nothing shared."""
         return Decision(np.zeros(INPUT), None, None, (), 0, why=LANDED)
+
+    def standing_by(self, step: int, x: FloatArray) -> Decision:
+        """A step before joining: the local controller holds the agent at its spot (its
+        reference), nothing shared."""
+        return Decision(
+            self.fallback.control(x, self.own_refs(step)), None, None, (), 0, why=STANDBY
+        )
 
     def initial_state(self) -> FloatArray:
         """Where this agent starts (:func:`services.mission.start_state`)."""

@@ -29,9 +29,18 @@ from swarmshare.protocol.separation import Separation
 
 FloatArray = NDArray[np.float64]
 
-Status = Literal["secure", "plan", "fallback", "offline", "landed"]
+Status = Literal["secure", "plan", "fallback", "offline", "standby", "landed"]
 #: What an agent flew at a step (:attr:`StepRecord.status`).
-STATUSES: Final[tuple[Status, ...]] = ("secure", "plan", "fallback", "offline", "landed")
+STATUSES: Final[tuple[Status, ...]] = (
+    "secure",
+    "plan",
+    "fallback",
+    "offline",
+    "standby",
+    "landed",
+)
+#: :attr:`StepRecord.why` of a step before the agent joined the team (it holds at its spot).
+STANDBY: Final = "standby"
 #: :attr:`StepRecord.why` of a step after the agent left the team and landed.
 LANDED: Final = "landed"
 #: Fields every record carries; the rest were added later and default when absent.
@@ -101,11 +110,13 @@ class StepRecord:
     def status(self) -> Status:
         """What flew: this step's secure control, a secure plan made for it earlier, the
         local fallback with the link up (no answer in time), or offline; or nothing, the
-        agent having left and landed."""
+        agent having left and landed; or its local hold at its spot, waiting to join."""
         if self.secure is not None:
             return "plan" if self.ahead else "secure"
         if self.why == LANDED:
             return "landed"
+        if self.why == STANDBY:
+            return "standby"
         return "fallback" if self.link_up else "offline"
 
     def to_json(self) -> dict[str, Any]:

@@ -132,7 +132,7 @@ class Arrival(enum.Enum):
     """What became of one input (:meth:`Steps.receive`)."""
 
     FAR = "far_step"  #: more than STEP_WINDOW ahead of the team: refused
-    GONE = "landed_agent_input"  #: from an agent out of the step's team: refused
+    OUTSIDE = "input_outside_team"  #: from an agent out of the step's team: refused
     DUPLICATE = "duplicate_input"  #: this agent's input for the step is in already
     LATE = "late_input"  #: the step is served: kept only as a basis for predictions
     STARTED = "started"  #: the step's first input: start its deadline
@@ -182,7 +182,7 @@ class Steps:
         if not self.window.admit(agent, step, self.team.members(step)):
             return self._count(Arrival.FAR)
         if agent not in self.team.members(step):
-            return self._count(Arrival.GONE)
+            return self._count(Arrival.OUTSIDE)
         held = self.inputs[agent]
         self.latest_step = max(self.latest_step, step)
         if step in held.shares:

@@ -64,8 +64,8 @@ def test_a_team_loses_each_leaver_when_it_has_landed_and_its_slot_at_once() -> N
     assert team.members(first.landed - 1) == (0, 1, 2, 3, 4, 5)
     assert team.members(first.landed) == (0, 1, 2, 3, 5)
     assert team.members(10_000) == (0, 2, 3, 5)
-    assert team.left(first.step - 1) == frozenset()
-    assert team.left(first.step) == {4}
+    assert team.out(first.step - 1) == frozenset()
+    assert team.out(first.step) == {4}
     assert team.changes() == (first.landed, second.landed)
     with pytest.raises(SchemeError, match="order"):
         Team(6, (second, first))

@@ -115,6 +115,7 @@ def test_an_agent_s_progress_reads_back_as_published() -> None:
         "plan": 3,
         "fallback": 0,
         "offline": 0,
+        "standby": 0,
         "landed": 0,
     }
     assert back == replace(progress, latency_ms=41.26, counts=everything)

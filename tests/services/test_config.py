@@ -595,10 +595,71 @@ BAD: list[tuple[str, dict[str, Any], str, str]] = [
         "table",
     ),
     (
-        "event-without-leave",
+        "event-without-agent",
         {"mission": {"events": [{"at_s": 5.0}]}, "protocol": {"privacy": "state"}},
+        "mission.events[0]",
+        "either leave = <agent> or join = <agent>",
+    ),
+    (
+        "event-leave-and-join",
+        {"mission": {"events": [{"at_s": 5.0, "leave": 1, "join": 2, "from_m": [0, -5]}]}},
+        "mission.events[0]",
+        "not both",
+    ),
+    (
+        "join-without-spot",
+        {"mission": {"events": [{"at_s": 5.0, "join": 2}]}, "protocol": {"privacy": "state"}},
+        "mission.events[0].from_m",
+        "a join needs from_m",
+    ),
+    (
+        "leave-with-spot",
+        {
+            "mission": {"events": [{"at_s": 5.0, "leave": 2, "from_m": [0, -5]}]},
+            "protocol": {"privacy": "state"},
+        },
+        "mission.events[0].from_m",
+        "is for a join",
+    ),
+    (
+        "leave-before-join",
+        {
+            "mission": {
+                "events": [
+                    {"at_s": 5.0, "leave": 2},
+                    {"at_s": 15.0, "join": 2, "from_m": [10, -5]},
+                ]
+            },
+            "protocol": {"privacy": "state"},
+        },
         "mission.events[0].leave",
-        "required",
+        "agent 2 has not joined yet",
+    ),
+    (
+        "join-twice",
+        {
+            "mission": {
+                "events": [
+                    {"at_s": 5.0, "join": 2, "from_m": [3, -5]},
+                    {"at_s": 15.0, "join": 2, "from_m": [10, -5]},
+                ]
+            },
+            "protocol": {"privacy": "state"},
+        },
+        "mission.events[1].join",
+        "agent 2 joins twice",
+    ),
+    (
+        "everybody-joins-later",
+        {
+            "mission": {
+                "agents": 1,
+                "events": [{"at_s": 5.0, "join": 0, "from_m": [3, -5]}],
+            },
+            "protocol": {"privacy": "state"},
+        },
+        "mission.events",
+        "one must fly from the start",
     ),
     (
         "event-unknown-agent",
@@ -640,7 +701,7 @@ BAD: list[tuple[str, dict[str, Any], str, str]] = [
             "protocol": {"privacy": "state"},
         },
         "mission.events",
-        "one must stay",
+        "is out after mission.events[1]: one must stay",
     ),
     (
         "events-empty-a-group",
@@ -653,7 +714,7 @@ BAD: list[tuple[str, dict[str, Any], str, str]] = [
             "protocol": {"privacy": "state"},
         },
         "mission.events",
-        "every agent of a group leaves",
+        "every agent of a group is out after mission.events[1]",
     ),
     (
         "events-in-model-privacy",

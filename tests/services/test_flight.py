@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from swarmshare.services import cli
@@ -95,25 +96,33 @@ def test_bearings_are_held_while_the_separation_test_cannot_be_read(tmp_path: Pa
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_in_process_the_shipped_leaves_land_clear_and_the_others_re_form(
+def test_in_process_leavers_land_clear_a_joiner_flies_in_and_the_team_re_forms(
     tmp_path: Path, seed: int
 ) -> None:
-    """``scenarios/leave.toml`` on shares in process: two agents leave and land, the others
-    re-form within 5 s of each leave, exactly as the plaintext controller of each step's
-    team would fly them, and nobody comes near anybody."""
-    cfg = load_config(REPO / "scenarios" / "leave.toml", {"timing.speed": "max"})
+    """``scenarios/team.toml`` on shares in process: two agents leave and land, a spare
+    joins, the team re-forms within 5 s of each event, exactly as the plaintext controller
+    of each step's team would fly it, and nobody comes near anybody."""
+    cfg = load_config(REPO / "scenarios" / "team.toml", {"timing.speed": "max"})
     records = flight.fly(cfg, seed=seed)
     result = flight.write_run(cfg, tmp_path, records)
     assert result["collisions"] == 0
     assert result["min_pair_distance_m"] > cfg.control.alert_radius_m
     assert result["reached_goal"]
-    assert [e["leave"] for e in result["events"]] == [4, 1]
+    assert [(e.get("leave"), e.get("join")) for e in result["events"]] == [
+        (4, None),
+        (None, 6),
+        (1, None),
+    ]
     assert all(e["reformed_s"] is not None and e["reformed_s"] <= 5.0 for e in result["events"])
     assert result["formation_error_rms_m"] < 0.05
     nmse = metrics.control_nmse(records, metrics.plaintext_controls(cfg, records))
     assert nmse is not None and nmse <= 1e-12
     assert result["fallback_steps"] == 0
-    landed = {i: [r.step for r in recs if r.status == "landed"] for i, recs in enumerate(records)}
-    assert {i: len(steps) > 0 for i, steps in landed.items()} == {
-        0: False, 1: True, 2: False, 3: False, 4: True, 5: False
-    }  # fmt: skip
+    statuses = [{r.status for r in recs} for recs in records]
+    assert [s == {"secure"} for s in statuses] == [True, False, True, True, False, True, False]
+    assert statuses[1] == statuses[4] == {"secure", "landed"}
+    assert statuses[6] == {"standby", "secure"}
+    # the spare held its spot until it joined at 19 s, then flew secure only
+    waiting = [r for r in records[6] if r.status == "standby"]
+    assert [r.step for r in waiting] == list(range(190))
+    assert max(float(np.linalg.norm(r.x[:2] - (21.0, -3.5))) for r in waiting) < 0.1

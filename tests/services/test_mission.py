@@ -12,10 +12,10 @@ from swarmshare.services.config import load_config
 from swarmshare.services.mission import check_fits, obstacle_incursion
 
 PAPER = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
-LEAVE = PAPER.with_name("leave.toml")
+TEAM = PAPER.with_name("team.toml")
 
 
-@pytest.mark.parametrize("path", [PAPER, LEAVE, *scenarios()], ids=lambda p: p.stem)
+@pytest.mark.parametrize("path", [PAPER, TEAM, *scenarios()], ids=lambda p: p.stem)
 def test_every_shipped_scenario_fits_its_map(path: Path) -> None:
     check_fits(load_config(path))
 
@@ -32,6 +32,18 @@ def test_a_leaver_whose_way_out_crosses_an_obstacle_is_refused_naming_the_event(
     assert "moves out to 4.00 m beside its formation's centre line" in str(caught.value)
     later = [{"at_s": 25.0, "leave": 1}, {"at_s": 33.0, "leave": 4}]
     check_fits(load_config(PAPER, {"mission.events": later, "protocol.privacy": "state"}))
+
+
+def test_a_joiner_waiting_where_the_formation_passes_is_refused_naming_the_spot() -> None:
+    """A waiting agent is outside the separation test: the formation must pass its spot by
+    the alert radius plus half a metre; (20, -1.5) is next to its lane."""
+    join = {"at_s": 25.0, "join": 6, "from_m": [20.0, -1.5]}
+    cfg = load_config(TEAM, {"mission.events": [join]})
+    with pytest.raises(ConfigError) as caught:
+        check_fits(cfg)
+    assert caught.value.key == "mission.events[0].from_m"
+    assert "from where agent 6 waits" in str(caught.value)
+    assert str(caught.value).endswith("wait farther from the formation's lane")
 
 
 @pytest.mark.parametrize("agents", range(1, 19))

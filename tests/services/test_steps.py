@@ -209,7 +209,7 @@ def test_after_a_leaver_has_landed_a_step_is_due_without_it_and_answered_as_the_
     for core in cores:  # the servers have followed the team so far
         for i, shares in enumerate(_inputs(left, landed - 1)):
             core.receive(i, landed - 1, shares[0])
-    assert cores[0].receive(4, landed, sent[4][0]) is Arrival.GONE
+    assert cores[0].receive(4, landed, sent[4][0]) is Arrival.OUTSIDE
     arrivals = [cores[0].receive(i, landed, sent[i][0]) for i in stay]
     assert arrivals == [Arrival.STARTED] + [Arrival.WAITING] * 3 + [Arrival.COMPLETE]
     for j, core in enumerate(cores[1:], start=1):
@@ -235,3 +235,21 @@ def test_after_a_leaver_has_landed_a_step_is_due_without_it_and_answered_as_the_
         lo = np.stack([a[i].u[1] for a in answers])
         u = reconstruct_dd(hi, lo, scheme, tuple(range(servers)), degree=scheme.threshold)
         np.testing.assert_allclose(u, want[:, m].reshape(-1), rtol=0, atol=1e-9)
+
+
+def test_a_spare_waiting_to_join_is_refused_until_it_joins_and_then_waited_for(
+    cfg: Config,
+) -> None:
+    spare = replace(
+        cfg,
+        mission=replace(cfg.mission, agents=7, events=(Event(5.0, join=6, from_m=(21.0, -3.5)),)),
+    )
+    core = Steps(spare)
+    before = _inputs(spare, STEP)
+    assert core.receive(6, STEP, before[6][0]) is Arrival.OUTSIDE
+    assert [core.receive(i, STEP, before[i][0]) for i in range(6)][-1] is Arrival.COMPLETE
+    assert core.close(STEP) and core.basis(STEP) == [STEP] * 6 + [-1]
+    joined = team_of(spare).joins[0].step
+    after = _inputs(spare, joined)
+    assert [core.receive(i, joined, after[i][0]) for i in range(6)][-1] is Arrival.WAITING
+    assert core.receive(6, joined, after[6][0]) is Arrival.COMPLETE
