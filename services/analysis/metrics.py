@@ -446,7 +446,7 @@ def reforming(cfg: Config, fl: Flight) -> list[dict[str, Any]]:
     results: list[dict[str, Any]] = []
     plan, team = plan_of(cfg), team_of(cfg)
     steps = np.rint(fl.t_s / cfg.mission.dt_s).astype(np.intp)
-    out = set(team.standby(-1))
+    out = set(team.standby(0))  # the spares waiting at the start
     for event in team.events():
         joining = isinstance(event, Join)
         (out.discard if joining else out.add)(event.agent)
@@ -606,6 +606,9 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
                 name = server_name(server)
                 first_named[name] = min(first_named.get(name, r.step), r.step)
             left_out.update(server_name(s) for s in r.left_out)
+    flown_metrics = flight(cfg, trajectory_csv)
+    for event in flown_metrics["events"]:
+        event["secure_fraction"] = secure_around(flown, event["at_s"], cfg.mission.dt_s)
     return {
         "steps": n_steps,
         "agents": cfg.mission.agents,
@@ -642,8 +645,24 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
         "servers_first_named_at_step": dict(sorted(first_named.items())),
         "servers_left_out_unnamed": dict(sorted(left_out.items())),
         "fallback_reasons": dict(sorted(reasons.items())),
-        **flight(cfg, trajectory_csv),
+        **flown_metrics,
     }
+
+
+#: How far either side of a team's change its secure fraction is taken, s.
+AROUND_EVENT_S = 5.0
+
+
+def secure_around(flown: list[list[StepRecord]], at_s: float, dt_s: float) -> float | None:
+    """The fraction of the team's agent-steps within :data:`AROUND_EVENT_S` of ``at_s`` that
+    flew a secure control (``flown``: each agent's records while in the team)."""
+    near = [
+        r.secure is not None
+        for recs in flown
+        for r in recs
+        if abs(r.step * dt_s - at_s) <= AROUND_EVENT_S + 1e-9
+    ]
+    return sum(near) / len(near) if near else None
 
 
 def write(cfg: Config, out: Path) -> dict[str, Any]:

@@ -60,7 +60,7 @@ from swarmshare.protocol.parties import agent_name
 from swarmshare.services.analysis import metrics
 from swarmshare.services.analysis.metrics import RunFolderError
 from swarmshare.services.config import Config, check_endpoint, load_config
-from swarmshare.services.mission import plan_of
+from swarmshare.services.mission import plan_of, team_of, timeline_of
 from swarmshare.services.network.topics import Topics
 from swarmshare.services.network.transport import Transport
 from swarmshare.services.nodes.records import STATUSES, Progress, StepRecord
@@ -174,6 +174,8 @@ class Feed:
 
     def __post_init__(self) -> None:
         self.plan = plan_of(self.cfg)
+        self.timeline = timeline_of(self.cfg, self.plan)
+        self.team = team_of(self.cfg)
         duration = self.cfg.mission.duration_s
         t = [duration * k / (PATH_SAMPLES - 1) for k in range(PATH_SAMPLES)]
         centre = self.plan.agent_refs(t)[:, :, :2].mean(axis=1)
@@ -202,10 +204,18 @@ class Feed:
                 size=Vector3(x=0.2, y=0.2, z=0.02),
                 color=Color(r=0.3, g=0.3, b=0.3, a=0.5),
             )
-            for p in self.plan.agent_refs(t_s)[0]
+            for p in self.slots(t_s)
         ]
         slots = SceneEntity(frame_id=FRAME, id="slots", spheres=rings)
         return SceneUpdate(entities=[*self.fixed, slots])
+
+    def slots(self, t_s: float) -> list[tuple[float, float]]:
+        """Where the agents in formation at ``t_s`` are meant to be (a leaver's, a waiting
+        spare's are not slots)."""
+        step = round(t_s / self.cfg.mission.dt_s)
+        out = self.team.out(step)
+        refs = self.timeline.at(step)
+        return [(float(p[0]), float(p[1])) for i, p in enumerate(refs) if i not in out]
 
     def publish_scene(self, t_s: float, log_time_ns: int) -> None:
         self.channels.scene.log(self.scene(t_s), log_time=log_time_ns)

@@ -22,6 +22,7 @@ from mcap.reader import make_reader
 from swarmshare.protocol.parties import agent_name
 from swarmshare.services.analysis import figures, metrics, report, view
 from swarmshare.services.cli import main
+from swarmshare.services.config import load_config
 from swarmshare.services.nodes.records import StepRecord
 from tests.services.test_report import AGENTS, Synthetic, run
 
@@ -287,3 +288,12 @@ def test_the_foxglove_layout_shows_the_view_s_channels() -> None:
     named = set(re.findall(r'"(/[a-z]+(?:/[a-z]+)?)[{"]', text.replace('\\"', '"')))
     topics = {*PUBLIC, *EVALUATION}
     assert named and named <= topics, named - topics
+
+
+def test_the_scene_shows_the_slots_of_the_agents_in_formation_only() -> None:
+    """``scenarios/team.toml``: six slots while the spare waits, five after agent 4 left,
+    six again once the spare joined, five after agent 1 left."""
+    cfg = load_config(Path(__file__).resolve().parents[2] / "scenarios" / "team.toml")
+    feed = view.Feed(cfg, view.Channels(foxglove.Context(), evaluation=False))
+    assert [len(feed.slots(t_s)) for t_s in (1.0, 10.0, 20.0, 30.0)] == [6, 5, 6, 5]
+    feed.scene(20.0)  # and the scene is made of them

@@ -20,6 +20,7 @@ from swarmshare.protocol.mission import LEAVE_S
 from tests.system.helpers import (
     AGENTS,
     DT_S,
+    Finished,
     describe,
     event,
     launch,
@@ -81,12 +82,14 @@ def vehicle_events(out: Path, i: int) -> list[str]:
     return [str(e.get("event")) for e in log_events(out / "logs" / f"vehicle-{i}.log")]
 
 
-def test_mission_flies_through_mavsdk(tmp_path: Path) -> None:
+def fly_through_mavsdk(out: Path, duration_s: float, *flags: str) -> tuple[Finished, int]:
+    """A mission of ``duration_s`` through MAVSDK and the emulators, on a block of free UDP
+    ports (returned with the run), that ended cleanly: exit 0, no traceback, no process
+    left behind."""
     base = free_udp_block(AGENTS)
-    out = tmp_path / "run"
     try:
         done = run_mission(
-            out, *FLAGS, "--duration", str(DURATION_S), "--set", f"vehicle.base_port={base}"
+            out, *FLAGS, "--duration", str(duration_s), "--set", f"vehicle.base_port={base}", *flags
         )
         left = emulators(base)
     finally:
@@ -94,6 +97,12 @@ def test_mission_flies_through_mavsdk(tmp_path: Path) -> None:
     assert done.returncode == 0, done.tail
     assert tracebacks(out) == []
     assert done.leftovers == {} and left == {}, describe({**done.leftovers, **left})
+    return done, base
+
+
+def test_mission_flies_through_mavsdk(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    done, base = fly_through_mavsdk(out, DURATION_S)
     m = done.metrics
     problems = []
     if m["steps"] != STEPS:
@@ -123,26 +132,11 @@ def test_a_leaver_lands_through_mavsdk_while_the_others_fly_on(tmp_path: Path) -
     """Agent 4 leaves at 1 s: its vehicle lands (MAVSDK's land, touchdown, disarm) once it
     has reached its spot beside the lane, while the other five fly the rest of the mission
     and land at its end."""
-    base = free_udp_block(AGENTS)
     out = tmp_path / "run"
     duration_s = 12.0
-    try:
-        done = run_mission(
-            out,
-            *FLAGS,
-            "--duration",
-            str(duration_s),
-            "--set",
-            f"vehicle.base_port={base}",
-            "--set",
-            "mission.events=[{at_s = 1.0, leave = 4}]",
-        )
-        left = emulators(base)
-    finally:
-        kill_emulators(base)
-    assert done.returncode == 0, done.tail
-    assert tracebacks(out) == []
-    assert done.leftovers == {} and left == {}, describe({**done.leftovers, **left})
+    done, _ = fly_through_mavsdk(
+        out, duration_s, "--set", "mission.events=[{at_s = 1.0, leave = 4}]"
+    )
     m = done.metrics
     assert m["collisions"] == 0, m
     assert m["control_nmse"] is not None and m["control_nmse"] <= NMSE_TOL, m

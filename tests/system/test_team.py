@@ -43,6 +43,7 @@ def test_agents_leave_and_land_a_spare_joins_and_the_team_re_forms_within_5_s(
     ]
     for e in m["events"]:
         assert e["reformed_s"] is not None and e["reformed_s"] <= 5.0, m["events"]
+        assert e["secure_fraction"] >= 0.8, m["events"]  # the team flew secure through it
     cfg = load_config(run.out / "run.toml")
     records = load_steps(run.out, cfg.mission.agents)
     steps = m["steps"]
