@@ -36,7 +36,8 @@ check: static
 	$(BIN)/pytest -q -n auto -m "not system and not compose and not slow"
 
 # `check`, then the system tests one at a time (they time real missions), but those marked
-# slow (about 7.5 minutes more here: with the install, 13.7 minutes on a fresh clone).
+# slow (about 10 minutes more here: with the install, 20 minutes on a fresh clone of a busy
+# day; 13.7 on a quiet one).
 test: check
 	$(BIN)/pytest -q -m "system and not slow"
 

@@ -128,6 +128,7 @@ def test_mission_flies_through_mavsdk(tmp_path: Path) -> None:
             assert name in seen, f"vehicle {i} never logged {name!r}: {seen}"
 
 
+@pytest.mark.slow
 def test_a_leaver_lands_through_mavsdk_while_the_others_fly_on(tmp_path: Path) -> None:
     """Agent 4 leaves at 1 s: its vehicle lands (MAVSDK's land, touchdown, disarm) once it
     has reached its spot beside the lane, while the other five fly the rest of the mission

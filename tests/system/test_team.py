@@ -17,7 +17,9 @@ from swarmshare.services.analysis.metrics import load_steps
 from swarmshare.services.config import load_config
 from tests.system.helpers import REPO, event, read_json, run_mission, tracebacks
 
-pytestmark = [pytest.mark.system, pytest.mark.timeout(400)]
+#: A whole 40 s mission in real time: with `make test-slow` (the in-process flight of the same
+#: scenario is in `make test`: tests/services/test_flight.py).
+pytestmark = [pytest.mark.system, pytest.mark.slow, pytest.mark.timeout(400)]
 
 TEAM = REPO / "scenarios" / "team.toml"
 NMSE_TOL = 1e-12
