@@ -13,6 +13,7 @@ the formation's lane, brakes and lands there, while the others re-form evenly on
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, replace
 from functools import cached_property
@@ -181,6 +182,12 @@ def _along(path: Path, arc_m: FloatArray) -> FloatArray:
     return path.waypoints_m[k] + directions[k] * (arc_m - edges[k])[:, None]
 
 
+def groups_of(agents: int, groups: int) -> tuple[NDArray[np.intp], ...]:
+    """Agent indices of each of ``groups`` groups of consecutive indices (the first ones a
+    member larger when they do not divide evenly)."""
+    return tuple(np.array_split(np.arange(agents), groups))
+
+
 @dataclass(frozen=True)
 class Plan:
     """References of every agent, derived from the centre paths and the slots.
@@ -211,7 +218,7 @@ class Plan:
 
     @cached_property
     def _groups(self) -> tuple[NDArray[np.intp], ...]:
-        return tuple(np.array_split(np.arange(self.agents), len(self.paths)))
+        return groups_of(self.agents, len(self.paths))
 
     def slot_offsets(self, *, final: bool = False) -> FloatArray:
         """(N, 2) offsets of the slots from their group's centre, at the start (or the end)."""
@@ -305,17 +312,16 @@ class Timeline:
         count = max(steps, int(np.ceil(end / dt_s)) + 2)
         t = np.arange(count, dtype=np.float64) * dt_s
         team = team or Team(plan.agents)
-        out = {j.agent for j in team.joins}  # the agents without a slot
-        refs = plan.without(frozenset(out)).agent_refs(t)
+        refs = plan.without(team.standby(0)).agent_refs(t)
         for join in team.joins:
             refs[:, join.agent] = [*join.spot_m, 0.0, 0.0]
         for event in team.events():
-            joining = isinstance(event, Join)
-            (out.discard if joining else out.add)(event.agent)
+            out = team.out(event.step)  # the agents without a slot once it happened
             at_s = event.step * dt_s
             stay = [i for i in range(plan.agents) if i not in out and i != event.agent]
-            new = plan.without(frozenset(out)).agent_refs(t)
-            delay = 0.0 if joining else REFORM_DELAY_S  # a leaver first moves out of the way
+            new = plan.without(out).agent_refs(t)
+            # a leaver first moves out of the way
+            delay = 0.0 if isinstance(event, Join) else REFORM_DELAY_S
             refs[:, stay] = _blend(refs[:, stay], new[:, stay], t, at_s + delay, REFORM_S)
             if isinstance(event, Join):
                 spot = np.broadcast_to(refs[event.step, event.agent], (count, 4))
@@ -418,10 +424,20 @@ class Team:
 
     def members(self, step: int) -> tuple[int, ...]:
         """The agents in the secure loop at ``step``: all but those landed by then and those
-        that have not joined yet."""
-        gone = {v.agent for v in self.leaves if v.landed <= step}
-        gone |= {j.agent for j in self.joins if j.step > step}
-        return tuple(i for i in range(self.agents) if i not in gone)
+        that have not joined yet (looked up per input: the teams are made once)."""
+        starts, teams = self._teams
+        return teams[max(0, bisect.bisect_right(starts, step) - 1)]
+
+    @cached_property
+    def _teams(self) -> tuple[tuple[int, ...], tuple[tuple[int, ...], ...]]:
+        """The steps at which the members change (and 0), and the members from each on."""
+        starts = tuple(sorted({0, *self.changes()}))
+        teams = []
+        for step in starts:
+            gone = {v.agent for v in self.leaves if v.landed <= step}
+            gone |= {j.agent for j in self.joins if j.step > step}
+            teams.append(tuple(i for i in range(self.agents) if i not in gone))
+        return starts, tuple(teams)
 
     def standby(self, step: int) -> frozenset[int]:
         """The agents waiting at their standby spots to join at ``step``."""

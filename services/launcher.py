@@ -32,7 +32,7 @@ from swarmshare.services.extras import MissingExtra
 from swarmshare.services.mission import check_fits, start_state
 from swarmshare.services.network.keys import keygen, provisioned
 from swarmshare.services.nodes.node import private_files
-from swarmshare.services.nodes.records import STATUSES, StepRecord
+from swarmshare.services.nodes.records import OUT_OF_TEAM, STATUSES, StepRecord
 from swarmshare.services.signals import raise_terminated
 
 #: How long children get to exit after SIGINT before they are killed.
@@ -272,7 +272,7 @@ def _progress_summary(counts: Counter[str], named: set[int], latency: list[float
     parts = [
         f"{name} {counts[name]}"
         for name in STATUSES
-        if counts[name] or name not in ("offline", "standby", "landed")
+        if counts[name] or name not in ("offline", *OUT_OF_TEAM)
     ]
     if latency:
         parts.append(f"p50 {sorted(latency)[len(latency) // 2]:.0f} ms")

@@ -305,6 +305,18 @@ def flying(cfg: Config, steps: int) -> NDArray[np.bool_]:
     return out
 
 
+def in_formation(cfg: Config, steps: int) -> NDArray[np.bool_]:
+    """(steps, N): whether each agent holds a slot (has joined, has not left) at each of the
+    steps 0 .. ``steps`` - 1."""
+    team = team_of(cfg)
+    out = np.ones((steps, cfg.mission.agents), dtype=bool)
+    for leave in team.leaves:
+        out[leave.step :, leave.agent] = False
+    for join in team.joins:
+        out[: join.step, join.agent] = False
+    return out
+
+
 def _with_agents(cfg: Config, agents: int) -> Config:
     """``cfg`` with another team size and its automatic radius."""
     m = cfg.mission

@@ -26,9 +26,17 @@ from swarmshare.protocol.mission import Join, Timeline
 from swarmshare.protocol.parties import agent_name, server_name
 from swarmshare.protocol.separation import BEARING_LOG_STD
 from swarmshare.services.config import Config, config_to_toml, formation_of
-from swarmshare.services.mission import fallback_of, plan_of, public_gains, team_of, timeline_of
+from swarmshare.services.mission import (
+    fallback_of,
+    flying,
+    in_formation,
+    plan_of,
+    public_gains,
+    team_of,
+    timeline_of,
+)
 from swarmshare.services.network.topics import Topics
-from swarmshare.services.nodes.records import StepRecord
+from swarmshare.services.nodes.records import OUT_OF_TEAM, StepRecord
 
 FloatArray = NDArray[np.float64]
 TRAJECTORY_HEADER = ("t_s", "agent", "px_m", "py_m", "vx_m_s", "vy_m_s", "ax_m_s2", "ay_m_s2")
@@ -407,14 +415,7 @@ def read_flight(cfg: Config, trajectory_csv: Path) -> Flight:
     steps = np.rint(t / cfg.mission.dt_s).astype(np.intp)
     timeline = timeline_of(cfg, plan_of(cfg))
     refs = timeline.refs[np.minimum(steps, len(timeline.refs) - 1), :, :2]
-    slotted = np.ones(pos.shape[:2], dtype=bool)
-    airborne = np.ones(pos.shape[:2], dtype=bool)
-    team = team_of(cfg)
-    for leave in team.leaves:
-        slotted[steps >= leave.step, leave.agent] = False
-        airborne[steps >= leave.landed, leave.agent] = False
-    for join in team.joins:
-        slotted[steps < join.step, join.agent] = False
+    slotted, airborne = in_formation(cfg, len(t)), flying(cfg, len(t))
     return Flight(
         t_s=t,
         pos_m=pos,
@@ -446,12 +447,11 @@ def reforming(cfg: Config, fl: Flight) -> list[dict[str, Any]]:
     results: list[dict[str, Any]] = []
     plan, team = plan_of(cfg), team_of(cfg)
     steps = np.rint(fl.t_s / cfg.mission.dt_s).astype(np.intp)
-    out = set(team.standby(0))  # the spares waiting at the start
     for event in team.events():
         joining = isinstance(event, Join)
-        (out.discard if joining else out.add)(event.agent)
+        out = team.out(event.step)  # without a slot once it happened
         at_s = event.step * cfg.mission.dt_s
-        refs = plan.without(frozenset(out)).agent_refs(fl.t_s)[:, :, :2]
+        refs = plan.without(out).agent_refs(fl.t_s)[:, :, :2]
         stay = np.ones(fl.pos_m.shape[:2], dtype=bool)
         stay[:, sorted(out)] = False
         new = np.sqrt(np.nanmean(shape_error(fl.pos_m, refs, stay) ** 2, axis=1))
@@ -586,7 +586,7 @@ def compute(cfg: Config, out: Path) -> dict[str, Any]:
     plain = plaintext_controls(cfg, steps)
     nodes = {p.stem: read_json(p) for p in (out / "nodes").glob("*.json")}
     latencies = [r.latency_ms for recs in steps for r in recs if r.secure is not None]
-    flown = [[r for r in recs if r.status not in ("landed", "standby")] for recs in steps]
+    flown = [[r for r in recs if r.status not in OUT_OF_TEAM] for recs in steps]
     misses = sum(1 for recs in flown for r in recs if r.link_up and r.secure is None)
     n_steps = max((len(recs) for recs in steps), default=0)
     servers = [v for k, v in nodes.items() if k.startswith("server-")]

@@ -40,7 +40,7 @@ from swarmshare.services.analysis import metrics
 from swarmshare.services.config import Config, formation_of
 from swarmshare.services.mission import public_gains, team_of
 from swarmshare.services.nodes.pilot import Pilot, record
-from swarmshare.services.nodes.records import StepRecord
+from swarmshare.services.nodes.records import OUT_OF_TEAM, StepRecord
 from swarmshare.services.nodes.steps import Steps
 from swarmshare.services.vehicles.builtin import sim_vehicle
 
@@ -172,10 +172,7 @@ def write_run(cfg: Config, out: Path, records: list[list[StepRecord]]) -> dict[s
     result = metrics.flight(cfg, csv_path)
     result["disclosures"] = metrics.disclosures(cfg, records)
     result["fallback_steps"] = sum(
-        1
-        for recs in records
-        for r in recs
-        if r.secure is None and r.status not in ("landed", "standby")
+        1 for recs in records for r in recs if r.secure is None and r.status not in OUT_OF_TEAM
     )
     return result
 

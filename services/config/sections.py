@@ -14,7 +14,7 @@ from typing import Final
 
 from swarmshare.protocol.errors import ConfigError
 from swarmshare.protocol.faults import Partition, Rule, key_expr_error
-from swarmshare.protocol.mission import LEAVE_S
+from swarmshare.protocol.mission import LEAVE_S, groups_of
 from swarmshare.protocol.parties import agent_name, server_name
 from swarmshare.protocol.settings import (
     MASK_BLOCK,
@@ -201,9 +201,8 @@ def _events(t: Table, agents: int, groups: int) -> tuple[Event, ...]:
     duration = t.number("duration_s")
     joiners = {e.join for e in events if e.join is not None}
     out, left, joined = set(joiners), set(), set()
-    first = agents - agents // 2 if groups == 2 else agents  # as protocol.mission.Plan splits
-    split = (range(first), range(first, agents))[:groups]
-    if any(set(group) <= out for group in split):
+    split = [set(group.tolist()) for group in groups_of(agents, groups)]
+    if any(group <= out for group in split):
         raise ConfigError(key, "every agent of a group joins later: one must fly from the start")
     for i, event in enumerate(events):
         here = f"{key}[{i}]"
@@ -231,7 +230,7 @@ def _events(t: Table, agents: int, groups: int) -> tuple[Event, ...]:
             raise ConfigError(f"{here}.leave", f"agent {event.leave} has not joined yet")
         left.add(event.leave)
         out.add(event.leave)
-        if any(set(group) <= out for group in split):
+        if any(group <= out for group in split):
             raise ConfigError(
                 key,
                 f"every agent of {'the team' if groups == 1 else 'a group'} is out after "

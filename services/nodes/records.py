@@ -39,6 +39,8 @@ STATUSES: Final[tuple[Status, ...]] = (
     "standby",
     "landed",
 )
+#: What an agent out of the team does: waits to join, or stands where it landed.
+OUT_OF_TEAM: Final[tuple[Status, ...]] = ("standby", "landed")
 #: :attr:`StepRecord.why` of a step before the agent joined the team (it holds at its spot).
 STANDBY: Final = "standby"
 #: :attr:`StepRecord.why` of a step after the agent left the team and landed.
