@@ -178,7 +178,10 @@ def consistent(
 
 
 #: When every drop set of up to the correctable size is at most this many (1 092 at 13
-#: servers and degree 4), :func:`decode` checks them all exactly, smallest first.
+#: servers and degree 4), :func:`decode` screens them all (:func:`_fits`), smallest first,
+#: and checks exactly those that pass. A true set always passes the screen; checking all
+#: 1 092 exactly cost 2.6 s of CPU on every server whenever a dealer's check could not be
+#: read (the strongest such dealer then stalled the swarm for seconds), the screen ~50 ms.
 EXHAUSTIVE = 1100
 #: Beyond, it checks exactly at most this many: a peeling locator's set (:func:`_peel`),
 #: then sets screened on the relations of all the shares (the misfit fitted to the dropped
@@ -213,10 +216,11 @@ def decode(
     rest hold to ``bound``) comes with nobody named: ``used`` shows who was left out.
 
     Who to leave out is searched in bounded time (:func:`_drop_sets`): with few senders
-    every set up to the correctable size, smallest first; with many, a peeling locator's
-    set, then every set a budget reaches. Whatever set is found is checked exactly, and the
-    redundancy rule makes its polynomial the only one (two consistent sets of ``m - e``
-    shares share ``degree + 1``), so the search can miss but not mislead.
+    every set up to the correctable size that passes a float64 screen, smallest first;
+    with many, a peeling locator's set, then every screened set a budget reaches. Whatever
+    set is found is checked exactly, and the redundancy rule makes its polynomial the only
+    one (two consistent sets of ``m - e`` shares share ``degree + 1``), so the search can
+    miss but not mislead.
 
     Raises
     ------
@@ -304,15 +308,17 @@ def _drop_sets(answers: _Answers, correctable: int, bound: float) -> Iterator[tu
     """Sets of senders (indices) to leave out, for :func:`decode` to check exactly."""
     m = len(answers.parties)
     sizes = range(1, correctable + 1)
+    rel, misfit, scale = answers.misfit(())
+    columns, target = _in_units(rel, misfit, scale)
     if sum(math.comb(m, e) for e in sizes) <= EXHAUSTIVE:
         for e in sizes:
-            yield from itertools.combinations(range(m), e)
+            for drop in itertools.combinations(range(m), e):
+                if _fits(columns[:, drop], target, bound):
+                    yield drop
         return
     peeled = _peel(answers, correctable, bound)
     if peeled is not None:
         yield peeled
-    rel, misfit, scale = answers.misfit(())
-    columns, target = _in_units(rel, misfit, scale)
     screened = (
         drop
         for e in itertools.takewhile(

@@ -13,6 +13,7 @@ caught and named.
 from __future__ import annotations
 
 import functools
+import math
 from fractions import Fraction
 from typing import Any
 
@@ -260,6 +261,20 @@ def test_many_liars_among_many_servers_are_named(n: int, degree: int, most: int)
         np.testing.assert_allclose(got.value, secret, rtol=0, atol=BUDGET / 10)
 
 
+def _counting_exact_checks(patch: pytest.MonkeyPatch) -> list[tuple[int, ...]]:
+    """The drop sets :func:`decode` checks exactly, from now on (each as often as it is
+    looked at)."""
+    exact: list[tuple[int, ...]] = []
+    misfit = decoding._Answers.misfit
+
+    def counted(answers: decoding._Answers, drop: tuple[int, ...]) -> Any:
+        exact.append(drop)
+        return misfit(answers, drop)
+
+    patch.setattr(decoding._Answers, "misfit", counted)
+    return exact
+
+
 def test_no_set_of_answers_makes_a_decode_work_without_bound() -> None:
     """One more liar than can be corrected at 64 servers, one lie large and the rest tiny
     (every drop set with the large liar passes the float64 screen): the decode refuses
@@ -270,26 +285,64 @@ def test_no_set_of_answers_makes_a_decode_work_without_bound() -> None:
     lied = hi.copy()
     lied[liars] *= 1.0 + 1e-12
     lied[liars[0]] *= 2.0
-    exact: list[tuple[int, ...]] = []
     screens: list[int] = []
-    misfit, fits = decoding._Answers.misfit, decoding._fits
-
-    def counted_misfit(answers: decoding._Answers, drop: tuple[int, ...]) -> Any:
-        exact.append(drop)
-        return misfit(answers, drop)
+    fits = decoding._fits
 
     def counted_fits(*args: Any) -> bool:
         screens.append(1)
         return fits(*args)
 
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(decoding._Answers, "misfit", counted_misfit)
+        exact = _counting_exact_checks(patch)
         patch.setattr(decoding, "_fits", counted_fits)
         with pytest.raises(ReconstructionError, match="beyond what can be corrected"):
             decode(lied, lo, scheme, tuple(range(n)), degree=degree)
     peel = 2 * ((n - degree - 1) // 2) + 1  # a misfit and a check per sender peeled
     assert len(exact) <= 1 + peel + decoding.CHECKS
     assert len(screens) <= decoding.SCREENED
+
+
+@pytest.mark.parametrize("degree", [3, 4])
+def test_every_correctable_set_of_liars_among_13_is_found_past_the_screen(degree: int) -> None:
+    """13 servers: every drop set up to the correctable size (4) is screened in float64
+    before its exact check. The lies the screen could lose are mixed sizes (1, 1e-6 and
+    1e-12 of a share: next to the large one the small ones are below float64's resolution
+    of the misfit): every number of liars up to 4, in 6 draws each, is named exactly."""
+    scheme, secret, hi, lo = _shared(13, degree)
+    gen = np.random.default_rng(11)
+    for e in range(1, 5):
+        for draw in range(6):
+            liars = sorted(gen.choice(13, e, replace=False).tolist())
+            got = decode(_lie(hi, liars, draw), lo, scheme, tuple(range(13)), degree=degree)
+            assert list(got.wrong) == liars, (e, draw)
+            np.testing.assert_allclose(got.value, secret, rtol=0, atol=BUDGET / 10)
+
+
+def test_shares_of_the_wrong_degree_are_refused_without_checking_every_set() -> None:
+    """A dealer whose deal is not of the degree makes a check no drop set can read: each of
+    the 1 092 sets used to be checked exactly on every server (2.6 s of CPU each, the swarm
+    stalled for seconds). The screen refuses them all: only the full set is checked. The
+    strongest input against the screen, one share off by its size and four by 1e-12 (every
+    set with the large one passes the screen), is checked at most on those 299 sets."""
+    scheme = Scheme(default_points(13), 3)
+    wrong_degree = Scheme(default_points(13), 6)
+    hi, lo = share_dd(np.ones(8), wrong_degree, SeededGaussian(3), sigma=100.0)
+    with pytest.MonkeyPatch.context() as patch:
+        exact = _counting_exact_checks(patch)
+        with pytest.raises(ReconstructionError, match="beyond what can be corrected"):
+            decode(hi, lo, scheme, tuple(range(13)), degree=3)
+    assert set(exact) == {()}
+    _, _, hi, lo = _shared(13, 3)
+    lied = hi.copy()
+    lied[[1, 4, 7, 9, 12]] *= 1.0 + 1e-12
+    lied[4] *= 2.0
+    with pytest.MonkeyPatch.context() as patch:
+        exact = _counting_exact_checks(patch)
+        with pytest.raises(ReconstructionError, match="beyond what can be corrected"):
+            decode(lied, lo, scheme, tuple(range(13)), degree=3)
+    checked = set(exact) - {()}
+    assert 0 < len(checked) <= sum(math.comb(12, k) for k in range(4))
+    assert all(4 in drop for drop in checked)
 
 
 @pytest.mark.parametrize("seed", range(4))
