@@ -221,7 +221,13 @@ def test_plan_matrix_is_the_receding_horizon_loop_on_the_model() -> None:
 
 
 @pytest.mark.parametrize(
-    ("privacy", "mult"), [("state", "beaver"), ("model", "beaver"), ("model", "reshare")]
+    ("privacy", "mult"),
+    # (model-beaver: 45 s in memory, with the slow tests)
+    [
+        ("state", "beaver"),
+        pytest.param("model", "beaver", marks=pytest.mark.slow),
+        ("model", "reshare"),
+    ],
 )
 def test_encrypted_plan_matches_the_receding_horizon_loop(privacy: Privacy, mult: Mult) -> None:
     formation = Formation(agents=6, horizon=10, plan_steps=4)

@@ -124,7 +124,8 @@ def controls_error(lqr: EncryptedLQR, seed: int) -> float:
     return worst
 
 
-@pytest.mark.parametrize("mult", ["reshare", "beaver"])
+# (beaver: a minute in memory, with the slow tests)
+@pytest.mark.parametrize("mult", ["reshare", pytest.param("beaver", marks=pytest.mark.slow)])
 def test_a_combiner_shifting_its_value_past_the_tolerance_is_named_then_left_out(
     mult: Mult,
 ) -> None:
