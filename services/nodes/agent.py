@@ -84,7 +84,6 @@ class Agent:
         sep = quorum(self.pilot.scheme) if self.pilot.separation is not None else 0
         self.enough = min(cfg.protocol.servers, max(self.degree + 1, sep) + 2)
         self.outputs: dict[int, dict[int, Answer]] = defaultdict(dict)
-        self.answered: dict[int, int] = {}  # server: the newest step it answered
         self.step = 0  # the step being flown
         self.arrived = asyncio.Event()
         servers = {server_name(j) for j in range(cfg.protocol.servers)}
@@ -344,10 +343,9 @@ class Agent:
         except RemoteError:
             self.node.counters["invalid_output"] += 1
             return
-        self.answered[env.sender] = max(env.step, self.answered.get(env.sender, -1))
         if env.step > self.step + self.cfg.control.plan_steps + 1:
-            # answered without this agent's input (it is behind the team: see team_ahead),
-            # so no use to it; holding them would let a server grow this table without bound
+            # no honest server answers a step this agent has not shared yet: holding such
+            # outputs would let a server grow this table without bound
             self.node.counters["future_output"] += 1
             return
         if env.step < self.step:
@@ -423,7 +421,7 @@ class Agent:
             elif up:
                 self.send_input(step, state)
                 wait = cfg.timing.max_wait_s if speed is None else cfg.timing.output_wait_s / speed
-                deadline = sent if self.team_ahead(step) else sent + wait
+                deadline = sent + wait
                 await self.collect(step, deadline)
                 decision = self.pilot.decide(step, state, self.outputs)
                 if decision.basis is not None and decision.secure is None:
@@ -442,16 +440,6 @@ class Agent:
             for old in [k for k in self.outputs if k <= step + 1 - cfg.control.plan_steps]:
                 del self.outputs[old]  # no plan reaches the next step from these
         self.node.log("finished", steps=len(self.records), wall_s=round(time.time() - wall0, 2))
-
-    def team_ahead(self, step: int) -> bool:
-        """Whether the servers (t + 1 of them, so one honest) have answered a later step than
-        ``step``: the others' inputs of it came and went without this agent's (its process
-        starved on a loaded machine), its answers are made from a prediction of it, and
-        waiting out each step's deadline would keep it behind to the end. It flies such
-        steps on what has arrived, at once, and is back with the team within a few."""
-        newest = sorted(self.answered.values(), reverse=True)
-        t = self.cfg.protocol.threshold
-        return len(newest) > t and newest[t] > step
 
     async def touch_down(self, state: FloatArray) -> FloatArray:
         """Land and release the vehicle, the first step after leaving the team; where it

@@ -374,39 +374,6 @@ def test_kill_servers_down_to_quorum(tmp_path: Path) -> None:
 # -- 6: a delayed server ----------------------------------------------------------------------
 
 
-def test_an_agent_frozen_for_two_seconds_is_back_with_the_team_within_two(
-    tmp_path: Path,
-) -> None:
-    """Agent 2's process is frozen (SIGSTOP) for 2 s, twice its plan's reach, in real time:
-    the servers serve the steps without it, from a prediction of its share. Thawed, it is
-    20 steps behind the team; it flies them on what has arrived, without waiting (t + 1
-    servers have answered a later step than its own), and flies secure controls with the
-    team again within 2 s. Waiting out each step's deadline, it stayed behind and flew its
-    fallback to the end of the mission (it caught up 10 ms a step)."""
-    out = tmp_path / "run"
-    duration, steps = 8.0, 80
-    run = launch(out, "--privacy", "state", "--speed", "1.0", "--duration", str(duration))
-    try:
-        start = run.wait_for_event("agent-0", "start")
-        t0 = float(start["t0"])
-        wait_until(lambda: time.time() > t0 + 2.0, 30, "the mission to be under way")
-        pid = node_pid(out, "agent", 2)
-        os.kill(pid, signal.SIGSTOP)
-        time.sleep(2.0)
-        os.kill(pid, signal.SIGCONT)
-        thawed = round((time.time() - t0) / DT_S)  # the team's step then
-        returncode = run.wait()
-        stderr = run.stderr_tail()
-    finally:
-        run.stop()
-    assert returncode == 0, stderr
-    records = agent_steps(out)[2]
-    assert len(records) == steps
-    secure = [r.step for r in records if r.step >= thawed and r.secure is not None]
-    assert secure and secure[0] <= thawed + 20, (thawed, secure[:5])
-    assert len(secure) >= 0.5 * (steps - thawed - 20), (thawed, len(secure))
-
-
 def test_delayed_server_costs_no_step(tmp_path: Path) -> None:
     """A server whose every answer is up to 0.1 s late (the process is frozen for 100 ms
     out of every 150 ms with SIGSTOP/SIGCONT) does not stop the mission or spoil a control:
