@@ -36,13 +36,13 @@ check: static
 	$(BIN)/pytest -q -n auto -m "not system and not compose and not slow"
 
 # `check`, then the system tests one at a time (they time real missions), but those marked
-# slow (about 10 minutes more here: with the install, 20 minutes on a fresh clone of a busy
+# slow (about 8 minutes more here: with the install, 17 minutes on a fresh clone of a loaded
 # day; 13.7 on a quiet one).
 test: check
 	$(BIN)/pytest -q -m "system and not slow"
 
 # The slow tests: crashes in the setup, restarts, replays, floods, loss on every key, and the
-# costliest in-memory runs (about 18 minutes here). `.ci/run` runs them after `make test`.
+# costliest in-memory runs (about 24 minutes here). `.ci/run` runs them after `make test`.
 test-slow: $(STAMP)
 	$(BIN)/pytest -q -m "slow and not compose"
 
