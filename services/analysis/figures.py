@@ -144,7 +144,7 @@ def fig_trajectories(run: Run) -> Figure:
         ax.plot(fl.pos_m[:, i, 0], fl.pos_m[:, i, 1], color=colours[i], lw=1.2, label=f"agent {i}")
     every = max(1, round(SNAPSHOT_S / run.cfg.mission.dt_s))
     groups = plan_of(run.cfg).groups()
-    slotted = ~np.isnan(fl.formation_error_m)
+    slotted = fl.slotted
     for k, whole in ((k, g) for k in range(0, len(fl.t_s), every) for g in groups):
         g = whole[slotted[k, whole]]  # the agents in formation: leavers drop out
         if not len(g):
@@ -428,7 +428,7 @@ def fig_error_map(run: Run) -> Figure:
     ax = fig.add_subplot()
     _draw_map(ax, run)
     error = fl.formation_error_m * _MM
-    slotted = ~np.isnan(error)  # a leaver's way out and landing are not formation flight
+    slotted = fl.slotted  # a leaver's way out and landing are not formation flight
     error = np.where(slotted, error, 0.0)
     norm = Normalize(vmin=0.0, vmax=max(float(np.max(error)), 1e-6))
     dots = ax.scatter(

@@ -378,6 +378,11 @@ class Flight:
     airborne: NDArray[np.bool_]
 
     @property
+    def slotted(self) -> NDArray[np.bool_]:
+        """(T, N) the agent holds a slot (has joined, has not left)."""
+        return ~np.isnan(self.formation_error_m)
+
+    @property
     def team_shape_error_m(self) -> FloatArray:
         """(T,) RMS of the shape error over the slotted agents."""
         return np.asarray(np.sqrt(np.nanmean(self.shape_error_m**2, axis=1)))
@@ -548,7 +553,7 @@ def flight(cfg: Config, trajectory_csv: Path) -> dict[str, Any]:
     )
     incursions = sum(int(np.sum(c < 0)) for c in clearance)
     plan = plan_of(cfg)
-    stay = ~np.isnan(fl.formation_error_m[-1])
+    stay = fl.slotted[-1]
     goals = plan.without(frozenset(np.flatnonzero(~stay).tolist())).agent_refs(
         max(p.duration_s for p in plan.paths)
     )[0, :, :2]

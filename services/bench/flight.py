@@ -99,6 +99,7 @@ def fly(
         if up:
             sent = {i: pilots[i].inputs(step, states[i]) for i in members}
             mask = None if masks is None else masks.next()
+            gain = shared(step)
             for j, core in enumerate(cores):
                 for i, shares in sent.items():
                     core.receive(i, step, shares[j])
@@ -106,7 +107,7 @@ def fly(
                 basis = core.basis(step)
                 assert basis is not None  # every input of the step is in
                 mask_j = None if mask is None else (mask[0][j], mask[1][j])
-                for i, answer in enumerate(core.answers(step, basis, shared(step)[j], mask_j)):
+                for i, answer in enumerate(core.answers(step, basis, gain[j], mask_j)):
                     answers[i][j] = answer
                 core.served(step)
         for i, (pilot, vehicle) in enumerate(zip(pilots, vehicles, strict=True)):

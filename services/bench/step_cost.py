@@ -95,6 +95,7 @@ def step_cost(cfg: Config, *, steps: int = 20, seed: int = 0) -> dict[str, Any]:
                 }
                 inputs.append(endpoints[me].seal("input", step=step, round=0, payloads=payloads))
         mask = None if masks is None else masks.next()
+        gain = gains(step)
         outputs = []
         for j, (core, me) in enumerate(zip(cores, servers, strict=True)):
             with clock("server_open"):
@@ -117,10 +118,7 @@ def step_cost(cfg: Config, *, steps: int = 20, seed: int = 0) -> dict[str, Any]:
                 basis = core.basis(step)
                 assert basis is not None
                 answers = core.answers(
-                    step,
-                    basis,
-                    gains(step)[j],
-                    None if mask is None else (mask[0][j], mask[1][j]),
+                    step, basis, gain[j], None if mask is None else (mask[0][j], mask[1][j])
                 )
                 core.served(step)
             with clock("server_seal"):

@@ -323,15 +323,10 @@ def _basis(obj: dict[str, Any], agents: int) -> tuple[int, ...]:
     return tuple(value)
 
 
-def _indices(obj: dict[str, Any], name: str, size: int | None = None) -> tuple[int, ...]:
+def _indices(obj: dict[str, Any], name: str) -> tuple[int, ...]:
     value = obj.get(name, [])
-    if not (
-        isinstance(value, list)
-        and (size is None or len(value) == size)
-        and all(type(v) is int and v >= 0 for v in value)
-    ):
-        length = "" if size is None else f" {size}"
-        raise ValueError(f"{name} is not a list of{length} non-negative integers")
+    if not (isinstance(value, list) and all(type(v) is int and v >= 0 for v in value)):
+        raise ValueError(f"{name} is not a list of non-negative integers")
     return tuple(value)
 
 

@@ -179,9 +179,10 @@ class Steps:
         A late input (its step served) is still kept as the basis of the agent's next
         predictions: dropping it would leave the server predicting from ever older shares.
         """
-        if not self.window.admit(agent, step, self.team.members(step)):
+        members = self.team.members(step)
+        if not self.window.admit(agent, step, members):
             return self._count(Arrival.FAR)
-        if agent not in self.team.members(step):
+        if agent not in members:
             return self._count(Arrival.OUTSIDE)
         held = self.inputs[agent]
         self.latest_step = max(self.latest_step, step)
@@ -197,7 +198,7 @@ class Steps:
         if arrived is None:
             arrived = self.waiting[step] = set()
         arrived.add(agent)
-        if len(arrived) == len(self.team.members(step)):
+        if len(arrived) == len(members):
             return Arrival.COMPLETE
         return Arrival.STARTED if started else Arrival.WAITING
 
