@@ -46,6 +46,7 @@ from swarmshare.services.nodes.node import (
 )
 from swarmshare.services.nodes.pilot import Decision, Pilot, record
 from swarmshare.services.nodes.records import Progress, StepRecord
+from swarmshare.services.nodes.steps import STEP_WINDOW
 from swarmshare.services.vehicles import make_vehicle
 from swarmshare.services.vehicles.builtin import SimVehicle, Vehicle, sim_vehicle
 
@@ -84,6 +85,7 @@ class Agent:
         sep = quorum(self.pilot.scheme) if self.pilot.separation is not None else 0
         self.enough = min(cfg.protocol.servers, max(self.degree + 1, sep) + 2)
         self.outputs: dict[int, dict[int, Answer]] = defaultdict(dict)
+        self.answered: dict[int, int] = {}  # per server, the newest step it answered
         self.step = 0  # the step being flown
         self.arrived = asyncio.Event()
         servers = {server_name(j) for j in range(cfg.protocol.servers)}
@@ -343,9 +345,12 @@ class Agent:
         except RemoteError:
             self.node.counters["invalid_output"] += 1
             return
-        if env.step > self.step + self.cfg.control.plan_steps + 1:
-            # no honest server answers a step this agent has not shared yet: holding such
-            # outputs would let a server grow this table without bound
+        self.answered[env.sender] = max(self.answered.get(env.sender, -1), env.step)
+        if env.step > self.step + STEP_WINDOW:
+            # Further ahead than a server takes this agent's inputs: holding such outputs
+            # would let a server grow this table without bound. Nearer ones are kept: an
+            # agent behind the team (frozen, starved) finds them all in when it gets there,
+            # so it flies through those steps without waiting and catches up.
             self.node.counters["future_output"] += 1
             return
         if env.step < self.step:
@@ -376,7 +381,7 @@ class Agent:
         # At speed "max" nothing is late: every live server is waited for.
         patience = math.inf if speed is None else self.cfg.timing.straggler_wait_s / speed
         since: float | None = None
-        while True:
+        while not self.left_behind(step):
             now = time.monotonic()
             have = self.outputs.get(step, {})
             if have and len(have) >= max(len(self.live_servers), self.degree + 1):
@@ -390,6 +395,12 @@ class Agent:
             self.arrived.clear()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self.arrived.wait(), until - now)
+
+    def left_behind(self, step: int) -> bool:
+        """Whether t + 1 servers (so an honest one) answered a step further past ``step``
+        than outputs are kept for: their answers to it came and went, so waiting is in vain."""
+        past = sum(newest > step + STEP_WINDOW for newest in self.answered.values())
+        return past > self.cfg.protocol.threshold
 
     # -- the mission -----------------------------------------------------------------------
 

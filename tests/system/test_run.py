@@ -407,6 +407,36 @@ def test_delayed_server_costs_no_step(tmp_path: Path) -> None:
     assert metrics["control_nmse"] <= NMSE_TOL
 
 
+def test_a_frozen_agent_flies_with_the_team_again_soon_after_it_thaws(tmp_path: Path) -> None:
+    """agent-2 is frozen (SIGSTOP) for 2 s, 20 steps, well over a plan: the servers answer
+    those steps without it, predicting its state, and once it thaws it must catch up with
+    them and fly secure controls again within about 2 s, not fly its fallback to the end
+    (its answers arrive long before it reaches their steps)."""
+    out = tmp_path / "run"
+    duration, frozen_s = 9.0, 2.0
+    run = launch(out, "--privacy", "state", "--speed", "1.0", "--duration", str(duration))
+    try:
+        start = run.wait_for_event("agent-0", "start")
+        t0 = float(start["t0"])
+        wait_until(lambda: time.time() > t0 + 2.0, 30, "the mission to be 2 s in")
+        pid = node_pid(out, "agent", 2)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(frozen_s)
+        os.kill(pid, signal.SIGCONT)
+        thawed_step = math.ceil((time.time() - t0) / DT_S)
+        returncode = run.wait()
+        stderr = run.stderr_tail()
+    finally:
+        run.stop()
+    assert returncode == 0, stderr
+    steps = agent_steps(out)[2]
+    assert len(steps) == round(duration / DT_S)
+    # The team's step when it thawed, plus 2 s: from there on it flies with the others.
+    after = [r for r in steps if r.step >= thawed_step + round(2.0 / DT_S)]
+    secure = sum(r.secure is not None for r in after)
+    assert after and secure >= 0.5 * len(after), (thawed_step, secure, len(after))
+
+
 # -- 6b: messages lost on every key ----------------------------------------------------------
 
 
