@@ -21,7 +21,7 @@ import math
 import statistics
 import time
 from collections import Counter, defaultdict
-from collections.abc import Sequence
+from collections.abc import Sequence, Set
 from dataclasses import replace
 from pathlib import Path
 from typing import IO
@@ -46,7 +46,6 @@ from swarmshare.services.nodes.node import (
 )
 from swarmshare.services.nodes.pilot import Decision, Pilot, record
 from swarmshare.services.nodes.records import Progress, StepRecord
-from swarmshare.services.nodes.steps import STEP_WINDOW
 from swarmshare.services.vehicles import make_vehicle
 from swarmshare.services.vehicles.builtin import SimVehicle, Vehicle, sim_vehicle
 
@@ -86,6 +85,7 @@ class Agent:
         self.enough = min(cfg.protocol.servers, max(self.degree + 1, sep) + 2)
         self.outputs: dict[int, dict[int, Answer]] = defaultdict(dict)
         self.answered: dict[int, int] = {}  # per server, the newest step it answered
+        self.behind = False  # the last step found every live server past it
         self.step = 0  # the step being flown
         self.arrived = asyncio.Event()
         servers = {server_name(j) for j in range(cfg.protocol.servers)}
@@ -345,12 +345,13 @@ class Agent:
         except RemoteError:
             self.node.counters["invalid_output"] += 1
             return
-        self.answered[env.sender] = max(self.answered.get(env.sender, -1), env.step)
-        if env.step > self.step + STEP_WINDOW:
-            # Further ahead than a server takes this agent's inputs: holding such outputs
-            # would let a server grow this table without bound. Nearer ones are kept: an
-            # agent behind the team (frozen, starved) finds them all in when it gets there,
-            # so it flies through those steps without waiting and catches up.
+        # What a server answered last (:meth:`waits_for`), future steps too.
+        if env.step > self.answered.get(env.sender, -1):
+            self.answered[env.sender] = env.step
+            self.arrived.set()
+        if env.step > self.step + self.cfg.control.plan_steps + 1:
+            # no honest server answers a step this agent has not shared yet: holding such
+            # outputs would let a server grow this table without bound
             self.node.counters["future_output"] += 1
             return
         if env.step < self.step:
@@ -381,10 +382,12 @@ class Agent:
         # At speed "max" nothing is late: every live server is waited for.
         patience = math.inf if speed is None else self.cfg.timing.straggler_wait_s / speed
         since: float | None = None
-        while not self.left_behind(step):
+        while True:
             now = time.monotonic()
             have = self.outputs.get(step, {})
             if have and len(have) >= max(len(self.live_servers), self.degree + 1):
+                return
+            if not self.waits_for(step, have.keys()):
                 return
             trusted = len(have.keys() - self.pilot.wrong_servers)
             if since is None and trusted >= self.enough:
@@ -396,11 +399,12 @@ class Agent:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self.arrived.wait(), until - now)
 
-    def left_behind(self, step: int) -> bool:
-        """Whether t + 1 servers (so an honest one) answered a step further past ``step``
-        than outputs are kept for: their answers to it came and went, so waiting is in vain."""
-        past = sum(newest > step + STEP_WINDOW for newest in self.answered.values())
-        return past > self.cfg.protocol.threshold
+    def waits_for(self, step: int, have: Set[int]) -> bool:
+        """Whether a live server may still answer ``step``, besides those in ``have``: one
+        that answered a later step will not (a server answers steps in order)."""
+        live = self.live_servers
+        moved_on = {j for j, newest in self.answered.items() if newest > step}
+        return not live or not live <= have | moved_on
 
     # -- the mission -----------------------------------------------------------------------
 
@@ -430,10 +434,19 @@ class Agent:
             if not self.pilot.member(step):
                 decision = self.pilot.standing_by(step, state)
             elif up:
-                self.send_input(step, state)
-                wait = cfg.timing.max_wait_s if speed is None else cfg.timing.output_wait_s / speed
-                deadline = sent + wait
-                await self.collect(step, deadline)
+                # Behind the servers (frozen, starved of CPU), an input would come after they
+                # have served its step: fly through to theirs on what is in, sending nothing.
+                behind = not self.waits_for(step, set())
+                if behind and not self.behind:
+                    self.node.log("behind", step=step, servers_at=min(self.answered.values()))
+                self.behind = behind
+                if behind:
+                    self.node.counters["steps_behind"] += 1
+                else:
+                    self.send_input(step, state)
+                    timing = cfg.timing
+                    wait = timing.max_wait_s if speed is None else timing.output_wait_s / speed
+                    await self.collect(step, sent + wait)
                 decision = self.pilot.decide(step, state, self.outputs)
                 if decision.basis is not None and decision.secure is None:
                     self.node.counters["undecodable_output"] += 1

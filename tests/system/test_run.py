@@ -407,14 +407,26 @@ def test_delayed_server_costs_no_step(tmp_path: Path) -> None:
     assert metrics["control_nmse"] <= NMSE_TOL
 
 
-def test_a_frozen_agent_flies_with_the_team_again_soon_after_it_thaws(tmp_path: Path) -> None:
-    """agent-2 is frozen (SIGSTOP) for 2 s, 20 steps, well over a plan: the servers answer
-    those steps without it, predicting its state, and once it thaws it must catch up with
-    them and fly secure controls again within about 2 s, not fly its fallback to the end
-    (its answers arrive long before it reaches their steps)."""
+@pytest.mark.parametrize(
+    "frozen_s",
+    # 8 s is past the 64 steps for which an agent keeps answers ahead of its own step
+    [2.0, pytest.param(8.0, marks=pytest.mark.slow)],
+)
+def test_a_frozen_agent_flies_with_the_team_again_soon_after_it_thaws(
+    tmp_path: Path, frozen_s: float
+) -> None:
+    """agent-2 is frozen (SIGSTOP) for 2 s, 20 steps, well over a plan (or for 8 s, past
+    the answers it keeps): the servers answer those steps without it, predicting its state,
+    and once it thaws it must catch up with them and fly secure controls again within about
+    2 s, not fly its fallback to the end (its answers arrive long before it reaches their
+    steps)."""
     out = tmp_path / "run"
-    duration, frozen_s = 9.0, 2.0
-    run = launch(out, "--privacy", "state", "--speed", "1.0", "--duration", str(duration))
+    duration = frozen_s + 7.0
+    run = launch(
+        out,
+        *("--privacy", "state", "--speed", "1.0", "--duration", str(duration)),
+        *("--set", "mission.failure_window_s=[]"),  # no link cut: every step is the test's
+    )
     try:
         start = run.wait_for_event("agent-0", "start")
         t0 = float(start["t0"])
