@@ -342,7 +342,8 @@ def test_an_equivocating_server_frames_nobody_and_moves_no_control(mult: Mult, s
     assert controls_error(lqr, 2) < BUDGET
 
 
-@pytest.mark.parametrize("factor", [0.1, 1.0, 3.0])
+# caught well past the tolerance (3.0) as at it (1.0): that case runs with the slow tests
+@pytest.mark.parametrize("factor", [0.1, 1.0, pytest.param(3.0, marks=pytest.mark.slow)])
 def test_a_beaver_opener_telling_one_server_another_share_at_the_tolerance_frames_nobody(
     factor: float,
 ) -> None:
