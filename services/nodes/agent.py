@@ -345,7 +345,7 @@ class Agent:
         except RemoteError:
             self.node.counters["invalid_output"] += 1
             return
-        # What a server answered last (:meth:`waits_for`), future steps too.
+        # What a server answered last (:meth:`may_answer`), future steps too.
         if env.step > self.answered.get(env.sender, -1):
             self.answered[env.sender] = env.step
             self.arrived.set()
@@ -385,9 +385,10 @@ class Agent:
         while True:
             now = time.monotonic()
             have = self.outputs.get(step, {})
-            if have and len(have) >= max(len(self.live_servers), self.degree + 1):
+            live = self.live_servers
+            if have and len(have) >= max(len(live), self.degree + 1):
                 return
-            if not self.waits_for(step, have.keys()):
+            if live and not self.may_answer(step, live) - have.keys():
                 return
             trusted = len(have.keys() - self.pilot.wrong_servers)
             if since is None and trusted >= self.enough:
@@ -399,12 +400,10 @@ class Agent:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self.arrived.wait(), until - now)
 
-    def waits_for(self, step: int, have: Set[int]) -> bool:
-        """Whether a live server may still answer ``step``, besides those in ``have``: one
-        that answered a later step will not (a server answers steps in order)."""
-        live = self.live_servers
-        moved_on = {j for j, newest in self.answered.items() if newest > step}
-        return not live or not live <= have | moved_on
+    def may_answer(self, step: int, live: Set[int]) -> set[int]:
+        """The servers of ``live`` that may still answer ``step``: not one that has answered
+        a later step (a server answers steps in order)."""
+        return {j for j in live if self.answered.get(j, -1) <= step}
 
     # -- the mission -----------------------------------------------------------------------
 
@@ -436,9 +435,11 @@ class Agent:
             elif up:
                 # Behind the servers (frozen, starved of CPU), an input would come after they
                 # have served its step: fly through to theirs on what is in, sending nothing.
-                behind = not self.waits_for(step, set())
+                live = self.live_servers
+                behind = bool(live) and not self.may_answer(step, live)
                 if behind and not self.behind:
-                    self.node.log("behind", step=step, servers_at=min(self.answered.values()))
+                    at = min(self.answered[j] for j in live)
+                    self.node.log("behind", step=step, servers_at=at)
                 self.behind = behind
                 if behind:
                     self.node.counters["steps_behind"] += 1
