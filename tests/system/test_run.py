@@ -409,17 +409,16 @@ def test_delayed_server_costs_no_step(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     "frozen_s",
-    # 8 s is past the 64 steps for which an agent keeps answers ahead of its own step
+    # 8 s: the answers sent while it was frozen are lost in transit, not just late
     [2.0, pytest.param(8.0, marks=pytest.mark.slow)],
 )
 def test_a_frozen_agent_flies_with_the_team_again_soon_after_it_thaws(
     tmp_path: Path, frozen_s: float
 ) -> None:
-    """agent-2 is frozen (SIGSTOP) for 2 s, 20 steps, well over a plan (or for 8 s, past
-    the answers it keeps): the servers answer those steps without it, predicting its state,
-    and once it thaws it must catch up with them and fly secure controls again within about
-    2 s, not fly its fallback to the end (its answers arrive long before it reaches their
-    steps)."""
+    """agent-2 is frozen (SIGSTOP) for 2 s, 20 steps, well over a plan (or for 8 s): the
+    servers answer those steps without it, predicting its state, and once it thaws it must
+    catch up with them and fly secure controls again within about 2 s, not wait out each
+    step it is behind for answers that will not come and fly its fallback to the end."""
     out = tmp_path / "run"
     duration = frozen_s + 7.0
     run = launch(
